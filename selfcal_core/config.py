@@ -1,0 +1,287 @@
+"""Frozen, validated configuration. Every parameter the paper leaves open is chosen here, with
+the reason next to it. A run's effective configuration is `CalibrationConfig.to_dict()`.
+
+Units: metres, radians, seconds."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any, Mapping
+
+__all__ = [
+    "ActionConfig",
+    "CalibrationConfig",
+    "ConfigError",
+    "ConvergenceConfig",
+    "FilterConfig",
+    "RobotConfig",
+    "SdfConfig",
+    "SimConfig",
+    "load_config",
+]
+
+
+class ConfigError(ValueError):
+    """A configuration value is out of range or of the wrong type; the message quotes it."""
+
+
+def _check(cond: bool, name: str, value: Any, expected: str) -> None:
+    if not cond:
+        raise ConfigError(f"{name} = {value!r}: expected {expected}")
+
+
+def _positive(obj, *names: str) -> None:
+    for n in names:
+        v = getattr(obj, n)
+        _check(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, f"{type(obj).section}.{n}", v,
+               "a finite number > 0")
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    section = "robot"
+    urdf: str = ""  # empty: the Franka Panda of example-robot-data
+    package_dirs: tuple[str, ...] = ()
+    ee_frame: str = "panda_hand"
+    ee_links: tuple[str, ...] = ("panda_hand", "panda_leftfinger", "panda_rightfinger")
+    # Closed fingers: the URDF's mimic joint is not applied by pinocchio, so both are locked.
+    locked_joints: Mapping[str, float] = field(
+        default_factory=lambda: MappingProxyType({"panda_finger_joint1": 0.0, "panda_finger_joint2": 0.0})
+    )
+    q_home: tuple[float, ...] = (0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785)
+    approach_axis_ee: tuple[float, float, float] = (0.0, 0.0, 1.0)  # the fingers point along +z of panda_hand
+    ee_points: int = 600  # L
+    ee_points_seed: int = 0
+    cluster_size: int = 16  # points per bounding-sphere cluster of P^e (kernel culling)
+
+    def __post_init__(self):
+        _check(isinstance(self.ee_points, int) and self.ee_points >= 8, "robot.ee_points", self.ee_points,
+               "an integer >= 8")
+        _check(isinstance(self.cluster_size, int) and self.cluster_size >= 1, "robot.cluster_size",
+               self.cluster_size, "an integer >= 1")
+        _check(len(self.approach_axis_ee) == 3 and math.hypot(*self.approach_axis_ee) > 0.5,
+               "robot.approach_axis_ee", self.approach_axis_ee, "a unit 3-vector")
+        object.__setattr__(self, "locked_joints", MappingProxyType(dict(self.locked_joints)))
+
+
+@dataclass(frozen=True)
+class SdfConfig:
+    section = "sdf"
+    resolution: float = 0.002  # Delta_sdf (paper: 2 mm)
+    margin: float = 0.05  # grid extends this far beyond the object's bounds
+    # Values are clamped to +-truncation: still 1-Lipschitz (so the kernel's bounds hold), and
+    # a contact 5 cm off already has weight exp(-50) at sigma_P = 5 mm.
+    truncation: float = 0.05
+    cache_dir: str = ""  # empty: $XDG_CACHE_HOME/selfcal or ~/.cache/selfcal
+    exact: bool = False  # distances from the mesh BVH instead of the grid (slow; for comparison)
+
+    def __post_init__(self):
+        _positive(self, "resolution", "margin", "truncation")
+        _check(self.resolution <= 0.05, "sdf.resolution", self.resolution, "<= 0.05 m")
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    section = "filter"
+    particles: int = 100_000  # M
+    sigma_p: float = 0.005  # sigma_P of the contact likelihood, a standard deviation (m)
+    delta_p: float = 0.003  # penetration depth that rejects a particle on a no-contact event (m)
+    epsilon: float = 1e-6  # weight factor of such a rejection
+    # Motion-model noise at t=1; the verifier scales it by alpha/beta afterwards (Eq. sigma_t).
+    sigma_trans0: float = 0.005
+    sigma_rot0: float = 0.005
+    sigma_scale_min: float = 0.05  # sigma_t never drops below 5% of sigma_0 (keeps particles diverse)
+    sigma_scale_max: float = 4.0
+    # A contact event whose lower bound on d exceeds this gets its bound's likelihood instead of
+    # the exact one: weight <= exp(-far^2/(2 sigma_P^2)) = e^-32 at 4 cm, i.e. already dead.
+    far_contact: float = 0.04
+    cull: bool = True  # bounding-sphere culling in the kernel (exact except the far-contact bound)
+    threads: int = 0  # CPU worker threads for the kernel launch; 0 = all cores
+
+    def __post_init__(self):
+        _check(isinstance(self.particles, int) and self.particles >= 10, "filter.particles", self.particles,
+               "an integer >= 10")
+        _positive(self, "sigma_p", "delta_p", "epsilon", "sigma_trans0", "sigma_rot0", "sigma_scale_min",
+                  "sigma_scale_max", "far_contact")
+        _check(self.epsilon < 1, "filter.epsilon", self.epsilon, "< 1")
+        _check(self.sigma_scale_min <= 1 <= self.sigma_scale_max, "filter.sigma_scale_min/max",
+               (self.sigma_scale_min, self.sigma_scale_max), "min <= 1 <= max")
+        _check(isinstance(self.threads, int) and self.threads >= 0, "filter.threads", self.threads, "an integer >= 0")
+
+
+@dataclass(frozen=True)
+class ConvergenceConfig:
+    """Section VI. Thresholds are standard deviations (the paper's variance thresholds squared)."""
+
+    section = "convergence"
+    # theta_V: particles agree to a few mm / mrad -- the accuracy the method can reach at
+    # sigma_P = 5 mm and Delta_sdf = 2 mm.
+    theta_std_trans: float = 0.004
+    theta_std_rot: float = 0.006
+    window: int = 3  # h
+    eps_mean_trans: float = 0.002  # epsilon_M: the estimate moved < 2 mm over the window
+    eps_mean_rot: float = 0.003
+    eps_std_trans: float = 0.0015  # epsilon_V: the spread changed < 1.5 mm over the window
+    eps_std_rot: float = 0.002
+    delta_e: float = 0.005  # delta_E: one sigma_P of disagreement with an observation is tolerated
+    alpha: float = 1.5  # sigma grows when confident but inconsistent
+    beta: float = 0.7  # and shrinks when stable and consistent
+    consecutive: int = 5  # the paper's 5 iterations of C and S and V
+
+    def __post_init__(self):
+        _positive(self, "theta_std_trans", "theta_std_rot", "eps_mean_trans", "eps_mean_rot", "eps_std_trans",
+                  "eps_std_rot", "delta_e")
+        _check(isinstance(self.window, int) and self.window >= 1, "convergence.window", self.window, "an integer >= 1")
+        _check(isinstance(self.consecutive, int) and self.consecutive >= 1, "convergence.consecutive",
+               self.consecutive, "an integer >= 1")
+        _check(self.alpha > 1, "convergence.alpha", self.alpha, "> 1")
+        _check(0 < self.beta < 1, "convergence.beta", self.beta, "in (0, 1)")
+
+
+@dataclass(frozen=True)
+class ActionConfig:
+    section = "actions"
+    candidates: int = 1000  # D, over all segments
+    switch_prob: float = 0.1  # chance of moving to another segment after an infeasible candidate
+    standoff: float = 0.12  # approach starts this far from r along n (m)
+    overshoot: float = 0.20  # and may go this far past r before it counts as a miss
+    max_slide: float = 0.08  # maximum sliding distance (m)
+    event_spacing: float = 0.01  # one contact event per 1 cm of travel (Sec. V-A)
+    clearance: float = 0.01  # the start pose must be this far from the estimated object
+    coacd_threshold: float = 0.08  # CoACD concavity threshold
+    coacd_max_parts: int = 16
+    seed_offset: int = 17
+
+    def __post_init__(self):
+        _positive(self, "standoff", "overshoot", "max_slide", "event_spacing", "clearance", "coacd_threshold")
+        _check(isinstance(self.candidates, int) and self.candidates >= 1, "actions.candidates", self.candidates,
+               "an integer >= 1")
+        _check(0 <= self.switch_prob <= 1, "actions.switch_prob", self.switch_prob, "in [0, 1]")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """The kinematic touch simulator (ground truth lives here only)."""
+
+    section = "sim"
+    contact_tol: float = 0.0005  # the hand touches when the exact gap is below 0.5 mm
+    press_depth: float = 0.01  # while sliding, the hand follows the surface down at most this far
+    encoder_noise: float = 0.0  # std of joint-angle noise added to reported q (rad)
+    ee_sample_points: int = 4000  # dense sample of the hand for exact hand-mesh distances
+
+    def __post_init__(self):
+        _positive(self, "contact_tol", "press_depth")
+        _check(self.encoder_noise >= 0, "sim.encoder_noise", self.encoder_noise, ">= 0")
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    sdf: SdfConfig = field(default_factory=SdfConfig)
+    filter: FilterConfig = field(default_factory=FilterConfig)
+    convergence: ConvergenceConfig = field(default_factory=ConvergenceConfig)
+    actions: ActionConfig = field(default_factory=ActionConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    max_actions: int = 60
+    initial_error_trans: float = 0.15  # half-width of U(+-e) per axis (paper: 15 cm)
+    initial_error_rot: float = 0.15  # (paper: 0.15 rad)
+    device: str = "auto"  # "cpu", "cuda", "cuda:N" or "auto"
+
+    def __post_init__(self):
+        _check(isinstance(self.max_actions, int) and self.max_actions >= 1, "max_actions", self.max_actions,
+               "an integer >= 1")
+        for n in ("initial_error_trans", "initial_error_rot"):
+            v = getattr(self, n)
+            _check(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0, n, v, "a finite number >= 0")
+        _check(self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda"), "device",
+               self.device, "'auto', 'cpu', 'cuda' or 'cuda:N'")
+
+    def to_dict(self) -> dict:
+        """Plain nested dict (lists for tuples): the run's effective parameters, TOML/JSON-ready."""
+
+        def conv(v):
+            if dataclasses.is_dataclass(v):
+                return {f.name: conv(getattr(v, f.name)) for f in dataclasses.fields(v)}
+            if isinstance(v, Mapping):
+                return {k: conv(x) for k, x in v.items()}
+            if isinstance(v, tuple):
+                return [conv(x) for x in v]
+            return v
+
+        return conv(self)
+
+    def replace(self, **overrides) -> "CalibrationConfig":
+        """Copy with dotted-key overrides, e.g. replace(**{"filter.particles": 2000})."""
+        return from_dict(_merge(self.to_dict(), overrides))
+
+
+def _merge(base: dict, dotted: Mapping[str, Any]) -> dict:
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in base.items()}
+    for key, value in dotted.items():
+        parts = key.split(".")
+        node = out
+        for p in parts[:-1]:
+            if not isinstance(node.get(p), dict):
+                raise ConfigError(f"unknown configuration key {key!r}")
+            node = node[p]
+        if parts[-1] not in node:
+            raise ConfigError(f"unknown configuration key {key!r}")
+        node[parts[-1]] = value
+    return out
+
+
+def _build(cls, values: Mapping[str, Any], where: str):
+    defaults = cls()
+    known = {f.name for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for k, v in values.items():
+        if k not in known:
+            raise ConfigError(f"unknown configuration key '{where}{k}' (known: {', '.join(sorted(known))})")
+        default = getattr(defaults, k)
+        if dataclasses.is_dataclass(default):
+            if not isinstance(v, Mapping):
+                raise ConfigError(f"[{k}] must be a table, got {v!r}")
+            v = _build(type(default), v, f"{k}.")
+        elif isinstance(default, Mapping):
+            if not isinstance(v, Mapping):
+                raise ConfigError(f"{where}{k} = {v!r}: expected a table")
+        else:
+            if isinstance(default, tuple) and isinstance(v, list):
+                v = tuple(v)
+            if isinstance(default, float) and isinstance(v, int) and not isinstance(v, bool):
+                v = float(v)
+            if type(v) is not type(default):
+                raise ConfigError(f"{where}{k} = {v!r}: expected a {type(default).__name__}")
+        kwargs[k] = v
+    return cls(**kwargs)
+
+
+def from_dict(values: Mapping[str, Any]) -> CalibrationConfig:
+    """CalibrationConfig from nested dicts as read from TOML; unknown keys are refused."""
+    return _build(CalibrationConfig, values, "")
+
+
+def load_config(path: str | None = None, overrides: Mapping[str, Any] | None = None) -> CalibrationConfig:
+    """Read a TOML file (sections [robot], [sdf], [filter], [convergence], [actions], [sim] and
+    top-level keys), then apply dotted-key overrides. Errors name the file and the key."""
+    values: dict = {}
+    if path:
+        try:
+            import tomllib
+        except ModuleNotFoundError:  # Python 3.10
+            import tomli as tomllib
+        try:
+            with open(path, "rb") as f:
+                values = tomllib.load(f)
+        except FileNotFoundError:
+            raise ConfigError(f"config file {path!r} does not exist") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"config file {path!r} is not valid TOML: {exc}") from None
+    try:
+        cfg = from_dict(values)
+        return cfg.replace(**overrides) if overrides else cfg
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}" if path else str(exc)) from None

@@ -1,0 +1,189 @@
+"""The known environment: meshes placed in the world frame, merged into one closed surface, and
+its signed distance field Phi_O sampled on a regular grid (Delta_sdf), built with warp's BVH
+queries and cached on disk.
+
+Sign convention: Phi < 0 inside the object, > 0 outside, metres."""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+
+from . import se3
+from .config import SdfConfig
+
+__all__ = ["Environment", "SdfGrid", "build_sdf", "load_environment", "load_mesh_file"]
+
+log = logging.getLogger(__name__)
+
+_SDF_FORMAT = 1  # bump when the grid's meaning changes, so old cache files are not reused
+
+
+@dataclass(frozen=True)
+class Environment:
+    """mesh: the union of all objects in the world frame (watertight). name: for logs."""
+
+    mesh: trimesh.Trimesh
+    name: str
+
+    def content_hash(self) -> str:
+        h = hashlib.sha256()
+        h.update(np.ascontiguousarray(self.mesh.vertices, dtype=np.float64).tobytes())
+        h.update(np.ascontiguousarray(self.mesh.faces, dtype=np.int64).tobytes())
+        return h.hexdigest()[:16]
+
+
+def load_mesh_file(path: str) -> trimesh.Trimesh:
+    """Load STL/OBJ/PLY/GLB/... as one triangle mesh; refuse empty, non-finite or open meshes
+    (after trying to repair small holes), naming the file."""
+    if not os.path.isfile(path):
+        raise ValueError(f"mesh file {path!r} does not exist")
+    try:
+        mesh = trimesh.load(path, force="mesh")
+    except Exception as exc:
+        raise ValueError(f"mesh file {path!r} could not be read: {exc}") from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise ValueError(f"mesh file {path!r} holds no triangles")
+    if not np.all(np.isfinite(mesh.vertices)):
+        raise ValueError(f"mesh file {path!r} has non-finite vertex coordinates")
+    if not mesh.is_watertight:
+        mesh.merge_vertices()
+        trimesh.repair.fill_holes(mesh)
+        trimesh.repair.fix_normals(mesh)
+        if not mesh.is_watertight:
+            raise ValueError(
+                f"mesh file {path!r} is not a closed surface and could not be repaired: the SDF needs an inside"
+            )
+        log.warning("mesh %s was not watertight; repaired (holes filled, normals fixed)", path)
+    if mesh.volume < 0:
+        mesh.invert()
+    return mesh
+
+
+def _to_manifold(mesh: trimesh.Trimesh, what: str):
+    import manifold3d
+
+    m = manifold3d.Manifold(manifold3d.Mesh(
+        vert_properties=np.asarray(mesh.vertices, dtype=np.float32), tri_verts=np.asarray(mesh.faces, dtype=np.uint32)
+    ))
+    if m.status() != manifold3d.Error.NoError:
+        raise ValueError(f"{what} is not a valid closed manifold ({m.status()}); cannot merge it with other objects")
+    return m
+
+
+def load_environment(parts: list[tuple[str, np.ndarray]]) -> Environment:
+    """parts: (built-in object name or mesh file path, T_world_object (7,)). Several parts are
+    unioned so that touching or overlapping objects still give one consistent SDF."""
+    from .objects import BUILTIN_OBJECTS, manifold_to_trimesh
+
+    if not parts:
+        raise ValueError("the environment needs at least one object")
+    meshes, names = [], []
+    for src, T_world_obj in parts:
+        T_world_obj = np.asarray(T_world_obj, dtype=np.float64)
+        if T_world_obj.shape != (7,) or not np.all(np.isfinite(T_world_obj)):
+            raise ValueError(f"pose of {src!r} must be 7 finite numbers (xyz, quat xyzw), got {T_world_obj!r}")
+        mesh = BUILTIN_OBJECTS[src].mesh() if src in BUILTIN_OBJECTS else load_mesh_file(src)
+        mesh.apply_transform(se3.as_matrix(T_world_obj))
+        meshes.append(mesh)
+        names.append(os.path.basename(src))
+    if len(meshes) == 1:
+        return Environment(meshes[0], names[0])
+    import manifold3d
+
+    union = manifold3d.Manifold.batch_boolean([_to_manifold(m, n) for m, n in zip(meshes, names)],
+                                              manifold3d.OpType.Add)
+    return Environment(manifold_to_trimesh(union), "+".join(names))
+
+
+@dataclass(frozen=True)
+class SdfGrid:
+    """Phi_O at the nodes origin + (i, j, k) * resolution, clamped to +-truncation.
+
+    values: (nx, ny, nz) float32, m. origin: (3,) float64, m, world frame."""
+
+    values: np.ndarray
+    origin: np.ndarray
+    resolution: float
+    truncation: float
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(self.values.shape)
+
+    @property
+    def upper(self) -> np.ndarray:
+        return self.origin + (np.asarray(self.shape) - 1) * self.resolution
+
+    def sample(self, p_world: np.ndarray) -> np.ndarray:
+        """Trilinear Phi at points (..., 3), float64: the reference for the warp `sdf_sample`.
+        Outside the grid: the value at the nearest grid point plus the distance to it."""
+        p = np.asarray(p_world, dtype=np.float64)
+        g = (p - self.origin) / self.resolution
+        hi = np.asarray(self.shape, dtype=np.float64) - 1.0
+        c = np.clip(g, 0.0, hi)
+        outside = np.linalg.norm(g - c, axis=-1) * self.resolution
+        i0 = np.minimum(np.floor(c).astype(np.int64), np.asarray(self.shape) - 2)
+        f = c - i0
+        v = self.values.astype(np.float64)
+        out = np.zeros(p.shape[:-1])
+        for dx in (0, 1):
+            wx = f[..., 0] if dx else 1.0 - f[..., 0]
+            for dy in (0, 1):
+                wy = f[..., 1] if dy else 1.0 - f[..., 1]
+                for dz in (0, 1):
+                    wz = f[..., 2] if dz else 1.0 - f[..., 2]
+                    out += wx * wy * wz * v[i0[..., 0] + dx, i0[..., 1] + dy, i0[..., 2] + dz]
+        return out + outside
+
+
+def _cache_dir(config: SdfConfig) -> str:
+    if config.cache_dir:
+        return config.cache_dir
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "selfcal")
+
+
+def build_sdf(env: Environment, config: SdfConfig, device: str = "cpu",
+              region: tuple[np.ndarray, np.ndarray] | None = None) -> SdfGrid:
+    """Phi_O on a grid covering the object's bounds plus `config.margin`, cut to `region`
+    (lower, upper corners in the world frame, e.g. what the robot can reach) when given.
+    Cached under the cache dir keyed by mesh content, resolution, truncation and extent."""
+    lo = env.mesh.bounds[0] - config.margin
+    hi = env.mesh.bounds[1] + config.margin
+    if region is not None:
+        lo, hi = np.maximum(lo, region[0]), np.minimum(hi, region[1])
+        if np.any(hi - lo < 2 * config.resolution):
+            raise ValueError(f"the SDF region {region} does not overlap the object {env.name} ({env.mesh.bounds})")
+    res = config.resolution
+    shape = tuple(int(n) for n in np.ceil((hi - lo) / res).astype(int) + 1)
+    origin = np.round(lo / res) * res  # on a lattice, so overlapping regions share nodes
+    key = hashlib.sha256(
+        f"{_SDF_FORMAT}|{env.content_hash()}|{res:.9g}|{config.truncation:.9g}|{origin.round(9).tolist()}|{shape}".encode()
+    ).hexdigest()[:20]
+    path = os.path.join(_cache_dir(config), f"sdf-{key}.npz")
+    if os.path.isfile(path):
+        try:
+            with np.load(path) as z:
+                q = z["q"]
+            if q.shape == shape:
+                return SdfGrid((q.astype(np.float32) * np.float32(config.truncation / 32767.0)), origin, res,
+                               config.truncation)
+        except (OSError, ValueError, KeyError) as exc:
+            log.warning("ignoring unreadable SDF cache %s: %s", path, exc)
+    from .kernels import compute_sdf_grid
+
+    log.info("building SDF of %s: %s nodes at %.1f mm", env.name, "x".join(map(str, shape)), res * 1e3)
+    values = compute_sdf_grid(env.mesh, origin, res, shape, config.truncation, device)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    tmp = path + f".tmp{os.getpid()}.npz"
+    # int16 over +-truncation: 1.5 um steps at 5 cm, half the bytes, compresses well.
+    np.savez_compressed(tmp, q=np.round(values / config.truncation * 32767.0).astype(np.int16))
+    os.replace(tmp, path)
+    values = np.round(values / config.truncation * 32767.0).astype(np.float32) * np.float32(config.truncation / 32767.0)
+    return SdfGrid(values, origin, res, config.truncation)

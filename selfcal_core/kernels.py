@@ -1,0 +1,341 @@
+"""Warp kernels of the particle filter's hot path and of the SDF build.
+
+Stages, one kernel each: `perturb_particles` (motion model), `event_distances` (d^{m,j} of
+Eq. hypo_dist, exact over all L points), `event_log_likelihood` (the log of one factor of
+Eq. weight, with culling), `sum_log_weights` (product over the action's events).
+
+Culling. The grid SDF Phi~ (trilinear over nodes that hold exact truncated distances) obeys
+|Phi~(p) - Phi~(c)| <= B(|p - c|) with B(r) = min(sqrt(3) r, r + 2 sqrt(3) Delta): each partial
+derivative of a trilinear interpolant is a convex combination of node differences, each <= 1,
+and every node value is within sqrt(3) Delta of the true distance. So the SDF at the centre of a
+cluster of radius r bounds the minimum over the cluster, and a cluster that cannot go below the
+running minimum is skipped: branch and bound, the same minimum as the full loop. With the centre
+outside the grid (where Phi~ is extended by the distance to the grid) the bound is
+min((1 + sqrt(3)) r, 2 r + 2 sqrt(3) Delta). Only a contact event whose whole-hand lower bound
+exceeds `far_contact` is not evaluated exactly: it gets the likelihood of its bound, an upper bound
+of a weight that is already below e^-32.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import warp as wp
+
+__all__ = [
+    "SdfField",
+    "compute_sdf_grid",
+    "event_distances",
+    "event_log_likelihood",
+    "perturb_particles",
+    "sum_log_weights",
+]
+
+wp.config.quiet = True
+
+_SQRT3 = math.sqrt(3.0)
+
+
+@wp.struct
+class SdfField:
+    values: wp.array3d(dtype=wp.float32)  # Phi~ at the nodes, m
+    origin: wp.vec3  # world position of node (0, 0, 0), m
+    resolution: float  # Delta, m
+    inv_resolution: float
+    lipschitz: float  # sqrt(3) for the grid, 1 for the exact mesh distance
+    slack: float  # 2 sqrt(3) Delta for the grid (+ quantization), ~0 for the mesh
+    mesh: wp.uint64  # exact mode: the mesh BVH
+    exact: int  # 1: distances from `mesh` instead of the grid
+
+
+@wp.struct
+class CloudArrays:
+    points: wp.array(dtype=wp.vec3)  # P^e in the ee frame, m, ordered by cluster
+    cluster_start: wp.array(dtype=wp.int32)
+    cluster_count: wp.array(dtype=wp.int32)
+    cluster_center: wp.array(dtype=wp.vec3)
+    cluster_radius: wp.array(dtype=wp.float32)
+    center: wp.vec3  # bounding sphere of all points
+    radius: float
+
+
+@wp.struct
+class LikelihoodParams:
+    inv_two_sigma2: float  # 1 / (2 sigma_P^2)
+    log_norm: float  # -log(sqrt(2 pi) sigma_P)
+    delta_p: float
+    log_epsilon: float
+    far_contact: float
+    cull: int
+
+
+@wp.func
+def sdf_sample(sdf: SdfField, p: wp.vec3) -> wp.vec2:
+    """(Phi~(p), distance from p to the grid box); outside the box Phi~ is the value at the
+    nearest grid point plus that distance."""
+    if sdf.exact != 0:
+        q = wp.mesh_query_point_sign_winding_number(sdf.mesh, p, 1.0e6)
+        d = float(1.0e6)
+        if q.result:
+            d = wp.length(p - wp.mesh_eval_position(sdf.mesh, q.face, q.u, q.v)) * q.sign
+        return wp.vec2(d, 0.0)
+    g = (p - sdf.origin) * sdf.inv_resolution
+    nx = sdf.values.shape[0]
+    ny = sdf.values.shape[1]
+    nz = sdf.values.shape[2]
+    cx = wp.clamp(g[0], 0.0, float(nx - 1))
+    cy = wp.clamp(g[1], 0.0, float(ny - 1))
+    cz = wp.clamp(g[2], 0.0, float(nz - 1))
+    outside = wp.length(g - wp.vec3(cx, cy, cz)) * sdf.resolution
+    i = wp.min(int(wp.floor(cx)), nx - 2)
+    j = wp.min(int(wp.floor(cy)), ny - 2)
+    k = wp.min(int(wp.floor(cz)), nz - 2)
+    fx = cx - float(i)
+    fy = cy - float(j)
+    fz = cz - float(k)
+    v = sdf.values
+    c00 = wp.lerp(v[i, j, k], v[i + 1, j, k], fx)
+    c10 = wp.lerp(v[i, j + 1, k], v[i + 1, j + 1, k], fx)
+    c01 = wp.lerp(v[i, j, k + 1], v[i + 1, j, k + 1], fx)
+    c11 = wp.lerp(v[i, j + 1, k + 1], v[i + 1, j + 1, k + 1], fx)
+    return wp.vec2(wp.lerp(wp.lerp(c00, c10, fy), wp.lerp(c01, c11, fy), fz) + outside, outside)
+
+
+@wp.func
+def radius_bound(sdf: SdfField, r: float, center_outside: float) -> float:
+    """B(r): how far Phi~ can drop from a sphere's centre to any point of the sphere."""
+    if center_outside > 0.0:
+        return wp.min((sdf.lipschitz + 1.0) * r, 2.0 * r + sdf.slack)
+    return wp.min(sdf.lipschitz * r, r + sdf.slack)
+
+
+@wp.func
+def ee_min_distance(sdf: SdfField, T_world_ee: wp.transform, cloud: CloudArrays) -> float:
+    """d = min_l Phi~(T_world_ee p_l) over all L points (Eq. hypo_dist)."""
+    best = float(1.0e9)
+    for i in range(cloud.points.shape[0]):
+        best = wp.min(best, sdf_sample(sdf, wp.transform_point(T_world_ee, cloud.points[i]))[0])
+    return best
+
+
+@wp.func
+def cluster_min(sdf: SdfField, T_world_ee: wp.transform, cloud: CloudArrays, c: int, best: float) -> float:
+    start = cloud.cluster_start[c]
+    for i in range(start, start + cloud.cluster_count[c]):
+        best = wp.min(best, sdf_sample(sdf, wp.transform_point(T_world_ee, cloud.points[i]))[0])
+    return best
+
+
+@wp.func
+def cluster_lower_bound(sdf: SdfField, T_world_ee: wp.transform, cloud: CloudArrays, c: int) -> float:
+    s = sdf_sample(sdf, wp.transform_point(T_world_ee, cloud.cluster_center[c]))
+    return s[0] - radius_bound(sdf, cloud.cluster_radius[c], s[1])
+
+
+@wp.func
+def ee_min_distance_culled(sdf: SdfField, T_world_ee: wp.transform, cloud: CloudArrays, stop_below: float) -> float:
+    """The same minimum as `ee_min_distance` by branch and bound over the clusters, or any value
+    below `stop_below` as soon as one is found (all the no-contact rule needs to know)."""
+    k = cloud.cluster_start.shape[0]
+    # Most promising cluster first, so that the running minimum prunes the rest.
+    first = int(0)
+    first_lb = float(1.0e9)
+    for c in range(k):
+        lb = cluster_lower_bound(sdf, T_world_ee, cloud, c)
+        if lb < first_lb:
+            first_lb = lb
+            first = c
+    best = cluster_min(sdf, T_world_ee, cloud, first, float(1.0e9))
+    if best < stop_below:
+        return best
+    for c in range(k):
+        if c != first:
+            if cluster_lower_bound(sdf, T_world_ee, cloud, c) < best:
+                best = cluster_min(sdf, T_world_ee, cloud, c, best)
+                if best < stop_below:
+                    return best
+    return best
+
+
+@wp.func
+def contact_log_likelihood(d: float, params: LikelihoodParams) -> float:
+    return params.log_norm - d * d * params.inv_two_sigma2
+
+
+@wp.func
+def event_ll_from_distance(d: float, contact: int, params: LikelihoodParams) -> float:
+    """log of one factor of Eq. weight."""
+    if contact != 0:
+        return contact_log_likelihood(d, params)
+    if d < -params.delta_p:
+        return params.log_epsilon
+    return 0.0
+
+
+@wp.kernel
+def event_distances(
+    particles: wp.array(dtype=wp.transform),  # T_world_base per particle
+    T_base_ee: wp.array(dtype=wp.transform),  # Gamma(q_j) per event
+    sdf: SdfField,
+    cloud: CloudArrays,
+    out: wp.array2d(dtype=wp.float32),  # (M, J) d^{m,j}, m
+):
+    m, j = wp.tid()
+    out[m, j] = ee_min_distance(sdf, particles[m] * T_base_ee[j], cloud)
+
+
+@wp.kernel
+def event_log_likelihood(
+    particles: wp.array(dtype=wp.transform),
+    T_base_ee: wp.array(dtype=wp.transform),
+    contact: wp.array(dtype=wp.int32),  # c_j in {0, 1}
+    sdf: SdfField,
+    cloud: CloudArrays,
+    params: LikelihoodParams,
+    m_offset: int,  # this launch covers particles m_offset .. m_offset + dim[0]
+    out: wp.array2d(dtype=wp.float32),  # (M, J) log-likelihood of event j for particle m
+):
+    tm, j = wp.tid()
+    m = tm + m_offset
+    T = particles[m] * T_base_ee[j]
+    c = contact[j]
+    if params.cull == 0:
+        out[m, j] = event_ll_from_distance(ee_min_distance(sdf, T, cloud), c, params)
+        return
+    s = sdf_sample(sdf, wp.transform_point(T, cloud.center))
+    lower = s[0] - radius_bound(sdf, cloud.radius, s[1])
+    if c != 0:
+        if lower > params.far_contact:
+            out[m, j] = contact_log_likelihood(lower, params)
+        else:
+            out[m, j] = contact_log_likelihood(ee_min_distance_culled(sdf, T, cloud, -1.0e9), params)
+        return
+    if lower >= -params.delta_p:
+        out[m, j] = 0.0  # no point of the hand can be deeper than delta_p
+        return
+    out[m, j] = event_ll_from_distance(ee_min_distance_culled(sdf, T, cloud, -params.delta_p), c, params)
+
+
+@wp.kernel
+def sum_log_weights(ll: wp.array2d(dtype=wp.float32), m_offset: int, out: wp.array(dtype=wp.float32)):
+    tm = wp.tid()
+    m = tm + m_offset
+    s = float(0.0)
+    for j in range(ll.shape[1]):
+        s += ll[m, j]
+    out[m] = s
+
+
+@wp.func
+def quat_from_rotvec(w: wp.vec3) -> wp.quat:
+    angle = wp.length(w)
+    if angle < 1.0e-9:
+        return wp.normalize(wp.quat(0.5 * w[0], 0.5 * w[1], 0.5 * w[2], 1.0))
+    return wp.quat_from_axis_angle(w / angle, angle)
+
+
+@wp.kernel
+def perturb_particles(
+    particles: wp.array(dtype=wp.transform),
+    seed: int,
+    sigma_trans: float,  # m
+    sigma_rot: float,  # rad
+    out: wp.array(dtype=wp.transform),
+):
+    """Motion model N(X, sigma_t): X * (dt, Exp(dw)) with dt ~ N(0, sigma_trans^2 I) and
+    dw ~ N(0, sigma_rot^2 I) in the base frame -- the same tangent the 6-vector uses."""
+    m = wp.tid()
+    state = wp.rand_init(seed, m)
+    dt = wp.vec3(wp.randn(state), wp.randn(state), wp.randn(state)) * sigma_trans
+    dw = wp.vec3(wp.randn(state), wp.randn(state), wp.randn(state)) * sigma_rot
+    out[m] = particles[m] * wp.transform(dt, quat_from_rotvec(dw))
+
+
+# Coarse sign lattice step, in fine nodes. A node with no surface within the truncation takes the
+# sign of the nearest coarse node, at most (_COARSE/2) sqrt(3) Delta away: the segment between them
+# cannot cross the surface while that is below the truncation, so the sign is exact.
+_COARSE = 8
+
+
+@wp.kernel
+def _sdf_coarse_sign(mesh: wp.uint64, origin: wp.vec3, step: float, out: wp.array3d(dtype=wp.float32)):
+    i, j, k = wp.tid()
+    p = origin + wp.vec3(float(i), float(j), float(k)) * step
+    # The winding-number sign is robust inside thin parts, where the normal-based sign is not.
+    q = wp.mesh_query_point_sign_winding_number(mesh, p, 1.0e6)
+    out[i, j, k] = q.sign
+
+
+@wp.kernel
+def _sdf_nodes(
+    mesh: wp.uint64,
+    origin: wp.vec3,
+    resolution: float,
+    truncation: float,
+    coarse_sign: wp.array3d(dtype=wp.float32),
+    i_offset: int,
+    out: wp.array3d(dtype=wp.float32),
+):
+    ti, j, k = wp.tid()
+    i = ti + i_offset
+    p = origin + wp.vec3(float(i), float(j), float(k)) * resolution
+    # Bounded by the truncation, the closest-point search stays cheap far from the surface.
+    q = wp.mesh_query_point_sign_winding_number(mesh, p, truncation)
+    if q.result:
+        d = wp.length(p - wp.mesh_eval_position(mesh, q.face, q.u, q.v)) * q.sign
+        out[i, j, k] = wp.clamp(d, -truncation, truncation)
+    else:
+        half = _COARSE // 2
+        out[i, j, k] = truncation * coarse_sign[(i + half) // _COARSE, (j + half) // _COARSE, (k + half) // _COARSE]
+
+
+def make_mesh(vertices: np.ndarray, faces: np.ndarray, device: str) -> wp.Mesh:
+    return wp.Mesh(
+        points=wp.array(np.asarray(vertices, dtype=np.float32), dtype=wp.vec3, device=device),
+        indices=wp.array(np.asarray(faces, dtype=np.int32).ravel(), dtype=wp.int32, device=device),
+    )
+
+
+def compute_sdf_grid(mesh, origin, resolution: float, shape, truncation: float, device: str,
+                     threads: int = 0) -> np.ndarray:
+    """Phi at every node of the grid, (nx, ny, nz) float32, clamped to +-truncation. On the CPU
+    the node slabs are split over `threads` threads (0: all cores)."""
+    if truncation <= 0.5 * _COARSE * _SQRT3 * resolution:
+        raise ValueError(f"sdf.truncation {truncation} must exceed {0.5 * _COARSE * _SQRT3 * resolution:.4f} m "
+                         f"at resolution {resolution}")
+    wmesh = make_mesh(mesh.vertices, mesh.faces, device)
+    o = wp.vec3(*np.asarray(origin, dtype=np.float32))
+    cshape = tuple((n - 1 + _COARSE - 1) // _COARSE + 1 for n in shape)
+    coarse = wp.empty(cshape, dtype=wp.float32, device=device)
+    wp.launch(_sdf_coarse_sign, dim=cshape, inputs=[wmesh.id, o, float(resolution * _COARSE), coarse], device=device)
+    out = wp.empty(tuple(shape), dtype=wp.float32, device=device)
+
+    def launch(i0: int, i1: int):
+        wp.launch(_sdf_nodes, dim=(i1 - i0, shape[1], shape[2]),
+                  inputs=[wmesh.id, o, float(resolution), float(truncation), coarse, i0, out], device=device)
+
+    run_split(launch, shape[0], device, threads)
+    return out.numpy()
+
+
+def cpu_threads(threads: int = 0) -> int:
+    import os
+
+    return threads if threads > 0 else max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+                                            else (os.cpu_count() or 1))
+
+
+def run_split(launch, n: int, device: str, threads: int = 0) -> None:
+    """Call launch(i0, i1) over [0, n): one range on a GPU; on the CPU, where warp runs a launch
+    on one thread and releases the GIL meanwhile, one range per worker thread."""
+    k = 1 if not wp.get_device(device).is_cpu else min(cpu_threads(threads), max(1, n // 64))
+    if k == 1:
+        launch(0, n)
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    bounds = np.linspace(0, n, k + 1).astype(int)
+    with ThreadPoolExecutor(k) as pool:
+        for f in [pool.submit(launch, int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]:
+            f.result()

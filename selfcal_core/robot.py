@@ -1,0 +1,245 @@
+"""The robot: forward kinematics Gamma(q) (pinocchio), damped-least-squares IK, and the
+end-effector geometry -- an exact surface mesh and the L-point cloud P^e used by the filter.
+
+Gamma(q) is T_base_ee: the pose of the end-effector body frame X^e in the base frame X^b."""
+
+from __future__ import annotations
+
+import os
+import sys
+from dataclasses import dataclass, field
+
+import numpy as np
+import trimesh
+
+from . import se3
+from .config import RobotConfig
+
+__all__ = ["EndEffectorCloud", "RobotModel", "default_panda_urdf", "sample_even_points"]
+
+
+def _example_robot_data_share() -> str:
+    """The folder that `package://example-robot-data/...` URIs resolve against (the cmeel wheel
+    installs it under site-packages/cmeel.prefix/share)."""
+    for entry in [*sys.path, sys.prefix]:
+        for cand in (os.path.join(entry, "cmeel.prefix", "share"), os.path.join(entry, "share")):
+            if os.path.isdir(os.path.join(cand, "example-robot-data", "robots")):
+                return cand
+    raise FileNotFoundError(
+        "example-robot-data is not installed (pip install example-robot-data): it provides the default Panda URDF"
+    )
+
+
+def default_panda_urdf() -> tuple[str, str]:
+    """(urdf path, package dir) of the Franka Panda shipped by example-robot-data."""
+    share = _example_robot_data_share()
+    return os.path.join(share, "example-robot-data", "robots", "panda_description", "urdf", "panda.urdf"), share
+
+
+def sample_even_points(mesh: trimesh.Trimesh, count: int, seed: int = 0, oversample: int = 40) -> np.ndarray:
+    """`count` points spread evenly over a surface: a dense area-uniform sample thinned by
+    farthest-point sampling (deterministic for a seed). Returns (count, 3) float64."""
+    rng = np.random.default_rng(seed)
+    dense, _ = trimesh.sample.sample_surface(mesh, count * oversample, seed=rng)
+    chosen = np.empty(count, dtype=np.int64)
+    chosen[0] = 0
+    d2 = np.sum((dense - dense[0]) ** 2, axis=1)
+    for i in range(1, count):
+        chosen[i] = int(np.argmax(d2))
+        d2 = np.minimum(d2, np.sum((dense - dense[chosen[i]]) ** 2, axis=1))
+    return dense[chosen]
+
+
+@dataclass(frozen=True)
+class EndEffectorCloud:
+    """P^e in the end-effector frame, grouped into clusters with bounding spheres so that the
+    filter kernel can skip clusters whose SDF lower bound cannot beat the current minimum.
+
+    points: (L, 3) float32, m, ordered cluster by cluster.
+    cluster_start, cluster_count: (K,) int32 index ranges into `points`.
+    cluster_center: (K, 3) float32, m; cluster_radius: (K,) float32, m (max member distance).
+    center: (3,) float32 and radius: float, bounding sphere of all points."""
+
+    points: np.ndarray
+    cluster_start: np.ndarray
+    cluster_count: np.ndarray
+    cluster_center: np.ndarray
+    cluster_radius: np.ndarray
+    center: np.ndarray
+    radius: float
+
+    @staticmethod
+    def from_points(points: np.ndarray, cluster_size: int = 16) -> "EndEffectorCloud":
+        points = np.asarray(points, dtype=np.float64)
+        k = max(1, int(np.ceil(len(points) / cluster_size)))
+        # Seeds by farthest-point sampling, members by nearest seed: compact clusters.
+        seeds = [0]
+        d2 = np.sum((points - points[0]) ** 2, axis=1)
+        for _ in range(1, k):
+            seeds.append(int(np.argmax(d2)))
+            d2 = np.minimum(d2, np.sum((points - points[seeds[-1]]) ** 2, axis=1))
+        label = np.argmin(np.sum((points[:, None, :] - points[None, seeds, :]) ** 2, axis=2), axis=1)
+        order = np.argsort(label, kind="stable")
+        points, label = points[order], label[order]
+        starts, centers, radii, counts = [], [], [], []
+        for c in range(k):
+            idx = np.nonzero(label == c)[0]
+            if len(idx) == 0:
+                continue
+            ctr = points[idx].mean(axis=0)
+            starts.append(idx[0])
+            counts.append(len(idx))
+            centers.append(ctr)
+            radii.append(np.max(np.linalg.norm(points[idx] - ctr, axis=1)))
+        center = 0.5 * (points.min(axis=0) + points.max(axis=0))
+        return EndEffectorCloud(
+            points=points.astype(np.float32),
+            cluster_start=np.asarray(starts, dtype=np.int32),
+            cluster_count=np.asarray(counts, dtype=np.int32),
+            cluster_center=np.asarray(centers, dtype=np.float32),
+            cluster_radius=np.asarray(radii, dtype=np.float32) + 1e-6,
+            center=center.astype(np.float32),
+            radius=float(np.max(np.linalg.norm(points - center, axis=1))) + 1e-6,
+        )
+
+
+@dataclass
+class RobotModel:
+    """Kinematics and end-effector geometry of one arm. Build with `RobotModel.load(config)`."""
+
+    config: RobotConfig
+    model: object  # pinocchio.Model, fingers and other locked joints removed
+    data: object
+    ee_frame_id: int
+    ee_mesh: trimesh.Trimesh  # hand + closed fingers, one watertight surface, in the ee frame
+    cloud: EndEffectorCloud
+    q_lower: np.ndarray
+    q_upper: np.ndarray
+    q_neutral: np.ndarray
+    _rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
+
+    @property
+    def nq(self) -> int:
+        return int(self.model.nq)
+
+    @staticmethod
+    def load(config: RobotConfig) -> "RobotModel":
+        import pinocchio as pin
+
+        if config.urdf:
+            urdf, package_dirs = config.urdf, list(config.package_dirs)
+            if not os.path.isfile(urdf):
+                raise FileNotFoundError(f"robot.urdf: no such file {urdf!r}")
+        else:
+            urdf, share = default_panda_urdf()
+            package_dirs = [share, *config.package_dirs]
+        try:
+            full, collision, _ = pin.buildModelsFromUrdf(urdf, package_dirs=package_dirs)
+        except Exception as exc:  # pinocchio raises plain exceptions with long messages
+            raise ValueError(f"robot.urdf {urdf!r} could not be loaded: {exc}") from exc
+        names = list(full.names)
+        for joint in config.locked_joints:
+            if joint not in names:
+                raise ValueError(f"robot.locked_joints: {joint!r} is not a joint of {urdf} (joints: {names[1:]})")
+        q_ref = pin.neutral(full)
+        for joint, value in config.locked_joints.items():
+            q_ref[full.joints[full.getJointId(joint)].idx_q] = value
+        lock_ids = [full.getJointId(j) for j in config.locked_joints]
+        model, collision = pin.buildReducedModel(full, collision, lock_ids, q_ref)
+        if not model.existFrame(config.ee_frame):
+            raise ValueError(f"robot.ee_frame: {config.ee_frame!r} is not a frame of {urdf}")
+        data = model.createData()
+        ee_id = model.getFrameId(config.ee_frame)
+        ee_mesh = _ee_mesh(model, data, collision, ee_id, config.ee_links, urdf)
+        pts = sample_even_points(ee_mesh, config.ee_points, seed=config.ee_points_seed)
+        cloud = EndEffectorCloud.from_points(pts, config.cluster_size)
+        lo, hi = model.lowerPositionLimit.copy(), model.upperPositionLimit.copy()
+        q0 = np.clip(np.asarray(config.q_home, dtype=np.float64), lo, hi) if config.q_home else 0.5 * (lo + hi)
+        if len(q0) != model.nq:
+            raise ValueError(f"robot.q_home has {len(q0)} values, the arm has {model.nq} joints")
+        return RobotModel(config, model, data, ee_id, ee_mesh, cloud, lo, hi, q0)
+
+    def fk(self, q: np.ndarray) -> np.ndarray:
+        """Gamma(q): T_base_ee (..., 7) for joint angles q (..., nq), rad."""
+        import pinocchio as pin
+
+        q = np.asarray(q, dtype=np.float64)
+        flat = q.reshape(-1, self.nq)
+        out = np.empty((len(flat), 7))
+        for i, qi in enumerate(flat):
+            pin.framesForwardKinematics(self.model, self.data, qi)
+            out[i] = pin.SE3ToXYZQUAT(self.data.oMf[self.ee_frame_id])
+        return out.reshape(q.shape[:-1] + (7,))
+
+    def ik(
+        self,
+        T_base_ee: np.ndarray,
+        q_seed: np.ndarray | None = None,
+        restarts: int = 6,
+        iters: int = 80,
+        tol: float = 1e-5,
+    ) -> np.ndarray | None:
+        """Joint angles reaching T_base_ee within tol (m and rad), or None. Damped least squares
+        with joint-limit clamping, from q_seed, then from random restarts."""
+        import pinocchio as pin
+
+        target = pin.XYZQUATToSE3(np.asarray(T_base_ee, dtype=np.float64))
+        seeds = [self.q_neutral if q_seed is None else np.asarray(q_seed, dtype=np.float64)]
+        seeds += [self._rng.uniform(self.q_lower, self.q_upper) for _ in range(restarts)]
+        lam2 = 1e-4
+        for q in seeds:
+            q = np.clip(q.copy(), self.q_lower, self.q_upper)
+            for _ in range(iters):
+                pin.framesForwardKinematics(self.model, self.data, q)
+                err = pin.log6(self.data.oMf[self.ee_frame_id].actInv(target)).vector
+                if np.linalg.norm(err[:3]) < tol and np.linalg.norm(err[3:]) < tol:
+                    return q
+                J = pin.computeFrameJacobian(self.model, self.data, q, self.ee_frame_id, pin.LOCAL)
+                dq = J.T @ np.linalg.solve(J @ J.T + lam2 * np.eye(6), err)
+                q = np.clip(pin.integrate(self.model, q, dq), self.q_lower, self.q_upper)
+        return None
+
+
+def _geometry_mesh(geom, urdf: str) -> trimesh.Trimesh:
+    g = geom.geometry
+    kind = type(g).__name__
+    if kind == "Box":
+        return trimesh.creation.box(extents=2.0 * np.asarray(g.halfSide))
+    if kind == "Cylinder":
+        return trimesh.creation.cylinder(radius=g.radius, height=2.0 * g.halfLength, sections=32)
+    if kind == "Sphere":
+        return trimesh.creation.icosphere(subdivisions=3, radius=g.radius)
+    if geom.meshPath and os.path.isfile(geom.meshPath):
+        m = trimesh.load(geom.meshPath, force="mesh")
+        m.apply_scale(np.asarray(geom.meshScale))
+        return m
+    raise ValueError(f"{urdf}: collision geometry {geom.name!r} of type {kind} is not supported for the end-effector")
+
+
+def _ee_mesh(model, data, collision, ee_id: int, ee_links, urdf: str) -> trimesh.Trimesh:
+    """Union of the collision geometry of `ee_links`, expressed in the ee frame."""
+    import manifold3d
+    import pinocchio as pin
+
+    q = pin.neutral(model)
+    pin.framesForwardKinematics(model, data, q)
+    cdata = collision.createData()
+    pin.updateGeometryPlacements(model, data, collision, cdata, q)
+    T_ee_base = data.oMf[ee_id].inverse()
+    parts = []
+    for i, g in enumerate(collision.geometryObjects):
+        if model.frames[g.parentFrame].name not in ee_links:
+            continue
+        m = _geometry_mesh(g, urdf)
+        m.apply_transform((T_ee_base * cdata.oMg[i]).homogeneous)
+        parts.append(manifold3d.Manifold(manifold3d.Mesh(
+            vert_properties=np.asarray(m.vertices, dtype=np.float32), tri_verts=np.asarray(m.faces, dtype=np.uint32)
+        )))
+    if not parts:
+        raise ValueError(f"robot.ee_links {list(ee_links)} carry no collision geometry in {urdf}")
+    union = manifold3d.Manifold.batch_boolean(parts, manifold3d.OpType.Add)
+    out = union.to_mesh()
+    mesh = trimesh.Trimesh(np.asarray(out.vert_properties[:, :3], dtype=np.float64), np.asarray(out.tri_verts))
+    if mesh.is_empty or not mesh.is_watertight:
+        raise ValueError(f"the end-effector union of {list(ee_links)} in {urdf} is not a closed surface")
+    return mesh

@@ -1,0 +1,185 @@
+"""Warp kernels against float64 numpy references, on cpu and (where present) cuda."""
+
+import math
+
+import numpy as np
+import pytest
+import trimesh
+import warp as wp
+
+from selfcal_core import se3
+from selfcal_core.config import FilterConfig, SdfConfig
+from selfcal_core.environment import Environment, build_sdf
+from selfcal_core.particle_filter import FilterModel, ParticleFilter, low_variance_resample
+from selfcal_core.robot import EndEffectorCloud
+
+wp.init()
+DEVICES = ["cpu"] + (["cuda"] if wp.get_cuda_device_count() > 0 else [])
+
+
+@pytest.fixture(scope="module")
+def box_env():
+    # 0.4 x 0.3 x 0.2 box centred at (0, 0, 0.1): its exact SDF is known in closed form.
+    return Environment(trimesh.creation.box(extents=(0.4, 0.3, 0.2), transform=trimesh.transformations.translation_matrix((0, 0, 0.1))), "box")
+
+
+def box_sdf(p):
+    q = np.abs(np.asarray(p) - np.array([0, 0, 0.1])) - np.array([0.2, 0.15, 0.1])
+    return np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(np.max(q, axis=-1), 0)
+
+
+@pytest.fixture(scope="module")
+def box_grid(box_env, tmp_path_factory):
+    return build_sdf(box_env, SdfConfig(resolution=0.005, truncation=0.08, cache_dir=str(tmp_path_factory.mktemp("sdf"))))
+
+
+@pytest.fixture(scope="module")
+def cloud():
+    rng = np.random.default_rng(3)
+    # a hand-sized blob of 200 points: a 6 x 20 x 10 cm box surface
+    pts = trimesh.sample.sample_surface(trimesh.creation.box(extents=(0.06, 0.2, 0.1)), 200, seed=rng)[0]
+    return EndEffectorCloud.from_points(pts + [0, 0, 0.05], cluster_size=16)
+
+
+def test_sdf_grid_matches_analytic_box(box_grid):
+    rng = np.random.default_rng(0)
+    lo, hi = box_grid.origin, box_grid.upper
+    p = rng.uniform(lo, hi, size=(20000, 3))
+    exact = np.clip(box_sdf(p), -box_grid.truncation, box_grid.truncation)
+    err = np.abs(box_grid.sample(p) - exact)
+    # trilinear interpolation of an exact SDF: error below a cell diagonal, far below near faces
+    assert err.max() < math.sqrt(3) * box_grid.resolution
+    assert np.median(err) < 0.1 * box_grid.resolution
+    # node values are exact up to quantization
+    i = rng.integers(0, np.array(box_grid.shape), size=(2000, 3))
+    nodes = box_grid.origin + i * box_grid.resolution
+    np.testing.assert_allclose(box_grid.values[i[:, 0], i[:, 1], i[:, 2]],
+                               np.clip(box_sdf(nodes), -0.08, 0.08), atol=2e-5)
+
+
+def test_sdf_cache_roundtrip(box_env, box_grid, tmp_path):
+    cfg = SdfConfig(resolution=0.005, truncation=0.08, cache_dir=str(tmp_path))
+    a = build_sdf(box_env, cfg)
+    b = build_sdf(box_env, cfg)  # from the cache file
+    assert len(list(tmp_path.glob("sdf-*.npz"))) == 1
+    np.testing.assert_array_equal(a.values, b.values)
+    np.testing.assert_array_equal(a.values, box_grid.values)
+
+
+def random_particles(rng, m, spread=0.05):
+    center = se3.pose_from_xyz_rpy([0.0, 0.0, 0.0, 0, 0, 0])
+    d = rng.normal(size=(m, 6)) * [spread, spread, spread, 0.1, 0.1, 0.1]
+    return se3.compose(center, se3.pose_from_xyz_rpy(d))
+
+
+def random_events(rng, j):
+    # hand poses around the box's top, side and beyond the grid
+    xyz = rng.uniform([-0.3, -0.25, 0.0], [0.3, 0.25, 0.3], size=(j, 3))
+    xyz[0] = [0.35, 0.3, 0.45]  # outside the grid
+    return se3.pose_from_xyz_rpy(np.concatenate([xyz, rng.normal(scale=0.5, size=(j, 3))], axis=1))
+
+
+def reference_distances(grid, cloud, T_world_base, T_base_ee):
+    T = se3.compose(T_world_base[:, None, :], T_base_ee[None, :, :])  # (M, J, 7)
+    p = se3.transform_points(T[:, :, None, :], cloud.points.astype(np.float64)[None, None])
+    return grid.sample(p).min(axis=-1)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_event_distances_match_float64_reference(device, box_grid, cloud):
+    rng = np.random.default_rng(1)
+    X, G = random_particles(rng, 300), random_events(rng, 7)
+    model = FilterModel(box_grid, cloud, FilterConfig(particles=300), device)
+    np.testing.assert_allclose(model.distances(X, G), reference_distances(box_grid, cloud, X, G), atol=2e-5)
+
+
+def reference_log_likelihood(d, contact, cfg):
+    gauss = -math.log(math.sqrt(2 * math.pi) * cfg.sigma_p) - d**2 / (2 * cfg.sigma_p**2)
+    reject = np.where(d < -cfg.delta_p, math.log(cfg.epsilon), 0.0)
+    return np.where(contact[None, :] == 1, gauss, reject)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("cull", [False, True])
+def test_log_likelihood_matches_reference(device, cull, box_grid, cloud):
+    rng = np.random.default_rng(2)
+    X, G = random_particles(rng, 400), random_events(rng, 9)
+    contact = rng.integers(0, 2, size=9)
+    contact[0] = 1  # the out-of-grid event as a contact, to hit the far bound
+    cfg = FilterConfig(particles=400, cull=cull, delta_p=0.003)
+    model = FilterModel(box_grid, cloud, cfg, device)
+    parts = _transforms_device(X, device)
+    got = model.log_likelihoods(parts, G, contact).numpy().astype(np.float64)
+    d = reference_distances(box_grid, cloud, X, G)
+    want = reference_log_likelihood(d, contact, cfg)
+    if not cull:
+        np.testing.assert_allclose(got, want, atol=2e-3)
+        return
+    # Culling is exact except for contact events far from the surface, which get the
+    # likelihood of a lower bound of d: never below the exact value, and already negligible.
+    far = (contact[None, :] == 1) & (d > cfg.far_contact)
+    np.testing.assert_allclose(got[~far], want[~far], atol=2e-3)
+    assert far.sum() > 0
+    assert np.all(got[far] >= want[far] - 1e-3)
+    ceiling = -math.log(math.sqrt(2 * math.pi) * cfg.sigma_p) - cfg.far_contact**2 / (2 * cfg.sigma_p**2)
+    assert np.all(got[far] <= ceiling + 1e-3)
+    # and the rejection/no-rejection split agrees exactly near the threshold
+    nc = (contact[None, :] == 0) & np.isfinite(d)
+    assert np.array_equal(got[nc] < -1, d[nc] < -cfg.delta_p)
+
+
+def _transforms_device(T, device):
+    return wp.array(T.astype(np.float32), dtype=wp.transform, device=device)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_culled_kernel_is_exact_on_near_surface_events(device, box_grid, cloud):
+    # Particles tightly around the truth and hands touching the top: the case culling must
+    # get exactly right because every particle is near the surface.
+    rng = np.random.default_rng(5)
+    X = random_particles(rng, 500, spread=0.004)
+    G = se3.pose_from_xyz_rpy([[x, y, 0.2 + 0.002, 0, 0, yaw] for x, y, yaw in rng.uniform(-0.1, 0.1, (6, 3))])
+    contact = np.array([1, 1, 0, 1, 0, 1])
+    cfg = FilterConfig(particles=500)
+    model = FilterModel(box_grid, cloud, cfg, device)
+    got = model.log_likelihoods(_transforms_device(X, device), G, contact).numpy()
+    want = reference_log_likelihood(reference_distances(box_grid, cloud, X, G), contact, cfg)
+    np.testing.assert_allclose(got, want, atol=2e-3)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_exact_mode_matches_analytic_box(device, box_env, cloud):
+    rng = np.random.default_rng(4)
+    X, G = random_particles(rng, 50), random_events(rng, 5)
+    model = FilterModel(None, cloud, FilterConfig(particles=50), device, env=box_env)
+    T = se3.compose(X[:, None, :], G[None, :, :])
+    want = box_sdf(se3.transform_points(T[:, :, None, :], cloud.points.astype(np.float64)[None, None])).min(-1)
+    np.testing.assert_allclose(model.distances(X, G), want, atol=1e-5)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_motion_model_statistics_and_determinism(device, box_grid, cloud):
+    cfg = FilterConfig(particles=20000)
+    model = FilterModel(box_grid, cloud, cfg, device)
+    center = se3.pose_from_xyz_rpy([0.1, -0.2, 0.3, 2.0, 0.3, -1.0])
+    runs = []
+    for _ in range(2):
+        pf = ParticleFilter(model, seed=7)
+        pf.set_particles(np.repeat(center[None], 20000, axis=0))
+        pf.step(np.zeros((0, 7)), np.zeros(0), sigma_trans=0.01, sigma_rot=0.02)
+        runs.append(pf.particles_numpy())
+    np.testing.assert_array_equal(runs[0], runs[1])
+    std = np.sqrt(se3.tangent_variance(runs[0], mean=center))
+    np.testing.assert_allclose(std, [0.01] * 3 + [0.02] * 3, rtol=0.05)
+
+
+def test_low_variance_resample_keeps_proportions():
+    for seed in range(20):
+        rng = np.random.default_rng(seed)
+        w = rng.dirichlet(np.ones(1000))
+        w[::7] = 0.0
+        w /= w.sum()
+        counts = np.bincount(low_variance_resample(w, rng), minlength=1000)
+        assert counts.sum() == 1000
+        assert np.all(np.abs(counts - 1000 * w) < 1.0 + 1e-9)  # floor or ceil of M w
+        assert np.all(counts[::7] == 0)
