@@ -91,8 +91,9 @@ class FilterConfig:
     delta_p: float = 0.003  # penetration depth that rejects a particle on a no-contact event (m)
     epsilon: float = 1e-6  # weight factor of such a rejection
     # Motion-model noise at t=1; the verifier scales it by alpha/beta afterwards (Eq. sigma_t).
-    sigma_trans0: float = 0.005
-    sigma_rot0: float = 0.005
+    # Small: directions an action does not observe random-walk by this much per action.
+    sigma_trans0: float = 0.002
+    sigma_rot0: float = 0.002
     sigma_scale_min: float = 0.05  # sigma_t never drops below 5% of sigma_0 (keeps particles diverse)
     sigma_scale_max: float = 4.0
     # A contact event whose lower bound on d exceeds this gets its bound's likelihood instead of
@@ -117,15 +118,15 @@ class ConvergenceConfig:
     """Section VI. Thresholds are standard deviations (the paper's variance thresholds squared)."""
 
     section = "convergence"
-    # theta_V: particles agree to a few mm / mrad -- the accuracy the method can reach at
-    # sigma_P = 5 mm and Delta_sdf = 2 mm.
-    theta_std_trans: float = 0.004
-    theta_std_rot: float = 0.006
+    # theta_V: particles agree to 5 mm / 10 mrad (1 std) -- what contacts of a 5 mm sigma_P on
+    # a 2 mm SDF support; rotation about the normals of flat faces is the loosest direction.
+    theta_std_trans: float = 0.005
+    theta_std_rot: float = 0.01
     window: int = 3  # h
     eps_mean_trans: float = 0.002  # epsilon_M: the estimate moved < 2 mm over the window
     eps_mean_rot: float = 0.003
-    eps_std_trans: float = 0.0015  # epsilon_V: the spread changed < 1.5 mm over the window
-    eps_std_rot: float = 0.002
+    eps_std_trans: float = 0.002  # epsilon_V: the spread changed < 2 mm over the window
+    eps_std_rot: float = 0.003
     delta_e: float = 0.005  # delta_E: one sigma_P of disagreement with an observation is tolerated
     alpha: float = 1.5  # sigma grows when confident but inconsistent
     beta: float = 0.7  # and shrinks when stable and consistent
@@ -151,6 +152,7 @@ class ActionConfig:
     max_slide: float = 0.08  # maximum sliding distance (m)
     event_spacing: float = 0.01  # one contact event per 1 cm of travel (Sec. V-A)
     clearance: float = 0.01  # the start pose must be this far from the estimated object
+    floor_height: float = 0.0  # z of the floor in the world frame: no candidates on or under it
     coacd_threshold: float = 0.08  # CoACD concavity threshold
     coacd_max_parts: int = 16
     seed_offset: int = 17

@@ -29,6 +29,7 @@ __all__ = [
     "event_distances",
     "event_log_likelihood",
     "perturb_particles",
+    "points_signed_distance",
     "sum_log_weights",
 ]
 
@@ -250,6 +251,23 @@ def perturb_particles(
     dt = wp.vec3(wp.randn(state), wp.randn(state), wp.randn(state)) * sigma_trans
     dw = wp.vec3(wp.randn(state), wp.randn(state), wp.randn(state)) * sigma_rot
     out[m] = particles[m] * wp.transform(dt, quat_from_rotvec(dw))
+
+
+@wp.kernel
+def points_signed_distance(
+    mesh: wp.uint64,
+    T_mesh_points: wp.transform,  # maps the points into the mesh's frame
+    points: wp.array(dtype=wp.vec3),
+    max_dist: float,
+    out: wp.array(dtype=wp.float32),  # signed distance, m; max_dist where nothing is that close
+):
+    i = wp.tid()
+    p = wp.transform_point(T_mesh_points, points[i])
+    q = wp.mesh_query_point_sign_winding_number(mesh, p, max_dist)
+    d = max_dist
+    if q.result:
+        d = wp.length(p - wp.mesh_eval_position(mesh, q.face, q.u, q.v)) * q.sign
+    out[i] = d
 
 
 # Coarse sign lattice step, in fine nodes. A node with no surface within the truncation takes the

@@ -1,0 +1,256 @@
+"""Section V-B: contact candidates on convex segments of the environment (CoACD), the choice of
+the next reference contact by normal sparsity, and the feasibility check that turns a candidate
+into a sliding action the robot can execute (IK reachable, approach and slide not blocked under
+the current estimate)."""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import trimesh
+
+from . import se3
+from .config import ActionConfig, SdfConfig
+from .environment import Environment, _cache_dir
+
+__all__ = ["ActionSelector", "Candidates", "SlideCommand", "make_candidates", "plan_slide"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Candidates:
+    """D contact candidates on the object surface, world frame.
+
+    r: (D, 3) float64 m, n: (D, 3) float64 unit outward normals, segment: (D,) int segment label,
+    segment_centroid: (S, 3) float64 m, centre of each segment's candidates."""
+
+    r: np.ndarray
+    n: np.ndarray
+    segment: np.ndarray
+    segment_centroid: np.ndarray
+
+    @property
+    def segments(self) -> int:
+        return len(self.segment_centroid)
+
+
+def _segment(env: Environment, config: ActionConfig) -> list[trimesh.Trimesh]:
+    import coacd
+
+    coacd.set_log_level("error")
+    parts = coacd.run_coacd(coacd.Mesh(env.mesh.vertices, env.mesh.faces), threshold=config.coacd_threshold,
+                            max_convex_hull=config.coacd_max_parts, seed=0)
+    return [trimesh.Trimesh(v, f) for v, f in parts]
+
+
+def make_candidates(env: Environment, config: ActionConfig, sdf_config: SdfConfig, seed: int = 0) -> Candidates:
+    """Sample D candidates on the parts of the surface that each convex segment covers; cached
+    with the SDF (keyed by mesh content and the segmentation parameters)."""
+    key = hashlib.sha256(
+        f"cand1|{env.content_hash()}|{config.candidates}|{config.coacd_threshold}|{config.coacd_max_parts}|"
+        f"{config.floor_height}|{seed}".encode()
+    ).hexdigest()[:20]
+    path = os.path.join(_cache_dir(sdf_config), f"candidates-{key}.npz")
+    if os.path.isfile(path):
+        with np.load(path) as z:
+            return Candidates(z["r"], z["n"], z["segment"], z["segment_centroid"])
+    parts = _segment(env, config)
+    rng = np.random.default_rng(seed)
+    pool_r, pool_label = [], []
+    for k, part in enumerate(parts):
+        pts, _ = trimesh.sample.sample_surface(part, 20 * config.candidates // max(1, len(parts)) + 200, seed=rng)
+        pool_r.append(pts)
+        pool_label.append(np.full(len(pts), k))
+    pool_r, pool_label = np.concatenate(pool_r), np.concatenate(pool_label)
+    closest, dist, face = trimesh.proximity.closest_point(env.mesh, pool_r)
+    # Keep the hull samples that lie on the real surface (not on faces where parts meet) and are
+    # not on the floor the object stands on.
+    normals = env.mesh.face_normals[face]
+    keep = (dist < 1e-3) & (closest[:, 2] > config.floor_height + 0.005)
+    keep &= ~((normals[:, 2] < -0.7) & (closest[:, 2] < config.floor_height + 0.02))
+    if not np.any(keep):
+        raise ValueError(f"no contact candidates found on {env.name}: is the mesh above actions.floor_height?")
+    idx = rng.permutation(np.nonzero(keep)[0])[: config.candidates]
+    r, n, lab = closest[idx], normals[idx], pool_label[idx]
+    used, lab = np.unique(lab, return_inverse=True)
+    centroid = np.stack([r[lab == s].mean(axis=0) for s in range(len(used))])
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    tmp = path + f".tmp{os.getpid()}.npz"
+    np.savez(tmp, r=r, n=n, segment=lab, segment_centroid=centroid)
+    os.replace(tmp, path)
+    log.info("%d contact candidates on %d convex segments of %s", len(r), len(used), env.name)
+    return Candidates(r, n, lab, centroid)
+
+
+@dataclass(frozen=True)
+class SlideCommand:
+    """A sliding action in the base frame, as the planner sends it to the driver.
+
+    r_base: (3,) reference contact, n_base: (3,) its normal, slide_base: (3,) unit slide
+    direction perpendicular to n, quat_base_ee: (4,) hand orientation (xyzw) for the whole
+    action; standoff, overshoot, max_slide, event_spacing in metres."""
+
+    action: int
+    r_base: np.ndarray
+    n_base: np.ndarray
+    slide_base: np.ndarray
+    quat_base_ee: np.ndarray
+    standoff: float
+    overshoot: float
+    max_slide: float
+    event_spacing: float
+    q_start: np.ndarray | None = None  # IK solution of the approach start, a hint for the driver
+
+
+def hand_quat(approach_axis_ee: np.ndarray, n: np.ndarray, slide: np.ndarray, yaw: float) -> np.ndarray:
+    """Orientation whose approach axis points along -n, with the hand's x axis along the slide
+    direction turned by `yaw` about n."""
+    z = -n / np.linalg.norm(n)
+    x = slide - (slide @ z) * z
+    x /= np.linalg.norm(x)
+    c, s = np.cos(yaw), np.sin(yaw)
+    x = c * x + s * np.cross(z, x)
+    R = np.stack([x, np.cross(z, x), z], axis=1)
+    q_world_target = se3.from_matrix(np.block([[R, np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]]))[3:]
+    # map the configured approach axis onto the hand's z
+    a = np.asarray(approach_axis_ee, dtype=np.float64)
+    a /= np.linalg.norm(a)
+    zq = np.array([0.0, 0.0, 1.0])
+    axis = np.cross(a, zq)
+    if np.linalg.norm(axis) < 1e-9:
+        q_align = np.array([0, 0, 0, 1.0]) if a @ zq > 0 else np.array([1.0, 0, 0, 0])
+    else:
+        q_align = se3.so3_exp(axis / np.linalg.norm(axis) * np.arccos(np.clip(a @ zq, -1, 1)))
+    return se3.quat_multiply(q_world_target, q_align)
+
+
+def tip_point(ee_mesh: trimesh.Trimesh, approach_axis_ee) -> np.ndarray:
+    """The point of the hand that leads along the approach axis (the finger tips), ee frame:
+    the farthest extent along the axis, laterally centred on the vertices there."""
+    a = np.asarray(approach_axis_ee, dtype=np.float64)
+    a /= np.linalg.norm(a)
+    v = np.asarray(ee_mesh.vertices)
+    proj = v @ a
+    c = v[proj > proj.max() - 1e-3].mean(axis=0)
+    return a * proj.max() + (c - (c @ a) * a)
+
+
+def ee_pose_for_tip(p_tip_base: np.ndarray, quat_base_ee: np.ndarray, tip_ee: np.ndarray) -> np.ndarray:
+    """T_base_ee putting the hand's tip at p_tip_base with orientation quat_base_ee."""
+    return np.concatenate([p_tip_base - se3.quat_rotate(quat_base_ee, tip_ee), quat_base_ee])
+
+
+def plan_slide(
+    action: int,
+    r_world: np.ndarray,
+    n_world: np.ndarray,
+    slide_world: np.ndarray,
+    T_world_base: np.ndarray,
+    ik: Callable[[np.ndarray, np.ndarray | None], np.ndarray | None],
+    clearance_of: Callable[[np.ndarray], np.ndarray],
+    tip_ee: np.ndarray,
+    approach_axis_ee: np.ndarray,
+    config: ActionConfig,
+) -> tuple[SlideCommand | None, str]:
+    """The candidate as a sliding action under the estimate T_world_base, or (None, reason).
+
+    ik(T_base_ee, q_seed) -> q or None; clearance_of(T_base_ee (K, 7)) -> (K,) distances from
+    the hand to the object under the estimate (m)."""
+    T_base_world = se3.inverse(T_world_base)
+    r = se3.transform_points(T_base_world, r_world)
+    n = se3.quat_rotate(T_base_world[3:], n_world)
+    d = se3.quat_rotate(T_base_world[3:], slide_world)
+    reason = "unreachable"
+    for yaw in (0.0, np.pi, 0.5 * np.pi, -0.5 * np.pi):
+        q = hand_quat(approach_axis_ee, n, d, yaw)
+        start = ee_pose_for_tip(r + config.standoff * n, q, tip_ee)
+        # approach: hand clear of the object along the way down, until the tip is 5 mm above r
+        path = [ee_pose_for_tip(r + s * n, q, tip_ee) for s in (config.standoff, 0.5 * config.standoff, 0.03, 0.005)]
+        gaps = clearance_of(np.stack(path))
+        if gaps[0] < config.clearance or np.any(gaps[1:] < 0.002):
+            reason = "approach blocked"
+            continue
+        q_start = ik(start, None)
+        if q_start is None:
+            continue
+        q_contact = ik(ee_pose_for_tip(r, q, tip_ee), q_start)
+        if q_contact is None:
+            continue
+        # slide: shorten it before anything the hand would run into (a wall, a board above)
+        steps = np.arange(1, int(config.max_slide / 0.01) + 1) * 0.01
+        slide_gaps = clearance_of(np.stack([ee_pose_for_tip(r + s * d + 0.005 * n, q, tip_ee) for s in steps]))
+        blocked = np.nonzero(slide_gaps < 0.002)[0]
+        length = config.max_slide if len(blocked) == 0 else steps[blocked[0]] - 0.01
+        if length < 0.02:
+            reason = "slide blocked"
+            continue
+        if ik(ee_pose_for_tip(r + length * d, q, tip_ee), q_contact) is None:
+            length *= 0.5
+            if ik(ee_pose_for_tip(r + length * d, q, tip_ee), q_contact) is None:
+                continue
+        return SlideCommand(action, r, n, d, q, config.standoff, config.overshoot, float(length),
+                            config.event_spacing, q_start), "ok"
+    return None, reason
+
+
+class ActionSelector:
+    """Random segment, then its candidate of maximal normal sparsity w.r.t. the normals of all
+    previous actions (Eq. rho), skipping infeasible ones; after an infeasible candidate the
+    selector moves to another segment with probability switch_prob."""
+
+    def __init__(self, candidates: Candidates, config: ActionConfig, rng: np.random.Generator):
+        self.c, self.config, self.rng = candidates, config, rng
+        self.previous_normals: list[np.ndarray] = []
+        self.tried = 0  # candidates checked for the last selection
+
+    def sparsity(self, idx: np.ndarray) -> np.ndarray:
+        if not self.previous_normals:
+            return np.full(len(idx), np.pi)
+        cos = np.clip(self.c.n[idx] @ np.stack(self.previous_normals).T, -1.0, 1.0)
+        return np.arccos(cos).min(axis=1)
+
+    def slide_direction(self, i: int) -> np.ndarray:
+        """Towards the segment's centre, within the tangent plane: long slides, ending at an edge."""
+        n = self.c.n[i]
+        v = self.c.segment_centroid[self.c.segment[i]] - self.c.r[i]
+        v -= (v @ n) * n
+        if np.linalg.norm(v) < 0.01:
+            a = np.eye(3)[np.argmin(np.abs(n))]
+            v = np.cross(n, a)
+            v = v if self.rng.uniform() < 0.5 else -v
+        return v / np.linalg.norm(v)
+
+    def select(self, feasible: Callable[[int, np.ndarray], object | None], allowed: np.ndarray | None = None,
+               max_tries: int = 200):
+        """(candidate index, plan) of the next action; `feasible(i, slide_dir)` returns a plan
+        or None; `allowed` (D,) bool masks out candidates known to be useless (out of reach).
+        Raises RuntimeError if nothing feasible is found."""
+        allowed = np.ones(len(self.c.r), dtype=bool) if allowed is None else np.asarray(allowed, dtype=bool)
+        open_segments = [s for s in range(self.c.segments) if np.any(allowed & (self.c.segment == s))]
+        self.tried = 0
+        while open_segments and self.tried < max_tries:
+            seg = open_segments[self.rng.integers(len(open_segments))]
+            idx = np.nonzero(allowed & (self.c.segment == seg))[0]
+            # ties (a flat face has one normal) are broken at random: different places get touched
+            order = idx[np.lexsort((self.rng.uniform(size=len(idx)), -np.round(self.sparsity(idx), 3)))]
+            switched = False
+            for i in order:
+                self.tried += 1
+                plan = feasible(int(i), self.slide_direction(int(i)))
+                if plan is not None:
+                    self.previous_normals.append(self.c.n[i])
+                    return int(i), plan
+                if self.tried >= max_tries:
+                    break
+                if self.rng.uniform() < self.config.switch_prob:
+                    switched = True
+                    break
+            if not switched:
+                open_segments.remove(seg)
+        raise RuntimeError(f"no feasible contact candidate found after checking {self.tried}")

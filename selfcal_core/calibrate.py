@@ -1,0 +1,224 @@
+"""One whole calibration in one process (Alg. 1): plan a slide from the estimate, execute it on
+a driver, update the particle filter, verify, adapt sigma_t, stop by the criteria.
+
+The three roles are pure handlers over their own state -- `Estimator`, `Verifier`, `Planner` --
+so that the Zenoh services and offline replay can run the very same code."""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from . import se3
+from .actions import ActionSelector, Candidates, SlideCommand, make_candidates, plan_slide, tip_point
+from .config import CalibrationConfig
+from .convergence import ConvergenceMonitor, Verdict
+from .environment import Environment, SdfGrid, build_sdf
+from .kinematic_sim import ContactEvents
+from .particle_filter import FilterModel, ParticleFilter, StepResult, resolve_device
+from .robot import RobotModel
+
+__all__ = [
+    "ActionRecord",
+    "Estimator",
+    "Planner",
+    "Setup",
+    "Verifier",
+    "prepare",
+    "pose_errors",
+    "reach_radius",
+    "run_calibration",
+]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Setup:
+    """Everything fixed for a run: environment, robot, SDF, candidates, uploaded filter data."""
+
+    config: CalibrationConfig
+    env: Environment
+    robot: RobotModel
+    sdf: SdfGrid | None
+    candidates: Candidates
+    model: FilterModel
+    device: str
+
+
+def reach_radius(robot: RobotModel, samples: int = 3000, seed: int = 0) -> float:
+    """How far from the base origin the hand's tip gets over random joint angles (m)."""
+    rng = np.random.default_rng(seed)
+    tip = tip_point(robot.ee_mesh, robot.config.approach_axis_ee)
+    T = robot.fk(rng.uniform(robot.q_lower, robot.q_upper, size=(samples, robot.nq)))
+    return float(np.max(np.linalg.norm(se3.transform_points(T, tip), axis=1)))
+
+
+def prepare(config: CalibrationConfig, env: Environment, robot: RobotModel | None = None,
+            T_world_base_guess: np.ndarray | None = None) -> Setup:
+    device = resolve_device(config.device)
+    robot = robot or RobotModel.load(config.robot)
+    sdf = None
+    if not config.sdf.exact:
+        region = None
+        if T_world_base_guess is not None:
+            # what the hand can reach from anywhere the base may be
+            r = reach_radius(robot) + np.sqrt(3) * config.initial_error_trans + 0.05
+            c = np.asarray(T_world_base_guess)[:3]
+            region = (c - r, c + r)
+        sdf = build_sdf(env, config.sdf, device, region)
+    candidates = make_candidates(env, config.actions, config.sdf)
+    model = FilterModel(sdf, robot.cloud, config.filter, device, env=env)
+    return Setup(config, env, robot, sdf, candidates, model, device)
+
+
+def pose_errors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
+    """(translation error m, geodesic rotation error rad)."""
+    return (float(np.linalg.norm(np.asarray(T_est)[:3] - np.asarray(T_true)[:3])),
+            float(se3.geodesic_angle(np.asarray(T_est)[3:], np.asarray(T_true)[3:])))
+
+
+class Estimator:
+    """Particle filter state; `handle(events)` is one update of Alg. 1 lines 7-15."""
+
+    def __init__(self, setup: Setup, T_world_base_guess: np.ndarray, seed: int):
+        cfg = setup.config
+        self.setup = setup
+        self.pf = ParticleFilter(setup.model, seed)
+        self.pf.initialize(T_world_base_guess, cfg.initial_error_trans, cfg.initial_error_rot)
+        self.estimate = np.asarray(T_world_base_guess, dtype=np.float64)
+        self.sigma_scale = 1.0
+
+    def handle(self, events: ContactEvents) -> tuple[StepResult, np.ndarray, np.ndarray]:
+        """-> (step result, Gamma(q_j) (J, 7), d^{E,j} of the new estimate (J,))."""
+        f = self.setup.config.filter
+        G = self.setup.robot.fk(events.q) if events.count else np.zeros((0, 7))
+        res = self.pf.step(G, events.contact, f.sigma_trans0 * self.sigma_scale, f.sigma_rot0 * self.sigma_scale)
+        self.estimate = res.estimate
+        d_e = self.setup.model.distances(res.estimate, G)[0] if events.count else np.zeros(0)
+        return res, G, d_e
+
+
+class Verifier:
+    def __init__(self, setup: Setup):
+        self.monitor = ConvergenceMonitor(setup.config.convergence, setup.config.filter)
+
+    def handle(self, res: StepResult, d_e: np.ndarray, contact: np.ndarray) -> Verdict:
+        return self.monitor.update(res.estimate, res.variance, d_e, contact)
+
+
+class Planner:
+    """Chooses the next reference contact (Sec. V-B) and plans its slide under the estimate."""
+
+    def __init__(self, setup: Setup, seed: int):
+        self.setup = setup
+        self.selector = ActionSelector(setup.candidates, setup.config.actions,
+                                       np.random.default_rng(seed + setup.config.actions.seed_offset))
+        self.tip_ee = tip_point(setup.robot.ee_mesh, setup.robot.config.approach_axis_ee)
+        self.reach = reach_radius(setup.robot)
+        self.action = 0
+
+    def handle(self, T_world_base_estimate: np.ndarray) -> tuple[int, SlideCommand]:
+        s, c = self.setup, self.setup.candidates
+        self.action += 1
+        est = np.asarray(T_world_base_estimate)
+
+        def clearance(G):
+            return s.model.distances(est[None], G)[0]
+
+        def feasible(i, slide_world):
+            plan, _ = plan_slide(self.action, c.r[i], c.n[i], slide_world, est, s.robot.ik, clearance, self.tip_ee,
+                                 s.robot.config.approach_axis_ee, s.config.actions)
+            return plan
+
+        # candidates beyond the arm's reach from the estimated base are not worth an IK solve
+        r_base = se3.transform_points(se3.inverse(est), c.r)
+        return self.selector.select(feasible, allowed=np.linalg.norm(r_base, axis=1) < 0.95 * self.reach)
+
+
+@dataclass
+class ActionRecord:
+    """What one iteration did and concluded (for progress, result.json and plots)."""
+
+    action: int
+    candidate: int
+    status: str
+    events: int
+    contacts: int
+    sigma_scale: float
+    verdict: Verdict
+    estimate: np.ndarray
+    ess: float
+    wall_time_s: float
+    translation_error_m: float | None = None
+    rotation_error_rad: float | None = None
+    extra: dict = field(default_factory=dict)
+
+
+def run_calibration(
+    setup: Setup,
+    driver,
+    T_world_base_guess: np.ndarray,
+    seed: int,
+    T_world_base_true: np.ndarray | None = None,
+    progress: Callable[[ActionRecord], None] | None = None,
+) -> dict:
+    """The loop of Alg. 1 until the verifier terminates or max_actions. `driver.execute(cmd)`
+    returns ContactEvents. The truth, when given, is only used for reporting errors."""
+    cfg = setup.config
+    t0 = time.perf_counter()
+    estimator, verifier, planner = Estimator(setup, T_world_base_guess, seed), Verifier(setup), Planner(setup, seed)
+    history: list[ActionRecord] = []
+    converged = False
+    for _ in range(cfg.max_actions):
+        ta = time.perf_counter()
+        cand, cmd = planner.handle(estimator.estimate)
+        events = driver.execute(cmd)
+        res, _, d_e = estimator.handle(events)
+        verdict = verifier.handle(res, d_e, events.contact)
+        estimator.sigma_scale = verdict.sigma_scale
+        rec = ActionRecord(cmd.action, cand, events.status, events.count, int(events.contact.sum()),
+                           verdict.sigma_scale, verdict, res.estimate, res.ess, time.perf_counter() - ta)
+        if T_world_base_true is not None:
+            rec.translation_error_m, rec.rotation_error_rad = pose_errors(res.estimate, T_world_base_true)
+        history.append(rec)
+        if progress:
+            progress(rec)
+        if verdict.terminate:
+            converged = True
+            break
+    est = estimator.estimate
+    pose_json = lambda T: {"xyz": [float(x) for x in T[:3]], "quat_xyzw": [float(x) for x in T[3:]]}  # noqa: E731
+    result = {
+        "estimate": pose_json(est),
+        "initial_guess": pose_json(np.asarray(T_world_base_guess)),
+        "truth": pose_json(np.asarray(T_world_base_true)) if T_world_base_true is not None else None,
+        "translation_error_m": None,
+        "rotation_error_rad": None,
+        "actions": len(history),
+        "contacts_per_action": float(np.mean([h.contacts for h in history])) if history else 0.0,
+        "events_per_action": float(np.mean([h.events for h in history])) if history else 0.0,
+        "converged": converged,
+        "wall_time_s": time.perf_counter() - t0,
+        "device": setup.device,
+        "particles": cfg.filter.particles,
+        "seed": seed,
+        "config": cfg.to_dict(),
+        "history": [
+            {
+                "action": h.action, "status": h.status, "events": h.events, "contacts": h.contacts,
+                "sigma_scale": h.sigma_scale, "confident": h.verdict.confident, "stable": h.verdict.stable,
+                "consistent": h.verdict.consistent, "consecutive": h.verdict.consecutive,
+                "std": [float(x) for x in h.verdict.std], "ess": h.ess, "wall_time_s": h.wall_time_s,
+                "translation_error_m": h.translation_error_m, "rotation_error_rad": h.rotation_error_rad,
+            }
+            for h in history
+        ],
+    }
+    if T_world_base_true is not None:
+        result["translation_error_m"], result["rotation_error_rad"] = pose_errors(est, T_world_base_true)
+    return result
