@@ -1,0 +1,173 @@
+"""The `selfcal` command line."""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import logging
+import os
+import sys
+
+import numpy as np
+
+__all__ = ["main"]
+
+
+class UsageError(Exception):
+    """A bad argument: printed as one line, exit status 2."""
+
+
+def _floats(values, n: int, name: str) -> np.ndarray:
+    v = np.asarray(values, dtype=np.float64)
+    if v.shape != (n,) or not np.all(np.isfinite(v)):
+        raise UsageError(f"{name} needs {n} finite numbers, got {' '.join(map(str, values))}")
+    return v
+
+
+def _parse_set(items: list[str]) -> dict:
+    out = {}
+    for item in items or []:
+        key, sep, raw = item.partition("=")
+        if not sep:
+            raise UsageError(f"--set {item!r}: expected KEY=VALUE")
+        try:
+            import tomllib
+        except ModuleNotFoundError:  # Python 3.10
+            import tomli as tomllib
+        try:
+            out[key] = tomllib.loads(f"v = {raw}")["v"]
+        except tomllib.TOMLDecodeError:
+            out[key] = raw  # a bare string
+    return out
+
+
+def _calibrate_parser(sub) -> None:
+    p = sub.add_parser("calibrate", help="run one simulated calibration in this process",
+                       description="Touch-based self-calibration of T_world_base against a known object, "
+                                   "with the kinematic touch simulator as the robot.")
+    p.add_argument("--config", help="TOML file with [filter], [sdf], [convergence], [actions], [sim], [robot]")
+    p.add_argument("--object", default="table", help="built-in object (table, shelf, nightstand, winerack, "
+                                                     "beanbag) or a mesh file (STL/OBJ/PLY/GLB) in metres")
+    p.add_argument("--true-pose", nargs=6, metavar=("X", "Y", "Z", "ROLL", "PITCH", "YAW"), type=float,
+                   help="T_world_base of the simulated robot (m, rad); default: the object's placement")
+    p.add_argument("--initial-error", nargs=2, metavar=("TRANS", "ROT"), type=float,
+                   help="half-widths of the uniform initial error per axis (default 0.15 m 0.15 rad)")
+    p.add_argument("--initial-guess", nargs=6, metavar=("X", "Y", "Z", "ROLL", "PITCH", "YAW"), type=float,
+                   help="the initial guess X_0 itself instead of a random one")
+    p.add_argument("--driver", default="kinematic", choices=["kinematic"], help="the robot (kinematic simulator)")
+    p.add_argument("--particles", type=int, help="M (default 100000)")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--device", help="cpu, cuda, cuda:N or auto (default)")
+    p.add_argument("--max-actions", type=int)
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="any config key, e.g. filter.sigma_p=0.004")
+    p.add_argument("--out", help="output folder (default runs/<time>-<object>-s<seed>)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def _calibrate(args) -> int:
+    from selfcal_core import se3
+    from selfcal_core.calibrate import pose_errors, prepare, reach_radius, run_calibration
+    from selfcal_core.config import ConfigError, load_config
+    from selfcal_core.environment import load_environment
+    from selfcal_core.kinematic_sim import KinematicTouchSimulator
+    from selfcal_core.objects import BUILTIN_OBJECTS
+    from selfcal_core.robot import RobotModel
+
+    overrides = _parse_set(args.set)
+    for key, value in (("filter.particles", args.particles), ("max_actions", args.max_actions),
+                       ("device", args.device)):
+        if value is not None:
+            overrides[key] = value
+    if args.initial_error is not None:
+        e = _floats(args.initial_error, 2, "--initial-error")
+        overrides["initial_error_trans"], overrides["initial_error_rot"] = float(e[0]), float(e[1])
+    try:
+        config = load_config(args.config, overrides)
+    except ConfigError as exc:
+        raise UsageError(str(exc)) from None
+
+    builtin = args.object in BUILTIN_OBJECTS
+    if not builtin and not os.path.splitext(args.object)[1]:
+        raise UsageError(f"--object {args.object!r}: not a built-in object ({', '.join(BUILTIN_OBJECTS)}) "
+                         f"nor a mesh file")
+    if args.true_pose is not None:
+        T_true = se3.pose_from_xyz_rpy(_floats(args.true_pose, 6, "--true-pose"))
+    elif builtin:
+        T_true = BUILTIN_OBJECTS[args.object].default_T_world_base
+    else:
+        raise UsageError(f"--object {args.object}: a mesh file needs --true-pose (where the robot's base is)")
+    rng = np.random.default_rng(args.seed)
+    if args.initial_guess is not None:
+        T_guess = se3.pose_from_xyz_rpy(_floats(args.initial_guess, 6, "--initial-guess"))
+    else:
+        e = np.array([config.initial_error_trans] * 3 + [config.initial_error_rot] * 3)
+        T_guess = se3.compose(T_true, se3.pose_from_xyz_rpy(rng.uniform(-1.0, 1.0, 6) * e))
+
+    env = load_environment([(args.object, se3.IDENTITY)])  # ValueError names the file
+    robot = RobotModel.load(config.robot)
+    reach = reach_radius(robot)
+    import trimesh
+
+    gap = float(trimesh.proximity.closest_point(env.mesh, T_true[None, :3])[1][0])
+    if gap > 0.9 * reach:
+        raise UsageError(f"the robot at {np.round(T_true[:3], 3).tolist()} cannot reach {env.name}: its nearest "
+                         f"point is {gap:.2f} m away, the hand reaches {reach:.2f} m")
+    if env.mesh.contains(T_true[None, :3])[0]:
+        raise UsageError(f"the robot base {np.round(T_true[:3], 3).tolist()} is inside {env.name}")
+
+    out = args.out or os.path.join(
+        "runs", f"{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}-{os.path.basename(args.object).split('.')[0]}"
+                f"-s{args.seed}")
+    os.makedirs(out, exist_ok=True)
+    say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, flush=True))
+    say(f"selfcal: {env.name}, M={config.filter.particles}, L={config.robot.ee_points}, "
+        f"SDF {config.sdf.resolution * 1e3:.1f} mm, seed {args.seed}")
+    setup = prepare(config, env, robot, T_guess)
+    e0 = pose_errors(T_guess, T_true)
+    say(f"device {setup.device}; initial error {e0[0] * 100:.1f} cm, {e0[1]:.3f} rad")
+    driver = KinematicTouchSimulator(robot, env, T_true, config.sim, args.seed)
+
+    def progress(r):
+        v = r.verdict
+        say(f"action {r.action:3d}  {r.status:<12.40s} events {r.events:2d} ({r.contacts} contact)  "
+            f"sigma x{r.sigma_scale:.2f}  C{int(v.confident)} S{int(v.stable)} V{int(v.consistent)} "
+            f"[{v.consecutive}/{config.convergence.consecutive}]  error {r.translation_error_m * 100:5.2f} cm "
+            f"{r.rotation_error_rad:.4f} rad  ({r.wall_time_s:.1f} s)")
+
+    result = run_calibration(setup, driver, T_guess, args.seed, T_true, progress)
+    path = os.path.join(out, "result.json")
+    with open(path, "w") as f:
+        json.dump(result, f, indent=2)
+    say(f"{'converged' if result['converged'] else 'stopped at --max-actions'} after {result['actions']} actions "
+        f"({result['contacts_per_action']:.1f} contacts/action, {result['wall_time_s']:.0f} s): "
+        f"error {result['translation_error_m'] * 100:.2f} cm, {result['rotation_error_rad']:.4f} rad")
+    say(f"estimate T_world_base xyz {np.round(result['estimate']['xyz'], 4).tolist()} "
+        f"quat_xyzw {np.round(result['estimate']['quat_xyzw'], 4).tolist()}")
+    say(f"wrote {path}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="selfcal", description="Touch-based robot-environment self-calibration")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    sub = parser.add_subparsers(dest="command", required=True)
+    _calibrate_parser(sub)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return {"calibrate": _calibrate}[args.command](args)
+    except UsageError as exc:
+        print(f"selfcal {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"selfcal {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"selfcal {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

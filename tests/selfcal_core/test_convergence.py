@@ -1,0 +1,80 @@
+import numpy as np
+
+from selfcal_core import se3
+from selfcal_core.config import ConvergenceConfig, FilterConfig
+from selfcal_core.convergence import ConvergenceMonitor, consistency
+
+CFG = ConvergenceConfig()
+T0 = se3.pose_from_xyz_rpy([0.3, -0.1, 0.7, 0.1, -0.2, 3.1])
+
+
+def particle_set(std, n=4000, seed=0, center=T0):
+    rng = np.random.default_rng(seed)
+    return se3.compose(center, se3.pose_from_xyz_rpy(rng.normal(size=(n, 6)) * std))
+
+
+def stats(particles):
+    mean = se3.weighted_mean(particles)
+    return mean, se3.tangent_variance(particles, mean=mean)
+
+
+def test_confidence_follows_the_spread_of_constructed_sets():
+    tight = particle_set([0.002] * 3 + [0.004] * 3)
+    loose_yaw = particle_set([0.002] * 3 + [0.004, 0.004, 0.05])
+    for parts, want in [(tight, True), (loose_yaw, False)]:
+        mon = ConvergenceMonitor(CFG, FilterConfig())
+        mean, var = stats(parts)
+        assert mon.update(mean, var, np.zeros(0), np.zeros(0)).confident is want
+
+
+def test_stability_needs_a_full_window_of_steady_estimates():
+    mon = ConvergenceMonitor(CFG, FilterConfig())
+    parts = particle_set([0.002] * 3 + [0.004] * 3)
+    mean, var = stats(parts)
+    verdicts = [mon.update(mean, var, np.zeros(0), np.zeros(0)) for _ in range(CFG.window)]
+    assert [v.stable for v in verdicts] == [False] * (CFG.window - 1) + [True]
+    # the estimate jumps by 1 cm: unstable until the window has passed it
+    moved = se3.compose(mean, se3.pose_from_xyz_rpy([0.01, 0, 0, 0, 0, 0]))
+    assert not mon.update(moved, var, np.zeros(0), np.zeros(0)).stable
+
+
+def test_stability_reacts_to_rotation_jumps_across_the_euler_wrap():
+    mon = ConvergenceMonitor(CFG, FilterConfig())
+    var = np.full(6, 1e-6)
+    a = se3.pose_from_xyz_rpy([0, 0, 0, 0, 0, np.pi - 1e-3])
+    b = se3.pose_from_xyz_rpy([0, 0, 0, 0, 0, -np.pi + 1e-3])  # 2 mrad away, not 2 pi
+    for T in (a, b, a):
+        v = mon.update(T, var, np.zeros(0), np.zeros(0))
+    assert v.stable
+
+
+def test_consistency_thresholds():
+    c = np.array([1, 1, 0, 0])
+    assert consistency(np.array([0.004, -0.01, 0.02, -0.004]), c, 0.005)
+    assert not consistency(np.array([0.006, 0.0, 0.02, 0.0]), c, 0.005)  # contact predicted too far
+    assert not consistency(np.array([0.0, 0.0, 0.02, -0.005]), c, 0.005)  # free event predicted deep inside
+    assert consistency(np.zeros(0), np.zeros(0), 0.005)
+
+
+def test_sigma_rule_and_termination():
+    fcfg = FilterConfig()
+    mon = ConvergenceMonitor(CFG, fcfg)
+    mean, var = stats(particle_set([0.001] * 3 + [0.002] * 3))
+    contact = np.array([1, 1, 0])
+    good, bad = np.array([0.001, -0.002, 0.03]), np.array([0.02, 0.0, 0.03])
+    # confident but contradicted: sigma grows by alpha, the count resets
+    v = mon.update(mean, var, bad, contact)
+    assert v.confident and not v.consistent and np.isclose(v.sigma_scale, CFG.alpha)
+    # confident, consistent, but not yet stable (window): sigma unchanged
+    v = mon.update(mean, var, good, contact)
+    assert np.isclose(v.sigma_scale, CFG.alpha) and v.consecutive == 0
+    scales = []
+    for _ in range(CFG.window + CFG.consecutive):
+        v = mon.update(mean, var, good, contact)
+        scales.append(v.sigma_scale)
+        if v.terminate:
+            break
+    assert v.terminate and v.consecutive == CFG.consecutive
+    # stable and consistent: sigma shrank by beta per iteration, never below the floor
+    assert scales[-1] < scales[0] and scales[-1] >= fcfg.sigma_scale_min
+    assert np.isclose(scales[1] / scales[0], CFG.beta)

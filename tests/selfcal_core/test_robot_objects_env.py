@@ -1,0 +1,118 @@
+import numpy as np
+import pytest
+import trimesh
+
+from selfcal_core import se3
+from selfcal_core.config import ConfigError, RobotConfig, load_config
+from selfcal_core.environment import load_environment, load_mesh_file
+from selfcal_core.objects import BUILTIN_OBJECTS
+from selfcal_core.robot import RobotModel
+
+
+@pytest.fixture(scope="module")
+def panda():
+    return RobotModel.load(RobotConfig())
+
+
+def test_fk_ik_roundtrip_and_limits(panda):
+    rng = np.random.default_rng(0)
+    solved = 0
+    for _ in range(20):
+        q = rng.uniform(panda.q_lower, panda.q_upper)
+        T = panda.fk(q)
+        q_ik = panda.ik(T)
+        if q_ik is not None:
+            solved += 1
+            assert np.all(q_ik >= panda.q_lower - 1e-9) and np.all(q_ik <= panda.q_upper + 1e-9)
+            np.testing.assert_allclose(panda.fk(q_ik)[:3], T[:3], atol=1e-4)
+            assert se3.geodesic_angle(panda.fk(q_ik)[3:], T[3:]) < 1e-4
+    assert solved >= 16
+    assert panda.ik(se3.pose_from_xyz_rpy([3.0, 0, 0, 0, 0, 0])) is None  # 3 m away: unreachable
+
+
+def test_fk_batched_matches_single(panda):
+    q = np.random.default_rng(1).uniform(panda.q_lower, panda.q_upper, size=(5, panda.nq))
+    np.testing.assert_allclose(panda.fk(q), np.stack([panda.fk(x) for x in q]))
+
+
+def test_ee_cloud_lies_on_the_closed_hand(panda):
+    cloud = panda.cloud
+    assert cloud.points.shape == (600, 3)
+    assert panda.ee_mesh.is_watertight
+    _, dist, _ = trimesh.proximity.closest_point(panda.ee_mesh, cloud.points.astype(np.float64))
+    assert dist.max() < 1e-5
+    # evenly spread: nearest-neighbour spacing varies little
+    d = np.linalg.norm(cloud.points[:, None] - cloud.points[None], axis=2) + np.eye(600)
+    nn = d.min(axis=1)
+    assert nn.min() > 0.3 * np.median(nn)
+    # the finger tips (z ~ 0.113 m in panda_hand) are part of the cloud
+    assert cloud.points[:, 2].max() > 0.11
+    # clusters partition the points and their spheres cover their members
+    idx = np.concatenate([np.arange(s, s + c) for s, c in zip(cloud.cluster_start, cloud.cluster_count)])
+    np.testing.assert_array_equal(np.sort(idx), np.arange(600))
+    for s, c, ctr, r in zip(cloud.cluster_start, cloud.cluster_count, cloud.cluster_center, cloud.cluster_radius):
+        assert np.linalg.norm(cloud.points[s:s + c] - ctr, axis=1).max() <= r
+    assert np.linalg.norm(cloud.points - cloud.center, axis=1).max() <= cloud.radius
+
+
+def test_robot_config_errors_name_the_value(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nope.urdf"):
+        RobotModel.load(RobotConfig(urdf=str(tmp_path / "nope.urdf")))
+    with pytest.raises(ValueError, match="'no_such_frame'"):
+        RobotModel.load(RobotConfig(ee_frame="no_such_frame"))
+    with pytest.raises(ConfigError, match="robot.ee_points = 3"):
+        RobotConfig(ee_points=3)
+
+
+@pytest.mark.parametrize("name", list(BUILTIN_OBJECTS))
+def test_builtin_objects_are_closed_and_realistic(name):
+    mesh = BUILTIN_OBJECTS[name].mesh()
+    assert mesh.is_watertight and mesh.is_volume and mesh.volume > 0
+    size = mesh.bounds[1] - mesh.bounds[0]
+    assert np.all(size > 0.25) and np.all(size < 1.5), size
+    assert abs(mesh.bounds[0][2]) < 1e-6  # stands on the floor
+    # a union, not a concatenation: no face lies inside the solid
+    centers = mesh.triangles_center - 1e-4 * mesh.face_normals
+    outward = mesh.triangles_center + 1e-4 * mesh.face_normals
+    assert mesh.contains(centers).mean() > 0.95 and not mesh.contains(outward).any()
+
+
+def test_mesh_file_validation(tmp_path):
+    with pytest.raises(ValueError, match="does not exist"):
+        load_mesh_file(str(tmp_path / "missing.stl"))
+    bad = tmp_path / "garbage.stl"
+    bad.write_bytes(b"\x00\x01 not a mesh")
+    with pytest.raises(ValueError, match="garbage.stl"):
+        load_mesh_file(str(bad))
+    box = trimesh.creation.box(extents=(0.5, 0.4, 0.3))
+    open_box = trimesh.Trimesh(box.vertices, box.faces[:-2])  # one face missing: repairable
+    path = tmp_path / "open.stl"
+    open_box.export(path)
+    assert load_mesh_file(str(path)).is_watertight
+    sheet = trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0.2]], [[0, 1, 2], [1, 3, 2]])
+    path = tmp_path / "sheet.ply"
+    sheet.export(path)
+    with pytest.raises(ValueError, match="sheet.ply.*not a closed surface"):
+        load_mesh_file(str(path))
+
+
+def test_environment_unions_several_objects(tmp_path):
+    env = load_environment([("table", se3.IDENTITY), ("nightstand", se3.pose_from_xyz_rpy([0.9, 0, 0, 0, 0, 0]))])
+    assert env.mesh.is_watertight
+    assert env.mesh.bounds[1][0] > 1.0 and env.mesh.bounds[0][0] < -0.5
+
+
+def test_config_file_errors(tmp_path):
+    p = tmp_path / "run.toml"
+    p.write_text("[filter]\nparticles = 5000\nsigma_p = 0.004\n")
+    cfg = load_config(str(p))
+    assert cfg.filter.particles == 5000 and cfg.filter.sigma_p == 0.004
+    p.write_text("[filter]\nparticle = 5000\n")
+    with pytest.raises(ConfigError, match="filter.particle"):
+        load_config(str(p))
+    p.write_text("[convergence]\nbeta = 1.5\n")
+    with pytest.raises(ConfigError, match="convergence.beta = 1.5"):
+        load_config(str(p))
+    p.write_text("[filter\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(str(p))
