@@ -1,0 +1,62 @@
+import numpy as np
+
+from selfcal_core import se3
+from selfcal_core.actions import ActionSelector, Candidates, hand_quat
+from selfcal_core.config import ActionConfig
+
+
+def box_candidates():
+    # two segments: a top (normal +z) with many candidates, a side (normals +x and -y)
+    r = np.array([[0, 0, 1.0]] * 5 + [[1.0, 0, 0.5], [0.5, -1.0, 0.5]])
+    n = np.array([[0, 0, 1.0]] * 5 + [[1.0, 0, 0], [0, -1.0, 0]])
+    seg = np.array([0] * 5 + [1, 1])
+    return Candidates(r, n, seg, np.array([[0, 0, 1.0], [0.75, -0.5, 0.5]]))
+
+
+def test_sparsity_prefers_normals_unlike_previous_actions():
+    sel = ActionSelector(box_candidates(), ActionConfig(switch_prob=0.0), np.random.default_rng(0))
+    sel.previous_normals = [np.array([0, 0, 1.0]), np.array([1.0, 0, 0])]
+    rho = sel.sparsity(np.arange(7))
+    np.testing.assert_allclose(rho[:5], 0.0, atol=1e-7)
+    np.testing.assert_allclose(rho[5:], [0.0, np.pi / 2], atol=1e-7)
+    # in the side segment the -y candidate (90 deg from both) wins
+    i, plan = sel.select(lambda i, d: "plan", allowed=np.array([False] * 5 + [True, True]))
+    assert i == 6 and plan == "plan"
+    np.testing.assert_allclose(sel.previous_normals[-1], [0, -1, 0])
+
+
+def test_infeasible_candidates_are_skipped_in_order_of_sparsity():
+    sel = ActionSelector(box_candidates(), ActionConfig(switch_prob=0.0), np.random.default_rng(1))
+    sel.previous_normals = [np.array([0, -1.0, 0])]
+    tried = []
+
+    def feasible(i, d):
+        tried.append(i)
+        return None if i == 5 else "ok"  # the +x candidate (most sparse) cannot be reached
+
+    i, _ = sel.select(feasible, allowed=np.array([False] * 5 + [True, True]))
+    assert tried == [5, 6] and i == 6
+
+
+def test_select_raises_when_nothing_is_feasible():
+    sel = ActionSelector(box_candidates(), ActionConfig(), np.random.default_rng(2))
+    try:
+        sel.select(lambda i, d: None)
+    except RuntimeError as exc:
+        assert "no feasible" in str(exc)
+    else:
+        raise AssertionError("expected RuntimeError")
+
+
+def test_slide_direction_is_tangent_and_points_into_the_segment():
+    sel = ActionSelector(box_candidates(), ActionConfig(), np.random.default_rng(3))
+    d = sel.slide_direction(5)  # +x face, segment centre at y = -0.5
+    assert abs(d @ np.array([1.0, 0, 0])) < 1e-9 and np.isclose(np.linalg.norm(d), 1.0)
+    assert d[1] < 0
+
+
+def test_hand_quat_points_the_fingers_into_the_surface():
+    n, d = np.array([0.0, 0.6, 0.8]), np.array([1.0, 0, 0])
+    q = hand_quat(np.array([0, 0, 1.0]), n, d, 0.0)
+    np.testing.assert_allclose(se3.quat_rotate(q, [0, 0, 1.0]), -n, atol=1e-9)
+    np.testing.assert_allclose(se3.quat_rotate(q, [1.0, 0, 0]), d, atol=1e-9)

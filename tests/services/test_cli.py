@@ -1,0 +1,76 @@
+"""`selfcal calibrate` as a user runs it: a real subprocess, its exit status, output and files."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import trimesh
+
+
+def selfcal(*args, cwd=None, timeout=1200):
+    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True,
+                          cwd=cwd, timeout=timeout, env=os.environ | {"PYTHONPATH": os.getcwd()})
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--object", "sofa"], "not a built-in object"),
+        (["--object", "missing.stl", "--true-pose", "0", "0", "0", "0", "0", "0"], "does not exist"),
+        (["--object", "table", "--true-pose", "nan", "0", "0.7", "0", "0", "0"], "--true-pose needs 6 finite"),
+        (["--object", "table", "--true-pose", "-4", "0", "0.7", "0", "0", "0"], "cannot reach"),
+        (["--object", "table", "--set", "filter.sigma_p=-1"], "filter.sigma_p = -1"),
+        (["--object", "table", "--set", "filter.nope=1"], "unknown configuration key 'filter.nope'"),
+    ],
+)
+def test_bad_arguments_give_one_line_and_exit_2(args, message, tmp_path):
+    out = selfcal("calibrate", *args, "--out", str(tmp_path / "run"))
+    assert out.returncode == 2, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_unreadable_mesh_is_refused_by_name(tmp_path):
+    bad = tmp_path / "broken.obj"
+    bad.write_text("v 0 0 0\nv 1 0 0\nf 1 2 9\n")
+    out = selfcal("calibrate", "--object", str(bad), "--true-pose", "0", "0", "0", "0", "0", "0")
+    assert out.returncode == 2 and "broken.obj" in out.stderr and "Traceback" not in out.stderr
+
+
+@pytest.mark.slow
+def test_calibrate_table_end_to_end_converges_within_bounds(tmp_path):
+    """The issue's acceptance run, with default parameters: M = 100k, L = 600, 2 mm SDF."""
+    out = selfcal("calibrate", "--object", "table", "--seed", "1", "--out", str(tmp_path / "run"))
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    result = json.loads((tmp_path / "run" / "result.json").read_text())
+    assert result["converged"] is True
+    assert result["translation_error_m"] < 0.01
+    assert result["rotation_error_rad"] < 0.02
+    assert result["config"]["filter"]["particles"] == 100_000
+    assert result["config"]["sdf"]["resolution"] == 0.002
+    assert result["actions"] == len(result["history"]) and result["actions"] <= 60
+    assert result["contacts_per_action"] > 1.0
+    # the error it reports is the one of the estimate it reports
+    est, truth = result["estimate"], result["truth"]
+    assert np.isclose(np.linalg.norm(np.subtract(est["xyz"], truth["xyz"])), result["translation_error_m"])
+    assert "converged after" in out.stdout and "action   1" in out.stdout
+
+
+@pytest.mark.slow
+def test_calibrate_user_mesh_with_true_pose(tmp_path):
+    """A user's mesh file: an L-shaped desk (two boxes) exported as STL, robot placed by --true-pose."""
+    top = trimesh.creation.box(extents=(1.0, 0.6, 0.05), transform=trimesh.transformations.translation_matrix((0, 0, 0.725)))
+    side = trimesh.creation.box(extents=(0.05, 0.6, 0.7), transform=trimesh.transformations.translation_matrix((0.475, 0, 0.35)))
+    desk = trimesh.boolean.union([top, side], engine="manifold")
+    path = tmp_path / "desk.stl"
+    desk.export(path)
+    out = selfcal("calibrate", "--object", str(path), "--true-pose", "-0.65", "0.05", "0.75", "0", "0", "0.1",
+                  "--seed", "2", "--out", str(tmp_path / "run"))
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    result = json.loads((tmp_path / "run" / "result.json").read_text())
+    assert result["converged"] is True
+    assert result["translation_error_m"] < 0.01 and result["rotation_error_rad"] < 0.02
