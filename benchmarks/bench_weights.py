@@ -24,9 +24,9 @@ import warp as wp  # noqa: E402
 
 from selfcal_core import se3  # noqa: E402
 from selfcal_core.config import FilterConfig  # noqa: E402
-from selfcal_core.environment import SdfGrid  # noqa: E402
+from selfcal_core.sdf import SdfGrid  # noqa: E402
 from selfcal_core.particle_filter import FilterModel, _transforms  # noqa: E402
-from selfcal_core.robot import EndEffectorCloud  # noqa: E402
+from selfcal_core.cloud import EndEffectorCloud  # noqa: E402
 
 
 def box_grid(resolution=0.002, truncation=0.05) -> SdfGrid:
@@ -76,6 +76,7 @@ def main() -> None:
     ap.add_argument("--points", default="60,600,2000")
     ap.add_argument("--events", default="6")
     ap.add_argument("--spread", default="0.005,0.15", help="particle spread (m and rad per axis)")
+    ap.add_argument("--numpy-sample", type=int, default=2000, help="particles the numpy reference evaluates")
     a = ap.parse_args()
     wp.init()
     grid = box_grid()
@@ -100,7 +101,7 @@ def main() -> None:
                         model = FilterModel(grid, cloud, FilterConfig(particles=M, cull=cull), a.device)
                         res[cull] = (timed(lambda: model.log_weights(parts, G, contact), a.device),
                                      model.log_weights(parts, G, contact))
-                    sub = min(M, 2000)
+                    sub = min(M, a.numpy_sample)
                     t = time.perf_counter()
                     ref = numpy_log_weights(grid, cloud, X[:sub], G, contact, FilterConfig())
                     t_np = (time.perf_counter() - t) * M / sub

@@ -1,69 +1,70 @@
 """selfcal_core: touch-based robot-environment self-calibration, the pure library.
 
 No transport, recording or visualization imports here (zenoh, mcap, rerun): services and
-replay wrap these handlers."""
+replay wrap these handlers. The public names below are loaded on first use, so that the filter
+(`selfcal_core.particle_filter`, `.kernels`, `.sdf`, `.cloud`, `.se3`, `.config`) imports with
+numpy and warp alone -- as on a GPU machine without the mesh and robotics libraries."""
 
-from . import se3
-from .actions import ActionSelector, Candidates, SlideCommand, make_candidates, plan_slide
-from .calibrate import Estimator, Planner, Setup, Verifier, pose_errors, prepare, run_calibration
-from .config import (
-    ActionConfig,
-    CalibrationConfig,
-    ConfigError,
-    ConvergenceConfig,
-    FilterConfig,
-    RobotConfig,
-    SdfConfig,
-    SimConfig,
-    load_config,
-)
-from .convergence import ConvergenceMonitor, Verdict, consistency
-from .environment import Environment, SdfGrid, build_sdf, load_environment, load_mesh_file
-from .kinematic_sim import ContactEvents, KinematicTouchSimulator
-from .objects import BUILTIN_OBJECTS, BuiltinObject, builtin_object
-from .particle_filter import FilterModel, ParticleFilter, StepResult, resolve_device
-from .robot import EndEffectorCloud, RobotModel
+from __future__ import annotations
 
-__all__ = [
-    "ActionConfig",
-    "ActionSelector",
-    "BUILTIN_OBJECTS",
-    "BuiltinObject",
-    "CalibrationConfig",
-    "Candidates",
-    "ConfigError",
-    "ContactEvents",
-    "ConvergenceConfig",
-    "ConvergenceMonitor",
-    "EndEffectorCloud",
-    "Environment",
-    "Estimator",
-    "FilterConfig",
-    "FilterModel",
-    "KinematicTouchSimulator",
-    "ParticleFilter",
-    "Planner",
-    "RobotConfig",
-    "RobotModel",
-    "SdfConfig",
-    "SdfGrid",
-    "Setup",
-    "SimConfig",
-    "SlideCommand",
-    "StepResult",
-    "Verdict",
-    "Verifier",
-    "build_sdf",
-    "builtin_object",
-    "consistency",
-    "load_config",
-    "load_environment",
-    "load_mesh_file",
-    "make_candidates",
-    "plan_slide",
-    "pose_errors",
-    "prepare",
-    "resolve_device",
-    "run_calibration",
-    "se3",
-]
+import importlib
+
+# public name -> the module that defines it
+_EXPORTS = {
+    "ActionConfig": "config",
+    "ActionSelector": "actions",
+    "BUILTIN_OBJECTS": "objects",
+    "BuiltinObject": "objects",
+    "CalibrationConfig": "config",
+    "Candidates": "actions",
+    "ConfigError": "config",
+    "ContactEvents": "kinematic_sim",
+    "ConvergenceConfig": "config",
+    "ConvergenceMonitor": "convergence",
+    "EndEffectorCloud": "cloud",
+    "Environment": "environment",
+    "Estimator": "calibrate",
+    "FilterConfig": "config",
+    "FilterModel": "particle_filter",
+    "KinematicTouchSimulator": "kinematic_sim",
+    "ParticleFilter": "particle_filter",
+    "Planner": "calibrate",
+    "RobotConfig": "config",
+    "RobotModel": "robot",
+    "SdfConfig": "config",
+    "SdfGrid": "sdf",
+    "Setup": "calibrate",
+    "SimConfig": "config",
+    "SlideCommand": "actions",
+    "StepResult": "particle_filter",
+    "Verdict": "convergence",
+    "Verifier": "calibrate",
+    "build_sdf": "environment",
+    "builtin_object": "objects",
+    "consistency": "convergence",
+    "load_config": "config",
+    "load_environment": "environment",
+    "load_mesh_file": "environment",
+    "make_candidates": "actions",
+    "plan_slide": "actions",
+    "pose_errors": "calibrate",
+    "prepare": "calibrate",
+    "resolve_device": "particle_filter",
+    "run_calibration": "calibrate",
+}
+
+__all__ = sorted([*_EXPORTS, "se3"])
+
+
+def __getattr__(name: str):
+    if name == "se3":
+        return importlib.import_module(".se3", __name__)
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'selfcal_core' has no attribute {name!r}")
+
+
+def __dir__():
+    return __all__

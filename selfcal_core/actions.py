@@ -208,6 +208,9 @@ class ActionSelector:
         self.c, self.config, self.rng = candidates, config, rng
         self.previous_normals: list[np.ndarray] = []
         self.tried = 0  # candidates checked for the last selection
+        # how often each candidate was found infeasible: the estimate moves little between actions,
+        # so one that failed twice is not checked again while others remain
+        self.failures = np.zeros(len(candidates.r), dtype=np.int32)
 
     def sparsity(self, idx: np.ndarray) -> np.ndarray:
         if not self.previous_normals:
@@ -226,31 +229,57 @@ class ActionSelector:
             v = v if self.rng.uniform() < 0.5 else -v
         return v / np.linalg.norm(v)
 
+    def contact_spread(self, T_world_base: np.ndarray, covariance: np.ndarray) -> np.ndarray:
+        """(D,) predicted std (m) of where each candidate's contact happens along its normal, for
+        particles X = X_hat (dt, Exp(dw)) with (dt, dw) ~ N(0, covariance): the robot's point
+        r_b lands at r_b + dt + dw x r_b, so the offset along n_b is n_b . dt + (r_b x n_b) . dw."""
+        T_base_world = se3.inverse(T_world_base)
+        r = se3.transform_points(T_base_world, self.c.r)
+        n = se3.quat_rotate(T_base_world[3:], self.c.n)
+        J = np.concatenate([n, np.cross(r, n)], axis=1)
+        return np.sqrt(np.maximum(np.einsum("di,ij,dj->d", J, covariance, J), 0.0))
+
     def select(self, feasible: Callable[[int, np.ndarray], object | None], allowed: np.ndarray | None = None,
-               max_tries: int = 200):
+               spread: np.ndarray | None = None, max_tries: int = 400):
         """(candidate index, plan) of the next action; `feasible(i, slide_dir)` returns a plan
-        or None; `allowed` (D,) bool masks out candidates known to be useless (out of reach).
+        or None; `allowed` (D,) bool masks out candidates known to be useless (out of reach);
+        `spread` (D,) is `contact_spread`, used by the "uncertainty" strategy.
         Raises RuntimeError if nothing feasible is found."""
-        allowed = np.ones(len(self.c.r), dtype=bool) if allowed is None else np.asarray(allowed, dtype=bool)
-        open_segments = [s for s in range(self.c.segments) if np.any(allowed & (self.c.segment == s))]
+        untried = np.ones(len(self.c.r), dtype=bool) if allowed is None else np.asarray(allowed, dtype=bool).copy()
+        if np.any(untried & (self.failures < 2)):
+            untried &= self.failures < 2
         self.tried = 0
-        while open_segments and self.tried < max_tries:
+
+        def check(i: int):
+            self.tried += 1
+            untried[i] = False
+            plan = feasible(i, self.slide_direction(i))
+            if plan is None:
+                self.failures[i] += 1
+            else:
+                self.previous_normals.append(self.c.n[i])
+            return plan
+
+        if self.config.strategy == "uncertainty" and spread is not None:
+            # most uncertain first; a little noise so that equal faces are touched at new places;
+            # if the most uncertain places are all out of reach, the sparsity rule below takes over
+            idx = np.nonzero(untried)[0]
+            for i in idx[np.argsort(-spread[idx] * self.rng.uniform(0.8, 1.0, len(idx)))][: max_tries // 2]:
+                plan = check(int(i))
+                if plan is not None:
+                    return int(i), plan
+        while self.tried < max_tries:
+            open_segments = [s for s in range(self.c.segments) if np.any(untried & (self.c.segment == s))]
+            if not open_segments:
+                break
             seg = open_segments[self.rng.integers(len(open_segments))]
-            idx = np.nonzero(allowed & (self.c.segment == seg))[0]
+            idx = np.nonzero(untried & (self.c.segment == seg))[0]
             # ties (a flat face has one normal) are broken at random: different places get touched
             order = idx[np.lexsort((self.rng.uniform(size=len(idx)), -np.round(self.sparsity(idx), 3)))]
-            switched = False
             for i in order:
-                self.tried += 1
-                plan = feasible(int(i), self.slide_direction(int(i)))
+                plan = check(int(i))
                 if plan is not None:
-                    self.previous_normals.append(self.c.n[i])
                     return int(i), plan
-                if self.tried >= max_tries:
+                if self.tried >= max_tries or self.rng.uniform() < self.config.switch_prob:
                     break
-                if self.rng.uniform() < self.config.switch_prob:
-                    switched = True
-                    break
-            if not switched:
-                open_segments.remove(seg)
         raise RuntimeError(f"no feasible contact candidate found after checking {self.tried}")

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -91,16 +91,24 @@ class Estimator:
         self.pf = ParticleFilter(setup.model, seed)
         self.pf.initialize(T_world_base_guess, cfg.initial_error_trans, cfg.initial_error_rot)
         self.estimate = np.asarray(T_world_base_guess, dtype=np.float64)
+        self.covariance = se3.tangent_covariance(self.pf.particles_numpy())
         self.sigma_scale = 1.0
+        self.observed: list[tuple[np.ndarray, np.ndarray]] = []  # (Gamma(q_j), c_j) per action
 
     def handle(self, events: ContactEvents) -> tuple[StepResult, np.ndarray, np.ndarray]:
-        """-> (step result, Gamma(q_j) (J, 7), d^{E,j} of the new estimate (J,))."""
+        """-> (step result, d^{E,j} of the new estimate, c_j), over the events of the last
+        `convergence.consistency_actions` actions (0: all) -- what the verifier checks."""
         f = self.setup.config.filter
         G = self.setup.robot.fk(events.q) if events.count else np.zeros((0, 7))
         res = self.pf.step(G, events.contact, f.sigma_trans0 * self.sigma_scale, f.sigma_rot0 * self.sigma_scale)
-        self.estimate = res.estimate
-        d_e = self.setup.model.distances(res.estimate, G)[0] if events.count else np.zeros(0)
-        return res, G, d_e
+        self.estimate, self.covariance = res.estimate, res.covariance
+        self.observed.append((G, np.asarray(events.contact)))
+        window = self.setup.config.convergence.consistency_actions
+        recent = self.observed[-window:] if window else self.observed
+        G_all = np.concatenate([g for g, _ in recent])
+        c_all = np.concatenate([c for _, c in recent])
+        d_e = self.setup.model.distances(res.estimate, G_all)[0] if len(c_all) else np.zeros(0)
+        return res, d_e, c_all
 
 
 class Verifier:
@@ -122,7 +130,13 @@ class Planner:
         self.reach = reach_radius(setup.robot)
         self.action = 0
 
-    def handle(self, T_world_base_estimate: np.ndarray) -> tuple[int, SlideCommand]:
+    def _ik(self, T_base_ee, q_seed):
+        # fewer restarts than the driver: a candidate that needs many is not worth planning
+        return self.setup.robot.ik(T_base_ee, q_seed, restarts=2)
+
+    def handle(self, T_world_base_estimate: np.ndarray, covariance: np.ndarray | None = None
+               ) -> tuple[int, SlideCommand]:
+        """The next action from the estimate and its particles' covariance (6, 6) (m, rad)."""
         s, c = self.setup, self.setup.candidates
         self.action += 1
         est = np.asarray(T_world_base_estimate)
@@ -131,13 +145,15 @@ class Planner:
             return s.model.distances(est[None], G)[0]
 
         def feasible(i, slide_world):
-            plan, _ = plan_slide(self.action, c.r[i], c.n[i], slide_world, est, s.robot.ik, clearance, self.tip_ee,
+            plan, _ = plan_slide(self.action, c.r[i], c.n[i], slide_world, est, self._ik, clearance, self.tip_ee,
                                  s.robot.config.approach_axis_ee, s.config.actions)
             return plan
 
         # candidates beyond the arm's reach from the estimated base are not worth an IK solve
         r_base = se3.transform_points(se3.inverse(est), c.r)
-        return self.selector.select(feasible, allowed=np.linalg.norm(r_base, axis=1) < 0.95 * self.reach)
+        spread = None if covariance is None else self.selector.contact_spread(est, covariance)
+        return self.selector.select(feasible, allowed=np.linalg.norm(r_base, axis=1) < 0.95 * self.reach,
+                                    spread=spread)
 
 
 @dataclass
@@ -154,9 +170,9 @@ class ActionRecord:
     estimate: np.ndarray
     ess: float
     wall_time_s: float
+    stages: int = 1
     translation_error_m: float | None = None
     rotation_error_rad: float | None = None
-    extra: dict = field(default_factory=dict)
 
 
 def run_calibration(
@@ -173,23 +189,29 @@ def run_calibration(
     t0 = time.perf_counter()
     estimator, verifier, planner = Estimator(setup, T_world_base_guess, seed), Verifier(setup), Planner(setup, seed)
     history: list[ActionRecord] = []
-    converged = False
+    converged, stop_reason = False, "max_actions"
     for _ in range(cfg.max_actions):
         ta = time.perf_counter()
-        cand, cmd = planner.handle(estimator.estimate)
+        try:
+            cand, cmd = planner.handle(estimator.estimate, estimator.covariance)
+        except RuntimeError as exc:
+            log.warning("stopping: %s", exc)
+            stop_reason = f"planner: {exc}"
+            break
         events = driver.execute(cmd)
-        res, _, d_e = estimator.handle(events)
-        verdict = verifier.handle(res, d_e, events.contact)
+        res, d_e, c_e = estimator.handle(events)
+        verdict = verifier.handle(res, d_e, c_e)
         estimator.sigma_scale = verdict.sigma_scale
         rec = ActionRecord(cmd.action, cand, events.status, events.count, int(events.contact.sum()),
-                           verdict.sigma_scale, verdict, res.estimate, res.ess, time.perf_counter() - ta)
+                           verdict.sigma_scale, verdict, res.estimate, res.ess, time.perf_counter() - ta,
+                           stages=res.stages)
         if T_world_base_true is not None:
             rec.translation_error_m, rec.rotation_error_rad = pose_errors(res.estimate, T_world_base_true)
         history.append(rec)
         if progress:
             progress(rec)
         if verdict.terminate:
-            converged = True
+            converged, stop_reason = True, "converged"
             break
     est = estimator.estimate
     pose_json = lambda T: {"xyz": [float(x) for x in T[:3]], "quat_xyzw": [float(x) for x in T[3:]]}  # noqa: E731
@@ -203,6 +225,7 @@ def run_calibration(
         "contacts_per_action": float(np.mean([h.contacts for h in history])) if history else 0.0,
         "events_per_action": float(np.mean([h.events for h in history])) if history else 0.0,
         "converged": converged,
+        "stop_reason": stop_reason,
         "wall_time_s": time.perf_counter() - t0,
         "device": setup.device,
         "particles": cfg.filter.particles,
@@ -213,7 +236,7 @@ def run_calibration(
                 "action": h.action, "status": h.status, "events": h.events, "contacts": h.contacts,
                 "sigma_scale": h.sigma_scale, "confident": h.verdict.confident, "stable": h.verdict.stable,
                 "consistent": h.verdict.consistent, "consecutive": h.verdict.consecutive,
-                "std": [float(x) for x in h.verdict.std], "ess": h.ess, "wall_time_s": h.wall_time_s,
+                "std": [float(x) for x in h.verdict.std], "ess": h.ess, "stages": h.stages, "wall_time_s": h.wall_time_s,
                 "translation_error_m": h.translation_error_m, "rotation_error_rad": h.rotation_error_rad,
             }
             for h in history

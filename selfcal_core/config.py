@@ -100,6 +100,11 @@ class FilterConfig:
     # the exact one: weight <= exp(-far^2/(2 sigma_P^2)) = e^-32 at 4 cm, i.e. already dead.
     far_contact: float = 0.04
     cull: bool = True  # bounding-sphere culling in the kernel (exact except the far-contact bound)
+    # Progressive correction: an action's likelihood is applied in stages that each keep at least
+    # this fraction of M effective particles (0: in one step, as in the paper). Without it the
+    # first informative touches collapse 100k particles onto a few hundred, often in a wrong mode.
+    min_ess_fraction: float = 0.05
+    max_stages: int = 8
     threads: int = 0  # CPU worker threads for the kernel launch; 0 = all cores
 
     def __post_init__(self):
@@ -111,6 +116,9 @@ class FilterConfig:
         _check(self.sigma_scale_min <= 1 <= self.sigma_scale_max, "filter.sigma_scale_min/max",
                (self.sigma_scale_min, self.sigma_scale_max), "min <= 1 <= max")
         _check(isinstance(self.threads, int) and self.threads >= 0, "filter.threads", self.threads, "an integer >= 0")
+        _check(0.0 <= self.min_ess_fraction < 1.0, "filter.min_ess_fraction", self.min_ess_fraction, "in [0, 1)")
+        _check(isinstance(self.max_stages, int) and self.max_stages >= 1, "filter.max_stages", self.max_stages,
+               "an integer >= 1")
 
 
 @dataclass(frozen=True)
@@ -128,6 +136,9 @@ class ConvergenceConfig:
     eps_std_trans: float = 0.002  # epsilon_V: the spread changed < 2 mm over the window
     eps_std_rot: float = 0.003
     delta_e: float = 0.005  # delta_E: one sigma_P of disagreement with an observation is tolerated
+    # V checks the estimate against the events of this many latest actions; 0: all so far. The
+    # paper checks Z_t alone (1), which a wrong pose that fits the last face passes.
+    consistency_actions: int = 0
     alpha: float = 1.5  # sigma grows when confident but inconsistent
     beta: float = 0.7  # and shrinks when stable and consistent
     consecutive: int = 5  # the paper's 5 iterations of C and S and V
@@ -139,6 +150,8 @@ class ConvergenceConfig:
         _check(isinstance(self.consecutive, int) and self.consecutive >= 1, "convergence.consecutive",
                self.consecutive, "an integer >= 1")
         _check(self.alpha > 1, "convergence.alpha", self.alpha, "> 1")
+        _check(isinstance(self.consistency_actions, int) and self.consistency_actions >= 0,
+               "convergence.consistency_actions", self.consistency_actions, "an integer >= 0")
         _check(0 < self.beta < 1, "convergence.beta", self.beta, "in (0, 1)")
 
 
@@ -146,6 +159,11 @@ class ConvergenceConfig:
 class ActionConfig:
     section = "actions"
     candidates: int = 1000  # D, over all segments
+    # "sparsity": the paper's rule (random segment, the normal least like those touched before).
+    # "uncertainty": the candidate whose contact the particles disagree on most -- the predicted
+    # std of the contact offset along its normal, sqrt(J^T Sigma J) with J = (n, r x n) in the
+    # base frame -- so that touches go where the estimate is weakest.
+    strategy: str = "uncertainty"
     switch_prob: float = 0.1  # chance of moving to another segment after an infeasible candidate
     standoff: float = 0.12  # approach starts this far from r along n (m)
     overshoot: float = 0.20  # and may go this far past r before it counts as a miss
@@ -162,6 +180,8 @@ class ActionConfig:
         _check(isinstance(self.candidates, int) and self.candidates >= 1, "actions.candidates", self.candidates,
                "an integer >= 1")
         _check(0 <= self.switch_prob <= 1, "actions.switch_prob", self.switch_prob, "in [0, 1]")
+        _check(self.strategy in ("sparsity", "uncertainty"), "actions.strategy", self.strategy,
+               "'sparsity' or 'uncertainty'")
 
 
 @dataclass(frozen=True)

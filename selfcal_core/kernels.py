@@ -34,6 +34,9 @@ __all__ = [
 ]
 
 wp.config.quiet = True
+# No gradients are ever taken; skipping the adjoint code also avoids warp 1.4's failure to build
+# adjoints of structs that hold arrays.
+wp.set_module_options({"enable_backward": False})
 
 _SQRT3 = math.sqrt(3.0)
 

@@ -14,9 +14,9 @@ import numpy as np
 import warp as wp
 
 from . import kernels, se3
+from .cloud import EndEffectorCloud
 from .config import FilterConfig
-from .environment import Environment, SdfGrid
-from .robot import EndEffectorCloud
+from .sdf import SdfGrid
 
 __all__ = ["FilterModel", "ParticleFilter", "StepResult", "resolve_device"]
 
@@ -42,7 +42,8 @@ class FilterModel:
     P^e and its clusters, the likelihood parameters."""
 
     def __init__(self, sdf: SdfGrid | None, cloud: EndEffectorCloud, config: FilterConfig, device: str,
-                 env: Environment | None = None):
+                 env=None):
+        """env: an Environment (its mesh), needed only for exact distances (sdf=None)."""
         self.config, self.device, self.cloud = config, device, cloud
         field = kernels.SdfField()
         if sdf is not None:
@@ -119,13 +120,35 @@ class FilterModel:
 
 @dataclass(frozen=True)
 class StepResult:
-    """One filter update. estimate: T_world_base (7,); variance: (6,) m^2 / rad^2 of the
-    6-vectors about the estimate; ess: effective sample size of the weights before resampling."""
+    """One filter update. estimate: T_world_base (7,); covariance: (6, 6) of the particles'
+    6-vectors about the estimate (m, rad), its diagonal `variance`; ess: effective sample size of the last stage's weights before
+    resampling; stages: likelihood evaluations the update needed (progressive correction)."""
 
     estimate: np.ndarray
-    variance: np.ndarray
+    covariance: np.ndarray
     ess: float
     max_log_weight: float
+    stages: int = 1
+
+    @property
+    def variance(self) -> np.ndarray:
+        return np.diag(self.covariance).copy()
+
+
+def _ess(logw: np.ndarray) -> float:
+    w = np.exp(logw - logw.max())
+    return float(w.sum() ** 2 / np.sum(w**2))
+
+
+def tempering_exponent(logl: np.ndarray, remaining: float, min_ess: float) -> float:
+    """The largest lambda <= remaining whose weights exp(lambda logl) keep ESS >= min_ess."""
+    if _ess(remaining * logl) >= min_ess:
+        return remaining
+    lo, hi = 0.0, remaining
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if _ess(mid * logl) >= min_ess else (lo, mid)
+    return max(lo, 1e-3 * remaining)
 
 
 class ParticleFilter:
@@ -137,6 +160,9 @@ class ParticleFilter:
         self.rng = np.random.default_rng(seed)
         self.particles: wp.array | None = None
         self.iteration = 0
+        m = model.config.particles
+        # Regularized-PF kernel bandwidth (Musso et al. 2001) for d = 6: h = A M^(-1/(d+4)).
+        self.bandwidth = (4.0 / 8.0) ** 0.1 * m ** (-0.1)
 
     def initialize(self, T_world_base_guess: np.ndarray, half_width_trans: float, half_width_rot: float) -> None:
         """Particles uniform in U(+-e) per axis of the 6-vector about the initial guess X_0."""
@@ -151,27 +177,48 @@ class ParticleFilter:
     def particles_numpy(self) -> np.ndarray:
         return self.particles.numpy().astype(np.float64)
 
+    def _perturb(self, particles: wp.array, sigma_trans: float, sigma_rot: float) -> wp.array:
+        moved = wp.empty_like(particles)
+        wp.launch(kernels.perturb_particles, dim=particles.shape[0],
+                  inputs=[particles, int(self.rng.integers(0, 2**31 - 1)), float(sigma_trans), float(sigma_rot),
+                          moved], device=self.device)
+        return moved
+
     def step(self, T_base_ee: np.ndarray, contact: np.ndarray, sigma_trans: float, sigma_rot: float) -> StepResult:
         """Motion model with (sigma_trans, sigma_rot), weights from the events (Gamma(q_j), c_j),
-        normalize, estimate, low-variance resampling."""
+        normalize, estimate, low-variance resampling.
+
+        Progressive correction (Musso, Oudjane & Le Gland 2001): when the action's likelihood
+        would leave fewer than min_ess_fraction * M effective particles, it is applied in
+        stages lambda_1 + lambda_2 + ... = 1, each followed by resampling and a regularization
+        kernel scaled to the current spread, so that the particles move towards the posterior
+        instead of collapsing onto the few that happened to be closest."""
+        cfg = self.model.config
         self.iteration += 1
-        moved = wp.empty_like(self.particles)
-        wp.launch(kernels.perturb_particles, dim=self.particles.shape[0],
-                  inputs=[self.particles, int(self.rng.integers(0, 2**31 - 1)), float(sigma_trans), float(sigma_rot),
-                          moved], device=self.device)
+        particles = self._perturb(self.particles, sigma_trans, sigma_rot)
         contact = np.asarray(contact, dtype=np.int32).reshape(-1)
-        m = moved.shape[0]
-        logw = self.model.log_weights(moved, T_base_ee, contact) if len(contact) else np.zeros(m)
-        w = np.exp(logw - logw.max())
-        w /= w.sum()
-        host = moved.numpy().astype(np.float64)
+        m = particles.shape[0]
+        remaining, stages = 1.0, 0
+        while True:
+            stages += 1
+            logl = self.model.log_weights(particles, T_base_ee, contact) if len(contact) else np.zeros(m)
+            last = stages >= cfg.max_stages or cfg.min_ess_fraction <= 0.0
+            lam = remaining if last else tempering_exponent(logl, remaining, cfg.min_ess_fraction * m)
+            logw = lam * logl
+            w = np.exp(logw - logw.max())
+            w /= w.sum()
+            host = particles.numpy().astype(np.float64)
+            remaining -= lam
+            if remaining <= 1e-9:
+                break
+            mean = se3.weighted_mean(host, w)
+            std = np.sqrt(se3.tangent_variance(host, w, mean))
+            resampled = _transforms(host[low_variance_resample(w, self.rng)], self.device)
+            particles = self._perturb(resampled, self.bandwidth * std[:3].mean(), self.bandwidth * std[3:].mean())
         estimate = se3.weighted_mean(host, w)
-        variance = se3.tangent_variance(host, w, estimate)
-        idx = low_variance_resample(w, self.rng)
-        self.particles = _transforms(host[idx], self.device)
-        return StepResult(estimate, variance, float(1.0 / np.sum(w**2)), float(logw.max()))
-
-
+        covariance = se3.tangent_covariance(host, w, estimate)
+        self.particles = _transforms(host[low_variance_resample(w, self.rng)], self.device)
+        return StepResult(estimate, covariance, float(1.0 / np.sum(w**2)), float(logw.max()), stages)
 def low_variance_resample(weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Systematic resampling: M indices drawn with one random offset (Probabilistic Robotics,
     Table 4.4): each particle is kept floor(M w) or ceil(M w) times."""

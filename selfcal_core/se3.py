@@ -28,6 +28,7 @@ __all__ = [
     "se3_log",
     "so3_exp",
     "so3_log",
+    "tangent_covariance",
     "tangent_variance",
     "transform_points",
     "weighted_mean",
@@ -275,13 +276,18 @@ def weighted_mean(poses, weights=None) -> np.ndarray:
     return pose(t, q_mean)
 
 
-def tangent_variance(poses, weights=None, mean=None) -> np.ndarray:
-    """Dimension-wise weighted variance (6,) of the 6-vectors of poses relative to their mean:
-    (m^2 for x, y, z; rad^2 for roll, pitch, yaw)."""
+def tangent_covariance(poses, weights=None, mean=None) -> np.ndarray:
+    """Weighted covariance (6, 6) of the 6-vectors of poses relative to their mean (m, rad)."""
     poses = _as(poses)
     m = poses.shape[0]
     w = np.full(m, 1.0 / m) if weights is None else _as(weights) / np.sum(weights)
     mean = weighted_mean(poses, w) if mean is None else _as(mean)
     v = relative_6vec(mean, poses)
-    mu = w @ v
-    return w @ (v - mu) ** 2
+    v = v - w @ v
+    return (v * w[:, None]).T @ v
+
+
+def tangent_variance(poses, weights=None, mean=None) -> np.ndarray:
+    """Dimension-wise weighted variance (6,) of the 6-vectors of poses relative to their mean:
+    (m^2 for x, y, z; rad^2 for roll, pitch, yaw)."""
+    return np.diag(tangent_covariance(poses, weights, mean)).copy()

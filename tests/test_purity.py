@@ -16,3 +16,16 @@ def test_selfcal_core_imports_no_transport_or_logging_libraries():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_public_names_resolve_and_the_filter_needs_only_numpy_and_warp():
+    code = (
+        "import sys\n"
+        "import selfcal_core.particle_filter, selfcal_core.kernels, selfcal_core.sdf, selfcal_core.cloud\n"
+        "heavy = [m for m in ('trimesh', 'pinocchio', 'coacd', 'manifold3d') if m in sys.modules]\n"
+        "import selfcal_core\n"
+        "missing = [n for n in selfcal_core.__all__ if getattr(selfcal_core, n, None) is None]\n"
+        "print(heavy, missing); sys.exit(1 if heavy or missing else 0)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stdout + out.stderr

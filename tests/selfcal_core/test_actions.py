@@ -60,3 +60,18 @@ def test_hand_quat_points_the_fingers_into_the_surface():
     q = hand_quat(np.array([0, 0, 1.0]), n, d, 0.0)
     np.testing.assert_allclose(se3.quat_rotate(q, [0, 0, 1.0]), -n, atol=1e-9)
     np.testing.assert_allclose(se3.quat_rotate(q, [1.0, 0, 0]), d, atol=1e-9)
+
+
+def test_contact_spread_prefers_the_uncertain_direction():
+    c = box_candidates()
+    sel = ActionSelector(c, ActionConfig(strategy="uncertainty"), np.random.default_rng(4))
+    cov = np.diag([1e-6, 1e-4, 1e-6, 1e-8, 1e-8, 1e-8])  # y is the uncertain axis (1 cm std)
+    spread = sel.contact_spread(se3.IDENTITY, cov)
+    np.testing.assert_allclose(spread[6], 0.01, rtol=1e-3)  # the -y face sees the whole y spread
+    np.testing.assert_allclose(spread[:5], 1e-3, rtol=1e-3)
+    i, _ = sel.select(lambda i, d: "ok", spread=spread)
+    assert i == 6
+    # a yaw uncertainty is seen by side faces in proportion to their lever arm
+    cov = np.diag([0, 0, 0, 0, 0, 1e-4])
+    spread = sel.contact_spread(se3.IDENTITY, cov)
+    np.testing.assert_allclose(spread[5:], [0.0, 0.005], atol=1e-9)

@@ -11,10 +11,11 @@ from selfcal_core import se3
 from selfcal_core.config import FilterConfig, SdfConfig
 from selfcal_core.environment import Environment, build_sdf
 from selfcal_core.particle_filter import FilterModel, ParticleFilter, low_variance_resample
-from selfcal_core.robot import EndEffectorCloud
+from selfcal_core.cloud import EndEffectorCloud
 
 wp.init()
-DEVICES = ["cpu"] + (["cuda"] if wp.get_cuda_device_count() > 0 else [])
+# cpu needs warp's CPU compiler (the slim device wheel has none), cuda a GPU
+DEVICES = (["cpu"] if wp.is_cpu_available() else []) + (["cuda"] if wp.get_cuda_device_count() > 0 else [])
 
 
 @pytest.fixture(scope="module")
