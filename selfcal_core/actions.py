@@ -146,6 +146,27 @@ def ee_pose_for_tip(p_tip_base: np.ndarray, quat_base_ee: np.ndarray, tip_ee: np
     return np.concatenate([p_tip_base - se3.quat_rotate(quat_base_ee, tip_ee), quat_base_ee])
 
 
+# The hand travels between actions via the home pose and a point this far behind the start
+# along n, so that it comes to the start from free space.
+TRANSIT_BACKOFF = 0.1
+
+
+def transit_waypoints(T_base_home: np.ndarray, T_base_start: np.ndarray, n_base: np.ndarray) -> list[np.ndarray]:
+    """Hand poses (base frame) the arm passes on its way from home to an action's start."""
+    pre = np.concatenate([T_base_start[:3] + TRANSIT_BACKOFF * n_base, T_base_start[3:]])
+    return [T_base_home, pre, T_base_start]
+
+
+def interpolate_poses(T_a: np.ndarray, T_b: np.ndarray, step: float, lever: float) -> np.ndarray:
+    """Poses from T_a to T_b (straight line, slerp) no more than `step` apart for any point
+    within `lever` of the frame origin. (K, 7)."""
+    q_a, q_b = T_a[3:], (T_b[3:] if T_a[3:] @ T_b[3:] >= 0 else -T_b[3:])
+    w = se3.so3_log(se3.quat_multiply(se3.quat_conjugate(q_a), q_b))
+    length = float(np.linalg.norm(T_b[:3] - T_a[:3])) + float(np.linalg.norm(w)) * lever
+    s = np.linspace(0.0, 1.0, max(2, int(np.ceil(length / step)) + 1))[:, None]
+    return np.concatenate([(1 - s) * T_a[:3] + s * T_b[:3], se3.quat_multiply(q_a, se3.so3_exp(w * s))], axis=1)
+
+
 def plan_slide(
     action: int,
     r_world: np.ndarray,
@@ -157,11 +178,15 @@ def plan_slide(
     tip_ee: np.ndarray,
     approach_axis_ee: np.ndarray,
     config: ActionConfig,
+    T_base_home: np.ndarray | None = None,
+    margin: float = 0.0,
 ) -> tuple[SlideCommand | None, str]:
     """The candidate as a sliding action under the estimate T_world_base, or (None, reason).
 
     ik(T_base_ee, q_seed) -> q or None; clearance_of(T_base_ee (K, 7)) -> (K,) distances from
-    the hand to the object under the estimate (m)."""
+    the hand to the object under the estimate (m). With T_base_home, the transit from home to
+    the start must be clear too. `margin` (m) is added to the clearance of the start and the
+    transit: what the estimate's own uncertainty may hide."""
     T_base_world = se3.inverse(T_world_base)
     r = se3.transform_points(T_base_world, r_world)
     n = se3.quat_rotate(T_base_world[3:], n_world)
@@ -173,9 +198,15 @@ def plan_slide(
         # approach: hand clear of the object along the way down, until the tip is 5 mm above r
         path = [ee_pose_for_tip(r + s * n, q, tip_ee) for s in (config.standoff, 0.5 * config.standoff, 0.03, 0.005)]
         gaps = clearance_of(np.stack(path))
-        if gaps[0] < config.clearance or np.any(gaps[1:] < 0.002):
+        if gaps[0] < config.clearance + margin or np.any(gaps[1:] < 0.002):
             reason = "approach blocked"
             continue
+        if T_base_home is not None:
+            way = transit_waypoints(T_base_home, start, n)
+            poses = np.concatenate([interpolate_poses(a, b, 0.03, 0.2) for a, b in zip(way[:-1], way[1:])])
+            if np.any(clearance_of(poses) < config.clearance + margin):
+                reason = "transit blocked"
+                continue
         q_start = ik(start, None)
         if q_start is None:
             continue
@@ -244,42 +275,45 @@ class ActionSelector:
         """(candidate index, plan) of the next action; `feasible(i, slide_dir)` returns a plan
         or None; `allowed` (D,) bool masks out candidates known to be useless (out of reach);
         `spread` (D,) is `contact_spread`, used by the "uncertainty" strategy.
+
+        Both strategies pick a segment, then try its candidates best first, moving to another
+        segment with probability switch_prob after each infeasible one. "sparsity" (the paper):
+        segments uniformly, candidates by normal sparsity. "uncertainty": segments with
+        probability proportional to their largest predicted contact spread, candidates by spread.
         Raises RuntimeError if nothing feasible is found."""
         untried = np.ones(len(self.c.r), dtype=bool) if allowed is None else np.asarray(allowed, dtype=bool).copy()
         if np.any(untried & (self.failures < 2)):
             untried &= self.failures < 2
+        by_spread = self.config.strategy == "uncertainty" and spread is not None
         self.tried = 0
-
-        def check(i: int):
-            self.tried += 1
-            untried[i] = False
-            plan = feasible(i, self.slide_direction(i))
-            if plan is None:
-                self.failures[i] += 1
-            else:
-                self.previous_normals.append(self.c.n[i])
-            return plan
-
-        if self.config.strategy == "uncertainty" and spread is not None:
-            # most uncertain first; a little noise so that equal faces are touched at new places;
-            # if the most uncertain places are all out of reach, the sparsity rule below takes over
-            idx = np.nonzero(untried)[0]
-            for i in idx[np.argsort(-spread[idx] * self.rng.uniform(0.8, 1.0, len(idx)))][: max_tries // 2]:
-                plan = check(int(i))
-                if plan is not None:
-                    return int(i), plan
         while self.tried < max_tries:
-            open_segments = [s for s in range(self.c.segments) if np.any(untried & (self.c.segment == s))]
-            if not open_segments:
+            open_segments = np.array([s for s in range(self.c.segments) if np.any(untried & (self.c.segment == s))])
+            if len(open_segments) == 0:
                 break
-            seg = open_segments[self.rng.integers(len(open_segments))]
+            if by_spread:
+                best = np.array([spread[untried & (self.c.segment == s)].max() for s in open_segments])
+                p = best / best.sum() if best.sum() > 0 else None
+                seg = open_segments[self.rng.choice(len(open_segments), p=p)]
+            else:
+                seg = open_segments[self.rng.integers(len(open_segments))]
             idx = np.nonzero(untried & (self.c.segment == seg))[0]
-            # ties (a flat face has one normal) are broken at random: different places get touched
-            order = idx[np.lexsort((self.rng.uniform(size=len(idx)), -np.round(self.sparsity(idx), 3)))]
-            for i in order:
-                plan = check(int(i))
+            # ties and near-ties are broken at random: different places of a face get touched
+            key = spread[idx] * self.rng.uniform(0.8, 1.0, len(idx)) if by_spread else (
+                np.round(self.sparsity(idx), 3) + 1e-4 * self.rng.uniform(size=len(idx)))
+            for i in idx[np.argsort(-key)]:
+                self.tried += 1
+                untried[i] = False
+                plan = feasible(int(i), self.slide_direction(int(i)))
                 if plan is not None:
+                    self.previous_normals.append(self.c.n[i])
                     return int(i), plan
+                self.failures[i] += 1
                 if self.tried >= max_tries or self.rng.uniform() < self.config.switch_prob:
                     break
         raise RuntimeError(f"no feasible contact candidate found after checking {self.tried}")
+
+    def report(self, candidate: int, status: str) -> None:
+        """What the driver made of the candidate's action: one that aborted is not chosen again
+        soon (its place looked free under the estimate but was not, or could not be reached)."""
+        if status.startswith("aborted"):
+            self.failures[candidate] += 2

@@ -128,6 +128,7 @@ class Planner:
                                        np.random.default_rng(seed + setup.config.actions.seed_offset))
         self.tip_ee = tip_point(setup.robot.ee_mesh, setup.robot.config.approach_axis_ee)
         self.reach = reach_radius(setup.robot)
+        self.T_base_home = setup.robot.fk(setup.robot.q_neutral)
         self.action = 0
 
     def _ik(self, T_base_ee, q_seed):
@@ -144,9 +145,16 @@ class Planner:
         def clearance(G):
             return s.model.distances(est[None], G)[0]
 
+        # keep the transit clear by what the estimate may be off: 2 std of translation plus the
+        # rotation's std at arm's length, capped so that early, uncertain actions stay possible
+        margin = 0.0
+        if covariance is not None:
+            std = np.sqrt(np.diag(covariance))
+            margin = float(min(0.04, 2.0 * (std[:3].max() + 0.5 * std[3:].max())))
+
         def feasible(i, slide_world):
             plan, _ = plan_slide(self.action, c.r[i], c.n[i], slide_world, est, self._ik, clearance, self.tip_ee,
-                                 s.robot.config.approach_axis_ee, s.config.actions)
+                                 s.robot.config.approach_axis_ee, s.config.actions, self.T_base_home, margin)
             return plan
 
         # candidates beyond the arm's reach from the estimated base are not worth an IK solve
@@ -199,6 +207,7 @@ def run_calibration(
             stop_reason = f"planner: {exc}"
             break
         events = driver.execute(cmd)
+        planner.selector.report(cand, events.status)
         res, d_e, c_e = estimator.handle(events)
         verdict = verifier.handle(res, d_e, c_e)
         estimator.sigma_scale = verdict.sigma_scale

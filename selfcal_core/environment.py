@@ -102,6 +102,15 @@ def load_environment(parts: list[tuple[str, np.ndarray]]) -> Environment:
     return Environment(manifold_to_trimesh(union), "+".join(names))
 
 
+def _quantize(values: np.ndarray, truncation: float) -> np.ndarray:
+    """int16 over +-truncation: 1.5 um steps at 5 cm, half the bytes of float32, compresses well."""
+    return np.round(values / truncation * 32767.0).astype(np.int16)
+
+
+def _dequantize(q: np.ndarray, truncation: float) -> np.ndarray:
+    return q.astype(np.float32) * np.float32(truncation / 32767.0)
+
+
 def _cache_dir(config: SdfConfig) -> str:
     if config.cache_dir:
         return config.cache_dir
@@ -132,18 +141,16 @@ def build_sdf(env: Environment, config: SdfConfig, device: str = "cpu",
             with np.load(path) as z:
                 q = z["q"]
             if q.shape == shape:
-                return SdfGrid((q.astype(np.float32) * np.float32(config.truncation / 32767.0)), origin, res,
-                               config.truncation)
+                return SdfGrid(_dequantize(q, config.truncation), origin, res, config.truncation)
         except (OSError, ValueError, KeyError) as exc:
             log.warning("ignoring unreadable SDF cache %s: %s", path, exc)
     from .kernels import compute_sdf_grid
 
     log.info("building SDF of %s: %s nodes at %.1f mm", env.name, "x".join(map(str, shape)), res * 1e3)
-    values = compute_sdf_grid(env.mesh, origin, res, shape, config.truncation, device)
+    q = _quantize(compute_sdf_grid(env.mesh, origin, res, shape, config.truncation, device), config.truncation)
     os.makedirs(os.path.dirname(path), exist_ok=True)
     tmp = path + f".tmp{os.getpid()}.npz"
-    # int16 over +-truncation: 1.5 um steps at 5 cm, half the bytes, compresses well.
-    np.savez_compressed(tmp, q=np.round(values / config.truncation * 32767.0).astype(np.int16))
+    np.savez_compressed(tmp, q=q)
     os.replace(tmp, path)
-    values = np.round(values / config.truncation * 32767.0).astype(np.float32) * np.float32(config.truncation / 32767.0)
-    return SdfGrid(values, origin, res, config.truncation)
+    # the quantized values either way, so that a cached and a fresh run are identical
+    return SdfGrid(_dequantize(q, config.truncation), origin, res, config.truncation)

@@ -14,7 +14,7 @@ import trimesh
 import warp as wp
 
 from . import kernels, se3
-from .actions import SlideCommand, ee_pose_for_tip, tip_point
+from .actions import SlideCommand, ee_pose_for_tip, interpolate_poses, tip_point, transit_waypoints
 from .config import SimConfig
 from .environment import Environment
 from .robot import RobotModel
@@ -57,6 +57,7 @@ class KinematicTouchSimulator:
         self._env_vertices = np.asarray(env.mesh.vertices, dtype=np.float64)
         self.tip_ee = tip_point(robot.ee_mesh, robot.config.approach_axis_ee)
         self._out = wp.empty(len(hand_pts), dtype=wp.float32, device=self.device)
+        self.T_base_home = robot.fk(robot.q_neutral)
 
     def gap(self, T_base_ee: np.ndarray) -> float:
         """Signed distance between the true hand and the true object (m, < 0 in penetration):
@@ -79,6 +80,23 @@ class KinematicTouchSimulator:
             d = min(d, float(out.numpy().min()))
         return d
 
+    def _transit(self, T_from: np.ndarray, T_to: np.ndarray) -> np.ndarray | None:
+        """Move the hand from T_from to T_to (base frame; straight line and slerp), stopping at
+        the first contact: its pose, or None if the way is free. Steps are re-planned so that no
+        point of the hand moves farther than the current gap, but at least 1 mm: grazing past a
+        surface costs a bounded number of steps, and a contact is then found at most 1 mm deep."""
+        tol = self.config.contact_tol
+        lever = self._hand_radius + float(np.linalg.norm(self._hand_center))
+        T, arrived = T_from, False
+        while True:
+            g = self.gap(T)
+            if g <= tol:
+                return T
+            if arrived:
+                return None
+            path = interpolate_poses(T, T_to, max(g - 0.5 * tol, 1e-3), lever)
+            T, arrived = path[1], len(path) == 2
+
     def _report(self, q: np.ndarray) -> np.ndarray:
         if self.config.encoder_noise > 0:
             return q + self.rng.normal(scale=self.config.encoder_noise, size=q.shape)
@@ -96,20 +114,30 @@ class KinematicTouchSimulator:
             return ContactEvents(cmd.action, q, np.asarray(cs, dtype=np.int32), status)
 
         p = np.asarray(cmd.r_base, dtype=np.float64) + cmd.standoff * n
-        g = self.gap(pose(p))
-        backed = 0.0
-        while g < 0.0 and backed < 0.15:  # started inside the object: a compliant arm is pushed back out
-            step = -g + 0.002
-            p, backed = p + step * n, backed + step
-            g = self.gap(pose(p))
-        if g < 0.0:
-            return done("aborted: start pose inside the object")
-        q = cmd.q_start if cmd.q_start is not None and backed == 0.0 else self.robot.ik(pose(p), cmd.q_start)
+        q = cmd.q_start if cmd.q_start is not None else self.robot.ik(pose(p), None)
         if q is None:
             return done("aborted: start pose unreachable")
+        # Each action starts from home and returns there the way it came (so that way back is
+        # free). On the way to the start the hand may hit the object where the estimate saw free
+        # space: the arm stops at that contact, reports it, and goes back.
+        T_start = pose(p)
+        hit = None
+        way = transit_waypoints(self.T_base_home, T_start, n)
+        for a, b in zip(way[:-1], way[1:]):
+            hit = self._transit(a, b)
+            if hit is not None:
+                break
+        if hit is not None:
+            q_hit = self.robot.ik(hit, q)
+            if q_hit is None:
+                return done("aborted: contact on the way to the start")
+            qs.append(q_hit)
+            cs.append(1)
+            return done("aborted: contact on the way to the start")
+        g = self.gap(T_start)
         # Approach along -n by sphere tracing (moving less than the gap cannot penetrate),
         # checking every centimetre that the arm can still follow.
-        travel, max_travel = 0.0, cmd.standoff + cmd.overshoot + backed
+        travel, max_travel = 0.0, cmd.standoff + cmd.overshoot
         passed: list[tuple[float, np.ndarray]] = []  # (travel, q) along the way down
         reachable = True
         while g > tol and travel < max_travel - 1e-9:

@@ -19,6 +19,7 @@ __all__ = [
     "inverse",
     "pose",
     "pose_from_xyz_rpy",
+    "quat_conjugate",
     "quat_from_rpy",
     "quat_multiply",
     "quat_rotate",
@@ -69,7 +70,8 @@ def quat_multiply(q1, q2) -> np.ndarray:
     )
 
 
-def _quat_conjugate(q) -> np.ndarray:
+def quat_conjugate(q) -> np.ndarray:
+    """Inverse of unit quaternions (..., 4)."""
     q = _as(q)
     return np.concatenate([-q[..., :3], q[..., 3:]], axis=-1)
 
@@ -93,7 +95,7 @@ def compose(T_a_b, T_b_c) -> np.ndarray:
 def inverse(T_a_b) -> np.ndarray:
     """T_b_a = T_a_b^-1."""
     T_a_b = _as(T_a_b)
-    q_inv = _quat_conjugate(T_a_b[..., 3:])
+    q_inv = quat_conjugate(T_a_b[..., 3:])
     return np.concatenate([-quat_rotate(q_inv, T_a_b[..., :3]), q_inv], axis=-1)
 
 
@@ -255,7 +257,7 @@ def relative_6vec(T_ref, T) -> np.ndarray:
 def geodesic_angle(q_a, q_b) -> np.ndarray:
     """Rotation angle (rad, in [0, pi]) between quaternions (..., 4)."""
     # 2*atan2(|vec|, |w|) of q_a^-1 q_b stays accurate for tiny angles, unlike 2*acos(|q_a . q_b|).
-    rel = quat_multiply(_quat_conjugate(q_a), q_b)
+    rel = quat_multiply(quat_conjugate(q_a), q_b)
     return 2.0 * np.arctan2(np.linalg.norm(rel[..., :3], axis=-1), np.abs(rel[..., 3]))
 
 

@@ -26,15 +26,16 @@ def _floats(values, n: int, name: str) -> np.ndarray:
 
 
 def _parse_set(items: list[str]) -> dict:
+    """--set KEY=VALUE: VALUE as a TOML value (0.004, 20000, true, "sparsity"), else a string."""
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib
     out = {}
     for item in items or []:
         key, sep, raw = item.partition("=")
         if not sep:
             raise UsageError(f"--set {item!r}: expected KEY=VALUE")
-        try:
-            import tomllib
-        except ModuleNotFoundError:  # Python 3.10
-            import tomli as tomllib
         try:
             out[key] = tomllib.loads(f"v = {raw}")["v"]
         except tomllib.TOMLDecodeError:

@@ -75,3 +75,28 @@ def test_contact_spread_prefers_the_uncertain_direction():
     cov = np.diag([0, 0, 0, 0, 0, 1e-4])
     spread = sel.contact_spread(se3.IDENTITY, cov)
     np.testing.assert_allclose(spread[5:], [0.0, 0.005], atol=1e-9)
+
+
+def test_a_candidate_whose_action_aborted_is_not_chosen_again():
+    sel = ActionSelector(box_candidates(), ActionConfig(strategy="uncertainty"), np.random.default_rng(5))
+    spread = np.array([0.001] * 5 + [0.01, 0.002])
+    i, _ = sel.select(lambda i, d: "ok", spread=spread, allowed=np.array([False] * 5 + [True, True]))
+    assert i == 5
+    sel.report(i, "aborted: contact on the way to the start")
+    j, _ = sel.select(lambda i, d: "ok", spread=spread, allowed=np.array([False] * 5 + [True, True]))
+    assert j == 6
+
+
+def test_interpolate_poses_spacing_and_ends():
+    from selfcal_core.actions import interpolate_poses
+
+    a = se3.pose_from_xyz_rpy([0, 0, 0, 0, 0, 0])
+    b = se3.pose_from_xyz_rpy([0.3, 0, 0, 0, 0, 2.0])
+    b_flipped = np.concatenate([b[:3], -b[3:]])  # the same pose
+    for target in (b, b_flipped):
+        path = interpolate_poses(a, target, 0.01, 0.2)
+        np.testing.assert_allclose(path[0], a)
+        assert np.allclose(path[-1][:3], b[:3]) and se3.geodesic_angle(path[-1][3:], b[3:]) < 1e-9
+        pts = se3.transform_points(path[:, None, :], np.array([[0.2, 0, 0], [0, 0.2, 0]]))
+        assert np.linalg.norm(np.diff(pts, axis=0), axis=-1).max() <= 0.01 + 1e-9
+    assert len(interpolate_poses(b, b_flipped, 0.01, 0.2)) == 2

@@ -74,3 +74,13 @@ def test_encoder_noise_is_applied_to_reported_angles(setup):
     a, b = noisy.execute(cmd), clean.execute(cmd)
     diff = a.q - b.q
     assert 2e-4 < np.std(diff) < 3e-3
+
+
+def test_hitting_the_object_on_the_way_to_the_start_is_reported_as_a_contact(setup):
+    robot, env, T_true, _ = setup
+    sim = KinematicTouchSimulator(robot, env, T_true, SimConfig(), seed=0)
+    # a belief of the top 15 cm too low puts the approach start (12 cm above it) inside the top
+    ev = sim.execute(command(T_true, [-0.3, 0.0, TABLE_TOP - 0.15], [0, 0, 1], [1, 0, 0], robot=robot))
+    assert ev.status == "aborted: contact on the way to the start"
+    assert list(ev.contact) == [1]
+    assert -1.5e-3 <= sim.gap(robot.fk(ev.q[0])) <= SimConfig().contact_tol + 1e-4  # touching the true table
