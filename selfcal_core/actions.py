@@ -281,35 +281,35 @@ class ActionSelector:
         segments uniformly, candidates by normal sparsity. "uncertainty": segments with
         probability proportional to their largest predicted contact spread, candidates by spread.
         Raises RuntimeError if nothing feasible is found."""
-        untried = np.ones(len(self.c.r), dtype=bool) if allowed is None else np.asarray(allowed, dtype=bool).copy()
-        if np.any(untried & (self.failures < 2)):
-            untried &= self.failures < 2
+        allowed = np.ones(len(self.c.r), dtype=bool) if allowed is None else np.asarray(allowed, dtype=bool)
         by_spread = self.config.strategy == "uncertainty" and spread is not None
         self.tried = 0
-        while self.tried < max_tries:
-            open_segments = np.array([s for s in range(self.c.segments) if np.any(untried & (self.c.segment == s))])
-            if len(open_segments) == 0:
-                break
-            if by_spread:
-                best = np.array([spread[untried & (self.c.segment == s)].max() for s in open_segments])
-                p = best / best.sum() if best.sum() > 0 else None
-                seg = open_segments[self.rng.choice(len(open_segments), p=p)]
-            else:
-                seg = open_segments[self.rng.integers(len(open_segments))]
-            idx = np.nonzero(untried & (self.c.segment == seg))[0]
-            # ties and near-ties are broken at random: different places of a face get touched
-            key = spread[idx] * self.rng.uniform(0.8, 1.0, len(idx)) if by_spread else (
-                np.round(self.sparsity(idx), 3) + 1e-4 * self.rng.uniform(size=len(idx)))
-            for i in idx[np.argsort(-key)]:
-                self.tried += 1
-                untried[i] = False
-                plan = feasible(int(i), self.slide_direction(int(i)))
-                if plan is not None:
-                    self.previous_normals.append(self.c.n[i])
-                    return int(i), plan
-                self.failures[i] += 1
-                if self.tried >= max_tries or self.rng.uniform() < self.config.switch_prob:
+        # candidates that failed twice before come last
+        for untried in (allowed & (self.failures < 2), allowed & (self.failures >= 2)):
+            while self.tried < max_tries:
+                open_segments = np.array([s for s in range(self.c.segments) if np.any(untried & (self.c.segment == s))])
+                if len(open_segments) == 0:
                     break
+                if by_spread:
+                    best = np.array([spread[untried & (self.c.segment == s)].max() for s in open_segments])
+                    p = best / best.sum() if best.sum() > 0 else None
+                    seg = open_segments[self.rng.choice(len(open_segments), p=p)]
+                else:
+                    seg = open_segments[self.rng.integers(len(open_segments))]
+                idx = np.nonzero(untried & (self.c.segment == seg))[0]
+                # ties and near-ties are broken at random: different places of a face get touched
+                key = spread[idx] * self.rng.uniform(0.8, 1.0, len(idx)) if by_spread else (
+                    np.round(self.sparsity(idx), 3) + 1e-4 * self.rng.uniform(size=len(idx)))
+                for i in idx[np.argsort(-key)]:
+                    self.tried += 1
+                    untried[i] = False
+                    plan = feasible(int(i), self.slide_direction(int(i)))
+                    if plan is not None:
+                        self.previous_normals.append(self.c.n[i])
+                        return int(i), plan
+                    self.failures[i] += 1
+                    if self.tried >= max_tries or self.rng.uniform() < self.config.switch_prob:
+                        break
         raise RuntimeError(f"no feasible contact candidate found after checking {self.tried}")
 
     def report(self, candidate: int, status: str) -> None:

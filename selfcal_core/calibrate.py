@@ -145,12 +145,13 @@ class Planner:
         def clearance(G):
             return s.model.distances(est[None], G)[0]
 
-        # keep the transit clear by what the estimate may be off: 2 std of translation plus the
-        # rotation's std at arm's length, capped so that early, uncertain actions stay possible
+        # keep the start and the transit clear by what the estimate may be off (translation std
+        # plus the rotation's std at arm's length), capped at 1 cm so that early, uncertain
+        # actions stay possible: a collision on the way is detected and reported anyway
         margin = 0.0
         if covariance is not None:
             std = np.sqrt(np.diag(covariance))
-            margin = float(min(0.04, 2.0 * (std[:3].max() + 0.5 * std[3:].max())))
+            margin = float(min(0.01, std[:3].max() + 0.5 * std[3:].max()))
 
         def feasible(i, slide_world):
             plan, _ = plan_slide(self.action, c.r[i], c.n[i], slide_world, est, self._ik, clearance, self.tip_ee,

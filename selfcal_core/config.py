@@ -136,9 +136,10 @@ class ConvergenceConfig:
     eps_std_trans: float = 0.002  # epsilon_V: the spread changed < 2 mm over the window
     eps_std_rot: float = 0.003
     delta_e: float = 0.005  # delta_E: one sigma_P of disagreement with an observation is tolerated
-    # V checks the estimate against the events of this many latest actions; 0: all so far. The
-    # paper checks Z_t alone (1), which a wrong pose that fits the last face passes.
-    consistency_actions: int = 0
+    # V checks the estimate against the events of this many latest actions (0: all so far). The
+    # paper checks Z_t alone (1), which a wrong pose that fits the last face passes; over all of
+    # them the mean of a still spread posterior rarely passes, and sigma never shrinks.
+    consistency_actions: int = 3
     alpha: float = 1.5  # sigma grows when confident but inconsistent
     beta: float = 0.7  # and shrinks when stable and consistent
     consecutive: int = 5  # the paper's 5 iterations of C and S and V

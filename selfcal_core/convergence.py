@@ -77,11 +77,8 @@ class ConvergenceMonitor:
             ran_v = s.max(axis=0) - s.min(axis=0)
             stable = bool(np.all(ran_m < eps_m) and np.all(ran_v < eps_v))
         consistent = consistency(d_estimate, contact, self.config.delta_e)
-        # Eq. sigma_t: spread out when confident yet contradicted, tighten when stable and
-        # consistent. Also spread out when stable yet contradicted (V over the whole history):
-        # the estimate has stopped moving without explaining the data -- stuck, and at a small
-        # sigma it would stay stuck.
-        if not consistent and (confident or (stable and self.config.consistency_actions != 1)):
+        # Eq. sigma_t: spread out when confident yet contradicted, tighten when stable and consistent.
+        if confident and not consistent:
             self.sigma_scale *= self.config.alpha
         elif stable and consistent:
             self.sigma_scale *= self.config.beta

@@ -140,7 +140,9 @@ def _calibrate(args) -> int:
     path = os.path.join(out, "result.json")
     with open(path, "w") as f:
         json.dump(result, f, indent=2)
-    say(f"{'converged' if result['converged'] else 'stopped at --max-actions'} after {result['actions']} actions "
+    stop = {"converged": "converged", "max_actions": "stopped at --max-actions"}.get(
+        result["stop_reason"], f"stopped ({result['stop_reason']})")
+    say(f"{stop} after {result['actions']} actions "
         f"({result['contacts_per_action']:.1f} contacts/action, {result['wall_time_s']:.0f} s): "
         f"error {result['translation_error_m'] * 100:.2f} cm, {result['rotation_error_rad']:.4f} rad")
     say(f"estimate T_world_base xyz {np.round(result['estimate']['xyz'], 4).tolist()} "
