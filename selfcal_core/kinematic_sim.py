@@ -129,10 +129,9 @@ class KinematicTouchSimulator:
                 break
         if hit is not None:
             q_hit = self.robot.ik(hit, q)
-            if q_hit is None:
-                return done("aborted: contact on the way to the start")
-            qs.append(q_hit)
-            cs.append(1)
+            if q_hit is not None:
+                qs.append(q_hit)
+                cs.append(1)
             return done("aborted: contact on the way to the start")
         g = self.gap(T_start)
         # Approach along -n by sphere tracing (moving less than the gap cannot penetrate),

@@ -12,7 +12,6 @@ from dataclasses import dataclass, field
 import numpy as np
 import trimesh
 
-from . import se3
 from .cloud import EndEffectorCloud
 from .config import RobotConfig
 

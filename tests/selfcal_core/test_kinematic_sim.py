@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from selfcal_core import se3
-from selfcal_core.actions import SlideCommand, ee_pose_for_tip, hand_quat, tip_point
+from selfcal_core.actions import SlideCommand, hand_quat
 from selfcal_core.config import RobotConfig, SimConfig
 from selfcal_core.environment import load_environment
 from selfcal_core.kinematic_sim import KinematicTouchSimulator
