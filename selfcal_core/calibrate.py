@@ -48,6 +48,7 @@ class Setup:
     candidates: Candidates
     model: FilterModel
     device: str
+    reach: float  # how far the hand's tip gets from the base origin (m)
 
 
 def reach_radius(robot: RobotModel, samples: int = 3000, seed: int = 0) -> float:
@@ -62,18 +63,19 @@ def prepare(config: CalibrationConfig, env: Environment, robot: RobotModel | Non
             T_world_base_guess: np.ndarray | None = None) -> Setup:
     device = resolve_device(config.device)
     robot = robot or RobotModel.load(config.robot)
+    reach = reach_radius(robot)
     sdf = None
     if not config.sdf.exact:
         region = None
         if T_world_base_guess is not None:
             # what the hand can reach from anywhere the base may be
-            r = reach_radius(robot) + np.sqrt(3) * config.initial_error_trans + 0.05
+            r = reach + np.sqrt(3) * config.initial_error_trans + 0.05
             c = np.asarray(T_world_base_guess)[:3]
             region = (c - r, c + r)
         sdf = build_sdf(env, config.sdf, device, region)
     candidates = make_candidates(env, config.actions, config.sdf)
     model = FilterModel(sdf, robot.cloud, config.filter, device, env=env)
-    return Setup(config, env, robot, sdf, candidates, model, device)
+    return Setup(config, env, robot, sdf, candidates, model, device, reach)
 
 
 def pose_errors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
@@ -127,7 +129,6 @@ class Planner:
         self.selector = ActionSelector(setup.candidates, setup.config.actions,
                                        np.random.default_rng(seed + setup.config.actions.seed_offset))
         self.tip_ee = tip_point(setup.robot.ee_mesh, setup.robot.config.approach_axis_ee)
-        self.reach = reach_radius(setup.robot)
         self.T_base_home = setup.robot.fk(setup.robot.q_neutral)
         self.action = 0
 
@@ -161,7 +162,7 @@ class Planner:
         # candidates beyond the arm's reach from the estimated base are not worth an IK solve
         r_base = se3.transform_points(se3.inverse(est), c.r)
         spread = None if covariance is None else self.selector.contact_spread(est, covariance)
-        return self.selector.select(feasible, allowed=np.linalg.norm(r_base, axis=1) < 0.95 * self.reach,
+        return self.selector.select(feasible, allowed=np.linalg.norm(r_base, axis=1) < 0.95 * s.reach,
                                     spread=spread)
 
 
