@@ -31,7 +31,8 @@ def box_sdf(p):
 
 @pytest.fixture(scope="module")
 def box_grid(box_env, tmp_path_factory):
-    return build_sdf(box_env, SdfConfig(resolution=0.005, truncation=0.08, cache_dir=str(tmp_path_factory.mktemp("sdf"))))
+    return build_sdf(box_env, SdfConfig(resolution=0.005, truncation=0.08, cache_dir=str(tmp_path_factory.mktemp("sdf"))),
+                     device=DEVICES[0])
 
 
 @pytest.fixture(scope="module")
@@ -60,8 +61,8 @@ def test_sdf_grid_matches_analytic_box(box_grid):
 
 def test_sdf_cache_roundtrip(box_env, box_grid, tmp_path):
     cfg = SdfConfig(resolution=0.005, truncation=0.08, cache_dir=str(tmp_path))
-    a = build_sdf(box_env, cfg)
-    b = build_sdf(box_env, cfg)  # from the cache file
+    a = build_sdf(box_env, cfg, device=DEVICES[0])
+    b = build_sdf(box_env, cfg, device=DEVICES[0])  # from the cache file
     assert len(list(tmp_path.glob("sdf-*.npz"))) == 1
     np.testing.assert_array_equal(a.values, b.values)
     np.testing.assert_array_equal(a.values, box_grid.values)
