@@ -16,7 +16,7 @@ import trimesh
 
 from . import se3
 from .config import ActionConfig, SdfConfig
-from .environment import Environment, _cache_dir
+from .environment import Environment, cache_dir
 
 __all__ = ["ActionSelector", "Candidates", "SlideCommand", "make_candidates", "plan_slide"]
 
@@ -56,7 +56,7 @@ def make_candidates(env: Environment, config: ActionConfig, sdf_config: SdfConfi
         f"cand1|{env.content_hash()}|{config.candidates}|{config.coacd_threshold}|{config.coacd_max_parts}|"
         f"{config.floor_height}|{seed}".encode()
     ).hexdigest()[:20]
-    path = os.path.join(_cache_dir(sdf_config), f"candidates-{key}.npz")
+    path = os.path.join(cache_dir(sdf_config), f"candidates-{key}.npz")
     if os.path.isfile(path):
         with np.load(path) as z:
             return Candidates(z["r"], z["n"], z["segment"], z["segment_centroid"])
@@ -128,17 +128,6 @@ def hand_quat(approach_axis_ee: np.ndarray, n: np.ndarray, slide: np.ndarray, ya
     else:
         q_align = se3.so3_exp(axis / np.linalg.norm(axis) * np.arccos(np.clip(a @ zq, -1, 1)))
     return se3.quat_multiply(q_world_target, q_align)
-
-
-def tip_point(ee_mesh: trimesh.Trimesh, approach_axis_ee) -> np.ndarray:
-    """The point of the hand that leads along the approach axis (the finger tips), ee frame:
-    the farthest extent along the axis, laterally centred on the vertices there."""
-    a = np.asarray(approach_axis_ee, dtype=np.float64)
-    a /= np.linalg.norm(a)
-    v = np.asarray(ee_mesh.vertices)
-    proj = v @ a
-    c = v[proj > proj.max() - 1e-3].mean(axis=0)
-    return a * proj.max() + (c - (c @ a) * a)
 
 
 def ee_pose_for_tip(p_tip_base: np.ndarray, quat_base_ee: np.ndarray, tip_ee: np.ndarray) -> np.ndarray:
@@ -231,9 +220,8 @@ def plan_slide(
 
 
 class ActionSelector:
-    """Random segment, then its candidate of maximal normal sparsity w.r.t. the normals of all
-    previous actions (Eq. rho), skipping infeasible ones; after an infeasible candidate the
-    selector moves to another segment with probability switch_prob."""
+    """Chooses the next reference contact among the candidates (see `select`), remembering the
+    normals of previous actions (Eq. rho) and which candidates turned out infeasible."""
 
     def __init__(self, candidates: Candidates, config: ActionConfig, rng: np.random.Generator):
         self.c, self.config, self.rng = candidates, config, rng

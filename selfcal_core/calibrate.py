@@ -14,7 +14,7 @@ from typing import Callable
 import numpy as np
 
 from . import se3
-from .actions import ActionSelector, Candidates, SlideCommand, make_candidates, plan_slide, tip_point
+from .actions import ActionSelector, Candidates, SlideCommand, make_candidates, plan_slide
 from .config import CalibrationConfig
 from .convergence import ConvergenceMonitor, Verdict
 from .environment import Environment, SdfGrid, build_sdf
@@ -54,9 +54,8 @@ class Setup:
 def reach_radius(robot: RobotModel, samples: int = 3000, seed: int = 0) -> float:
     """How far from the base origin the hand's tip gets over random joint angles (m)."""
     rng = np.random.default_rng(seed)
-    tip = tip_point(robot.ee_mesh, robot.config.approach_axis_ee)
     T = robot.fk(rng.uniform(robot.q_lower, robot.q_upper, size=(samples, robot.nq)))
-    return float(np.max(np.linalg.norm(se3.transform_points(T, tip), axis=1)))
+    return float(np.max(np.linalg.norm(se3.transform_points(T, robot.tip_ee), axis=1)))
 
 
 def prepare(config: CalibrationConfig, env: Environment, robot: RobotModel | None = None,
@@ -128,8 +127,6 @@ class Planner:
         self.setup = setup
         self.selector = ActionSelector(setup.candidates, setup.config.actions,
                                        np.random.default_rng(seed + setup.config.actions.seed_offset))
-        self.tip_ee = tip_point(setup.robot.ee_mesh, setup.robot.config.approach_axis_ee)
-        self.T_base_home = setup.robot.fk(setup.robot.q_neutral)
         self.action = 0
 
     def _ik(self, T_base_ee, q_seed):
@@ -155,8 +152,8 @@ class Planner:
             margin = float(min(0.01, std[:3].max() + 0.5 * std[3:].max()))
 
         def feasible(i, slide_world):
-            plan, _ = plan_slide(self.action, c.r[i], c.n[i], slide_world, est, self._ik, clearance, self.tip_ee,
-                                 s.robot.config.approach_axis_ee, s.config.actions, self.T_base_home, margin)
+            plan, _ = plan_slide(self.action, c.r[i], c.n[i], slide_world, est, self._ik, clearance, s.robot.tip_ee,
+                                 s.robot.config.approach_axis_ee, s.config.actions, s.robot.T_base_home, margin)
             return plan
 
         # candidates beyond the arm's reach from the estimated base are not worth an IK solve

@@ -111,7 +111,8 @@ def _dequantize(q: np.ndarray, truncation: float) -> np.ndarray:
     return q.astype(np.float32) * np.float32(truncation / 32767.0)
 
 
-def _cache_dir(config: SdfConfig) -> str:
+def cache_dir(config: SdfConfig) -> str:
+    """Where the SDF and segmentation caches live."""
     if config.cache_dir:
         return config.cache_dir
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
@@ -135,7 +136,7 @@ def build_sdf(env: Environment, config: SdfConfig, device: str = "cpu",
     key = hashlib.sha256(
         f"{_SDF_FORMAT}|{env.content_hash()}|{res:.9g}|{config.truncation:.9g}|{origin.round(9).tolist()}|{shape}".encode()
     ).hexdigest()[:20]
-    path = os.path.join(_cache_dir(config), f"sdf-{key}.npz")
+    path = os.path.join(cache_dir(config), f"sdf-{key}.npz")
     if os.path.isfile(path):
         try:
             with np.load(path) as z:

@@ -14,7 +14,7 @@ import trimesh
 import warp as wp
 
 from . import kernels, se3
-from .actions import SlideCommand, ee_pose_for_tip, interpolate_poses, tip_point, transit_waypoints
+from .actions import SlideCommand, ee_pose_for_tip, interpolate_poses, transit_waypoints
 from .config import SimConfig
 from .environment import Environment
 from .robot import RobotModel
@@ -55,9 +55,7 @@ class KinematicTouchSimulator:
         self._hand_center = 0.5 * (robot.ee_mesh.bounds[0] + robot.ee_mesh.bounds[1])
         self._hand_radius = float(np.max(np.linalg.norm(robot.ee_mesh.vertices - self._hand_center, axis=1)))
         self._env_vertices = np.asarray(env.mesh.vertices, dtype=np.float64)
-        self.tip_ee = tip_point(robot.ee_mesh, robot.config.approach_axis_ee)
         self._out = wp.empty(len(hand_pts), dtype=wp.float32, device=self.device)
-        self.T_base_home = robot.fk(robot.q_neutral)
 
     def gap(self, T_base_ee: np.ndarray) -> float:
         """Signed distance between the true hand and the true object (m, < 0 in penetration):
@@ -105,7 +103,7 @@ class KinematicTouchSimulator:
     def execute(self, cmd: SlideCommand) -> ContactEvents:
         tol = self.config.contact_tol
         n, d = np.asarray(cmd.n_base, dtype=np.float64), np.asarray(cmd.slide_base, dtype=np.float64)
-        pose = lambda p: ee_pose_for_tip(p, cmd.quat_base_ee, self.tip_ee)  # noqa: E731
+        pose = lambda p: ee_pose_for_tip(p, cmd.quat_base_ee, self.robot.tip_ee)  # noqa: E731
         qs: list[np.ndarray] = []
         cs: list[int] = []
 
@@ -122,7 +120,7 @@ class KinematicTouchSimulator:
         # space: the arm stops at that contact, reports it, and goes back.
         T_start = pose(p)
         hit = None
-        way = transit_waypoints(self.T_base_home, T_start, n)
+        way = transit_waypoints(self.robot.T_base_home, T_start, n)
         for a, b in zip(way[:-1], way[1:]):
             hit = self._transit(a, b)
             if hit is not None:

@@ -121,8 +121,9 @@ class FilterModel:
 @dataclass(frozen=True)
 class StepResult:
     """One filter update. estimate: T_world_base (7,); covariance: (6, 6) of the particles'
-    6-vectors about the estimate (m, rad), its diagonal `variance`; ess: effective sample size of the last stage's weights before
-    resampling; stages: likelihood evaluations the update needed (progressive correction)."""
+    6-vectors about the estimate (m, rad), its diagonal `variance`; ess: effective sample size
+    of the last stage's weights before resampling; stages: likelihood evaluations the update
+    needed (progressive correction)."""
 
     estimate: np.ndarray
     covariance: np.ndarray
@@ -218,7 +219,9 @@ class ParticleFilter:
         estimate = se3.weighted_mean(host, w)
         covariance = se3.tangent_covariance(host, w, estimate)
         self.particles = _transforms(host[low_variance_resample(w, self.rng)], self.device)
-        return StepResult(estimate, covariance, float(1.0 / np.sum(w**2)), float(logw.max()), stages)
+        return StepResult(estimate, covariance, _ess(logw), float(logw.max()), stages)
+
+
 def low_variance_resample(weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Systematic resampling: M indices drawn with one random offset (Probabilistic Robotics,
     Table 4.4): each particle is kept floor(M w) or ceil(M w) times."""

@@ -15,7 +15,7 @@ import trimesh
 from .cloud import EndEffectorCloud
 from .config import RobotConfig
 
-__all__ = ["EndEffectorCloud", "RobotModel", "default_panda_urdf", "sample_even_points"]
+__all__ = ["EndEffectorCloud", "RobotModel", "default_panda_urdf", "sample_even_points", "tip_point"]
 
 
 def _example_robot_data_share() -> str:
@@ -63,6 +63,8 @@ class RobotModel:
     q_lower: np.ndarray
     q_upper: np.ndarray
     q_neutral: np.ndarray
+    tip_ee: np.ndarray  # (3,) m, the point that leads along the approach axis (finger tips)
+    T_base_home: np.ndarray  # (7,) the hand at q_neutral, where actions start and end
     _rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
 
     @property
@@ -101,10 +103,13 @@ class RobotModel:
         pts = sample_even_points(ee_mesh, config.ee_points, seed=config.ee_points_seed)
         cloud = EndEffectorCloud.from_points(pts, config.cluster_size)
         lo, hi = model.lowerPositionLimit.copy(), model.upperPositionLimit.copy()
+        if config.q_home and len(config.q_home) != model.nq:
+            raise ValueError(f"robot.q_home has {len(config.q_home)} values, the arm has {model.nq} joints")
         q0 = np.clip(np.asarray(config.q_home, dtype=np.float64), lo, hi) if config.q_home else 0.5 * (lo + hi)
-        if len(q0) != model.nq:
-            raise ValueError(f"robot.q_home has {len(q0)} values, the arm has {model.nq} joints")
-        return RobotModel(config, model, data, ee_id, ee_mesh, cloud, lo, hi, q0)
+        robot = RobotModel(config, model, data, ee_id, ee_mesh, cloud, lo, hi, q0,
+                           tip_point(ee_mesh, config.approach_axis_ee), np.zeros(7))
+        robot.T_base_home = robot.fk(q0)  # fk needs the assembled model
+        return robot
 
     def fk(self, q: np.ndarray) -> np.ndarray:
         """Gamma(q): T_base_ee (..., 7) for joint angles q (..., nq), rad."""
@@ -145,6 +150,17 @@ class RobotModel:
                 dq = J.T @ np.linalg.solve(J @ J.T + lam2 * np.eye(6), err)
                 q = np.clip(pin.integrate(self.model, q, dq), self.q_lower, self.q_upper)
         return None
+
+
+def tip_point(ee_mesh: trimesh.Trimesh, approach_axis_ee) -> np.ndarray:
+    """The point of the hand that leads along the approach axis (the finger tips), ee frame:
+    the farthest extent along the axis, laterally centred on the vertices there."""
+    a = np.asarray(approach_axis_ee, dtype=np.float64)
+    a /= np.linalg.norm(a)
+    v = np.asarray(ee_mesh.vertices)
+    proj = v @ a
+    c = v[proj > proj.max() - 1e-3].mean(axis=0)
+    return a * proj.max() + (c - (c @ a) * a)
 
 
 def _geometry_mesh(geom, urdf: str) -> trimesh.Trimesh:

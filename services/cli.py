@@ -161,10 +161,7 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(levelname)s %(name)s: %(message)s")
     try:
         return {"calibrate": _calibrate}[args.command](args)
-    except UsageError as exc:
-        print(f"selfcal {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except (ValueError, FileNotFoundError) as exc:
+    except (UsageError, ValueError, FileNotFoundError) as exc:
         print(f"selfcal {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

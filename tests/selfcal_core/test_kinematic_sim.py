@@ -29,7 +29,7 @@ def command(T_world_base, r_world, n_world, slide_world, max_slide=0.08, robot=N
 
 
 def tip_world(sim, robot, T_true, q):
-    return se3.transform_points(se3.compose(T_true, robot.fk(q)), sim.tip_ee)
+    return se3.transform_points(se3.compose(T_true, robot.fk(q)), robot.tip_ee)
 
 
 def test_touch_on_the_top_stops_at_the_true_surface(setup):
