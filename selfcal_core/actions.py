@@ -301,7 +301,8 @@ class ActionSelector:
         raise RuntimeError(f"no feasible contact candidate found after checking {self.tried}")
 
     def report(self, candidate: int, status: str) -> None:
-        """What the driver made of the candidate's action: one that aborted is not chosen again
-        soon (its place looked free under the estimate but was not, or could not be reached)."""
-        if status.startswith("aborted"):
+        """What the driver made of the candidate's action: one that was aborted or refused is not
+        chosen again soon (its place looked free under the estimate but was not, or could not be
+        reached)."""
+        if status.startswith(("aborted", "refused")):
             self.failures[candidate] += 2

@@ -191,7 +191,8 @@ def run_calibration(
     progress: Callable[[ActionRecord], None] | None = None,
 ) -> dict:
     """The loop of Alg. 1 until the verifier terminates or max_actions. `driver.execute(cmd)`
-    returns ContactEvents. The truth, when given, is only used for reporting errors."""
+    returns ContactEvents, `driver.stats()` a dict of run statistics added to the result. The
+    truth, when given, is only used for reporting errors."""
     cfg = setup.config
     t0 = time.perf_counter()
     estimator, verifier, planner = Estimator(setup, T_world_base_guess, seed), Verifier(setup), Planner(setup, seed)
@@ -252,4 +253,5 @@ def run_calibration(
     }
     if T_world_base_true is not None:
         result["translation_error_m"], result["rotation_error_rad"] = pose_errors(est, T_world_base_true)
+    result.update(driver.stats())
     return result

@@ -15,8 +15,10 @@ __all__ = [
     "ActionConfig",
     "CalibrationConfig",
     "ConfigError",
+    "ContactConfig",
     "ConvergenceConfig",
     "FilterConfig",
+    "MujocoConfig",
     "RobotConfig",
     "SdfConfig",
     "SimConfig",
@@ -201,6 +203,94 @@ class SimConfig:
 
 
 @dataclass(frozen=True)
+class ContactConfig:
+    """The contact detector: raw wrist wrench -> contact state -> Z_t (Section V-A)."""
+
+    section = "contact"
+    # external force magnitude that starts a contact, and the lower one that ends it (hysteresis)
+    on_threshold: float = 3.0  # N
+    off_threshold: float = 1.5  # N
+    # in the free-space moves between actions the hand's own inertia loads the sensor by up to
+    # ~3 N at 0.25 m/s (measured); a collision there is fast and hard, so a higher threshold
+    transit_threshold: float = 8.0  # N
+    # the raw state must persist this long before the detected one follows (debouncing)
+    debounce_on: float = 0.008  # s
+    debounce_off: float = 0.03  # s
+    # first-order low-pass on the wrench: contact chatter at ~90 Hz averages out
+    lowpass_tau: float = 0.03  # s
+    tare_time: float = 0.1  # s of free-space samples averaged into the per-action bias
+    miss_window: float = 0.10  # a miss reports no-contact events over this last stretch of the approach (m)
+    # hard limit on the external force: the driver aborts the action above it (the detector
+    # counts it as a contact at once, without debouncing)
+    force_limit: float = 30.0  # N
+    # known payload below the sensor (hand + fingers); empty: from the URDF's inertials
+    payload_mass: float = -1.0  # kg, < 0: from the URDF
+    payload_com_ee: tuple[float, ...] = ()  # m, in the ee frame
+    gravity_base: tuple[float, float, float] = (0.0, 0.0, -9.81)  # m/s^2, the base mounted upright
+
+    def __post_init__(self):
+        _positive(self, "on_threshold", "off_threshold", "lowpass_tau", "tare_time", "miss_window", "force_limit")
+        _check(self.force_limit > max(self.on_threshold, self.transit_threshold), "contact.force_limit",
+               self.force_limit, f"> contact.on_threshold and contact.transit_threshold")
+        _positive(self, "transit_threshold")
+        _check(self.off_threshold < self.on_threshold, "contact.off_threshold", self.off_threshold,
+               f"< contact.on_threshold ({self.on_threshold})")
+        for n in ("debounce_on", "debounce_off"):
+            _check(getattr(self, n) >= 0, f"contact.{n}", getattr(self, n), ">= 0 s")
+        _check(len(self.payload_com_ee) in (0, 3), "contact.payload_com_ee", self.payload_com_ee,
+               "empty or 3 numbers (m)")
+        _check(len(self.gravity_base) == 3, "contact.gravity_base", self.gravity_base, "3 numbers (m/s^2)")
+
+
+@dataclass(frozen=True)
+class MujocoConfig:
+    """The MuJoCo physics driver. Solver settings were chosen for stable sliding contact (see
+    selfcal_core/mujoco_sim.py): the default solref chatters at friction 0.5."""
+
+    section = "mujoco"
+    timestep: float = 0.001  # s; the controller and the sensor stream run at this rate too
+    friction: float = 0.3  # sliding friction between the hand and the object
+    solref_timeconst: float = 0.04  # s, contact stiffness: softer chatters less, penetrates more
+    impratio: float = 1.0
+    joint_damping: float = 1.0  # N m s/rad (the URDF's 0.003 is unrealistically low)
+    joint_armature: float = 0.1  # kg m^2, reflected rotor inertia
+    # Cartesian impedance tau = J^T (K e - D xdot) + bias + nullspace posture
+    stiffness_trans: float = 1500.0  # N/m
+    stiffness_rot: float = 80.0  # N m/rad
+    damping_ratio: float = 1.0
+    nullspace_stiffness: float = 10.0  # N m/rad towards the planned joint posture
+    # joint impedance for free-space moves (Franka's joint impedance example gains)
+    joint_stiffness: tuple[float, ...] = (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0)  # N m/rad
+    transit_speed: float = 0.25  # m/s in free space
+    approach_speed: float = 0.02  # m/s along -n: a 5 cm/s impact peaks near 30 N
+    slide_speed: float = 0.01  # m/s
+    press_force: float = 4.0  # N along -n while sliding
+    # the simulated robot's own collision reflex (a real arm's joint-torque collision detection):
+    # contact force on the arm's links, where the wrist sensor cannot see it, aborts the action
+    arm_collision_force: float = 20.0  # N
+    wrench_noise_force: float = 0.3  # N, std of white noise on the F/T force
+    wrench_noise_torque: float = 0.02  # N m
+    encoder_noise: float = 1e-5  # rad, std on reported joint angles
+    torque_noise: float = 0.05  # N m, std on reported joint torques
+    max_action_time: float = 60.0  # s of simulated time per action before it is aborted
+    render_width: int = 640
+    render_height: int = 480
+
+    def __post_init__(self):
+        _positive(self, "timestep", "solref_timeconst", "impratio", "stiffness_trans", "stiffness_rot",
+                  "damping_ratio", "transit_speed", "approach_speed", "slide_speed", "press_force",
+                  "arm_collision_force", "max_action_time")
+        _check(self.timestep <= 0.005, "mujoco.timestep", self.timestep, "<= 0.005 s for stable contact")
+        _check(self.solref_timeconst >= 2 * self.timestep, "mujoco.solref_timeconst", self.solref_timeconst,
+               f">= 2 x mujoco.timestep ({2 * self.timestep})")
+        for n in ("friction", "joint_damping", "joint_armature", "nullspace_stiffness", "wrench_noise_force",
+                  "wrench_noise_torque", "encoder_noise", "torque_noise"):
+            _check(getattr(self, n) >= 0, f"mujoco.{n}", getattr(self, n), ">= 0")
+        _check(len(self.joint_stiffness) >= 1 and all(k > 0 for k in self.joint_stiffness), "mujoco.joint_stiffness",
+               self.joint_stiffness, "positive numbers, one per arm joint (N m/rad)")
+
+
+@dataclass(frozen=True)
 class CalibrationConfig:
     robot: RobotConfig = field(default_factory=RobotConfig)
     sdf: SdfConfig = field(default_factory=SdfConfig)
@@ -208,6 +298,8 @@ class CalibrationConfig:
     convergence: ConvergenceConfig = field(default_factory=ConvergenceConfig)
     actions: ActionConfig = field(default_factory=ActionConfig)
     sim: SimConfig = field(default_factory=SimConfig)
+    contact: ContactConfig = field(default_factory=ContactConfig)
+    mujoco: MujocoConfig = field(default_factory=MujocoConfig)
     max_actions: int = 60
     initial_error_trans: float = 0.15  # half-width of U(+-e) per axis (paper: 15 cm)
     initial_error_rot: float = 0.15  # (paper: 0.15 rad)
@@ -221,6 +313,10 @@ class CalibrationConfig:
             _check(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0, n, v, "a finite number >= 0")
         _check(self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda"), "device",
                self.device, "'auto', 'cpu', 'cuda' or 'cuda:N'")
+        _check(self.contact.off_threshold < self.mujoco.press_force < self.contact.force_limit, "mujoco.press_force",
+               self.mujoco.press_force,
+               f"between contact.off_threshold ({self.contact.off_threshold}) and contact.force_limit "
+               f"({self.contact.force_limit}) N, or sliding would lose contact or abort")
 
     def to_dict(self) -> dict:
         """Plain nested dict (lists for tuples): the run's effective parameters, TOML/JSON-ready."""

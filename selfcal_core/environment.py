@@ -18,7 +18,7 @@ from . import se3
 from .config import SdfConfig
 from .sdf import SdfGrid
 
-__all__ = ["Environment", "SdfGrid", "build_sdf", "load_environment", "load_mesh_file"]
+__all__ = ["Environment", "SdfGrid", "build_sdf", "collision_parts", "load_environment", "load_mesh_file"]
 
 log = logging.getLogger(__name__)
 
@@ -27,10 +27,13 @@ _SDF_FORMAT = 1  # bump when the grid's meaning changes, so old cache files are 
 
 @dataclass(frozen=True)
 class Environment:
-    """mesh: the union of all objects in the world frame (watertight). name: for logs."""
+    """mesh: the union of all objects in the world frame (watertight). name: for logs.
+    convex_parts: convex meshes (world frame) whose union is `mesh`, where known exactly (the
+    built-in objects); empty for user meshes, which `collision_parts` decomposes."""
 
     mesh: trimesh.Trimesh
     name: str
+    convex_parts: tuple[trimesh.Trimesh, ...] = ()
 
     def content_hash(self) -> str:
         h = hashlib.sha256()
@@ -84,22 +87,65 @@ def load_environment(parts: list[tuple[str, np.ndarray]]) -> Environment:
 
     if not parts:
         raise ValueError("the environment needs at least one object")
-    meshes, names = [], []
+    meshes, names, convex = [], [], []
     for src, T_world_obj in parts:
         T_world_obj = np.asarray(T_world_obj, dtype=np.float64)
         if T_world_obj.shape != (7,) or not np.all(np.isfinite(T_world_obj)):
             raise ValueError(f"pose of {src!r} must be 7 finite numbers (xyz, quat xyzw), got {T_world_obj!r}")
-        mesh = BUILTIN_OBJECTS[src].mesh() if src in BUILTIN_OBJECTS else load_mesh_file(src)
-        mesh.apply_transform(se3.as_matrix(T_world_obj))
+        M = se3.as_matrix(T_world_obj)
+        if src in BUILTIN_OBJECTS:
+            mesh = BUILTIN_OBJECTS[src].mesh()
+            convex.append([p.apply_transform(M) for p in BUILTIN_OBJECTS[src].convex_parts()])
+        else:
+            mesh = load_mesh_file(src)
+            convex.append(None)
+        mesh.apply_transform(M)
         meshes.append(mesh)
         names.append(os.path.basename(src))
+    # exact parts only when every object has them: a decomposition covers the whole union
+    known = tuple(p for ps in convex for p in ps) if all(ps is not None for ps in convex) else ()
     if len(meshes) == 1:
-        return Environment(meshes[0], names[0])
+        return Environment(meshes[0], names[0], known)
     import manifold3d
 
     union = manifold3d.Manifold.batch_boolean([_to_manifold(m, n) for m, n in zip(meshes, names)],
                                               manifold3d.OpType.Add)
-    return Environment(manifold_to_trimesh(union), "+".join(names))
+    return Environment(manifold_to_trimesh(union), "+".join(names), known)
+
+
+# CoACD for collision: fine (threshold 0.02) and without its remeshing preprocess, which moves
+# the surface of an already closed mesh by millimetres
+_COLLISION_COACD_THRESHOLD = 0.02
+
+
+def collision_parts(env: Environment, config: SdfConfig) -> list[trimesh.Trimesh]:
+    """Convex meshes (world frame) covering the environment, for a physics engine that collides
+    convex shapes only: the exact parts where known, else a CoACD decomposition (cached; how far
+    its hulls bulge beyond the real surface is logged, since the simulated object is that much
+    bigger than the one the estimator knows)."""
+    if env.convex_parts:
+        return list(env.convex_parts)
+    key = hashlib.sha256(f"coll1|{env.content_hash()}|{_COLLISION_COACD_THRESHOLD}".encode()).hexdigest()[:20]
+    path = os.path.join(cache_dir(config), f"collision-{key}.npz")
+    if os.path.isfile(path):
+        with np.load(path) as z:
+            return [trimesh.Trimesh(z[f"v{i}"], z[f"f{i}"]) for i in range(int(z["count"]))]
+    import coacd
+
+    coacd.set_log_level("error")
+    parts = coacd.run_coacd(coacd.Mesh(env.mesh.vertices, env.mesh.faces), threshold=_COLLISION_COACD_THRESHOLD,
+                            max_convex_hull=-1, preprocess_mode="off", seed=0)
+    hulls = [trimesh.Trimesh(v, f).convex_hull for v, f in parts]
+    pts = np.concatenate([trimesh.sample.sample_surface(h, 500, seed=0)[0] for h in hulls])
+    bulge = float(max(0.0, -trimesh.proximity.signed_distance(env.mesh, pts).min()))
+    log.warning("%s: simulated with %d convex parts (CoACD) that bulge up to %.1f mm beyond the mesh",
+                env.name, len(hulls), bulge * 1e3)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    tmp = path + f".tmp{os.getpid()}.npz"
+    arrays = {f"v{i}": h.vertices for i, h in enumerate(hulls)} | {f"f{i}": h.faces for i, h in enumerate(hulls)}
+    np.savez(tmp, count=len(hulls), **arrays)
+    os.replace(tmp, path)
+    return hulls
 
 
 def _quantize(values: np.ndarray, truncation: float) -> np.ndarray:

@@ -28,7 +28,8 @@ _MAX_LIFT = 0.02  # a slide that has to climb more than this is blocked
 @dataclass(frozen=True)
 class ContactEvents:
     """Z_t of one action: q (J, nq) float64 rad and contact (J,) int32 in {0, 1}.
-    status: "touched", "missed" or "aborted: <reason>"."""
+    status: "touched", "missed", "aborted: <reason>" (stopped while moving) or "refused: <reason>"
+    (never started)."""
 
     action: int
     q: np.ndarray
@@ -56,6 +57,10 @@ class KinematicTouchSimulator:
         self._hand_radius = float(np.max(np.linalg.norm(robot.ee_mesh.vertices - self._hand_center, axis=1)))
         self._env_vertices = np.asarray(env.mesh.vertices, dtype=np.float64)
         self._out = wp.empty(len(hand_pts), dtype=wp.float32, device=self.device)
+
+    def stats(self) -> dict:
+        """Run statistics for result.json (none: no physics here)."""
+        return {}
 
     def gap(self, T_base_ee: np.ndarray) -> float:
         """Signed distance between the true hand and the true object (m, < 0 in penetration):

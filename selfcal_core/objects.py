@@ -1,6 +1,8 @@
-"""Built-in objects, made procedurally as booleans unions of their parts (manifold3d), so the
+"""Built-in objects, made procedurally as boolean unions of convex parts (manifold3d), so the
 surface is one closed, self-intersection-free mesh: a concatenation of boxes would keep faces
-inside the solid and corrupt the SDF by centimetres.
+inside the solid and corrupt the SDF by centimetres. The convex parts themselves are what the
+physics simulator collides with: exact, where a convex decomposition of the union would bulge
+by up to a centimetre (CoACD at threshold 0.02 on the table: 11.5 mm).
 
 World frame = the object's frame: origin on the floor under the object's centre, z up, the side
 facing the robot towards -x. Each object comes with a default robot placement T_world_base (a
@@ -15,7 +17,7 @@ import trimesh
 
 from . import se3
 
-__all__ = ["BUILTIN_OBJECTS", "BuiltinObject", "builtin_object", "manifold_to_trimesh"]
+__all__ = ["BUILTIN_OBJECTS", "BuiltinObject", "builtin_object", "manifold_to_trimesh", "union"]
 
 
 def manifold_to_trimesh(m) -> trimesh.Trimesh:
@@ -33,7 +35,7 @@ def _box(lo, hi):
     return Manifold.cube(tuple(hi - lo)).translate(tuple(lo))
 
 
-def _union(parts):
+def union(parts):
     from manifold3d import Manifold, OpType
 
     return Manifold.batch_boolean(list(parts), OpType.Add)
@@ -52,7 +54,7 @@ def _table():
     for s in (-1, 1):
         parts.append(_box((-x0, s * y0 - t / 2, H - top - apron), (x0, s * y0 + t / 2, H - top + 1e-3)))
         parts.append(_box((s * x0 - t / 2, -y0, H - top - apron), (s * x0 + t / 2, y0, H - top + 1e-3)))
-    return _union(parts)
+    return parts
 
 
 def _shelf():
@@ -65,21 +67,28 @@ def _shelf():
     for z in (0.05, 0.42, 0.79, H - t):  # boards: bottom (on a plinth), two shelves, top
         parts.append(_box((-D / 2, -W / 2, z), (D / 2, W / 2, z + t)))
     parts.append(_box((-D / 2 + 0.02, -W / 2, 0), (D / 2, W / 2, 0.05)))  # plinth, set back 2 cm
-    return _union(parts)
+    return parts
 
 
 def _nightstand():
     W, D = 0.5, 0.4
-    body = _box((-D / 2, -W / 2, 0.1), (D / 2, W / 2, 0.52))
-    drawer_recess = _box((-D / 2 - 0.01, -W / 2 + 0.03, 0.32), (-D / 2 + 0.015, W / 2 - 0.03, 0.48))
-    parts = [body - drawer_recess, _box((-D / 2 - 0.02, -W / 2 - 0.02, 0.52 - 1e-3), (D / 2 + 0.02, W / 2 + 0.02, 0.55))]
+    # the body with a 1.5 cm deep drawer recess in its front, as boxes around the recess
+    x_recess, y_recess, z0, z1 = -D / 2 + 0.015, W / 2 - 0.03, 0.32, 0.48
+    parts = [
+        _box((x_recess, -W / 2, 0.1), (D / 2, W / 2, 0.52)),
+        _box((-D / 2, -W / 2, 0.1), (x_recess + 1e-3, W / 2, z0)),
+        _box((-D / 2, -W / 2, z1), (x_recess + 1e-3, W / 2, 0.52)),
+        _box((-D / 2, -W / 2, z0 - 1e-3), (x_recess + 1e-3, -y_recess, z1 + 1e-3)),
+        _box((-D / 2, y_recess, z0 - 1e-3), (x_recess + 1e-3, W / 2, z1 + 1e-3)),
+        _box((-D / 2 - 0.02, -W / 2 - 0.02, 0.52 - 1e-3), (D / 2 + 0.02, W / 2 + 0.02, 0.55)),
+    ]
     handle = _box((-D / 2 - 0.03, -0.06, 0.39), (-D / 2 + 0.005, 0.06, 0.41))
     parts.append(handle)
     for sx in (-1, 1):
         for sy in (-1, 1):
             cx, cy = sx * (D / 2 - 0.03), sy * (W / 2 - 0.03)
             parts.append(_box((cx - 0.02, cy - 0.02, 0), (cx + 0.02, cy + 0.02, 0.1 + 1e-3)))
-    return _union(parts)
+    return parts
 
 
 def _winerack():
@@ -100,7 +109,7 @@ def _winerack():
             parts.append(_box((-D / 2, y - 0.01, z - 0.015), (D / 2, y + 0.01, z + 0.015)))
         for x in (-D / 2 + 0.05, D / 2 - 0.05):
             parts.append(rod.translate((x, 0.0, z)))
-    return _union(parts)
+    return parts
 
 
 def _beanbag():
@@ -119,19 +128,25 @@ def _beanbag():
         return v * k * np.array([0.38, 0.34, 0.28])
 
     blob = blob.warp_batch(lumpy).translate((0.0, 0.0, 0.2))
-    return blob ^ _box((-1, -1, 0.0), (1, 1, 1))  # flattened bottom on the floor
+    # flattened bottom on the floor; the lobes and the dent are too shallow to make it concave
+    # (its hull is within 0.1 mm of it, a test checks), so it is one convex part
+    return [(blob ^ _box((-1, -1, 0.0), (1, 1, 1))).hull()]
 
 
 @dataclass(frozen=True)
 class BuiltinObject:
     name: str
-    build: object  # () -> manifold3d.Manifold
+    build: object  # () -> list of convex manifold3d.Manifold parts whose union is the object
     # T_world_base of the default robot placement: (x, y, z, roll, pitch, yaw)
     default_base_xyz_rpy: tuple[float, float, float, float, float, float]
     description: str
 
     def mesh(self) -> trimesh.Trimesh:
-        return manifold_to_trimesh(self.build())
+        return manifold_to_trimesh(union(self.build()))
+
+    def convex_parts(self) -> list[trimesh.Trimesh]:
+        """The convex parts whose union is `mesh()` (they overlap; the object frame)."""
+        return [manifold_to_trimesh(p) for p in self.build()]
 
     @property
     def default_T_world_base(self) -> np.ndarray:

@@ -65,6 +65,10 @@ class RobotModel:
     q_neutral: np.ndarray
     tip_ee: np.ndarray  # (3,) m, the point that leads along the approach axis (finger tips)
     T_base_home: np.ndarray  # (7,) the hand at q_neutral, where actions start and end
+    urdf_path: str = ""
+    package_dirs: tuple[str, ...] = ()
+    payload_mass: float = 0.0  # kg of ee_links (below a wrist F/T sensor), from the URDF
+    payload_com_ee: np.ndarray = field(default_factory=lambda: np.zeros(3))  # (3,) m, its centre of mass
     _rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
 
     @property
@@ -106,8 +110,10 @@ class RobotModel:
         if config.q_home and len(config.q_home) != model.nq:
             raise ValueError(f"robot.q_home has {len(config.q_home)} values, the arm has {model.nq} joints")
         q0 = np.clip(np.asarray(config.q_home, dtype=np.float64), lo, hi) if config.q_home else 0.5 * (lo + hi)
+        mass, com = _payload(full, q_ref, config.ee_frame, config.ee_links, urdf)
         robot = RobotModel(config, model, data, ee_id, ee_mesh, cloud, lo, hi, q0,
-                           tip_point(ee_mesh, config.approach_axis_ee), np.zeros(7))
+                           tip_point(ee_mesh, config.approach_axis_ee), np.zeros(7), urdf, tuple(package_dirs),
+                           mass, com)
         robot.T_base_home = robot.fk(q0)  # fk needs the assembled model
         return robot
 
@@ -122,6 +128,14 @@ class RobotModel:
             pin.framesForwardKinematics(self.model, self.data, qi)
             out[i] = pin.SE3ToXYZQUAT(self.data.oMf[self.ee_frame_id])
         return out.reshape(q.shape[:-1] + (7,))
+
+    def fk_rotation_translation(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Gamma(q) of one configuration as (R (3, 3), p (3,)): the fast path for 1 kHz loops."""
+        import pinocchio as pin
+
+        pin.framesForwardKinematics(self.model, self.data, np.asarray(q, dtype=np.float64))
+        M = self.data.oMf[self.ee_frame_id]
+        return M.rotation.copy(), M.translation.copy()
 
     def ik(
         self,
@@ -161,6 +175,30 @@ def tip_point(ee_mesh: trimesh.Trimesh, approach_axis_ee) -> np.ndarray:
     proj = v @ a
     c = v[proj > proj.max() - 1e-3].mean(axis=0)
     return a * proj.max() + (c - (c @ a) * a)
+
+
+def _payload(full, q_ref, ee_frame: str, ee_links, urdf: str) -> tuple[float, np.ndarray]:
+    """Mass (kg) and centre of mass (ee frame, m) of the ee_links from the URDF's <inertial>
+    elements (pinocchio merges fixed links into their joint's inertia, so read them directly)."""
+    import xml.etree.ElementTree as ET
+
+    import pinocchio as pin
+
+    data = full.createData()
+    pin.framesForwardKinematics(full, data, q_ref)
+    T_ee_base = data.oMf[full.getFrameId(ee_frame)].inverse()
+    mass, moment = 0.0, np.zeros(3)
+    for link in ET.parse(urdf).getroot().iter("link"):
+        inertial = link.find("inertial")
+        if link.get("name") not in ee_links or inertial is None or not full.existFrame(link.get("name")):
+            continue
+        m = float(inertial.find("mass").get("value"))
+        origin = inertial.find("origin")
+        c_link = np.array([float(x) for x in origin.get("xyz", "0 0 0").split()]) if origin is not None else np.zeros(3)
+        T_ee_link = T_ee_base * data.oMf[full.getFrameId(link.get("name"))]
+        mass += m
+        moment += m * (T_ee_link.rotation @ c_link + T_ee_link.translation)
+    return mass, (moment / mass if mass > 0 else np.zeros(3))
 
 
 def _geometry_mesh(geom, urdf: str) -> trimesh.Trimesh:

@@ -46,8 +46,9 @@ def _parse_set(items: list[str]) -> dict:
 def _calibrate_parser(sub) -> None:
     p = sub.add_parser("calibrate", help="run one simulated calibration in this process",
                        description="Touch-based self-calibration of T_world_base against a known object, "
-                                   "with the kinematic touch simulator as the robot.")
-    p.add_argument("--config", help="TOML file with [filter], [sdf], [convergence], [actions], [sim], [robot]")
+                                   "with a simulated robot: the exact kinematic touch simulator or MuJoCo physics.")
+    p.add_argument("--config", help="TOML file with [filter], [sdf], [convergence], [actions], [sim], [mujoco], "
+                                    "[contact], [robot]")
     p.add_argument("--object", default="table", help="built-in object (table, shelf, nightstand, winerack, "
                                                      "beanbag) or a mesh file (STL/OBJ/PLY/GLB) in metres")
     p.add_argument("--true-pose", nargs=6, metavar=("X", "Y", "Z", "ROLL", "PITCH", "YAW"), type=float,
@@ -56,7 +57,11 @@ def _calibrate_parser(sub) -> None:
                    help="half-widths of the uniform initial error per axis (default 0.15 m 0.15 rad)")
     p.add_argument("--initial-guess", nargs=6, metavar=("X", "Y", "Z", "ROLL", "PITCH", "YAW"), type=float,
                    help="the initial guess X_0 itself instead of a random one")
-    p.add_argument("--driver", default="kinematic", choices=["kinematic"], help="the robot (kinematic simulator)")
+    p.add_argument("--driver", default="kinematic", choices=["kinematic", "mujoco"],
+                   help="the robot: the exact kinematic touch simulator (default) or the MuJoCo physics simulation "
+                        "(impedance control, wrist force/torque sensor, contact detector)")
+    p.add_argument("--render", metavar="DIR", help="with --driver mujoco: save a few frames per action (needs EGL or "
+                                                   "OSMesa; skipped with a warning where there is none)")
     p.add_argument("--particles", type=int, help="M (default 100000)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--device", help="cpu, cuda, cuda:N or auto (default)")
@@ -75,6 +80,8 @@ def _calibrate(args) -> int:
     from selfcal_core.objects import BUILTIN_OBJECTS
     from selfcal_core.robot import RobotModel
 
+    if args.render and args.driver != "mujoco":
+        raise UsageError("--render needs --driver mujoco")
     overrides = _parse_set(args.set)
     for key, value in (("filter.particles", args.particles), ("max_actions", args.max_actions),
                        ("device", args.device)):
@@ -127,7 +134,13 @@ def _calibrate(args) -> int:
     setup = prepare(config, env, robot, T_guess)
     e0 = pose_errors(T_guess, T_true)
     say(f"device {setup.device}; initial error {e0[0] * 100:.1f} cm, {e0[1]:.3f} rad")
-    driver = KinematicTouchSimulator(robot, env, T_true, config.sim, args.seed)
+    if args.driver == "mujoco":
+        from selfcal_core.mujoco_sim import MujocoTouchDriver
+
+        driver = MujocoTouchDriver(robot, env, T_true, config.mujoco, config.contact, config.sdf, args.seed,
+                                   render_dir=args.render)
+    else:
+        driver = KinematicTouchSimulator(robot, env, T_true, config.sim, args.seed)
 
     def progress(r):
         v = r.verdict
@@ -145,6 +158,10 @@ def _calibrate(args) -> int:
     say(f"{stop} after {result['actions']} actions "
         f"({result['contacts_per_action']:.1f} contacts/action, {result['wall_time_s']:.0f} s): "
         f"error {result['translation_error_m'] * 100:.2f} cm, {result['rotation_error_rad']:.4f} rad")
+    if "sim_time_s" in result:
+        say(f"simulated {result['sim_time_s']:.0f} s ({result['sim_time_s'] / max(1, result['actions']):.1f} s per action); "
+            f"largest measured contact force {result['max_contact_force_n']:.1f} N "
+            f"(limit {config.contact.force_limit:g} N)")
     say(f"estimate T_world_base xyz {np.round(result['estimate']['xyz'], 4).tolist()} "
         f"quat_xyzw {np.round(result['estimate']['quat_xyzw'], 4).tolist()}")
     say(f"wrote {path}")

@@ -1,0 +1,172 @@
+"""The contact detector (Section V-A): from the robot's raw stream -- joint angles and the wrist
+force/torque sensor at a fixed rate -- decide when the hand touches, and turn one action into the
+observation Z_t = {(q_j, c_j)}: the touch, then samples at fixed distances of the hand's travel
+along the slide, in contact or not.
+
+The sensor reads the hand's weight plus what the world does to it, plus a bias that drifts. The
+weight is removed with the known payload and the hand's orientation from forward kinematics,
+the bias by averaging free-space samples at the start of each action ("tare"). What remains is
+low-pass filtered (sliding contact chatters), compared with a threshold with hysteresis, and the
+state only changes once the new one has persisted (debouncing)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import se3
+from .config import ContactConfig
+from .kinematic_sim import ContactEvents
+from .robot import RobotModel
+
+__all__ = ["PHASES", "ContactDetector", "RobotState"]
+
+# What the driver is doing; the detector only emits events in "transit" (an unexpected
+# collision), "approach" (the touch, or a miss) and "slide".
+PHASES = ("idle", "tare", "transit", "approach", "slide", "retract")
+
+
+@dataclass(frozen=True)
+class RobotState:
+    """One sample of the raw stream. stamp: s. q, dq: (nq,) rad, rad/s (encoders). tau: (nq,)
+    N m, measured joint torques. wrench_ee: (6,) force (N) then torque (N m) that the load below
+    the wrist sensor exerts on it, in the ee frame: in free space, the hand's weight."""
+
+    stamp: float
+    q: np.ndarray
+    dq: np.ndarray
+    tau: np.ndarray
+    wrench_ee: np.ndarray
+
+
+class ContactDetector:
+    """One instance per driver (or contact service). Per action: `begin`, then `set_phase` and
+    `update` for every sample, then `finish` for the action's ContactEvents."""
+
+    def __init__(self, robot: RobotModel, config: ContactConfig):
+        self.robot, self.config = robot, config
+        self.mass = robot.payload_mass if config.payload_mass < 0 else config.payload_mass
+        self.com_ee = np.asarray(config.payload_com_ee if config.payload_com_ee else robot.payload_com_ee, dtype=float)
+        self.g_base = np.asarray(config.gravity_base, dtype=np.float64)
+        self.bias = np.zeros(6)  # kept across actions until the next tare
+        self.action, self.spacing = 0, 0.01
+        self.phase = "idle"
+        self.in_contact = False
+        self.force = 0.0  # filtered external force magnitude (N)
+        self.max_force = 0.0  # over this detector's life
+        self._reset()
+
+    def _reset(self) -> None:
+        self._filtered = np.zeros(6)
+        self._pending = 0.0  # how long the raw state has disagreed with the detected one (s)
+        self._last_stamp: float | None = None
+        self._tare: list[np.ndarray] = []
+        self._q: list[np.ndarray] = []
+        self._c: list[int] = []
+        self._last_tip: np.ndarray | None = None
+        self._travel = 0.0
+        self._next_event = 0.0
+        self._approach: list[tuple[float, np.ndarray]] = []  # (travel, q) every 2 spacings down
+        self.touched = False
+        self.collided = False  # a contact during transit
+        self.lost = False  # contact lost during the slide
+        self.overload = False  # the external force exceeded contact.force_limit
+
+    def begin(self, action: int, event_spacing: float) -> None:
+        self.action, self.spacing = action, float(event_spacing)
+        self.in_contact = False
+        self._reset()
+        self.phase = "idle"
+
+    def set_phase(self, phase: str) -> None:
+        if phase not in PHASES:
+            raise ValueError(f"phase {phase!r}: expected one of {PHASES}")
+        if self.phase == "tare" and phase != "tare" and self._tare:
+            self.bias = np.mean(self._tare, axis=0)
+            self._filtered[:] = 0.0
+            self.in_contact, self._pending = False, 0.0
+        self.phase = phase
+        self._tare = []
+        self._travel, self._last_tip = 0.0, None
+        self._next_event = self.spacing
+
+    def external_wrench(self, s: RobotState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """((6,) unfiltered external wrench on the hand in the ee frame, R_base_ee, p_base_ee):
+        the reading minus the payload's weight at the current orientation minus the bias."""
+        R, p = self.robot.fk_rotation_translation(s.q)
+        f = self.mass * (R.T @ self.g_base)
+        c = self.com_ee
+        weight = np.array([f[0], f[1], f[2], c[1] * f[2] - c[2] * f[1], c[2] * f[0] - c[0] * f[2],
+                           c[0] * f[1] - c[1] * f[0]])  # (f, c x f); np.cross is slow at 1 kHz
+        return np.asarray(s.wrench_ee, dtype=np.float64) - weight - self.bias, R, p
+
+    def update(self, s: RobotState) -> bool:
+        """Feed one sample; returns the detected contact state."""
+        cfg = self.config
+        w, R, p = self.external_wrench(s)
+        if self.phase == "tare":
+            self._tare.append(w + self.bias)
+        dt = 0.0 if self._last_stamp is None else max(0.0, s.stamp - self._last_stamp)
+        self._last_stamp = s.stamp
+        self._filtered += (dt / (cfg.lowpass_tau + dt)) * (w - self._filtered) if dt > 0 else 0.0
+        self.force = float(np.linalg.norm(self._filtered[:3]))
+        self.max_force = max(self.max_force, self.force) if self.phase != "tare" else self.max_force
+        on, off = cfg.on_threshold, cfg.off_threshold
+        if self.phase == "transit":
+            on, off = cfg.transit_threshold, cfg.transit_threshold * off / on
+        raw = self.force > (off if self.in_contact else on)
+        was = self.in_contact
+        if self.phase in ("tare", "idle"):
+            raw = False
+        if self.force > cfg.force_limit and self.phase not in ("tare", "idle"):
+            self.overload = True
+            self.in_contact, self._pending = True, 0.0
+        elif raw != self.in_contact:
+            self._pending += dt
+            if self._pending >= (cfg.debounce_on if raw else cfg.debounce_off):
+                self.in_contact, self._pending = raw, 0.0
+        else:
+            self._pending = 0.0
+        # travel is the tip's displacement from where the phase began, or from the last event of
+        # the slide: a path length would add up the encoder noise of every sample
+        tip = p + R @ self.robot.tip_ee
+        if self._last_tip is None:
+            self._last_tip, self._travel_base = tip, 0.0
+        self._travel = self._travel_base + float(np.linalg.norm(tip - self._last_tip))
+        onset, loss = self.in_contact and not was, was and not self.in_contact
+        q = np.asarray(s.q, dtype=np.float64)
+        if self.phase == "transit" and onset:
+            self.collided = True
+            self._emit(q, 1)
+        elif self.phase == "approach":
+            if onset and not self.touched:
+                self.touched = True
+                self._emit(q, 1)
+            elif not self.touched and self._travel >= self._next_event:
+                self._approach.append((self._travel, q.copy()))
+                self._next_event += 2.0 * self.spacing
+        elif self.phase == "slide" and not self.lost:
+            if loss:
+                self.lost = True
+                self._emit(q, 0)
+            elif self._travel >= self._next_event:
+                self._emit(q, int(self.in_contact))
+                self._last_tip, self._travel_base = tip, self._next_event
+                self._next_event += self.spacing
+        return self.in_contact
+
+    def _emit(self, q: np.ndarray, c: int) -> None:
+        self._q.append(q.copy())
+        self._c.append(c)
+
+    def finish(self, status: str) -> ContactEvents:
+        """Z_t of the action. A miss (an approach without a touch) reports no contact over the
+        last `miss_window` of the way down, where the surface was expected."""
+        if not self.touched and not self.collided and self._approach:
+            end = self._approach[-1][0]
+            for travel, q in self._approach:
+                if travel >= end - self.config.miss_window:
+                    self._emit(q, 0)
+        q = np.stack(self._q) if self._q else np.zeros((0, self.robot.nq))
+        return ContactEvents(self.action, q, np.asarray(self._c, dtype=np.int32), status)

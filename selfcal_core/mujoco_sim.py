@@ -1,0 +1,493 @@
+"""The MuJoCo physics driver: the Panda (the URDF the estimator's kinematics use) at the hidden
+true base pose beside the environment, torque controlled by a Cartesian impedance law, touching
+and sliding as Section V-A describes. It reports only what a real arm would -- the raw stream of
+encoders, joint torques and the wrist force/torque sensor, with noise -- and the contact detector
+turns that stream into the action's Z_t. The truth stays inside this module.
+
+Scene choices (measured with MuJoCo 4.0.1):
+- The URDF is loaded with `fusestatic` off, or the hand is fused into link 7 and cannot carry
+  the sensor; the fingers are welded closed (the estimator's hand model has them closed); the
+  mimic equality is dropped; torque motors with the URDF's effort limits are added, and joint
+  damping and armature set to realistic values (the URDF's 0.003 damping is not).
+- The robot collides with the environment only, plus the hand with the upper arm (self-
+  collision): hand/link7 contacts are not filtered by MuJoCo's parent rule and would load the
+  sensor. The environment collides through exact convex parts (or a CoACD decomposition of a
+  user mesh): MuJoCo would otherwise take a mesh's convex hull, and the table would have no
+  space under it.
+- 1 ms steps, implicitfast integration, elliptic friction cones. Sliding with the default
+  contact stiffness chatters at ~90 Hz; friction 0.3, a softer solref (`mujoco.solref_timeconst`
+  0.02 s here) and the detector's 30 ms low-pass keep the measured normal force steady.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import tempfile
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import se3
+from .actions import SlideCommand, ee_pose_for_tip, interpolate_poses, transit_waypoints
+from .config import ContactConfig, MujocoConfig, SdfConfig
+from .contact import ContactDetector, RobotState
+from .environment import Environment, collision_parts
+from .kinematic_sim import ContactEvents
+from .robot import RobotModel
+
+__all__ = ["ActionLog", "MujocoTouchDriver", "build_scene"]
+
+log = logging.getLogger(__name__)
+
+_ENV_BIT, _ARM_BIT, _HAND_BIT = 1, 2, 4
+_SETTLE_MAX = 1.0  # s a joint move may take to settle at its end
+_PRESS_HOLD = 0.2  # s of pressing after the touch, before the slide starts
+_MAX_DROP = 0.01  # m the hand may sink below the touch height while sliding before it stops
+
+
+def _wxyz(q_xyzw):
+    """MuJoCo quaternions are w first."""
+    return np.array([q_xyzw[3], q_xyzw[0], q_xyzw[1], q_xyzw[2]], dtype=np.float64)
+
+
+def build_scene(robot: RobotModel, env: Environment, T_world_base: np.ndarray, config: MujocoConfig,
+                sdf_config: SdfConfig):
+    """(mujoco.MjModel, names) of the robot at T_world_base beside the environment."""
+    import mujoco
+
+    if not robot.urdf_path:
+        raise ValueError("the robot model has no URDF path to build the simulation from")
+    text = open(robot.urdf_path).read()
+    # package:// URIs resolved against the package dirs; the mimic (finger coupling) is dropped
+    def resolve(m):
+        rel = m.group(1)
+        for d in robot.package_dirs:
+            if os.path.isfile(os.path.join(d, rel)):
+                return f'filename="{os.path.join(d, rel)}"'
+        return f'filename="{rel}"'
+
+    text = re.sub(r'filename="package://([^"]+)"', resolve, text)
+    text = re.sub(r"<mimic[^>]*/>", "", text)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "robot.urdf")
+        with open(path, "w") as f:
+            f.write(text)
+        try:
+            spec = mujoco.MjSpec.from_file(path)
+        except Exception as exc:
+            raise ValueError(f"robot.urdf {robot.urdf_path!r}: MuJoCo cannot load it: {exc}") from None
+    spec.compiler.fusestatic = False
+    spec.compiler.discardvisual = True
+    spec.option.timestep = config.timestep
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    spec.option.impratio = config.impratio
+
+    arm_joints = [robot.model.names[i] for i in range(1, robot.model.njoints)]
+    ee_links = set(robot.config.ee_links)
+    root = None
+    for body in spec.bodies:
+        if body.name == "world":
+            continue
+        if root is None and body.parent.name == "world":
+            root = body
+        for j in list(body.joints):
+            if j.name not in arm_joints:
+                spec.delete(j)  # the fingers (locked in the estimator's model) are welded
+        for j in body.joints:
+            j.damping = [config.joint_damping] * 3  # per DOF of the joint (one for a hinge)
+            j.armature = config.joint_armature
+        hand = body.name in ee_links
+        for g in body.geoms:
+            g.contype = _HAND_BIT if hand else _ARM_BIT
+            g.conaffinity = _ENV_BIT | (_ARM_BIT if hand else 0)
+            g.friction = [config.friction, 0.005, 0.0001]
+            g.solref = [config.solref_timeconst, 1.0]
+            if body.name in ("panda_link0", "panda_link1", "panda_link5", "panda_link6", "panda_link7") or (
+                    not hand and body.parent.name in ee_links):
+                # the base and the links next to the wrist touch the hand only through the
+                # kinematic chain; their hulls overlap it at some postures
+                g.contype, g.conaffinity = 0, _ENV_BIT
+    if root is None:
+        raise ValueError(f"{robot.urdf_path}: no root link attached to the world")
+    root.pos = np.asarray(T_world_base[:3], dtype=np.float64)
+    root.quat = _wxyz(T_world_base[3:])
+    ee = spec.body(robot.config.ee_frame)
+    if ee is None:
+        raise ValueError(f"robot.ee_frame {robot.config.ee_frame!r} is not a body of {robot.urdf_path}")
+    ee.add_site(name="ft", pos=[0, 0, 0])
+    ee.add_site(name="tip", pos=list(robot.tip_ee))
+    spec.add_sensor(name="ft_force", type=mujoco.mjtSensor.mjSENS_FORCE, objtype=mujoco.mjtObj.mjOBJ_SITE,
+                    objname="ft")
+    spec.add_sensor(name="ft_torque", type=mujoco.mjtSensor.mjSENS_TORQUE, objtype=mujoco.mjtObj.mjOBJ_SITE,
+                    objname="ft")
+    for name in arm_joints:
+        j = spec.joint(name)
+        if j is None:
+            raise ValueError(f"joint {name!r} of the kinematic model is missing in MuJoCo's model of {robot.urdf_path}")
+        effort = float(robot.model.effortLimit[robot.model.joints[robot.model.getJointId(name)].idx_v])
+        spec.add_actuator(name=name, target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT, ctrllimited=True,
+                          ctrlrange=[-effort, effort], gainprm=[1.0] + [0.0] * 9, biasprm=[0.0] * 10)
+    world = spec.worldbody
+    objects = world.add_body(name="environment")
+    for i, part in enumerate(collision_parts(env, sdf_config)):
+        spec.add_mesh(name=f"env_part{i}", uservert=np.asarray(part.vertices, dtype=np.float32).ravel().tolist(),
+                      userface=np.asarray(part.faces, dtype=np.int32).ravel().tolist())
+        objects.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"env_part{i}", contype=_ENV_BIT, conaffinity=0,
+                         friction=[config.friction, 0.005, 0.0001], solref=[config.solref_timeconst, 1.0],
+                         rgba=[0.6, 0.45, 0.3, 1.0])
+    world.add_light(pos=[0, 0, 3], dir=[0, 0, -1], diffuse=[0.8, 0.8, 0.8])
+    try:
+        model = spec.compile()
+    except Exception as exc:
+        raise ValueError(f"the MuJoCo scene did not compile: {exc}") from None
+    return model, arm_joints
+
+
+@dataclass
+class ActionLog:
+    """Ground-truth bookkeeping of one action (never shown to the estimator)."""
+
+    sim_time_s: float = 0.0
+    max_true_force_n: float = 0.0
+    frames: int = 0
+
+
+class _Abort(Exception):
+    pass
+
+
+class MujocoTouchDriver:
+    """Executes SlideCommands (base frame) on the simulated arm; `execute(cmd)` returns the
+    action's ContactEvents as the contact detector made them from the raw stream.
+    `on_sample(state, phase)`, when given, sees every raw sample (the Zenoh driver publishes it)."""
+
+    def __init__(self, robot: RobotModel, env: Environment, T_world_base_true: np.ndarray, config: MujocoConfig,
+                 contact: ContactConfig, sdf_config: SdfConfig, seed: int = 0, on_sample=None,
+                 render_dir: str | None = None):
+        import mujoco
+
+        self.robot, self.config = robot, config
+        self.T_world_base = np.asarray(T_world_base_true, dtype=np.float64)
+        self.model, self.joints = build_scene(robot, env, self.T_world_base, config, sdf_config)
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self._qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in self.joints])
+        self._dadr = np.array([m.jnt_dofadr[m.joint(n).id] for n in self.joints])
+        self._act = np.array([m.actuator(n).id for n in self.joints])
+        self._ctrl_lo, self._ctrl_hi = m.actuator_ctrlrange[self._act].T
+        self._site = m.site("tip").id
+        self._ft = m.site("ft").id
+        self._sens_f = m.sensor_adr[m.sensor("ft_force").id]
+        self._sens_t = m.sensor_adr[m.sensor("ft_torque").id]
+        env_body = m.body("environment").id
+        self._env_geoms = set(np.nonzero(m.geom_bodyid == env_body)[0].tolist())
+        hand_bodies = [m.body(b).id for b in robot.config.ee_links]
+        self._hand_geoms = set(np.nonzero(np.isin(m.geom_bodyid, hand_bodies))[0].tolist())
+        self.rng = np.random.default_rng(seed)
+        # a constant sensor offset, as real F/T sensors have: the tare must remove it
+        self._sensor_offset = np.concatenate([self.rng.normal(scale=1.0, size=3), self.rng.normal(scale=0.05, size=3)])
+        self.detector = ContactDetector(robot, contact)
+        self.on_sample = on_sample
+        self.render_dir = render_dir
+        self._renderer = None
+        self.sim_time_s = 0.0
+        self.max_true_force_n = 0.0
+        self.last = ActionLog()
+        Kt, Kr, z = config.stiffness_trans, config.stiffness_rot, config.damping_ratio
+        self._K = np.array([Kt] * 3 + [Kr] * 3)
+        # critical damping for ~2 kg at the hand and ~0.05 kg m^2 about it
+        self._D = 2.0 * z * np.sqrt(self._K * np.array([2.0] * 3 + [0.05] * 3))
+        self._jacp = np.zeros((3, m.nv))
+        self._jacr = np.zeros((3, m.nv))
+        self._contact_force = np.zeros(6)
+        self._eps6, self._eye_q = 1e-4 * np.eye(6), np.eye(len(self.joints))
+        kq = np.array(config.joint_stiffness, dtype=np.float64)
+        if len(kq) != len(self.joints):
+            raise ValueError(f"mujoco.joint_stiffness has {len(kq)} values, the arm has {len(self.joints)} joints")
+        self._Kq, self._Dq = kq, 2.0 * np.sqrt(kq * 0.3)  # ~0.3 kg m^2 reflected inertia per joint
+        self.data.qpos[self._qadr] = robot.q_neutral
+        mujoco.mj_forward(m, self.data)
+        self._hold(0.3, "idle")  # settle under the controller
+
+    # --- the controller -------------------------------------------------------------------
+    def _world(self, T_base_ee: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(tip position, rotation matrix) in the world frame for a hand pose in the base frame."""
+        T_world_ee = se3.compose(self.T_world_base, T_base_ee)
+        R = se3.as_matrix(T_world_ee)[:3, :3]
+        return T_world_ee[:3] + R @ self.robot.tip_ee, R
+
+    def _step(self, p_tip_w: np.ndarray, R_w: np.ndarray, q_posture: np.ndarray, phase: str,
+              force_w: np.ndarray | None = None) -> bool:
+        """One control period: impedance towards (p_tip_w, R_w), optional feed-forward force at
+        the tip (world, N), posture in the nullspace; then the raw sample goes to the detector.
+        Returns the detected contact state."""
+        import mujoco
+
+        m, d, cfg = self.model, self.data, self.config
+        mujoco.mj_jacSite(m, d, self._jacp, self._jacr, self._site)
+        J = np.concatenate([self._jacp[:, self._dadr], self._jacr[:, self._dadr]])
+        dq = d.qvel[self._dadr]
+        q = d.qpos[self._qadr]
+        p = d.site_xpos[self._site]
+        R = d.site_xmat[self._site].reshape(3, 3)
+        # orientation error 0.5 sum_i r_i x rd_i = 0.5 vee(Rd R^T - R Rd^T) (np.cross is slow here)
+        S = R_w @ R.T
+        e_rot = 0.5 * np.array([S[2, 1] - S[1, 2], S[0, 2] - S[2, 0], S[1, 0] - S[0, 1]])
+        e = np.concatenate([p_tip_w - p, e_rot])
+        F = self._K * e - self._D * (J @ dq)
+        if force_w is not None:
+            F[:3] += force_w
+        Jpinv = J.T @ np.linalg.solve(J @ J.T + self._eps6, np.eye(6))
+        null = self._eye_q - J.T @ Jpinv.T
+        tau = J.T @ F + null @ (cfg.nullspace_stiffness * (q_posture - q) - 2.0 * np.sqrt(cfg.nullspace_stiffness) * dq)
+        return self._advance(tau + d.qfrc_bias[self._dadr], phase)
+
+    def _advance(self, tau: np.ndarray, phase: str) -> bool:
+        """Apply joint torques for one step; the sample goes to the detector, whose contact
+        state is returned; the force and time limits abort the action."""
+        import mujoco
+
+        m, d, cfg = self.model, self.data, self.config
+        d.ctrl[self._act] = np.clip(tau, self._ctrl_lo, self._ctrl_hi)
+        mujoco.mj_step(m, d)
+        self.last.sim_time_s += cfg.timestep
+        hand_f, arm_f = self._true_contact_forces()
+        self.last.max_true_force_n = max(self.last.max_true_force_n, hand_f + arm_f)
+        state = self._sample()
+        if self.on_sample is not None:
+            self.on_sample(state, phase)
+        contact = self.detector.update(state)
+        if phase != "retract":  # moving away from a contact never makes it worse
+            if self.detector.overload:
+                raise _Abort(f"force limit ({self.detector.force:.1f} N > {self.detector.config.force_limit:g} N)")
+            if arm_f > cfg.arm_collision_force:
+                raise _Abort(f"arm collision ({arm_f:.1f} N on the arm's links)")
+        if self.last.sim_time_s > cfg.max_action_time:
+            raise _Abort(f"took longer than {cfg.max_action_time:g} s")
+        return contact
+
+    def _step_joints(self, q_target: np.ndarray, phase: str) -> bool:
+        """One control period of joint impedance (free-space moves)."""
+        d = self.data
+        tau = self._Kq * (q_target - d.qpos[self._qadr]) - self._Dq * d.qvel[self._dadr] + d.qfrc_bias[self._dadr]
+        return self._advance(tau, phase)
+
+    def _true_contact_forces(self) -> tuple[float, float]:
+        """Summed contact force magnitudes between the environment and (the hand, the arm's
+        other links), N: ground truth, for the reflex and the statistics only."""
+        import mujoco
+
+        hand = arm = 0.0
+        for i in range(self.data.ncon):
+            c = self.data.contact[i]
+            g1, g2 = c.geom1 in self._env_geoms, c.geom2 in self._env_geoms
+            if g1 == g2:
+                continue
+            mujoco.mj_contactForce(self.model, self.data, i, self._contact_force)
+            f = float(np.linalg.norm(self._contact_force[:3]))
+            if (c.geom2 if g1 else c.geom1) in self._hand_geoms:
+                hand += f
+            else:
+                arm += f
+        return hand, arm
+
+    def _sample(self) -> RobotState:
+        d, cfg = self.data, self.config
+        # MuJoCo's force sensor gives what the child (hand) body exerts on its parent, negated:
+        # flipped, it is the load on the sensor in our convention (free space: the hand's weight)
+        f = -d.sensordata[self._sens_f:self._sens_f + 3]
+        t = -d.sensordata[self._sens_t:self._sens_t + 3]
+        wrench = np.concatenate([f, t]) + self._sensor_offset
+        wrench += np.concatenate([self.rng.normal(scale=cfg.wrench_noise_force, size=3),
+                                  self.rng.normal(scale=cfg.wrench_noise_torque, size=3)])
+        q = d.qpos[self._qadr] + self.rng.normal(scale=cfg.encoder_noise, size=len(self._qadr))
+        tau = d.actuator_force[self._act] + self.rng.normal(scale=cfg.torque_noise, size=len(self._act))
+        return RobotState(float(d.time), q, d.qvel[self._dadr].copy(), tau, wrench)
+
+    def stats(self) -> dict:
+        """Run statistics for result.json: the largest external force the detector measured
+        (what the force limit acts on), the true peak contact force, simulated time."""
+        return {"max_contact_force_n": self.detector.max_force, "max_true_contact_force_n": self.max_true_force_n,
+                "sim_time_s": self.sim_time_s}
+
+    # --- motions ----------------------------------------------------------------------------
+    def _tip_world(self) -> np.ndarray:
+        return self.data.site_xpos[self._site].copy()
+
+    def _q(self) -> np.ndarray:
+        return self.data.qpos[self._qadr].copy()
+
+    def _hold(self, duration: float, phase: str) -> None:
+        """Stay where the hand is (joint impedance at the current angles)."""
+        self.detector.set_phase(phase)
+        q = self._q()
+        for _ in range(int(round(duration / self.config.timestep))):
+            self._step_joints(q, phase)
+
+    def _joint_path(self, poses: list[np.ndarray], q0: np.ndarray) -> np.ndarray | None:
+        """Joint angles along straight lines through base-frame hand poses, every 2 cm: each IK
+        solve seeded by the previous one, so the arm follows the line without flipping."""
+        path = [np.asarray(q0, dtype=np.float64)]
+        for a, b in zip(poses[:-1], poses[1:]):
+            for T in interpolate_poses(a, b, 0.02, 0.2)[1:]:
+                q = self.robot.ik(T, path[-1], restarts=0)
+                if q is None or np.max(np.abs(q - path[-1])) > 0.5:
+                    return None
+                path.append(q)
+        return np.stack(path)
+
+    def _transit_path(self, cmd: SlideCommand, T_start: np.ndarray, n: np.ndarray) -> np.ndarray | None:
+        """Joint path from home to the action's start: along the planner's Cartesian waypoints
+        where the arm can follow them continuously, else in joint space between IK solutions of
+        the waypoints (near joint limits a straight Cartesian line may not exist)."""
+        robot = self.robot
+        way = transit_waypoints(robot.T_base_home, T_start, n)
+        path = self._joint_path(way, robot.q_neutral)
+        if path is not None:
+            return path
+        q_start = cmd.q_start if cmd.q_start is not None else robot.ik(T_start, None)
+        q_pre = None if q_start is None else robot.ik(way[1], q_start)
+        if q_pre is None:
+            return None
+        return np.stack([robot.q_neutral, q_pre, q_start])
+
+    def _move_joints(self, path: np.ndarray, speed: float, phase: str, stop_on_contact: bool) -> bool:
+        """Track a joint path (joint impedance), timed so that the tip moves at about `speed`;
+        then settle. Returns True if it stopped on a contact."""
+        cfg = self.config
+        tips = np.stack([self.robot.fk_rotation_translation(q)[1] for q in path])
+        seg = np.maximum(np.linalg.norm(np.diff(tips, axis=0), axis=1), np.max(np.abs(np.diff(path, axis=0)), axis=1) * 0.2)
+        t_knots = np.concatenate([[0.0], np.cumsum(seg / speed)])
+        total = max(t_knots[-1], 0.05)
+        steps = int(np.ceil(total / cfg.timestep))
+        self.detector.set_phase(phase)
+        for k in range(1, steps + 1):
+            s = 0.5 - 0.5 * np.cos(np.pi * k / steps)  # smooth start and stop
+            t = s * t_knots[-1]
+            i = min(int(np.searchsorted(t_knots, t, side="right")) - 1, len(path) - 2)
+            f = 0.0 if t_knots[i + 1] == t_knots[i] else (t - t_knots[i]) / (t_knots[i + 1] - t_knots[i])
+            if self._step_joints((1 - f) * path[i] + f * path[i + 1], phase) and stop_on_contact:
+                return True
+        for _ in range(int(_SETTLE_MAX / cfg.timestep)):
+            if np.max(np.abs(self._q() - path[-1])) < 1e-3 and np.max(np.abs(self.data.qvel)) < 0.01:
+                break
+            if self._step_joints(path[-1], phase) and stop_on_contact:
+                return True
+        return False
+
+    def _move_cartesian(self, T_from: np.ndarray, T_to: np.ndarray, q_posture: np.ndarray, speed: float,
+                        phase: str, stop_on_contact: bool) -> bool:
+        """Tip target along the straight line between two base-frame hand poses of the same
+        orientation (Cartesian impedance). Returns True if it stopped on a contact."""
+        (p0, R), (p1, _) = self._world(T_from), self._world(T_to)
+        steps = int(np.ceil(max(float(np.linalg.norm(p1 - p0)) / speed, 0.05) / self.config.timestep))
+        self.detector.set_phase(phase)
+        for k in range(1, steps + 1):
+            s = k / steps
+            if self._step((1 - s) * p0 + s * p1, R, q_posture, phase) and stop_on_contact:
+                return True
+        return False
+
+    def _render(self, tag: str) -> None:
+        if not self.render_dir:
+            return
+        try:
+            import mujoco
+            import PIL.Image
+
+            if self._renderer is None:
+                self._renderer = mujoco.Renderer(self.model, self.config.render_height, self.config.render_width)
+            self._renderer.update_scene(self.data)
+            os.makedirs(self.render_dir, exist_ok=True)
+            PIL.Image.fromarray(self._renderer.render()).save(
+                os.path.join(self.render_dir, f"action{self.detector.action:03d}-{tag}.png"))
+            self.last.frames += 1
+        except Exception as exc:  # no EGL/OSMesa here: rendering is optional
+            log.warning("rendering disabled: %s", exc)
+            self.render_dir = None
+
+    # --- one action --------------------------------------------------------------------------
+    def execute(self, cmd: SlideCommand) -> ContactEvents:
+        """From home: transit to the start (joint space, along the planner's waypoints), tare,
+        approach along -n under Cartesian impedance until the detector sees contact, slide,
+        retract and go home. Commands the arm cannot follow are refused before it moves."""
+        cfg, robot, det = self.config, self.robot, self.detector
+        self.last = ActionLog()
+        n, d = np.asarray(cmd.n_base, dtype=np.float64), np.asarray(cmd.slide_base, dtype=np.float64)
+        pose = lambda p: ee_pose_for_tip(p, cmd.quat_base_ee, robot.tip_ee)  # noqa: E731
+        det.begin(cmd.action, cmd.event_spacing)
+        r = np.asarray(cmd.r_base, dtype=np.float64)
+        T_start, T_far = pose(r + cmd.standoff * n), pose(r - cmd.overshoot * n)
+        transit = self._transit_path(cmd, T_start, n)
+        if transit is None:
+            return det.finish("refused: start pose unreachable")
+        q_contact = robot.ik(pose(r), transit[-1])
+        if q_contact is None:
+            return det.finish("refused: contact pose unreachable")
+        status = "touched"
+        try:
+            self._hold(det.config.tare_time + 0.05, "tare")
+            if self._move_joints(transit, cfg.transit_speed, "transit", True):
+                raise _Abort("contact on the way to the start")
+            self._hold(det.config.tare_time + 0.05, "tare")
+            touched = self._move_cartesian(T_start, T_far, q_contact, cfg.approach_speed, "approach", True)
+            self._render("touch" if touched else "miss")
+            if touched:
+                self._slide(cmd, n, d, q_contact)
+                self._render("slide")
+            else:
+                status = "missed"
+        except _Abort as exc:
+            status = f"aborted: {exc}"
+        events = det.finish(status)
+        self._retract(n)
+        self.sim_time_s += self.last.sim_time_s
+        self.max_true_force_n = max(self.max_true_force_n, self.last.max_true_force_n)
+        return events
+
+    def _slide(self, cmd: SlideCommand, n: np.ndarray, d: np.ndarray, q_posture: np.ndarray) -> None:
+        """Press along -n with a constant force while the tangential target moves along d; stop
+        when the detector loses contact, the hand sinks past the touch height, or at max_slide."""
+        cfg = self.config
+        Rb = se3.as_matrix(self.T_world_base)[:3, :3]
+        n_w, d_w = Rb @ n, Rb @ d
+        p_touch = self._tip_world()
+        R = self.data.site_xmat[self._site].reshape(3, 3).copy()
+        press = -cfg.press_force * n_w
+        self.detector.set_phase("slide")
+
+        def target(s):
+            # along n the target follows the tip, so that the impedance adds nothing there and
+            # the pressing force is the feed-forward alone
+            return p_touch + s * d_w + ((self._tip_world() - p_touch) @ n_w) * n_w
+
+        for _ in range(int(_PRESS_HOLD / cfg.timestep)):
+            self._step(target(0.0), R, q_posture, "slide", press)
+        steps = int(np.ceil(cmd.max_slide / cfg.slide_speed / cfg.timestep))
+        for k in range(1, steps + 1):
+            self._step(target(k / steps * cmd.max_slide), R, q_posture, "slide", press)
+            if self.detector.lost or (self._tip_world() - p_touch) @ n_w < -_MAX_DROP:
+                return
+
+    def _retract(self, n: np.ndarray) -> None:
+        """Lift along n by 5 cm (Cartesian), then home in joint space via a point 10 cm further
+        out. Contacts are not checked on the way back (the way in was free); the force limit is."""
+        robot = self.robot
+        q_now = self._q()
+        T_now = robot.fk(q_now)
+        T_up = np.concatenate([T_now[:3] + 0.05 * n, T_now[3:]])
+        self.detector.begin(self.detector.action, self.detector.spacing)  # nothing more is observed
+        try:
+            self._move_cartesian(T_now, T_up, q_now, 0.05, "retract", False)
+            path = self._joint_path([robot.fk(self._q()), np.concatenate([T_up[:3] + 0.1 * n, T_up[3:]]),
+                                     robot.T_base_home], self._q())
+            if path is None:  # no continuous Cartesian way back: straight in joint space
+                path = np.stack([self._q(), robot.q_neutral])
+            else:
+                path = np.concatenate([path, robot.q_neutral[None]])
+            self._move_joints(path, self.config.transit_speed, "retract", False)
+        except _Abort as exc:
+            log.warning("action %d: retract: %s", self.detector.action, exc)
