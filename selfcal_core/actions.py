@@ -169,13 +169,16 @@ def plan_slide(
     config: ActionConfig,
     T_base_home: np.ndarray | None = None,
     margin: float = 0.0,
+    arm_clearance_of: Callable[[np.ndarray], float] | None = None,
 ) -> tuple[SlideCommand | None, str]:
     """The candidate as a sliding action under the estimate T_world_base, or (None, reason).
 
     ik(T_base_ee, q_seed) -> q or None; clearance_of(T_base_ee (K, 7)) -> (K,) distances from
     the hand to the object under the estimate (m). With T_base_home, the transit from home to
     the start must be clear too. `margin` (m) is added to the clearance of the start and the
-    transit: what the estimate's own uncertainty may hide."""
+    transit: what the estimate's own uncertainty may hide. arm_clearance_of(q) -> distance (m)
+    from the arm's other links to the object: the start and the contact must leave the arm clear
+    (reaching under a table top, the forearm would hit its edge)."""
     T_base_world = se3.inverse(T_world_base)
     r = se3.transform_points(T_base_world, r_world)
     n = se3.quat_rotate(T_base_world[3:], n_world)
@@ -201,6 +204,10 @@ def plan_slide(
             continue
         q_contact = ik(ee_pose_for_tip(r, q, tip_ee), q_start)
         if q_contact is None:
+            continue
+        if arm_clearance_of is not None and min(arm_clearance_of(q_start), arm_clearance_of(q_contact)) < (
+                config.clearance + margin):
+            reason = "arm blocked"
             continue
         # slide: shorten it before anything the hand would run into (a wall, a board above)
         steps = np.arange(1, int(config.max_slide / 0.01) + 1) * 0.01
@@ -301,8 +308,12 @@ class ActionSelector:
         raise RuntimeError(f"no feasible contact candidate found after checking {self.tried}")
 
     def report(self, candidate: int, status: str) -> None:
-        """What the driver made of the candidate's action: one that was aborted or refused is not
+        """What the driver made of the candidate's action. One that was aborted or refused is not
         chosen again soon (its place looked free under the estimate but was not, or could not be
-        reached)."""
+        reached). A miss counts once for every candidate within 3 cm: under a spread posterior the
+        mean estimate keeps predicting that surface where the particles now say it is not, and
+        the arm would go back to the same place."""
         if status.startswith(("aborted", "refused")):
             self.failures[candidate] += 2
+        elif status.startswith("missed"):
+            self.failures[np.linalg.norm(self.c.r - self.c.r[candidate], axis=1) < 0.03] += 1

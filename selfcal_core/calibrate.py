@@ -151,9 +151,15 @@ class Planner:
             std = np.sqrt(np.diag(covariance))
             margin = float(min(0.01, std[:3].max() + 0.5 * std[3:].max()))
 
+        arm_clearance = None
+        if s.sdf is not None:  # (with the exact mesh distances of sdf.exact the arm is not checked)
+            def arm_clearance(q):
+                return float(s.sdf.sample(se3.transform_points(est, s.robot.arm_points_base(q))).min())
+
         def feasible(i, slide_world):
             plan, _ = plan_slide(self.action, c.r[i], c.n[i], slide_world, est, self._ik, clearance, s.robot.tip_ee,
-                                 s.robot.config.approach_axis_ee, s.config.actions, s.robot.T_base_home, margin)
+                                 s.robot.config.approach_axis_ee, s.config.actions, s.robot.T_base_home, margin,
+                                 arm_clearance)
             return plan
 
         # candidates beyond the arm's reach from the estimated base are not worth an IK solve

@@ -210,7 +210,8 @@ class MujocoTouchDriver:
         self._Kq, self._Dq = kq, 2.0 * np.sqrt(kq * 0.3)  # ~0.3 kg m^2 reflected inertia per joint
         self.data.qpos[self._qadr] = robot.q_neutral
         mujoco.mj_forward(m, self.data)
-        self._hold(0.3, "idle")  # settle under the controller
+        self._hold(0.3, "tare")  # settle under the controller; the sensor's offset is tared
+        self._hold(0.01, "idle")
 
     # --- the controller -------------------------------------------------------------------
     def _world(self, T_base_ee: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -342,17 +343,18 @@ class MujocoTouchDriver:
     def _transit_path(self, cmd: SlideCommand, T_start: np.ndarray, n: np.ndarray) -> np.ndarray | None:
         """Joint path from home to the action's start: along the planner's Cartesian waypoints
         where the arm can follow them continuously, else in joint space between IK solutions of
-        the waypoints (near joint limits a straight Cartesian line may not exist)."""
+        the waypoints (near joint limits a straight Cartesian line may not exist), else straight
+        in joint space to the start (the point behind it may be out of reach)."""
         robot = self.robot
         way = transit_waypoints(robot.T_base_home, T_start, n)
         path = self._joint_path(way, robot.q_neutral)
         if path is not None:
             return path
         q_start = cmd.q_start if cmd.q_start is not None else robot.ik(T_start, None)
-        q_pre = None if q_start is None else robot.ik(way[1], q_start)
-        if q_pre is None:
+        if q_start is None:
             return None
-        return np.stack([robot.q_neutral, q_pre, q_start])
+        q_pre = robot.ik(way[1], q_start)
+        return np.stack([robot.q_neutral, q_start] if q_pre is None else [robot.q_neutral, q_pre, q_start])
 
     def _move_joints(self, path: np.ndarray, speed: float, phase: str, stop_on_contact: bool) -> bool:
         """Track a joint path (joint impedance), timed so that the tip moves at about `speed`;

@@ -69,6 +69,9 @@ class RobotModel:
     package_dirs: tuple[str, ...] = ()
     payload_mass: float = 0.0  # kg of ee_links (below a wrist F/T sensor), from the URDF
     payload_com_ee: np.ndarray = field(default_factory=lambda: np.zeros(3))  # (3,) m, its centre of mass
+    # surface samples of the arm's moving links (not the end effector): (joint index, (P, 3)
+    # points in that joint's frame), for the planner's check that the arm clears the object
+    arm_points: tuple = ()
     _rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
 
     @property
@@ -113,7 +116,7 @@ class RobotModel:
         mass, com = _payload(full, q_ref, config.ee_frame, config.ee_links, urdf)
         robot = RobotModel(config, model, data, ee_id, ee_mesh, cloud, lo, hi, q0,
                            tip_point(ee_mesh, config.approach_axis_ee), np.zeros(7), urdf, tuple(package_dirs),
-                           mass, com)
+                           mass, com, _arm_points(model, collision, config.ee_links, urdf))
         robot.T_base_home = robot.fk(q0)  # fk needs the assembled model
         return robot
 
@@ -136,6 +139,14 @@ class RobotModel:
         pin.framesForwardKinematics(self.model, self.data, np.asarray(q, dtype=np.float64))
         M = self.data.oMf[self.ee_frame_id]
         return M.rotation.copy(), M.translation.copy()
+
+    def arm_points_base(self, q: np.ndarray) -> np.ndarray:
+        """(P, 3) surface samples of the arm's links (end effector excluded) at q, base frame, m."""
+        import pinocchio as pin
+
+        pin.forwardKinematics(self.model, self.data, np.asarray(q, dtype=np.float64))
+        out = [pts @ self.data.oMi[j].rotation.T + self.data.oMi[j].translation for j, pts in self.arm_points]
+        return np.concatenate(out) if out else np.zeros((0, 3))
 
     def ik(
         self,
@@ -199,6 +210,22 @@ def _payload(full, q_ref, ee_frame: str, ee_links, urdf: str) -> tuple[float, np
         mass += m
         moment += m * (T_ee_link.rotation @ c_link + T_ee_link.translation)
     return mass, (moment / mass if mass > 0 else np.zeros(3))
+
+
+def _arm_points(model, collision, ee_links, urdf: str, per_link: int = 80) -> tuple:
+    """Even samples of the collision geometry of links moved by the second joint onwards (the
+    base and the first link sit where the robot was put), except the end effector's."""
+    out = []
+    for g in collision.geometryObjects:
+        if model.frames[g.parentFrame].name in ee_links or g.parentJoint < 2:
+            continue
+        try:
+            mesh = _geometry_mesh(g, urdf)
+        except ValueError:
+            continue  # an unsupported shape only weakens the check
+        pts = sample_even_points(mesh, per_link, seed=0, oversample=10)
+        out.append((int(g.parentJoint), pts @ g.placement.rotation.T + g.placement.translation))
+    return tuple(out)
 
 
 def _geometry_mesh(geom, urdf: str) -> trimesh.Trimesh:

@@ -116,3 +116,44 @@ def test_config_file_errors(tmp_path):
     p.write_text("[filter\n")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_config(str(p))
+
+
+@pytest.mark.parametrize("name", sorted(BUILTIN_OBJECTS))
+def test_builtin_convex_parts_are_convex_and_make_up_the_object(name):
+    """The parts the physics collides with: each convex, their union the estimator's mesh."""
+    from selfcal_core.objects import manifold_to_trimesh, union
+
+    obj = BUILTIN_OBJECTS[name]
+    parts = obj.convex_parts()
+    for p in parts:
+        assert p.is_watertight and np.isclose(p.volume, p.convex_hull.volume, rtol=1e-6)
+    mesh = obj.mesh()
+    assert np.isclose(manifold_to_trimesh(union(obj.build())).volume, mesh.volume, rtol=1e-9)
+    # every point of the parts' surfaces lies on or inside the object: none bulges out
+    pts = np.concatenate([trimesh.sample.sample_surface(p, 300, seed=0)[0] for p in parts])
+    assert trimesh.proximity.signed_distance(mesh, pts).min() > -1e-4
+
+
+def test_placed_parts_follow_their_object_and_user_meshes_get_a_decomposition(tmp_path):
+    from selfcal_core.config import SdfConfig
+    from selfcal_core.environment import collision_parts
+
+    T = se3.pose_from_xyz_rpy([0.9, 0.1, 0.0, 0.0, 0.0, 0.3])
+    env = load_environment([("nightstand", T)])
+    assert len(env.convex_parts) == len(BUILTIN_OBJECTS["nightstand"].convex_parts())
+    lo = np.min([p.bounds[0] for p in env.convex_parts], axis=0)
+    hi = np.max([p.bounds[1] for p in env.convex_parts], axis=0)
+    np.testing.assert_allclose([lo, hi], env.mesh.bounds, atol=1e-9)
+    # a user's L-shaped mesh: no exact parts, CoACD splits it into convex pieces near its surface
+    top = trimesh.creation.box(extents=(0.6, 0.4, 0.05), transform=trimesh.transformations.translation_matrix((0, 0, 0.7)))
+    leg = trimesh.creation.box(extents=(0.05, 0.4, 0.7), transform=trimesh.transformations.translation_matrix((0.275, 0, 0.35)))
+    path = tmp_path / "l.stl"
+    trimesh.boolean.union([top, leg], engine="manifold").export(path)
+    user = load_environment([(str(path), se3.IDENTITY)])
+    assert user.convex_parts == ()
+    parts = collision_parts(user, SdfConfig(cache_dir=str(tmp_path / "cache")))
+    assert len(parts) >= 2 and all(p.is_convex for p in parts)
+    pts = np.concatenate([trimesh.sample.sample_surface(p, 300, seed=0)[0] for p in parts])
+    assert trimesh.proximity.signed_distance(user.mesh, pts).min() > -0.01
+    again = collision_parts(user, SdfConfig(cache_dir=str(tmp_path / "cache")))  # from the cache
+    assert len(again) == len(parts) and np.allclose(again[0].vertices, parts[0].vertices)

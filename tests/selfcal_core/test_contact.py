@@ -1,0 +1,178 @@
+"""The contact detector on recorded synthetic streams: a hand at a fixed or slowly moving
+posture, the sensor reading its weight, a bias, noise, and an external force profile."""
+
+import numpy as np
+import pytest
+
+from selfcal_core.config import ContactConfig, RobotConfig
+from selfcal_core.contact import ContactDetector, RobotState
+from selfcal_core.robot import RobotModel
+
+RATE = 1000.0
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return RobotModel.load(RobotConfig())
+
+
+def stream(robot, f_ext_ee, q=None, bias=(0.5, -0.8, 1.2, 0.01, -0.02, 0.0), noise=0.3, seed=0):
+    """RobotState samples at 1 kHz: weight (from the URDF payload) + bias + noise + f_ext_ee
+    ((K, 3) N, in the ee frame); q (K, nq) or fixed at the home posture."""
+    rng = np.random.default_rng(seed)
+    K = len(f_ext_ee)
+    q = np.repeat(robot.q_neutral[None], K, axis=0) if q is None else q
+    out = []
+    for k in range(K):
+        R, _ = robot.fk_rotation_translation(q[k])
+        f_w = robot.payload_mass * (R.T @ np.array([0.0, 0.0, -9.81])) + f_ext_ee[k]
+        wrench = np.concatenate([f_w, np.cross(robot.payload_com_ee, f_w)]) + np.asarray(bias)
+        wrench[:3] += rng.normal(scale=noise, size=3)
+        out.append(RobotState(k / RATE, q[k], np.zeros(robot.nq), np.zeros(robot.nq), wrench))
+    return out
+
+
+def run(det, samples, phases):
+    """phases: list of (first sample index, phase name). Returns the contact state per sample."""
+    starts = dict(phases)
+    states = []
+    for k, s in enumerate(samples):
+        if k in starts:
+            det.set_phase(starts[k])
+        states.append(det.update(s))
+    return np.array(states)
+
+
+def test_noise_only_gives_no_contact_and_the_tare_removes_the_bias(robot):
+    cfg = ContactConfig()
+    f = np.zeros((3000, 3))
+    # a bias above the threshold: without the tare it would read as contact
+    samples = stream(robot, f, bias=(4.0, 0.0, 0.0, 0.0, 0.0, 0.0), noise=0.5)
+    det = ContactDetector(robot, cfg)
+    det.begin(1, 0.01)
+    states = run(det, samples, [(0, "tare"), (200, "approach")])
+    assert not states.any()
+    assert det.finish("missed").contact.sum() == 0
+    untared = ContactDetector(robot, cfg)
+    untared.begin(1, 0.01)
+    assert run(untared, samples, [(0, "approach")]).any()
+
+
+def test_step_is_detected_after_the_filter_and_debounce_delay(robot):
+    cfg = ContactConfig()
+    f = np.zeros((1500, 3))
+    f[1000:, 2] = -10.0  # a 10 N push along -z_ee at t = 1 s
+    det = ContactDetector(robot, cfg)
+    det.begin(1, 0.01)
+    states = run(det, stream(robot, f), [(0, "tare"), (200, "approach")])
+    onset = int(np.argmax(states))
+    assert not states[:1000].any()
+    # the low-pass reaches 3 N of 10 N after tau ln(10/7) = 11 ms, plus 8 ms of debouncing
+    assert 1000 + 12 <= onset <= 1000 + 35, onset
+    ev = det.finish("touched")
+    assert ev.contact.tolist() == [1] and np.allclose(ev.q[0], robot.q_neutral)
+
+
+def test_ramp_is_detected_where_the_filtered_force_crosses_the_threshold(robot):
+    cfg = ContactConfig()
+    K = 2000
+    f = np.zeros((K, 3))
+    f[500:, 0] = np.linspace(0.0, 15.0, K - 500)  # 10 N/s from t = 0.5 s
+    det = ContactDetector(robot, cfg)
+    det.begin(1, 0.01)
+    states = run(det, stream(robot, f, noise=0.05), [(0, "tare"), (200, "approach")])
+    onset = int(np.argmax(states))
+    # 3 N at t = 0.8 s, the filter lags a ramp by tau = 30 ms, then 8 ms debounce
+    expected = 500 + 300 + 30 + 8
+    assert abs(onset - expected) <= 10, (onset, expected)
+
+
+def test_chattering_contact_stays_one_contact_and_a_release_is_a_loss(robot):
+    """Sliding contact that makes and breaks at 90 Hz (mean 5 N) is one contact; when the force
+    goes away for good the detector reports the loss once."""
+    cfg = ContactConfig()
+    K = 3000
+    t = np.arange(K) / RATE
+    fz = np.where(np.sin(2 * np.pi * 90 * t) > 0, 10.0, 0.0)
+    fz[:300] = 0.0
+    fz[2500:] = 0.0
+    f = np.stack([np.zeros(K), np.zeros(K), -fz], axis=1)
+    det = ContactDetector(robot, cfg)
+    det.begin(1, 0.01)
+    states = run(det, stream(robot, f), [(0, "tare"), (200, "approach"), (700, "slide")])
+    assert states[400:2500].all()
+    assert not states[2600:].any()
+    ev = det.finish("touched")
+    assert ev.contact.tolist() == [1, 0]  # the touch, then the loss (the hand did not move)
+    assert det.lost
+
+
+def test_slide_events_are_spaced_by_the_tips_displacement(robot):
+    """Events every 1 cm of tip travel, whatever the encoder noise adds to the path length."""
+    cfg = ContactConfig()
+    K = 4000
+    q = np.repeat(robot.q_neutral[None], K, axis=0)
+    q[1000:, 0] += np.linspace(0.0, 0.25, K - 1000)  # joint 1 turns: the tip moves on an arc
+    q += np.random.default_rng(3).normal(scale=2e-4, size=q.shape)  # noise: 5 m of path length
+    f = np.zeros((K, 3))
+    f[600:, 2] = -5.0
+    det = ContactDetector(robot, cfg)
+    det.begin(2, 0.01)
+    run(det, stream(robot, f, q=q), [(0, "tare"), (300, "approach"), (1000, "slide")])
+    ev = det.finish("touched")
+    tips = np.stack([p + R @ robot.tip_ee for R, p in map(robot.fk_rotation_translation, ev.q)])
+    steps = np.linalg.norm(np.diff(tips[1:], axis=0), axis=1)
+    R0, p0 = robot.fk_rotation_translation(robot.q_neutral)
+    R1, p1 = robot.fk_rotation_translation(robot.q_neutral + 0.25 * np.eye(robot.nq)[0])  # without noise
+    chord = np.linalg.norm((p1 + R1 @ robot.tip_ee) - (p0 + R0 @ robot.tip_ee))
+    assert ev.contact.tolist() == [1] * len(ev.contact)
+    assert len(ev.contact) - 1 == int(chord / 0.01)  # one per full centimetre of the arc
+    assert np.all(np.abs(steps - 0.01) < 0.0015), steps
+
+
+def test_a_miss_reports_no_contact_over_the_last_stretch_of_the_approach(robot):
+    cfg = ContactConfig(miss_window=0.05)
+    K = 6000
+    q = np.repeat(robot.q_neutral[None], K, axis=0)
+    q[500:, 3] += np.linspace(0.0, 0.4, K - 500)  # the elbow opens: the tip travels ~15 cm
+    det = ContactDetector(robot, cfg)
+    det.begin(3, 0.01)
+    run(det, stream(robot, np.zeros((K, 3)), q=q), [(0, "tare"), (500, "approach")])
+    ev = det.finish("missed")
+    tips = np.stack([p + R @ robot.tip_ee for R, p in map(robot.fk_rotation_translation, ev.q)])
+    R, p = robot.fk_rotation_translation(q[-1])
+    end = p + R @ robot.tip_ee
+    assert ev.status == "missed" and ev.contact.sum() == 0
+    assert len(ev.contact) >= 2
+    assert np.all(np.linalg.norm(tips - end, axis=1) < 0.05 + 0.021)  # within the window (+ one spacing)
+    assert np.all(np.linalg.norm(np.diff(tips, axis=0), axis=1) > 0.015)  # every 2 spacings
+
+
+def test_overload_is_a_contact_at_once(robot):
+    cfg = ContactConfig()
+    f = np.zeros((800, 3))
+    f[500:, 1] = 400.0  # a hard hit: the filtered force passes 30 N within ~3 ms
+    det = ContactDetector(robot, cfg)
+    det.begin(1, 0.01)
+    states = run(det, stream(robot, f), [(0, "tare"), (200, "transit")])
+    k = int(np.argmax(states))
+    assert det.overload and det.collided
+    assert 500 < k < 500 + 8  # before the debounce would have let it through
+
+
+def test_transit_tolerates_the_hands_inertia(robot):
+    cfg = ContactConfig()
+    f = np.zeros((1500, 3))
+    f[500:1000, 0] = 5.0  # above the contact threshold, below the transit one
+    det = ContactDetector(robot, cfg)
+    det.begin(1, 0.01)
+    assert not run(det, stream(robot, f), [(0, "tare"), (200, "transit")]).any()
+
+
+def test_config_errors_quote_the_value():
+    with pytest.raises(ValueError, match="contact.off_threshold = 5.0"):
+        ContactConfig(off_threshold=5.0)
+    with pytest.raises(ValueError, match="contact.force_limit"):
+        ContactConfig(force_limit=2.0)
+    with pytest.raises(ValueError, match="phase 'pressing'"):
+        ContactDetector.__new__(ContactDetector).set_phase("pressing")

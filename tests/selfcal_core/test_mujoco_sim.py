@@ -1,0 +1,109 @@
+"""The MuJoCo driver on the table at its default placement: touches, slides, edges, the force
+limit and refusals, judged against the true geometry (table top at z = 0.75 m, its side edge at
+y = +0.40 m, its front face at x = -0.60 m)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from selfcal_core import se3
+from selfcal_core.actions import SlideCommand, hand_quat
+from selfcal_core.config import CalibrationConfig
+from selfcal_core.environment import load_environment
+from selfcal_core.mujoco_sim import MujocoTouchDriver
+from selfcal_core.objects import BUILTIN_OBJECTS
+from selfcal_core.robot import RobotModel
+
+T_TRUE = BUILTIN_OBJECTS["table"].default_T_world_base
+CFG = CalibrationConfig()
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return RobotModel.load(CFG.robot)
+
+
+@pytest.fixture(scope="module")
+def env():
+    return load_environment([("table", se3.IDENTITY)])
+
+
+def make_driver(robot, env, **mujoco):
+    return MujocoTouchDriver(robot, env, T_TRUE, dataclasses.replace(CFG.mujoco, **mujoco), CFG.contact, CFG.sdf,
+                             seed=4)
+
+
+@pytest.fixture(scope="module")
+def driver(robot, env):
+    return make_driver(robot, env)
+
+
+def command(robot, r_world, n_world, slide_world, action=1, max_slide=0.08):
+    T_base_world = se3.inverse(T_TRUE)
+    r = se3.transform_points(T_base_world, np.asarray(r_world, dtype=float))
+    n = se3.quat_rotate(T_base_world[3:], np.asarray(n_world, dtype=float))
+    d = se3.quat_rotate(T_base_world[3:], np.asarray(slide_world, dtype=float))
+    q = hand_quat(np.asarray(robot.config.approach_axis_ee), n, d, 0.0)
+    return SlideCommand(action, r, n, d, q, 0.12, 0.2, max_slide, 0.01)
+
+
+def tips_world(robot, q):
+    return np.stack([se3.transform_points(T_TRUE, p + R @ robot.tip_ee)
+                     for R, p in map(robot.fk_rotation_translation, q)])
+
+
+def test_scene_collides_with_the_exact_parts_and_the_arm_rests_free(driver, env):
+    m = driver.model
+    env_body = m.body("environment").id
+    assert np.sum(m.geom_bodyid == env_body) == len(env.convex_parts) == 9
+    assert driver.data.ncon == 0  # at home: no self-contact, no contact with the table
+    assert driver.detector.force < 1.0  # the hand's weight is compensated
+
+
+def test_single_touch_finds_the_table_top(driver, robot):
+    ev = driver.execute(command(robot, [-0.45, 0.0, 0.75], [0, 0, 1], [-1, 0, 0], max_slide=0.03))
+    assert ev.status == "touched"
+    assert ev.contact[0] == 1
+    tip = tips_world(robot, ev.q[:1])[0]
+    assert abs(tip[2] - 0.75) < 0.003, tip
+    assert np.linalg.norm(tip[:2] - [-0.45, 0.0]) < 0.005
+    assert driver.last.max_true_force_n < CFG.contact.force_limit
+
+
+def test_slide_keeps_contact_on_the_face_and_reports_the_edge(driver, robot):
+    ev = driver.execute(command(robot, [-0.45, 0.33, 0.75], [0, 0, 1], [0, 1, 0], action=2))
+    tips = tips_world(robot, ev.q)
+    assert ev.status == "touched"
+    assert ev.contact[:-1].all() and ev.contact[-1] == 0, ev.contact
+    assert len(ev.contact) >= 7  # the touch, then one per cm up to the edge 7 cm away
+    assert np.all(np.abs(tips[:-1, 2] - 0.75) < 0.003)
+    assert np.all(np.abs(np.diff(tips[:-1, 1]) - 0.01) < 0.002)  # 1 cm apart along the slide
+    assert 0.395 < tips[-1, 1] < 0.43  # contact lost just past the edge
+
+
+def test_force_limit_aborts_an_action_commanded_into_a_wall(robot, env):
+    fast = make_driver(robot, env, approach_speed=0.3)
+    ev = fast.execute(command(robot, [-0.6, 0.0, 0.73], [-1, 0, 0], [0, 1, 0]))
+    assert ev.status.startswith("aborted: force limit"), ev.status
+    assert ev.contact.tolist()[-1] == 1  # the hit itself is observed
+    assert abs(tips_world(robot, ev.q[-1:])[0][0] + 0.6) < 0.005
+    # the arm backed off and went home: the next, gentle action works
+    ok = fast.execute(dataclasses.replace(command(robot, [-0.45, 0.0, 0.75], [0, 0, 1], [-1, 0, 0], 2,
+                                                  max_slide=0.02)))
+    assert fast.stats()["max_contact_force_n"] > CFG.contact.force_limit
+    assert ok.contact[0] == 1 or ok.status == "touched"
+
+
+def test_unreachable_commands_are_refused_before_moving(driver, robot):
+    t0 = driver.sim_time_s
+    ev = driver.execute(command(robot, [1.5, 0.0, 0.75], [0, 0, 1], [1, 0, 0], action=3))
+    assert ev.status.startswith("refused"), ev.status
+    assert ev.count == 0 and driver.sim_time_s == t0
+
+
+def test_stats_report_simulated_time_and_forces(driver):
+    s = driver.stats()
+    assert s["sim_time_s"] > 10.0
+    assert 0.0 < s["max_contact_force_n"] < CFG.contact.force_limit
+    assert s["max_true_contact_force_n"] > 0.0
