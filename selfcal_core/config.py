@@ -231,7 +231,7 @@ class ContactConfig:
     def __post_init__(self):
         _positive(self, "on_threshold", "off_threshold", "lowpass_tau", "tare_time", "miss_window", "force_limit")
         _check(self.force_limit > max(self.on_threshold, self.transit_threshold), "contact.force_limit",
-               self.force_limit, f"> contact.on_threshold and contact.transit_threshold")
+               self.force_limit, "> contact.on_threshold and contact.transit_threshold")
         _positive(self, "transit_threshold")
         _check(self.off_threshold < self.on_threshold, "contact.off_threshold", self.off_threshold,
                f"< contact.on_threshold ({self.on_threshold})")

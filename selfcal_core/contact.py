@@ -15,7 +15,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import se3
 from .config import ContactConfig
 from .kinematic_sim import ContactEvents
 from .robot import RobotModel

@@ -361,7 +361,9 @@ class MujocoTouchDriver:
         then settle. Returns True if it stopped on a contact."""
         cfg = self.config
         tips = np.stack([self.robot.fk_rotation_translation(q)[1] for q in path])
-        seg = np.maximum(np.linalg.norm(np.diff(tips, axis=0), axis=1), np.max(np.abs(np.diff(path, axis=0)), axis=1) * 0.2)
+        # segment lengths: the tip's travel, or the joints' at 0.2 m of lever where the tip barely moves
+        seg = np.maximum(np.linalg.norm(np.diff(tips, axis=0), axis=1),
+                         np.max(np.abs(np.diff(path, axis=0)), axis=1) * 0.2)
         t_knots = np.concatenate([[0.0], np.cumsum(seg / speed)])
         total = max(t_knots[-1], 0.05)
         steps = int(np.ceil(total / cfg.timestep))

@@ -159,7 +159,8 @@ def _calibrate(args) -> int:
         f"({result['contacts_per_action']:.1f} contacts/action, {result['wall_time_s']:.0f} s): "
         f"error {result['translation_error_m'] * 100:.2f} cm, {result['rotation_error_rad']:.4f} rad")
     if "sim_time_s" in result:
-        say(f"simulated {result['sim_time_s']:.0f} s ({result['sim_time_s'] / max(1, result['actions']):.1f} s per action); "
+        per_action = result["sim_time_s"] / max(1, result["actions"])
+        say(f"simulated {result['sim_time_s']:.0f} s ({per_action:.1f} s per action); "
             f"largest measured contact force {result['max_contact_force_n']:.1f} N "
             f"(limit {config.contact.force_limit:g} N)")
     say(f"estimate T_world_base xyz {np.round(result['estimate']['xyz'], 4).tolist()} "

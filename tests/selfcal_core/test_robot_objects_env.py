@@ -145,8 +145,9 @@ def test_placed_parts_follow_their_object_and_user_meshes_get_a_decomposition(tm
     hi = np.max([p.bounds[1] for p in env.convex_parts], axis=0)
     np.testing.assert_allclose([lo, hi], env.mesh.bounds, atol=1e-9)
     # a user's L-shaped mesh: no exact parts, CoACD splits it into convex pieces near its surface
-    top = trimesh.creation.box(extents=(0.6, 0.4, 0.05), transform=trimesh.transformations.translation_matrix((0, 0, 0.7)))
-    leg = trimesh.creation.box(extents=(0.05, 0.4, 0.7), transform=trimesh.transformations.translation_matrix((0.275, 0, 0.35)))
+    at = trimesh.transformations.translation_matrix
+    top = trimesh.creation.box(extents=(0.6, 0.4, 0.05), transform=at((0, 0, 0.7)))
+    leg = trimesh.creation.box(extents=(0.05, 0.4, 0.7), transform=at((0.275, 0, 0.35)))
     path = tmp_path / "l.stl"
     trimesh.boolean.union([top, leg], engine="manifold").export(path)
     user = load_environment([(str(path), se3.IDENTITY)])

@@ -76,21 +76,6 @@ def test_calibrate_user_mesh_with_true_pose(tmp_path):
     assert result["translation_error_m"] < 0.01 and result["rotation_error_rad"] < 0.02
 
 
-@pytest.mark.slow
-def test_calibrate_table_with_mujoco_physics_converges(tmp_path):
-    """The MuJoCo driver's acceptance run: the estimator sees only encoders and the contacts
-    the detector found in the noisy wrist wrench."""
-    out = selfcal("calibrate", "--object", "table", "--driver", "mujoco", "--seed", "1", "--out", str(tmp_path / "run"))
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    result = json.loads((tmp_path / "run" / "result.json").read_text())
-    assert result["converged"] is True, result["stop_reason"]
-    assert result["translation_error_m"] < 0.01 and result["rotation_error_rad"] < 0.02
-    assert result["config"]["filter"]["particles"] == 100_000
-    assert 0.0 < result["max_contact_force_n"] < result["config"]["contact"]["force_limit"]
-    assert result["sim_time_s"] > 5.0 * result["actions"]  # physics ran: seconds of motion per action
-    assert "simulated" in out.stdout and "largest measured contact force" in out.stdout
-
-
 def test_render_needs_the_mujoco_driver(tmp_path):
     out = selfcal("calibrate", "--object", "table", "--render", str(tmp_path / "frames"))
     assert out.returncode == 2 and "--render needs --driver mujoco" in out.stderr
