@@ -16,7 +16,7 @@ import trimesh
 
 from . import se3
 from .config import ActionConfig, SdfConfig
-from .environment import Environment, cache_dir
+from .environment import Environment, cache_dir, save_cache
 
 __all__ = ["ActionSelector", "Candidates", "SlideCommand", "make_candidates", "plan_slide"]
 
@@ -80,10 +80,7 @@ def make_candidates(env: Environment, config: ActionConfig, sdf_config: SdfConfi
     r, n, lab = closest[idx], normals[idx], pool_label[idx]
     used, lab = np.unique(lab, return_inverse=True)
     centroid = np.stack([r[lab == s].mean(axis=0) for s in range(len(used))])
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    tmp = path + f".tmp{os.getpid()}.npz"
-    np.savez(tmp, r=r, n=n, segment=lab, segment_centroid=centroid)
-    os.replace(tmp, path)
+    save_cache(path, r=r, n=n, segment=lab, segment_centroid=centroid)
     log.info("%d contact candidates on %d convex segments of %s", len(r), len(used), env.name)
     return Candidates(r, n, lab, centroid)
 

@@ -18,7 +18,8 @@ from . import se3
 from .config import SdfConfig
 from .sdf import SdfGrid
 
-__all__ = ["Environment", "SdfGrid", "build_sdf", "collision_parts", "load_environment", "load_mesh_file"]
+__all__ = ["Environment", "SdfGrid", "build_sdf", "collision_parts", "load_environment", "load_mesh_file",
+           "save_cache"]
 
 log = logging.getLogger(__name__)
 
@@ -140,11 +141,8 @@ def collision_parts(env: Environment, config: SdfConfig) -> list[trimesh.Trimesh
     bulge = float(max(0.0, -trimesh.proximity.signed_distance(env.mesh, pts).min()))
     log.warning("%s: simulated with %d convex parts (CoACD) that bulge up to %.1f mm beyond the mesh",
                 env.name, len(hulls), bulge * 1e3)
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    tmp = path + f".tmp{os.getpid()}.npz"
     arrays = {f"v{i}": h.vertices for i, h in enumerate(hulls)} | {f"f{i}": h.faces for i, h in enumerate(hulls)}
-    np.savez(tmp, count=len(hulls), **arrays)
-    os.replace(tmp, path)
+    save_cache(path, count=len(hulls), **arrays)
     return hulls
 
 
@@ -163,6 +161,15 @@ def cache_dir(config: SdfConfig) -> str:
         return config.cache_dir
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return os.path.join(base, "selfcal")
+
+
+def save_cache(path: str, compressed: bool = False, **arrays) -> None:
+    """Write an npz cache file atomically (a temporary file renamed into place), so that a run
+    that is killed, or another process reading the cache, never sees half a file."""
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    tmp = path + f".tmp{os.getpid()}.npz"
+    (np.savez_compressed if compressed else np.savez)(tmp, **arrays)
+    os.replace(tmp, path)
 
 
 def build_sdf(env: Environment, config: SdfConfig, device: str = "cpu",
@@ -195,9 +202,6 @@ def build_sdf(env: Environment, config: SdfConfig, device: str = "cpu",
 
     log.info("building SDF of %s: %s nodes at %.1f mm", env.name, "x".join(map(str, shape)), res * 1e3)
     q = _quantize(compute_sdf_grid(env.mesh, origin, res, shape, config.truncation, device), config.truncation)
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    tmp = path + f".tmp{os.getpid()}.npz"
-    np.savez_compressed(tmp, q=q)
-    os.replace(tmp, path)
+    save_cache(path, compressed=True, q=q)
     # the quantized values either way, so that a cached and a fresh run are identical
     return SdfGrid(_dequantize(q, config.truncation), origin, res, config.truncation)
