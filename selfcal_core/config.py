@@ -229,10 +229,10 @@ class ContactConfig:
     gravity_base: tuple[float, float, float] = (0.0, 0.0, -9.81)  # m/s^2, the base mounted upright
 
     def __post_init__(self):
-        _positive(self, "on_threshold", "off_threshold", "lowpass_tau", "tare_time", "miss_window", "force_limit")
+        _positive(self, "on_threshold", "off_threshold", "transit_threshold", "lowpass_tau", "tare_time",
+                  "miss_window", "force_limit")
         _check(self.force_limit > max(self.on_threshold, self.transit_threshold), "contact.force_limit",
                self.force_limit, "> contact.on_threshold and contact.transit_threshold")
-        _positive(self, "transit_threshold")
         _check(self.off_threshold < self.on_threshold, "contact.off_threshold", self.off_threshold,
                f"< contact.on_threshold ({self.on_threshold})")
         for n in ("debounce_on", "debounce_off"):

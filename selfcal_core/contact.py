@@ -49,34 +49,28 @@ class ContactDetector:
         self.com_ee = np.asarray(config.payload_com_ee if config.payload_com_ee else robot.payload_com_ee, dtype=float)
         self.g_base = np.asarray(config.gravity_base, dtype=np.float64)
         self.bias = np.zeros(6)  # kept across actions until the next tare
-        self.action, self.spacing = 0, 0.01
+        self.force = 0.0  # filtered external force magnitude (N)
+        self.max_force = 0.0  # over this detector's life, tares excluded
+        self.begin(0, 0.01)
+
+    def begin(self, action: int, event_spacing: float) -> None:
+        self.action, self.spacing = action, float(event_spacing)
         self.phase = "idle"
         self.in_contact = False
-        self.force = 0.0  # filtered external force magnitude (N)
-        self.max_force = 0.0  # over this detector's life
-        self._reset()
-
-    def _reset(self) -> None:
         self._filtered = np.zeros(6)
         self._pending = 0.0  # how long the raw state has disagreed with the detected one (s)
         self._last_stamp: float | None = None
         self._tare: list[np.ndarray] = []
         self._q: list[np.ndarray] = []
         self._c: list[int] = []
-        self._last_tip: np.ndarray | None = None
-        self._travel = 0.0
+        self._last_tip: np.ndarray | None = None  # where the travel is measured from
+        self._travel_base = 0.0  # travel already done at _last_tip
         self._next_event = 0.0
         self._approach: list[tuple[float, np.ndarray]] = []  # (travel, q) every 2 spacings down
         self.touched = False
         self.collided = False  # a contact during transit
         self.lost = False  # contact lost during the slide
         self.overload = False  # the external force exceeded contact.force_limit
-
-    def begin(self, action: int, event_spacing: float) -> None:
-        self.action, self.spacing = action, float(event_spacing)
-        self.in_contact = False
-        self._reset()
-        self.phase = "idle"
 
     def set_phase(self, phase: str) -> None:
         if phase not in PHASES:
@@ -87,7 +81,7 @@ class ContactDetector:
             self.in_contact, self._pending = False, 0.0
         self.phase = phase
         self._tare = []
-        self._travel, self._last_tip = 0.0, None
+        self._last_tip, self._travel_base = None, 0.0
         self._next_event = self.spacing
 
     def external_wrench(self, s: RobotState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -110,15 +104,15 @@ class ContactDetector:
         self._last_stamp = s.stamp
         self._filtered += (dt / (cfg.lowpass_tau + dt)) * (w - self._filtered) if dt > 0 else 0.0
         self.force = float(np.linalg.norm(self._filtered[:3]))
-        self.max_force = max(self.max_force, self.force) if self.phase != "tare" else self.max_force
+        if self.phase != "tare":
+            self.max_force = max(self.max_force, self.force)
         on, off = cfg.on_threshold, cfg.off_threshold
         if self.phase == "transit":
             on, off = cfg.transit_threshold, cfg.transit_threshold * off / on
-        raw = self.force > (off if self.in_contact else on)
+        active = self.phase not in ("tare", "idle")  # no contacts while standing still to tare
+        raw = active and self.force > (off if self.in_contact else on)
         was = self.in_contact
-        if self.phase in ("tare", "idle"):
-            raw = False
-        if self.force > cfg.force_limit and self.phase not in ("tare", "idle"):
+        if active and self.force > cfg.force_limit:
             self.overload = True
             self.in_contact, self._pending = True, 0.0
         elif raw != self.in_contact:
@@ -131,8 +125,8 @@ class ContactDetector:
         # the slide: a path length would add up the encoder noise of every sample
         tip = p + R @ self.robot.tip_ee
         if self._last_tip is None:
-            self._last_tip, self._travel_base = tip, 0.0
-        self._travel = self._travel_base + float(np.linalg.norm(tip - self._last_tip))
+            self._last_tip = tip
+        travel = self._travel_base + float(np.linalg.norm(tip - self._last_tip))
         onset, loss = self.in_contact and not was, was and not self.in_contact
         q = np.asarray(s.q, dtype=np.float64)
         if self.phase == "transit" and onset:
@@ -142,14 +136,14 @@ class ContactDetector:
             if onset and not self.touched:
                 self.touched = True
                 self._emit(q, 1)
-            elif not self.touched and self._travel >= self._next_event:
-                self._approach.append((self._travel, q.copy()))
+            elif not self.touched and travel >= self._next_event:
+                self._approach.append((travel, q.copy()))
                 self._next_event += 2.0 * self.spacing
         elif self.phase == "slide" and not self.lost:
             if loss:
                 self.lost = True
                 self._emit(q, 0)
-            elif self._travel >= self._next_event:
+            elif travel >= self._next_event:
                 self._emit(q, int(self.in_contact))
                 self._last_tip, self._travel_base = tip, self._next_event
                 self._next_event += self.spacing

@@ -16,7 +16,8 @@ Scene choices (measured with MuJoCo 4.0.1):
   space under it.
 - 1 ms steps, implicitfast integration, elliptic friction cones. Sliding with the default
   contact stiffness chatters at ~90 Hz; friction 0.3, a softer solref (`mujoco.solref_timeconst`
-  0.02 s here) and the detector's 30 ms low-pass keep the measured normal force steady.
+  0.04 s: normal-force std 0.56 N while sliding, 6.3 N at 0.02 s) and the detector's 30 ms
+  low-pass keep the measured normal force steady.
 """
 
 from __future__ import annotations
@@ -152,7 +153,6 @@ class ActionLog:
 
     sim_time_s: float = 0.0
     max_true_force_n: float = 0.0
-    frames: int = 0
 
 
 class _Abort(Exception):
@@ -179,7 +179,6 @@ class MujocoTouchDriver:
         self._act = np.array([m.actuator(n).id for n in self.joints])
         self._ctrl_lo, self._ctrl_hi = m.actuator_ctrlrange[self._act].T
         self._site = m.site("tip").id
-        self._ft = m.site("ft").id
         self._sens_f = m.sensor_adr[m.sensor("ft_force").id]
         self._sens_t = m.sensor_adr[m.sensor("ft_torque").id]
         env_body = m.body("environment").id
@@ -241,8 +240,8 @@ class MujocoTouchDriver:
         F = self._K * e - self._D * (J @ dq)
         if force_w is not None:
             F[:3] += force_w
-        Jpinv = J.T @ np.linalg.solve(J @ J.T + self._eps6, np.eye(6))
-        null = self._eye_q - J.T @ Jpinv.T
+        # nullspace projector I - J^T (J J^T + eps)^-1 J (damped pseudo-inverse)
+        null = self._eye_q - J.T @ np.linalg.solve(J @ J.T + self._eps6, J)
         tau = J.T @ F + null @ (cfg.nullspace_stiffness * (q_posture - q) - 2.0 * np.sqrt(cfg.nullspace_stiffness) * dq)
         return self._advance(tau + d.qfrc_bias[self._dadr], phase)
 
@@ -408,7 +407,6 @@ class MujocoTouchDriver:
             os.makedirs(self.render_dir, exist_ok=True)
             PIL.Image.fromarray(self._renderer.render()).save(
                 os.path.join(self.render_dir, f"action{self.detector.action:03d}-{tag}.png"))
-            self.last.frames += 1
         except Exception as exc:  # no EGL/OSMesa here: rendering is optional
             log.warning("rendering disabled: %s", exc)
             self.render_dir = None
@@ -478,12 +476,14 @@ class MujocoTouchDriver:
 
     def _retract(self, n: np.ndarray) -> None:
         """Lift along n by 5 cm (Cartesian), then home in joint space via a point 10 cm further
-        out. Contacts are not checked on the way back (the way in was free); the force limit is."""
+        out. Neither contacts nor the force limits stop it (it moves away from the object, and the
+        way in was free); only the action's time limit does."""
         robot = self.robot
         q_now = self._q()
         T_now = robot.fk(q_now)
         T_up = np.concatenate([T_now[:3] + 0.05 * n, T_now[3:]])
-        self.detector.begin(self.detector.action, self.detector.spacing)  # nothing more is observed
+        # the action's events are out: the way home starts from a fresh detector state
+        self.detector.begin(self.detector.action, self.detector.spacing)
         try:
             self._move_cartesian(T_now, T_up, q_now, 0.05, "retract", False)
             path = self._joint_path([robot.fk(self._q()), np.concatenate([T_up[:3] + 0.1 * n, T_up[3:]]),
