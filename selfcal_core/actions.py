@@ -53,7 +53,7 @@ def make_candidates(env: Environment, config: ActionConfig, sdf_config: SdfConfi
     """Sample D candidates on the parts of the surface that each convex segment covers; cached
     with the SDF (keyed by mesh content and the segmentation parameters)."""
     key = hashlib.sha256(
-        f"cand1|{env.content_hash()}|{config.candidates}|{config.coacd_threshold}|{config.coacd_max_parts}|"
+        f"cand3|{env.content_hash()}|{config.candidates}|{config.coacd_threshold}|{config.coacd_max_parts}|"
         f"{config.floor_height}|{seed}".encode()
     ).hexdigest()[:20]
     path = os.path.join(cache_dir(sdf_config), f"candidates-{key}.npz")
@@ -64,7 +64,7 @@ def make_candidates(env: Environment, config: ActionConfig, sdf_config: SdfConfi
     rng = np.random.default_rng(seed)
     pool_r, pool_label = [], []
     for k, part in enumerate(parts):
-        pts, _ = trimesh.sample.sample_surface(part, 20 * config.candidates // max(1, len(parts)) + 200, seed=rng)
+        pts, _ = trimesh.sample.sample_surface(part, 40 * config.candidates // max(1, len(parts)) + 200, seed=rng)
         pool_r.append(pts)
         pool_label.append(np.full(len(pts), k))
     pool_r, pool_label = np.concatenate(pool_r), np.concatenate(pool_label)
@@ -76,7 +76,18 @@ def make_candidates(env: Environment, config: ActionConfig, sdf_config: SdfConfi
     keep &= ~((normals[:, 2] < -0.7) & (closest[:, 2] < config.floor_height + 0.02))
     if not np.any(keep):
         raise ValueError(f"no contact candidates found on {env.name}: is the mesh above actions.floor_height?")
-    idx = rng.permutation(np.nonzero(keep)[0])[: config.candidates]
+    # Area sampling would leave a thin face (a table top's 4 cm edge: 3% of its segment's area)
+    # almost without candidates although it is what constrains the direction along its normal:
+    # each planar facet gets candidates in proportion to sqrt(its area), its weight shared by
+    # its pool samples. A curved surface (facets of one triangle) stays uniform.
+    facet_of = np.arange(len(env.mesh.faces))
+    facet_area = env.mesh.area_faces.copy()
+    for k, (facet, area) in enumerate(zip(env.mesh.facets, env.mesh.facets_area)):
+        facet_of[facet], facet_area[facet] = len(facet_of) + k, area
+    pool = np.nonzero(keep)[0]
+    _, which, count = np.unique(facet_of[face[pool]], return_inverse=True, return_counts=True)
+    w = np.sqrt(facet_area[face[pool]]) / count[which]
+    idx = rng.choice(pool, size=min(config.candidates, len(pool)), replace=False, p=w / w.sum())
     r, n, lab = closest[idx], normals[idx], pool_label[idx]
     used, lab = np.unique(lab, return_inverse=True)
     centroid = np.stack([r[lab == s].mean(axis=0) for s in range(len(used))])

@@ -29,6 +29,7 @@ __all__ = [
     "Setup",
     "Verifier",
     "prepare",
+    "make_result",
     "pose_errors",
     "reach_radius",
     "run_calibration",
@@ -113,8 +114,8 @@ class Estimator:
 
 
 class Verifier:
-    def __init__(self, setup: Setup):
-        self.monitor = ConvergenceMonitor(setup.config.convergence, setup.config.filter)
+    def __init__(self, config: CalibrationConfig):
+        self.monitor = ConvergenceMonitor(config.convergence, config.filter)
 
     def handle(self, res: StepResult, d_e: np.ndarray, contact: np.ndarray) -> Verdict:
         return self.monitor.update(res.estimate, res.variance, d_e, contact)
@@ -201,7 +202,7 @@ def run_calibration(
     truth, when given, is only used for reporting errors."""
     cfg = setup.config
     t0 = time.perf_counter()
-    estimator, verifier, planner = Estimator(setup, T_world_base_guess, seed), Verifier(setup), Planner(setup, seed)
+    estimator, verifier, planner = Estimator(setup, T_world_base_guess, seed), Verifier(cfg), Planner(setup, seed)
     history: list[ActionRecord] = []
     converged, stop_reason = False, "max_actions"
     for _ in range(cfg.max_actions):
@@ -228,7 +229,18 @@ def run_calibration(
         if verdict.terminate:
             converged, stop_reason = True, "converged"
             break
-    est = estimator.estimate
+    result = make_result(cfg, history, T_world_base_guess, T_world_base_true, converged, stop_reason,
+                         time.perf_counter() - t0, setup.device, seed)
+    result.update(driver.stats())
+    return result
+
+
+def make_result(cfg: CalibrationConfig, history: list[ActionRecord], T_world_base_guess: np.ndarray,
+                T_world_base_true: np.ndarray | None, converged: bool, stop_reason: str, wall_time_s: float,
+                device: str, seed: int) -> dict:
+    """result.json of a run, from its action records (in one process or from the pipeline's
+    messages)."""
+    est = history[-1].estimate if history else np.asarray(T_world_base_guess)
     pose_json = lambda T: {"xyz": [float(x) for x in T[:3]], "quat_xyzw": [float(x) for x in T[3:]]}  # noqa: E731
     result = {
         "estimate": pose_json(est),
@@ -241,8 +253,8 @@ def run_calibration(
         "events_per_action": float(np.mean([h.events for h in history])) if history else 0.0,
         "converged": converged,
         "stop_reason": stop_reason,
-        "wall_time_s": time.perf_counter() - t0,
-        "device": setup.device,
+        "wall_time_s": wall_time_s,
+        "device": device,
         "particles": cfg.filter.particles,
         "seed": seed,
         "config": cfg.to_dict(),
@@ -259,5 +271,4 @@ def run_calibration(
     }
     if T_world_base_true is not None:
         result["translation_error_m"], result["rotation_error_rad"] = pose_errors(est, T_world_base_true)
-    result.update(driver.stats())
     return result

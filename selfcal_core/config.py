@@ -262,6 +262,7 @@ class MujocoConfig:
     # joint impedance for free-space moves (Franka's joint impedance example gains)
     joint_stiffness: tuple[float, ...] = (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0)  # N m/rad
     transit_speed: float = 0.25  # m/s in free space
+    near_speed: float = 0.05  # m/s over the transit's last leg, near the object, where an error of the estimate hits
     approach_speed: float = 0.02  # m/s along -n: a 5 cm/s impact peaks near 30 N
     slide_speed: float = 0.01  # m/s
     press_force: float = 4.0  # N along -n while sliding
@@ -278,7 +279,7 @@ class MujocoConfig:
 
     def __post_init__(self):
         _positive(self, "timestep", "solref_timeconst", "impratio", "stiffness_trans", "stiffness_rot",
-                  "damping_ratio", "transit_speed", "approach_speed", "slide_speed", "press_force",
+                  "damping_ratio", "transit_speed", "near_speed", "approach_speed", "slide_speed", "press_force",
                   "arm_collision_force", "max_action_time")
         _check(self.timestep <= 0.005, "mujoco.timestep", self.timestep, "<= 0.005 s for stable contact")
         _check(self.solref_timeconst >= 2 * self.timestep, "mujoco.solref_timeconst", self.solref_timeconst,

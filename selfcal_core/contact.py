@@ -19,7 +19,7 @@ from .config import ContactConfig
 from .kinematic_sim import ContactEvents
 from .robot import RobotModel
 
-__all__ = ["PHASES", "ContactDetector", "RobotState"]
+__all__ = ["PHASES", "ContactDetector", "ContactStream", "RobotState"]
 
 # What the driver is doing; the detector only emits events in "transit" (an unexpected
 # collision), "approach" (the touch, or a miss) and "slide".
@@ -112,7 +112,8 @@ class ContactDetector:
         active = self.phase not in ("tare", "idle")  # no contacts while standing still to tare
         raw = active and self.force > (off if self.in_contact else on)
         was = self.in_contact
-        if active and self.force > cfg.force_limit:
+        # the limit acts on the unfiltered force: the low-pass would let an impact grow for ~30 ms
+        if active and max(self.force, float(np.linalg.norm(w[:3]))) > cfg.force_limit:
             self.overload = True
             self.in_contact, self._pending = True, 0.0
         elif raw != self.in_contact:
@@ -163,3 +164,64 @@ class ContactDetector:
                     self._emit(q, 0)
         q = np.stack(self._q) if self._q else np.zeros((0, self.robot.nq))
         return ContactEvents(self.action, q, np.asarray(self._c, dtype=np.int32), status)
+
+
+class ContactStream:
+    """The contact service's handler: the driver's raw stream in, one ContactEvents per action
+    out. Each sample says which action and phase it belongs to; the driver's end-of-action
+    status says how many samples the action had, so that the events are only made once all of
+    them are in (the stream and the status travel separately).
+
+    `state(action, phase, event_spacing, sample)` feeds a sample; `done(action, outcome,
+    samples)` marks the action's end. Both return the action's ContactEvents once it is
+    complete, else None. `flush(action)` completes an action with what has arrived (samples
+    lost on the way)."""
+
+    def __init__(self, robot: RobotModel, config: ContactConfig):
+        self.detector = ContactDetector(robot, config)
+        self.action = -1
+        self.received = 0
+        self.finished = False  # the retract's samples after the detector finished are not fed
+        self._done: tuple[str, int] | None = None  # (outcome, expected samples)
+
+    def state(self, action: int, phase: str, event_spacing: float, sample: RobotState) -> ContactEvents | None:
+        if action != self.action:
+            if action < self.action:
+                return None  # a late sample of an action already out
+            self.detector.begin(action, event_spacing)
+            self.action, self.received, self.finished, self._done = action, 0, False, None
+        self.received += 1
+        if not self.finished:
+            if phase == "retract":
+                self.finished = True
+            else:
+                if phase != self.detector.phase:
+                    self.detector.set_phase(phase)
+                self.detector.update(sample)
+        return self._complete()
+
+    def done(self, action: int, outcome: str, samples: int) -> ContactEvents | None:
+        if action != self.action:  # nothing of it arrived (refused, or every sample lost)
+            if action < self.action:
+                return None
+            self.detector.begin(action, self.detector.spacing)
+            self.action, self.received, self.finished = action, 0, False
+        self._done = (outcome, samples)
+        return self._complete()
+
+    def pending(self) -> tuple[int, int, int] | None:
+        """(action, samples received, samples expected) while an ended action waits for samples."""
+        return None if self._done is None else (self.action, self.received, self._done[1])
+
+    def flush(self, action: int) -> ContactEvents | None:
+        if self._done is None or action != self.action:
+            return None
+        self.received = self._done[1]
+        return self._complete()
+
+    def _complete(self) -> ContactEvents | None:
+        if self._done is None or self.received < self._done[1]:
+            return None
+        outcome, _ = self._done
+        self._done, self.finished = None, True
+        return self.detector.finish(outcome)

@@ -46,6 +46,7 @@ _ENV_BIT, _ARM_BIT, _HAND_BIT = 1, 2, 4
 _SETTLE_MAX = 1.0  # s a joint move may take to settle at its end
 _PRESS_HOLD = 0.2  # s of pressing after the touch, before the slide starts
 _MAX_DROP = 0.01  # m the hand may sink below the touch height while sliding before it stops
+_STOP_HOLD = 0.1  # s the arm holds still after a collision before it backs out
 
 
 def _wxyz(q_xyzw):
@@ -195,6 +196,7 @@ class MujocoTouchDriver:
         self.sim_time_s = 0.0
         self.max_true_force_n = 0.0
         self.last = ActionLog()
+        self._passed = 0  # the last point of the joint path being tracked that the arm has passed
         Kt, Kr, z = config.stiffness_trans, config.stiffness_rot, config.damping_ratio
         self._K = np.array([Kt] * 3 + [Kr] * 3)
         # critical damping for ~2 kg at the hand and ~0.05 kg m^2 about it
@@ -339,25 +341,31 @@ class MujocoTouchDriver:
                 path.append(q)
         return np.stack(path)
 
-    def _transit_path(self, cmd: SlideCommand, T_start: np.ndarray, n: np.ndarray) -> np.ndarray | None:
-        """Joint path from home to the action's start: along the planner's Cartesian waypoints
-        where the arm can follow them continuously, else in joint space between IK solutions of
-        the waypoints (near joint limits a straight Cartesian line may not exist), else straight
-        in joint space to the start (the point behind it may be out of reach)."""
+    def _transit_path(self, cmd: SlideCommand, T_start: np.ndarray, n: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray] | None:
+        """Joint paths (far leg from home to the point behind the start, near leg from there to
+        the start): along the planner's Cartesian waypoints where the arm can follow them
+        continuously, else in joint space between IK solutions of the waypoints (near joint
+        limits a straight Cartesian line may not exist), else straight in joint space to the
+        start (the point behind it may be out of reach). None if the start is unreachable."""
         robot = self.robot
-        way = transit_waypoints(robot.T_base_home, T_start, n)
-        path = self._joint_path(way, robot.q_neutral)
-        if path is not None:
-            return path
+        home, pre, start = transit_waypoints(robot.T_base_home, T_start, n)
+        far = self._joint_path([home, pre], robot.q_neutral)
+        near = None if far is None else self._joint_path([pre, start], far[-1])
+        if near is not None:
+            return far, near
         q_start = cmd.q_start if cmd.q_start is not None else robot.ik(T_start, None)
         if q_start is None:
             return None
-        q_pre = robot.ik(way[1], q_start)
-        return np.stack([robot.q_neutral, q_start] if q_pre is None else [robot.q_neutral, q_pre, q_start])
+        q_pre = robot.ik(pre, q_start)
+        if q_pre is None:
+            return np.stack([robot.q_neutral, q_start]), np.stack([q_start, q_start])
+        return np.stack([robot.q_neutral, q_pre]), np.stack([q_pre, q_start])
 
-    def _move_joints(self, path: np.ndarray, speed: float, phase: str, stop_on_contact: bool) -> bool:
+    def _move_joints(self, path: np.ndarray, speed: float, phase: str, stop_on_contact: bool) -> int | None:
         """Track a joint path (joint impedance), timed so that the tip moves at about `speed`;
-        then settle. Returns True if it stopped on a contact."""
+        then settle. Returns None, or the last path point it passed when it stopped on a contact: then
+        it holds the measured pose, so that the target does not keep pushing into the object."""
         cfg = self.config
         tips = np.stack([self.robot.fk_rotation_translation(q)[1] for q in path])
         # segment lengths: the tip's travel, or the joints' at 0.2 m of lever where the tip barely moves
@@ -372,14 +380,23 @@ class MujocoTouchDriver:
             t = s * t_knots[-1]
             i = min(int(np.searchsorted(t_knots, t, side="right")) - 1, len(path) - 2)
             f = 0.0 if t_knots[i + 1] == t_knots[i] else (t - t_knots[i]) / (t_knots[i + 1] - t_knots[i])
+            self._passed = i
             if self._step_joints((1 - f) * path[i] + f * path[i + 1], phase) and stop_on_contact:
-                return True
+                self._stop(phase)
+                return i
         for _ in range(int(_SETTLE_MAX / cfg.timestep)):
             if np.max(np.abs(self._q() - path[-1])) < 1e-3 and np.max(np.abs(self.data.qvel)) < 0.01:
                 break
             if self._step_joints(path[-1], phase) and stop_on_contact:
-                return True
-        return False
+                self._stop(phase)
+                return len(path) - 1
+        return None
+
+    def _stop(self, phase: str) -> None:
+        """After a collision: hold where the arm is now, not where its target was."""
+        q = self._q()
+        for _ in range(int(_STOP_HOLD / self.config.timestep)):
+            self._step_joints(q, phase)
 
     def _move_cartesian(self, T_from: np.ndarray, T_to: np.ndarray, q_posture: np.ndarray, speed: float,
                         phase: str, stop_on_contact: bool) -> bool:
@@ -426,14 +443,24 @@ class MujocoTouchDriver:
         transit = self._transit_path(cmd, T_start, n)
         if transit is None:
             return det.finish("refused: start pose unreachable")
-        q_contact = robot.ik(pose(r), transit[-1])
+        far, near = transit
+        q_contact = robot.ik(pose(r), near[-1])
         if q_contact is None:
             return det.finish("refused: contact pose unreachable")
-        status = "touched"
+        status, way_back = "touched", None
         try:
             self._hold(det.config.tare_time + 0.05, "tare")
-            if self._move_joints(transit, cfg.transit_speed, "transit", True):
-                raise _Abort("contact on the way to the start")
+            for leg, speed in ((far, cfg.transit_speed), (near, cfg.near_speed)):
+                reason = "contact on the way to the start"
+                try:
+                    stopped = self._move_joints(leg, speed, "transit", True)
+                except _Abort as exc:  # the force limit or the arm's collision reflex
+                    stopped, reason = self._passed, f"{exc} on the way to the start"
+                if stopped is not None:
+                    # back out the way it came, which was free
+                    passed = np.concatenate([far, near[: stopped + 1]]) if leg is near else far[: stopped + 1]
+                    way_back = np.concatenate([self._q()[None], passed[::-1]])
+                    raise _Abort(reason)
             self._hold(det.config.tare_time + 0.05, "tare")
             touched = self._move_cartesian(T_start, T_far, q_contact, cfg.approach_speed, "approach", True)
             self._render("touch" if touched else "miss")
@@ -445,7 +472,11 @@ class MujocoTouchDriver:
         except _Abort as exc:
             status = f"aborted: {exc}"
         events = det.finish(status)
-        self._retract(n)
+        if way_back is not None:
+            self.detector.begin(self.detector.action, self.detector.spacing)
+            self._move_joints(way_back, cfg.near_speed, "retract", False)
+        else:
+            self._retract(n, T_start, np.concatenate([far, near[1:]]))
         self.sim_time_s += self.last.sim_time_s
         self.max_true_force_n = max(self.max_true_force_n, self.last.max_true_force_n)
         return events
@@ -474,24 +505,21 @@ class MujocoTouchDriver:
             if self.detector.lost or (self._tip_world() - p_touch) @ n_w < -_MAX_DROP:
                 return
 
-    def _retract(self, n: np.ndarray) -> None:
-        """Lift along n by 5 cm (Cartesian), then home in joint space via a point 10 cm further
-        out. Neither contacts nor the force limits stop it (it moves away from the object, and the
-        way in was free); only the action's time limit does."""
-        robot = self.robot
+    def _retract(self, n: np.ndarray, T_start: np.ndarray, way_in: np.ndarray) -> None:
+        """Back the way the hand came, which was free: along n to the start's distance from the
+        surface, across to the start (a slide moved it sideways), then the transit reversed.
+        Contacts and the force limits do not stop it (it moves away from the object); only the
+        action's time limit does."""
+        robot, cfg = self.robot, self.config
         q_now = self._q()
         T_now = robot.fk(q_now)
-        T_up = np.concatenate([T_now[:3] + 0.05 * n, T_now[3:]])
+        lift = max(0.05, float((T_start[:3] - T_now[:3]) @ n))
+        T_up = np.concatenate([T_now[:3] + lift * n, T_now[3:]])
         # the action's events are out: the way home starts from a fresh detector state
         self.detector.begin(self.detector.action, self.detector.spacing)
         try:
             self._move_cartesian(T_now, T_up, q_now, 0.05, "retract", False)
-            path = self._joint_path([robot.fk(self._q()), np.concatenate([T_up[:3] + 0.1 * n, T_up[3:]]),
-                                     robot.T_base_home], self._q())
-            if path is None:  # no continuous Cartesian way back: straight in joint space
-                path = np.stack([self._q(), robot.q_neutral])
-            else:
-                path = np.concatenate([path, robot.q_neutral[None]])
-            self._move_joints(path, self.config.transit_speed, "retract", False)
+            self._move_cartesian(T_up, T_start, way_in[-1], 0.05, "retract", False)
+            self._move_joints(np.concatenate([self._q()[None], way_in[::-1]]), cfg.transit_speed, "retract", False)
         except _Abort as exc:
             log.warning("action %d: retract: %s", self.detector.action, exc)

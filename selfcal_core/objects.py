@@ -156,7 +156,7 @@ class BuiltinObject:
 BUILTIN_OBJECTS = {
     o.name: o
     for o in [
-        BuiltinObject("table", _table, (-0.75, 0.05, 0.75, 0.0, 0.0, 0.0),
+        BuiltinObject("table", _table, (-0.75, -0.30, 0.75, 0.0, 0.0, 0.0),
                       "1.2 x 0.8 x 0.75 m table: 4 cm top, 6 cm legs, apron"),
         BuiltinObject("shelf", _shelf, (-0.62, 0.0, 0.55, 0.0, 0.0, 0.0),
                       "0.8 x 0.35 x 1.2 m open bookshelf: side panels, back, two shelves, plinth"),

@@ -14,16 +14,7 @@ import numpy as np
 __all__ = ["main"]
 
 
-class UsageError(Exception):
-    """A bad argument: printed as one line, exit status 2."""
-
-
-def _floats(values, n: int, name: str) -> np.ndarray:
-    v = np.asarray(values, dtype=np.float64)
-    if v.shape != (n,) or not np.all(np.isfinite(v)):
-        raise UsageError(f"{name} needs {n} finite numbers, got {' '.join(map(str, values))}")
-    return v
-
+from .runspec import UsageError
 
 def _parse_set(items: list[str]) -> dict:
     """--set KEY=VALUE: VALUE as a TOML value (0.004, 20000, true, "sparsity"), else a string."""
@@ -71,76 +62,38 @@ def _calibrate_parser(sub) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
-def _calibrate(args) -> int:
-    from selfcal_core import se3
-    from selfcal_core.calibrate import pose_errors, prepare, reach_radius, run_calibration
-    from selfcal_core.config import ConfigError, load_config
-    from selfcal_core.environment import load_environment
-    from selfcal_core.kinematic_sim import KinematicTouchSimulator
-    from selfcal_core.objects import BUILTIN_OBJECTS
-    from selfcal_core.robot import RobotModel
-
-    if args.render and args.driver != "mujoco":
-        raise UsageError("--render needs --driver mujoco")
+def _overrides(args) -> dict:
     overrides = _parse_set(args.set)
     for key, value in (("filter.particles", args.particles), ("max_actions", args.max_actions),
                        ("device", args.device)):
         if value is not None:
             overrides[key] = value
-    if args.initial_error is not None:
-        e = _floats(args.initial_error, 2, "--initial-error")
-        overrides["initial_error_trans"], overrides["initial_error_rot"] = float(e[0]), float(e[1])
-    try:
-        config = load_config(args.config, overrides)
-    except ConfigError as exc:
-        raise UsageError(str(exc)) from None
+    return overrides
 
-    builtin = args.object in BUILTIN_OBJECTS
-    if not builtin and not os.path.splitext(args.object)[1]:
-        raise UsageError(f"--object {args.object!r}: not a built-in object ({', '.join(BUILTIN_OBJECTS)}) "
-                         f"nor a mesh file")
-    if args.true_pose is not None:
-        T_true = se3.pose_from_xyz_rpy(_floats(args.true_pose, 6, "--true-pose"))
-    elif builtin:
-        T_true = BUILTIN_OBJECTS[args.object].default_T_world_base
-    else:
-        raise UsageError(f"--object {args.object}: a mesh file needs --true-pose (where the robot's base is)")
-    rng = np.random.default_rng(args.seed)
-    if args.initial_guess is not None:
-        T_guess = se3.pose_from_xyz_rpy(_floats(args.initial_guess, 6, "--initial-guess"))
-    else:
-        e = np.array([config.initial_error_trans] * 3 + [config.initial_error_rot] * 3)
-        T_guess = se3.compose(T_true, se3.pose_from_xyz_rpy(rng.uniform(-1.0, 1.0, 6) * e))
 
-    env = load_environment([(args.object, se3.IDENTITY)])  # ValueError names the file
-    robot = RobotModel.load(config.robot)
-    reach = reach_radius(robot)
-    import trimesh
+def _calibrate(args) -> int:
+    from selfcal_core.calibrate import pose_errors, prepare, run_calibration
+    from selfcal_core.robot import RobotModel
 
-    gap = float(trimesh.proximity.closest_point(env.mesh, T_true[None, :3])[1][0])
-    if gap > 0.9 * reach:
-        raise UsageError(f"the robot at {np.round(T_true[:3], 3).tolist()} cannot reach {env.name}: its nearest "
-                         f"point is {gap:.2f} m away, the hand reaches {reach:.2f} m")
-    if env.mesh.contains(T_true[None, :3])[0]:
-        raise UsageError(f"the robot base {np.round(T_true[:3], 3).tolist()} is inside {env.name}")
+    from .runspec import make_spec
 
+    if args.render and args.driver != "mujoco":
+        raise UsageError("--render needs --driver mujoco")
     out = args.out or os.path.join(
         "runs", f"{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}-{os.path.basename(args.object).split('.')[0]}"
                 f"-s{args.seed}")
+    spec = make_spec(args, _overrides(args), os.path.basename(out), out)
     os.makedirs(out, exist_ok=True)
+    config, env = spec.calibration_config, spec.environment()
+    T_true, T_guess = np.array(spec.T_world_base_true), np.array(spec.T_world_base_guess)
+    robot = RobotModel.load(config.robot)
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, flush=True))
     say(f"selfcal: {env.name}, M={config.filter.particles}, L={config.robot.ee_points}, "
         f"SDF {config.sdf.resolution * 1e3:.1f} mm, seed {args.seed}")
     setup = prepare(config, env, robot, T_guess)
     e0 = pose_errors(T_guess, T_true)
     say(f"device {setup.device}; initial error {e0[0] * 100:.1f} cm, {e0[1]:.3f} rad")
-    if args.driver == "mujoco":
-        from selfcal_core.mujoco_sim import MujocoTouchDriver
-
-        driver = MujocoTouchDriver(robot, env, T_true, config.mujoco, config.contact, config.sdf, args.seed,
-                                   render_dir=args.render)
-    else:
-        driver = KinematicTouchSimulator(robot, env, T_true, config.sim, args.seed)
+    driver = spec.make_driver(robot, env, render_dir=args.render)
 
     def progress(r):
         v = r.verdict

@@ -151,13 +151,13 @@ def test_a_miss_reports_no_contact_over_the_last_stretch_of_the_approach(robot):
 def test_overload_is_a_contact_at_once(robot):
     cfg = ContactConfig()
     f = np.zeros((800, 3))
-    f[500:, 1] = 400.0  # a hard hit: the filtered force passes 30 N within ~3 ms
+    f[500:, 1] = 40.0  # a hit: the low-passed force would take ~40 ms to pass 30 N
     det = ContactDetector(robot, cfg)
     det.begin(1, 0.01)
     states = run(det, stream(robot, f), [(0, "tare"), (200, "transit")])
     k = int(np.argmax(states))
     assert det.overload and det.collided
-    assert 500 < k < 500 + 8  # before the debounce would have let it through
+    assert k == 500  # at once: the limit acts on the raw force, without debounce or low-pass
 
 
 def test_transit_tolerates_the_hands_inertia(robot):

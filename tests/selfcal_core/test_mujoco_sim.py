@@ -1,6 +1,6 @@
 """The MuJoCo driver on the table at its default placement: touches, slides, edges, the force
 limit and refusals, judged against the true geometry (table top at z = 0.75 m, its side edge at
-y = +0.40 m, its front face at x = -0.60 m)."""
+y = -0.40 m, its front face at x = -0.60 m)."""
 
 import dataclasses
 
@@ -72,14 +72,14 @@ def test_single_touch_finds_the_table_top(driver, robot):
 
 
 def test_slide_keeps_contact_on_the_face_and_reports_the_edge(driver, robot):
-    ev = driver.execute(command(robot, [-0.45, 0.33, 0.75], [0, 0, 1], [0, 1, 0], action=2))
+    ev = driver.execute(command(robot, [-0.45, -0.33, 0.75], [0, 0, 1], [0, -1, 0], action=2))
     tips = tips_world(robot, ev.q)
     assert ev.status == "touched"
     assert ev.contact[:-1].all() and ev.contact[-1] == 0, ev.contact
     assert len(ev.contact) >= 7  # the touch, then one per cm up to the edge 7 cm away
     assert np.all(np.abs(tips[:-1, 2] - 0.75) < 0.003)
-    assert np.all(np.abs(np.diff(tips[:-1, 1]) - 0.01) < 0.002)  # 1 cm apart along the slide
-    assert 0.395 < tips[-1, 1] < 0.43  # contact lost just past the edge
+    assert np.all(np.abs(np.diff(tips[:-1, 1]) + 0.01) < 0.002)  # 1 cm apart along the slide
+    assert -0.43 < tips[-1, 1] < -0.395  # contact lost just past the edge
 
 
 def test_force_limit_aborts_an_action_commanded_into_a_wall(robot, env):

@@ -1,0 +1,70 @@
+"""Every Zenoh key of the pipeline, its payload type and how it is sent.
+
+Keys are `selfcal/<run id>/<topic>`; liveliness tokens `selfcal/<run id>/alive/<service>`.
+Commands and observations go reliable with blocking congestion control (never lost); the
+high-rate robot state and the visualization topics may be dropped under load (zenoh's DROP
+drops the newest sample when its queue is full)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+
+from .proto import selfcal_v1_pb2 as pb
+
+__all__ = ["PREFIX", "SERVICES", "TOPICS", "Topic", "alive_key", "key", "run_prefix", "topic_of_key"]
+
+PREFIX = "selfcal"
+
+# the processes of one run, in the order `selfcal launch` starts them
+SERVICES = ("recorder", "driver", "contact", "estimator", "verifier", "planner")
+
+
+@dataclass(frozen=True)
+class Topic:
+    name: str
+    message: type  # protobuf message class
+    reliable: bool  # reliable + blocking, else best effort + drop
+    publisher: str  # the service that publishes it
+
+
+TOPICS = {
+    t.name: t
+    for t in [
+        Topic("run/info", pb.RunInfo, True, "planner"),
+        Topic("run/result", pb.RunResult, True, "planner"),
+        Topic("robot/state", pb.RobotState, False, "driver"),
+        Topic("driver/command", pb.SlideCommand, True, "planner"),
+        Topic("driver/status", pb.ActionStatus, True, "driver"),
+        Topic("driver/events", pb.ContactEvents, True, "driver"),  # drivers that detect contact themselves
+        Topic("contact/events", pb.ContactEvents, True, "contact"),
+        Topic("estimator/estimate", pb.Estimate, True, "estimator"),
+        Topic("estimator/tf", FrameTransform, False, "estimator"),
+        Topic("estimator/particles", PointCloud, False, "estimator"),
+        Topic("verifier/verdict", pb.Verdict, True, "verifier"),
+    ]
+}
+
+
+def run_prefix(run_id: str) -> str:
+    if not run_id or any(c in run_id for c in "/*$?#"):
+        raise ValueError(f"run id {run_id!r}: expected a non-empty name without / * $ ? #")
+    return f"{PREFIX}/{run_id}"
+
+
+def key(run_id: str, topic: str) -> str:
+    if topic not in TOPICS:
+        raise KeyError(f"unknown topic {topic!r}: expected one of {', '.join(TOPICS)}")
+    return f"{run_prefix(run_id)}/{topic}"
+
+
+def alive_key(run_id: str, service: str) -> str:
+    return f"{run_prefix(run_id)}/alive/{service}"
+
+
+def topic_of_key(run_id: str, key_expr: str) -> Topic | None:
+    """The topic a received key belongs to, or None (another run's, a liveliness token)."""
+    head = run_prefix(run_id) + "/"
+    return TOPICS.get(key_expr[len(head):]) if key_expr.startswith(head) else None
