@@ -38,28 +38,9 @@ def _calibrate_parser(sub) -> None:
     p = sub.add_parser("calibrate", help="run one simulated calibration in this process",
                        description="Touch-based self-calibration of T_world_base against a known object, "
                                    "with a simulated robot: the exact kinematic touch simulator or MuJoCo physics.")
-    p.add_argument("--config", help="TOML file with [filter], [sdf], [convergence], [actions], [sim], [mujoco], "
-                                    "[contact], [robot]")
-    p.add_argument("--object", default="table", help="built-in object (table, shelf, nightstand, winerack, "
-                                                     "beanbag) or a mesh file (STL/OBJ/PLY/GLB) in metres")
-    p.add_argument("--true-pose", nargs=6, metavar=("X", "Y", "Z", "ROLL", "PITCH", "YAW"), type=float,
-                   help="T_world_base of the simulated robot (m, rad); default: the object's placement")
-    p.add_argument("--initial-error", nargs=2, metavar=("TRANS", "ROT"), type=float,
-                   help="half-widths of the uniform initial error per axis (default 0.15 m 0.15 rad)")
-    p.add_argument("--initial-guess", nargs=6, metavar=("X", "Y", "Z", "ROLL", "PITCH", "YAW"), type=float,
-                   help="the initial guess X_0 itself instead of a random one")
-    p.add_argument("--driver", default="kinematic", choices=["kinematic", "mujoco"],
-                   help="the robot: the exact kinematic touch simulator (default) or the MuJoCo physics simulation "
-                        "(impedance control, wrist force/torque sensor, contact detector)")
+    _run_args(p, "kinematic")
     p.add_argument("--render", metavar="DIR", help="with --driver mujoco: save a few frames per action (needs EGL or "
                                                    "OSMesa; skipped with a warning where there is none)")
-    p.add_argument("--particles", type=int, help="M (default 100000)")
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--device", help="cpu, cuda, cuda:N or auto (default)")
-    p.add_argument("--max-actions", type=int)
-    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="any config key, e.g. filter.sigma_p=0.004")
-    p.add_argument("--out", help="output folder (default runs/<time>-<object>-s<seed>)")
-    p.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
 def _overrides(args) -> dict:
@@ -79,9 +60,7 @@ def _calibrate(args) -> int:
 
     if args.render and args.driver != "mujoco":
         raise UsageError("--render needs --driver mujoco")
-    out = args.out or os.path.join(
-        "runs", f"{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}-{os.path.basename(args.object).split('.')[0]}"
-                f"-s{args.seed}")
+    out = _out_dir(args)
     spec = make_spec(args, _overrides(args), os.path.basename(out), out)
     os.makedirs(out, exist_ok=True)
     config, env = spec.calibration_config, spec.environment()
@@ -122,16 +101,104 @@ def _calibrate(args) -> int:
     return 0
 
 
+def _run_args(p, driver_default: str) -> None:
+    """The flags that define a run (shared by calibrate and launch)."""
+    p.add_argument("--config", help="TOML file with [filter], [sdf], [convergence], [actions], [sim], [mujoco], "
+                                    "[contact], [robot]")
+    p.add_argument("--object", default="table", help="built-in object (table, shelf, nightstand, winerack, "
+                                                     "beanbag) or a mesh file (STL/OBJ/PLY/GLB) in metres")
+    p.add_argument("--true-pose", nargs=6, metavar=("X", "Y", "Z", "ROLL", "PITCH", "YAW"), type=float,
+                   help="T_world_base of the simulated robot (m, rad); default: the object's placement")
+    p.add_argument("--initial-error", nargs=2, metavar=("TRANS", "ROT"), type=float,
+                   help="half-widths of the uniform initial error per axis (default 0.15 m 0.15 rad)")
+    p.add_argument("--initial-guess", nargs=6, metavar=("X", "Y", "Z", "ROLL", "PITCH", "YAW"), type=float,
+                   help="the initial guess X_0 itself instead of a random one")
+    p.add_argument("--driver", default=driver_default, choices=["kinematic", "mujoco"],
+                   help=f"the robot: the exact kinematic touch simulator or the MuJoCo physics simulation "
+                        f"(impedance control, wrist force/torque sensor, contact detector); default {driver_default}")
+    p.add_argument("--particles", type=int, help="M (default 100000)")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--device", help="cpu, cuda, cuda:N or auto (default)")
+    p.add_argument("--max-actions", type=int)
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="any config key, e.g. filter.sigma_p=0.004")
+    p.add_argument("--out", help="output folder (default runs/<time>-<object>-s<seed>)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def _launch_parser(sub) -> None:
+    from .node import add_zenoh_args
+
+    for name, default, text in (
+            ("launch", "kinematic", "start this machine's services as processes, run one calibration, stop them"),
+            ("demo", "mujoco", "launch everything here: MuJoCo, the table, peers on 127.0.0.1, no router")):
+        p = sub.add_parser(name, help=text, description=text)
+        _run_args(p, default)
+        if name == "launch":
+            p.add_argument("--role", help="comma-separated services to start here (default all: "
+                                          "recorder,driver,contact,estimator,verifier,planner)")
+            p.add_argument("--run-id", help="the run's name on the bus (two launches of one run must agree; "
+                                            "default: the output folder's name)")
+            add_zenoh_args(p)
+    p = sub.add_parser("service", help="run one service in this process (what launch starts)")
+    p.add_argument("name", help="recorder, driver, contact, estimator, verifier or planner")
+    p.add_argument("--spec", required=True, help="the run's spec.json (written by launch)")
+    add_zenoh_args(p)
+    p = sub.add_parser("router", help="a Zenoh router for services on several machines")
+    add_zenoh_args(p)
+
+
+def _out_dir(args) -> str:
+    return args.out or os.path.join(
+        "runs", f"{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}-{os.path.basename(args.object).split('.')[0]}"
+                f"-s{args.seed}")
+
+
+def _launch(args) -> int:
+    from . import topics
+    from .launch import launch
+    from .runspec import make_spec
+
+    if args.command == "demo":
+        args.role, args.run_id, args.connect, args.listen, args.zenoh_config = None, None, None, None, None
+        args.mode, args.multicast_scouting = "peer", False
+    roles = topics.SERVICES if not args.role else [r.strip() for r in args.role.split(",")]
+    bad = [r for r in roles if r not in topics.SERVICES]
+    if bad:
+        raise UsageError(f"--role {args.role}: unknown {', '.join(bad)}; expected some of {', '.join(topics.SERVICES)}")
+    out = _out_dir(args)
+    spec = make_spec(args, _overrides(args), args.run_id or os.path.basename(out.rstrip("/")), out)
+    say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, flush=True))
+    say(f"selfcal {args.command}: run {spec.run_id}, {spec.object}, {spec.driver} driver, "
+        f"M={spec.calibration_config.filter.particles}, services here: {', '.join(roles)}")
+    return launch(spec, list(roles), args, say)
+
+
+def _service(args) -> int:
+    from .launch import service
+
+    return service(args.name, args)
+
+
+def _router(args) -> int:
+    from .launch import router
+
+    return router(args)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="selfcal", description="Touch-based robot-environment self-calibration")
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = parser.add_subparsers(dest="command", required=True)
     _calibrate_parser(sub)
+    _launch_parser(sub)
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
+    # a service logs what it does (launch keeps it in logs/NAME.log); the other commands print progress
+    quiet = logging.INFO if args.command in ("service", "router") else logging.WARNING
+    logging.basicConfig(level=logging.DEBUG if args.verbose else quiet,
                         format="%(levelname)s %(name)s: %(message)s")
     try:
-        return {"calibrate": _calibrate}[args.command](args)
+        return {"calibrate": _calibrate, "launch": _launch, "demo": _launch, "service": _service,
+                "router": _router}[args.command](args)
     except (UsageError, ValueError, FileNotFoundError) as exc:
         print(f"selfcal {args.command}: error: {exc}", file=sys.stderr)
         return 2

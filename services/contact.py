@@ -52,10 +52,12 @@ def run(node, spec) -> int:
                 if stream.pending() is not None:
                     waiting_since[0] = time.monotonic()
 
-    node.subscribe("driver/command", on_command)
-    node.subscribe("robot/state", on_state)
-    node.subscribe("driver/status", on_status)
-    node.subscribe("driver/events", lambda msg: node.publish("contact/events", msg))
+    if spec.driver == "mujoco":
+        node.subscribe("driver/command", on_command)
+        node.subscribe("robot/state", on_state)
+        node.subscribe("driver/status", on_status)
+    else:  # the driver detects contact itself: its events are the observation
+        node.subscribe("driver/events", lambda msg: node.publish("contact/events", msg))
     while not node.stopped.wait(0.2):
         with lock:
             pending = stream.pending()

@@ -100,18 +100,18 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
     T_true, T_guess = np.array(spec.T_world_base_true), np.array(spec.T_world_base_guess)
     history: list[ActionRecord] = []
     lock = threading.Lock()
-    state = {"result": None, "status": {}, "events": {}, "estimate": {}, "command": {}, "t_cmd": {}}
+    state = {"result": None, "status": {}, "events": {}, "estimate": {}, "verdict": {}, "command": {}, "t_cmd": {}}
     done = threading.Event()
 
-    def on_verdict(msg):
+    def complete(k: int) -> None:
+        """Record action k once its events, estimate and verdict are all in (they come from three
+        processes and may arrive in any order)."""
         with lock:
-            k = msg.action
-            v = codec.decode_verdict(msg)
-            est, ev = state["estimate"].pop(k, None), state["events"].pop(k, None)
-            cmd = state["command"].pop(k, None)
-            if est is None or ev is None:
-                log.warning("launch: verdict of action %d before its estimate or events", k)
+            if not all(k in state[kind] for kind in ("events", "estimate", "verdict")):
                 return
+            ev, est, vm = (state[kind].pop(k) for kind in ("events", "estimate", "verdict"))
+            cmd = state["command"].pop(k, None)
+            v = codec.decode_verdict(vm)
             T = codec.decode_pose(est.T_world_base)
             rec = ActionRecord(k, cmd.candidate if cmd else -1, ev.status, len(ev.events),
                                sum(e.contact for e in ev.events), v.sigma_scale, v, T, est.ess,
@@ -131,11 +131,13 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
         def fn(msg):
             with lock:
                 state[kind][msg.action] = msg
+            complete(msg.action)
         return fn
 
     def on_status(msg):
         if msg.state in (pb.ActionStatus.DONE, pb.ActionStatus.REFUSED):
-            store("status")(msg)
+            with lock:
+                state["status"][msg.action] = msg
 
     def on_result(msg):
         state["result"] = msg
@@ -145,7 +147,7 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
     node.subscribe("driver/status", on_status)
     node.subscribe("contact/events", store("events"))
     node.subscribe("estimator/estimate", store("estimate"))
-    node.subscribe("verifier/verdict", on_verdict)
+    node.subscribe("verifier/verdict", store("verdict"))
     node.subscribe("run/result", on_result)
 
     procs: dict[str, subprocess.Popen] = {}
