@@ -118,7 +118,9 @@ class ContactDetector:
             self.in_contact, self._pending = True, 0.0
         elif raw != self.in_contact:
             self._pending += dt
-            if self._pending >= (cfg.debounce_on if raw else cfg.debounce_off):
+            # 1 us of slack: 8 samples of a 1 kHz clock add up to 7.999999 ms or 8.000001 ms, and
+            # the decision must not depend on how the stamps were rounded (on the wire: to 1 ns)
+            if self._pending + 1e-6 >= (cfg.debounce_on if raw else cfg.debounce_off):
                 self.in_contact, self._pending = raw, 0.0
         else:
             self._pending = 0.0

@@ -24,8 +24,8 @@ __all__ = [
 
 def stamp(msg_field, t: float) -> None:
     """Set a google.protobuf.Timestamp field from seconds."""
-    msg_field.seconds = int(np.floor(t))
-    msg_field.nanos = int(round((t - np.floor(t)) * 1e9)) % 1_000_000_000
+    ns = int(round(t * 1e9))  # rounding the fraction alone would turn 2.9999999999 into 2.0
+    msg_field.seconds, msg_field.nanos = divmod(ns, 1_000_000_000)
 
 
 def encode_pose(T: np.ndarray) -> pb.Pose:

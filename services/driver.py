@@ -1,7 +1,8 @@
 """`selfcal service driver`: executes SlideCommands on the simulated robot (MuJoCo or the
 kinematic simulator, from the run spec). MuJoCo: every raw sample goes out on robot/state and the
 contact service makes the observation; the kinematic simulator detects contact itself and sends
-its events on driver/events. Commands run one at a time, in arrival order, on the main thread (not in Zenoh's callbacks)."""
+its events on driver/events. Commands run one at a time, in arrival order, on the main thread
+(not in Zenoh's callbacks)."""
 
 from __future__ import annotations
 

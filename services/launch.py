@@ -88,8 +88,9 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
     spec_path = os.path.join(spec.out, "spec.json")
     spec.save(spec_path)
     zargs = []
-    if args.connect:
-        zargs = [f for e in args.connect for f in ("--connect", e)]
+    if args.connect:  # through a router: clients, so that everything goes where the router's ACL applies
+        args.mode = args.mode or "client"
+        zargs = [f for e in args.connect for f in ("--connect", e)] + ["--mode", args.mode]
     else:  # this launcher is the children's meeting point; they find each other through it
         args.listen = [f"tcp/127.0.0.1:{free_port()}"]
         zargs = ["--connect", args.listen[0]]

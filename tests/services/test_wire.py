@@ -1,0 +1,175 @@
+"""The wire format: generated code up to date, codec round trips, topics, the contact stream
+made from wire messages equal to the detector fed in process, and the MCAP log."""
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from selfcal_core.actions import SlideCommand
+from selfcal_core.config import ContactConfig
+from selfcal_core.contact import ContactDetector, ContactStream, RobotState
+from selfcal_core.convergence import Verdict
+from selfcal_core.kinematic_sim import ContactEvents
+from services import codec, topics
+from services.proto import selfcal_v1_pb2 as pb
+from services.recorder import McapLog
+
+
+def test_generated_code_matches_the_proto(tmp_path):
+    pytest.importorskip("grpc_tools")
+    from services.proto.generate import protoc
+
+    protoc(f"--descriptor_set_out={tmp_path / 'fds.bin'}")
+    from google.protobuf.descriptor_pb2 import FileDescriptorSet
+
+    from google.protobuf.descriptor_pb2 import FileDescriptorProto
+
+    fresh = FileDescriptorSet.FromString((tmp_path / "fds.bin").read_bytes()).file[0]
+    checked_in = FileDescriptorProto.FromString(pb.DESCRIPTOR.serialized_pb)
+
+    def strip_json_names(messages):  # the descriptor set has them, generated code leaves them out
+        for m in messages:
+            for f in m.field:
+                f.ClearField("json_name")
+            strip_json_names(m.nested_type)
+
+    strip_json_names(fresh.message_type)
+    assert fresh == checked_in, "services/proto/selfcal_v1_pb2.py is stale: run python -m services.proto.generate"
+
+
+def test_codec_round_trips():
+    rng = np.random.default_rng(0)
+    cmd = SlideCommand(3, rng.normal(size=3), np.array([0, 0, 1.0]), np.array([1.0, 0, 0]),
+                       np.array([0, 0, 0, 1.0]), 0.12, 0.2, 0.08, 0.01, rng.normal(size=7))
+    back = codec.decode_command(pb.SlideCommand.FromString(codec.encode_command(cmd, 17).SerializeToString()))
+    for f in ("r_base", "n_base", "slide_base", "quat_base_ee", "q_start"):
+        assert np.array_equal(getattr(back, f), getattr(cmd, f))
+    assert (back.action, back.standoff, back.max_slide) == (3, 0.12, 0.08)
+    ev = ContactEvents(4, rng.normal(size=(5, 7)), np.array([1, 1, 0, 1, 0], dtype=np.int32), "touched")
+    ev2 = codec.decode_events(pb.ContactEvents.FromString(codec.encode_events(ev).SerializeToString()), 7)
+    assert np.array_equal(ev2.q, ev.q) and np.array_equal(ev2.contact, ev.contact) and ev2.status == "touched"
+    v = Verdict(5, True, False, True, 2, 0.49, False, rng.normal(size=6))
+    v2 = codec.decode_verdict(pb.Verdict.FromString(codec.encode_verdict(5, v).SerializeToString()))
+    assert v2.consecutive == 2 and np.array_equal(v2.std, v.std) and not v2.stable
+
+
+@pytest.mark.parametrize("t", [0.0, 0.001, 2.9999999999, 1234.5678901])
+def test_stamps_never_lose_a_second(t):
+    m = pb.RobotState()
+    codec.stamp(m.stamp, t)
+    assert abs(m.stamp.seconds + 1e-9 * m.stamp.nanos - t) < 1e-9
+
+
+def test_decoding_refuses_bad_messages_with_the_field_named():
+    with pytest.raises(ValueError, match="SlideCommand.n_base"):
+        codec.decode_command(pb.SlideCommand(r_base=[0, 0, 0], n_base=[0, 0, 2], slide_base=[1, 0, 0],
+                                             quat_base_ee=[0, 0, 0, 1], standoff=0.1, overshoot=0.1,
+                                             max_slide=0.1, event_spacing=0.01))
+    with pytest.raises(ValueError, match="RobotState.q"):
+        codec.decode_state(pb.RobotState(q=[0.0] * 6), 7)
+
+
+def test_topic_keys_carry_the_run_id():
+    assert topics.key("r1", "driver/command") == "selfcal/r1/driver/command"
+    assert topics.topic_of_key("r1", "selfcal/r1/robot/state").message is pb.RobotState
+    assert topics.topic_of_key("r2", "selfcal/r1/robot/state") is None
+    with pytest.raises(ValueError, match="run id"):
+        topics.key("a/b", "driver/command")
+    assert not topics.TOPICS["robot/state"].reliable and topics.TOPICS["driver/command"].reliable
+
+
+def test_contact_stream_over_the_wire_equals_the_detector_in_process(robot):
+    """A touch whose force hovers at the threshold (where the debounce decides), sent through
+    the codec with its stamps rounded to 1 ns: the events must be the ones the driver's own
+    detector makes."""
+    rng = np.random.default_rng(3)
+    cfg = ContactConfig()
+    K, q0 = 3000, robot.q_neutral
+    det, stream = ContactDetector(robot, cfg), ContactStream(robot, cfg)
+    det.begin(1, 0.01)
+    phases = [(0, "tare"), (200, "approach"), (1200, "slide"), (2600, "retract")]
+    R, _ = robot.fk_rotation_translation(q0)
+    weight = det.mass * (R.T @ det.g_base)
+    out = None
+    t = 0.0
+    for k in range(K):
+        phase = [p for start, p in phases if k >= start][-1]
+        if phase != det.phase:
+            det.set_phase(phase)
+        q = q0 + np.array([1e-4 * max(0, k - 1200), 0, 0, 0, 0, 0, 0])  # the hand sweeps along the slide
+        f = np.zeros(3)
+        if k >= 1000:
+            f[2] = cfg.on_threshold + rng.normal(scale=1.0)  # at the threshold: flickers
+        wrench = np.concatenate([f + weight, np.zeros(3)])
+        t += 0.001
+        s = RobotState(t, q, np.zeros(7), np.zeros(7), wrench)
+        if phase != "retract":
+            det.update(s)
+        wire = codec.decode_state(pb.RobotState.FromString(codec.encode_state(s, k, 1, phase).SerializeToString()), 7)
+        assert stream.state(1, phase, 0.01, wire) is None
+    expected = det.finish("touched")
+    out = stream.done(1, "touched", K)
+    assert out is not None and expected.count > 2
+    assert np.array_equal(out.contact, expected.contact) and np.array_equal(out.q, expected.q)
+
+
+def test_contact_stream_waits_for_late_samples_and_flushes(robot):
+    stream = ContactStream(robot, ContactConfig())
+    s = RobotState(0.001, robot.q_neutral, np.zeros(7), np.zeros(7), np.zeros(6))
+    assert stream.state(1, "tare", 0.01, s) is None
+    assert stream.done(1, "missed", 3) is None and stream.pending() == (1, 1, 3)  # two still on the way
+    assert stream.state(1, "tare", 0.01, s) is None
+    ev = stream.flush(1)
+    assert ev is not None and ev.status == "missed" and stream.pending() is None
+    assert stream.state(1, "retract", 0.01, s) is None  # later samples of a finished action are ignored
+
+
+def test_mcap_log_is_readable_with_crcs_and_after_a_kill(tmp_path):
+    from mcap.reader import make_reader
+
+    path = tmp_path / "run.mcap"
+    log = McapLog(str(path), "r1")
+    state = topics.TOPICS["robot/state"]
+    payloads = [pb.RobotState(seq=i, q=[0.1 * i] * 7).SerializeToString() for i in range(50)]
+    for i, p in enumerate(payloads):
+        log.write(state, p, 1000 + i)
+    log.write(topics.TOPICS["run/info"], pb.RunInfo(run_id="r1", config_json="{}", seed=3).SerializeToString(), 2000)
+    log.close()
+    with open(path, "rb") as f:
+        r = make_reader(f, validate_crcs=True)
+        got = [m.data for _, ch, m in r.iter_messages(topics=["selfcal/r1/robot/state"])]
+        schemas = {sch.name for sch, _, _ in r.iter_messages()}
+        assert [m.name for m in r.iter_metadata()] == ["run_info"]
+        assert [a.name for a in r.iter_attachments()] == ["config.json"]
+    assert got == payloads  # the exact bytes
+    assert schemas == {"selfcal.v1.RobotState", "selfcal.v1.RunInfo"}
+
+    # a recorder killed mid-run: the chunks it completed can still be read
+    code = (f"import sys; sys.path.insert(0, {os.getcwd()!r}); import os\n"
+            f"from services.recorder import McapLog; from services import topics\n"
+            f"log = McapLog({str(tmp_path / 'killed.mcap')!r}, 'r1')\n"
+            f"for i in range(20000): log.write(topics.TOPICS['robot/state'], bytes(os.urandom(200)), i)\n"
+            f"os._exit(9)\n")
+    subprocess.run([sys.executable, "-c", code], check=False, timeout=120)
+    from mcap.stream_reader import StreamReader
+    from mcap.records import Message
+
+    n = 0
+    with open(tmp_path / "killed.mcap", "rb") as f:
+        try:
+            for rec in StreamReader(f, skip_magic=False).records:
+                n += isinstance(rec, Message)
+        except Exception:  # the torn last chunk
+            pass
+    assert 10000 < n <= 20000
+
+
+@pytest.fixture(scope="module")
+def robot():
+    from selfcal_core.config import CalibrationConfig
+    from selfcal_core.robot import RobotModel
+
+    return RobotModel.load(CalibrationConfig().robot)
