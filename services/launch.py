@@ -173,6 +173,9 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
                 say("selfcal launch: interrupted; stopping the services")
                 return 130
         res = state["result"]
+        t_end = time.monotonic() + 10.0  # the last action's messages come from other processes than the result
+        while len(history) < res.actions and time.monotonic() < t_end:
+            time.sleep(0.05)
         say(f"run ended: {res.stop_reason} after {res.actions} actions")
         if "planner" in roles:
             with lock:
