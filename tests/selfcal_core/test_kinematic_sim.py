@@ -46,22 +46,22 @@ def test_touch_on_the_top_stops_at_the_true_surface(setup):
 
 def test_slide_keeps_contact_then_reports_loss_at_the_edge(setup):
     robot, env, T_true, sim = setup
-    # 5 cm from the side edge (y = 0.4), sliding towards it (+y) for up to 8 cm
-    ev = sim.execute(command(T_true, [-0.3, 0.35, TABLE_TOP], [0, 0, 1], [0, 1, 0], robot=robot))
+    # 5 cm from the side edge near the robot (y = -0.4), sliding towards it (-y) for up to 8 cm
+    ev = sim.execute(command(T_true, [-0.3, -0.35, TABLE_TOP], [0, 0, 1], [0, -1, 0], robot=robot))
     assert ev.contact[0] == 1 and ev.contact[-1] == 0
     assert np.all(ev.contact[:-1] == 1)
     tips = np.stack([tip_world(sim, robot, T_true, q) for q in ev.q])
     np.testing.assert_allclose(tips[:-1, 2], TABLE_TOP, atol=1.5e-3)  # followed the top
     spacing = np.linalg.norm(np.diff(tips[:-1, :2], axis=0), axis=1)
     np.testing.assert_allclose(spacing, 0.01, atol=2e-3)  # one event per centimetre
-    assert 0.38 < tips[-1, 1] < 0.45  # contact lost at the edge
+    assert -0.45 < tips[-1, 1] < -0.38  # contact lost at the edge
     assert tips[-1, 2] < TABLE_TOP - 0.005  # the hand dropped over the edge
 
 
 def test_approach_into_nothing_is_a_miss_with_free_events(setup):
     robot, env, T_true, sim = setup
-    # a belief that puts the table 20 cm further to +y: the hand descends beside it
-    ev = sim.execute(command(T_true, [-0.3, 0.6, TABLE_TOP], [0, 0, 1], [1, 0, 0], robot=robot))
+    # a belief that puts the table 20 cm further to -y: the hand descends beside it
+    ev = sim.execute(command(T_true, [-0.3, -0.6, TABLE_TOP], [0, 0, 1], [1, 0, 0], robot=robot))
     assert ev.status.startswith("missed")
     assert ev.count >= 1 and np.all(ev.contact == 0)
 
