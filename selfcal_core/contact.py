@@ -190,8 +190,7 @@ class ContactStream:
         if action != self.action:
             if action < self.action:
                 return None  # a late sample of an action already out
-            self.detector.begin(action, event_spacing)
-            self.action, self.received, self.finished, self._done = action, 0, False, None
+            self._start(action, event_spacing)
         self.received += 1
         if not self.finished:
             if phase == "retract":
@@ -206,10 +205,13 @@ class ContactStream:
         if action != self.action:  # nothing of it arrived (refused, or every sample lost)
             if action < self.action:
                 return None
-            self.detector.begin(action, self.detector.spacing)
-            self.action, self.received, self.finished = action, 0, False
+            self._start(action, self.detector.spacing)
         self._done = (outcome, samples)
         return self._complete()
+
+    def _start(self, action: int, event_spacing: float) -> None:
+        self.detector.begin(action, event_spacing)
+        self.action, self.received, self.finished, self._done = action, 0, False, None
 
     def pending(self) -> tuple[int, int, int] | None:
         """(action, samples received, samples expected) while an ended action waits for samples."""

@@ -472,11 +472,7 @@ class MujocoTouchDriver:
         except _Abort as exc:
             status = f"aborted: {exc}"
         events = det.finish(status)
-        if way_back is not None:
-            self.detector.begin(self.detector.action, self.detector.spacing)
-            self._move_joints(way_back, cfg.near_speed, "retract", False)
-        else:
-            self._retract(n, T_start, np.concatenate([far, near[1:]]))
+        self._retract(n, T_start, np.concatenate([far, near[1:]]), way_back)
         self.sim_time_s += self.last.sim_time_s
         self.max_true_force_n = max(self.max_true_force_n, self.last.max_true_force_n)
         return events
@@ -505,19 +501,23 @@ class MujocoTouchDriver:
             if self.detector.lost or (self._tip_world() - p_touch) @ n_w < -_MAX_DROP:
                 return
 
-    def _retract(self, n: np.ndarray, T_start: np.ndarray, way_in: np.ndarray) -> None:
-        """Back the way the hand came, which was free: along n to the start's distance from the
-        surface, across to the start (a slide moved it sideways), then the transit reversed.
+    def _retract(self, n: np.ndarray, T_start: np.ndarray, way_in: np.ndarray, way_back: np.ndarray | None) -> None:
+        """Back the way the hand came, which was free: after a collision on the way in, along
+        `way_back` (slowly: it starts at the object); else along n to the start's distance from
+        the surface, across to the start (a slide moved it sideways), then the transit reversed.
         Contacts and the force limits do not stop it (it moves away from the object); only the
         action's time limit does."""
         robot, cfg = self.robot, self.config
-        q_now = self._q()
-        T_now = robot.fk(q_now)
-        lift = max(0.05, float((T_start[:3] - T_now[:3]) @ n))
-        T_up = np.concatenate([T_now[:3] + lift * n, T_now[3:]])
         # the action's events are out: the way home starts from a fresh detector state
         self.detector.begin(self.detector.action, self.detector.spacing)
         try:
+            if way_back is not None:
+                self._move_joints(way_back, cfg.near_speed, "retract", False)
+                return
+            q_now = self._q()
+            T_now = robot.fk(q_now)
+            lift = max(0.05, float((T_start[:3] - T_now[:3]) @ n))
+            T_up = np.concatenate([T_now[:3] + lift * n, T_now[3:]])
             self._move_cartesian(T_now, T_up, q_now, 0.05, "retract", False)
             self._move_cartesian(T_up, T_start, way_in[-1], 0.05, "retract", False)
             self._move_joints(np.concatenate([self._q()[None], way_in[::-1]]), cfg.transit_speed, "retract", False)
