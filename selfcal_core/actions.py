@@ -6,6 +6,7 @@ the current estimate)."""
 from __future__ import annotations
 
 import hashlib
+import itertools
 import logging
 import os
 from dataclasses import dataclass
@@ -96,13 +97,24 @@ def make_candidates(env: Environment, config: ActionConfig, sdf_config: SdfConfi
     return Candidates(r, n, lab, centroid)
 
 
+# The hand travels between actions via the home pose and a point this far behind the start
+# along n, so that it comes to the start from free space.
+TRANSIT_BACKOFF = 0.1
+# or, where the straight way there is blocked (into a shelf's compartment from above, under a
+# table top), first to a point this far in front of that one, towards the base
+TRANSIT_RETREAT = (0.2, 0.35)
+
+
 @dataclass(frozen=True)
 class SlideCommand:
     """A sliding action in the base frame, as the planner sends it to the driver.
 
     r_base: (3,) reference contact, n_base: (3,) its normal, slide_base: (3,) unit slide
     direction perpendicular to n, quat_base_ee: (4,) hand orientation (xyzw) for the whole
-    action; standoff, overshoot, max_slide, event_spacing in metres."""
+    action; standoff, overshoot, max_slide, event_spacing in metres. The hand goes from home
+    through the poses via_base (K, 7) to the start (`transit_waypoints`); slow_distance (m): the
+    last stretch of that way, which comes near the estimated object and so goes at the driver's
+    near speed."""
 
     action: int
     r_base: np.ndarray
@@ -114,6 +126,8 @@ class SlideCommand:
     max_slide: float
     event_spacing: float
     q_start: np.ndarray | None = None  # IK solution of the approach start, a hint for the driver
+    slow_distance: float = TRANSIT_BACKOFF
+    via_base: np.ndarray | None = None  # None: the point TRANSIT_BACKOFF behind the start
 
 
 def hand_quat(approach_axis_ee: np.ndarray, n: np.ndarray, slide: np.ndarray, yaw: float) -> np.ndarray:
@@ -143,15 +157,64 @@ def ee_pose_for_tip(p_tip_base: np.ndarray, quat_base_ee: np.ndarray, tip_ee: np
     return np.concatenate([p_tip_base - se3.quat_rotate(quat_base_ee, tip_ee), quat_base_ee])
 
 
-# The hand travels between actions via the home pose and a point this far behind the start
-# along n, so that it comes to the start from free space.
-TRANSIT_BACKOFF = 0.1
 
-
-def transit_waypoints(T_base_home: np.ndarray, T_base_start: np.ndarray, n_base: np.ndarray) -> list[np.ndarray]:
+def transit_waypoints(T_base_home: np.ndarray, T_base_start: np.ndarray, n_base: np.ndarray,
+                      via_base: np.ndarray | None = None) -> list[np.ndarray]:
     """Hand poses (base frame) the arm passes on its way from home to an action's start."""
-    pre = np.concatenate([T_base_start[:3] + TRANSIT_BACKOFF * n_base, T_base_start[3:]])
-    return [T_base_home, pre, T_base_start]
+    if via_base is None:
+        via_base = transit_routes(T_base_start, n_base)[0]
+    return [T_base_home, *np.asarray(via_base, dtype=np.float64).reshape(-1, 7), T_base_start]
+
+
+def transit_routes(T_base_start: np.ndarray, n_base: np.ndarray) -> list[np.ndarray]:
+    """The via points (K, 7) the planner tries, in order: straight to the point behind the start;
+    or first to a point in front of it, pulled back horizontally towards the base, so that the
+    hand enters a compartment or the space under a table top from the front."""
+    pre = np.concatenate([T_base_start[:3] + TRANSIT_BACKOFF * np.asarray(n_base), T_base_start[3:]])
+    routes = [pre[None]]
+    back = -pre[:3] * np.array([1.0, 1.0, 0.0])
+    if np.linalg.norm(back) > 1e-6:
+        back /= np.linalg.norm(back)
+        routes += [np.stack([np.concatenate([pre[:3] + k * back, pre[3:]]), pre]) for k in TRANSIT_RETREAT]
+    return routes
+
+
+def joint_path(ik: Callable, poses: list[np.ndarray], q0: np.ndarray) -> np.ndarray | None:
+    """Joint angles along straight lines through base-frame hand poses, every 2 cm: each IK solve
+    (ik(T, q_seed), no random restarts: deterministic) seeded by the previous one, so that the arm
+    follows the line without flipping. None where it cannot."""
+    path = [np.asarray(q0, dtype=np.float64)]
+    for a, b in zip(poses[:-1], poses[1:]):
+        for T in interpolate_poses(a, b, 0.02, 0.2)[1:]:
+            q = ik(T, path[-1])
+            if q is None or np.max(np.abs(q - path[-1])) > 0.5:
+                return None
+            path.append(q)
+    return np.stack(path)
+
+
+def transit_joint_path(robot, waypoints: list[np.ndarray], q_start: np.ndarray | None) -> np.ndarray | None:
+    """The joint path from home (robot.q_neutral) through the waypoints to the start, as the
+    driver moves and the planner checks it: along the Cartesian waypoints where the arm can
+    follow them continuously, else in joint space between IK solutions of the waypoints (near
+    joint limits a straight Cartesian line may not exist), else straight in joint space to the
+    start. None if the start is unreachable. Resampled to steps of at most 0.02 rad."""
+    ik = lambda T, seed: robot.ik(T, seed, restarts=0)  # noqa: E731
+    path = joint_path(ik, waypoints, robot.q_neutral)
+    if path is None:
+        q_start = q_start if q_start is not None else robot.ik(waypoints[-1], None)
+        if q_start is None:
+            return None
+        qs = [robot.q_neutral]
+        for T in waypoints[-2:0:-1]:  # the via points, solved backwards from the start
+            q = ik(T, q_start if len(qs) == 1 else qs[1])
+            if q is None:
+                break
+            qs.insert(1, q)
+        path = np.stack(qs + [np.asarray(q_start, dtype=np.float64)])
+    steps = np.maximum(1, np.ceil(np.max(np.abs(np.diff(path, axis=0)), axis=1) / 0.02)).astype(int)
+    return np.concatenate([path[:1]] + [a + (b - a) * (np.arange(1, k + 1) / k)[:, None]
+                                        for a, b, k in zip(path[:-1], path[1:], steps)])
 
 
 def interpolate_poses(T_a: np.ndarray, T_b: np.ndarray, step: float, lever: float) -> np.ndarray:
@@ -178,35 +241,40 @@ def plan_slide(
     T_base_home: np.ndarray | None = None,
     margin: float = 0.0,
     arm_clearance_of: Callable[[np.ndarray], float] | None = None,
+    slow_clearance: float = 0.0,
+    transit_path_of: Callable[[list[np.ndarray], np.ndarray], tuple[np.ndarray, np.ndarray] | None] | None = None,
 ) -> tuple[SlideCommand | None, str]:
     """The candidate as a sliding action under the estimate T_world_base, or (None, reason).
 
     ik(T_base_ee, q_seed) -> q or None; clearance_of(T_base_ee (K, 7)) -> (K,) distances from
-    the hand to the object under the estimate (m). With T_base_home, the transit from home to
-    the start must be clear too. `margin` (m) is added to the clearance of the start and the
-    transit: what the estimate's own uncertainty may hide. arm_clearance_of(q) -> distance (m)
-    from the arm's other links to the object: the start and the contact must leave the arm clear
-    (reaching under a table top, the forearm would hit its edge)."""
+    the hand to the object under the estimate (m). `margin` (m) is added to the clearance of the
+    start and the transit: what the estimate's own uncertainty may hide. arm_clearance_of(q) ->
+    distance (m) from the arm's other links to the object: the start and the contact must leave
+    the arm clear (reaching under a table top, the forearm would hit its edge).
+
+    With T_base_home, the transit from home to the start must be clear too, along one of
+    `transit_routes`: the hand's poses on the way, or with transit_path_of(waypoints, q_start) ->
+    (joint path (K, nq), hand poses (K, 7)) the very path the driver will move along, for the
+    hand and (with arm_clearance_of) every link. The transit goes slowly from where the arm first
+    comes within `slow_clearance` (m) of the object: an estimate that is off makes its
+    collisions there, and a slow one stays gentle."""
     T_base_world = se3.inverse(T_world_base)
     r = se3.transform_points(T_base_world, r_world)
     n = se3.quat_rotate(T_base_world[3:], n_world)
     d = se3.quat_rotate(T_base_world[3:], slide_world)
     reason = "unreachable"
-    for yaw in (0.0, np.pi, 0.5 * np.pi, -0.5 * np.pi):
+    # the full standoff at any hand yaw, else half of it (between a shelf's boards the hand and
+    # the wrist above it do not fit 12 cm above a board)
+    for standoff, yaw in itertools.product((config.standoff, 0.5 * config.standoff),
+                                           (0.0, np.pi, 0.5 * np.pi, -0.5 * np.pi)):
         q = hand_quat(approach_axis_ee, n, d, yaw)
-        start = ee_pose_for_tip(r + config.standoff * n, q, tip_ee)
+        start = ee_pose_for_tip(r + standoff * n, q, tip_ee)
         # approach: hand clear of the object along the way down, until the tip is 5 mm above r
-        path = [ee_pose_for_tip(r + s * n, q, tip_ee) for s in (config.standoff, 0.5 * config.standoff, 0.03, 0.005)]
+        path = [ee_pose_for_tip(r + s * n, q, tip_ee) for s in (standoff, 0.5 * standoff, 0.03, 0.005)]
         gaps = clearance_of(np.stack(path))
         if gaps[0] < config.clearance + margin or np.any(gaps[1:] < 0.002):
             reason = "approach blocked"
             continue
-        if T_base_home is not None:
-            way = transit_waypoints(T_base_home, start, n)
-            poses = np.concatenate([interpolate_poses(a, b, 0.03, 0.2) for a, b in zip(way[:-1], way[1:])])
-            if np.any(clearance_of(poses) < config.clearance + margin):
-                reason = "transit blocked"
-                continue
         q_start = ik(start, None)
         if q_start is None:
             continue
@@ -229,9 +297,45 @@ def plan_slide(
             length *= 0.5
             if ik(ee_pose_for_tip(r + length * d, q, tip_ee), q_contact) is None:
                 continue
-        return SlideCommand(action, r, n, d, q, config.standoff, config.overshoot, float(length),
-                            config.event_spacing, q_start), "ok"
+        via, slow = None, TRANSIT_BACKOFF
+        if T_base_home is not None:
+            route = _transit_route(T_base_home, start, n, q_start, tip_ee, clearance_of, config.clearance + margin,
+                                   slow_clearance, arm_clearance_of, transit_path_of)
+            if route is None:
+                reason = "transit blocked"
+                continue
+            via, slow = route
+        return SlideCommand(action, r, n, d, q, standoff, config.overshoot, float(length),
+                            config.event_spacing, q_start, slow, via), "ok"
     return None, reason
+
+
+def _transit_route(T_base_home, start, n, q_start, tip_ee, clearance_of, clearance, slow_clearance,
+                   arm_clearance_of, transit_path_of) -> tuple[np.ndarray, float] | None:
+    """(via points, slow distance) of the first of `transit_routes` that keeps the hand (and the
+    arm, given the driver's joint path) `clearance` away from the object, or None."""
+    for via in transit_routes(start, n):
+        way = transit_waypoints(T_base_home, start, n, via)
+        if transit_path_of is None:
+            poses = np.concatenate([interpolate_poses(a, b, 0.03, 0.2) for a, b in zip(way[:-1], way[1:])])
+            gaps = clearance_of(poses)
+        else:
+            planned = transit_path_of(way, q_start)
+            if planned is None:
+                continue
+            qs, poses = planned
+            gaps = clearance_of(poses)
+            if arm_clearance_of is not None:
+                gaps = np.minimum(gaps, [arm_clearance_of(q) for q in qs])
+        if np.any(gaps < clearance):
+            continue
+        tips = se3.transform_points(poses, tip_ee)
+        near = np.nonzero(gaps < slow_clearance)[0]
+        slow = TRANSIT_BACKOFF
+        if len(near):
+            slow = max(slow, float(np.linalg.norm(np.diff(tips[near[0]:], axis=0), axis=1).sum()))
+        return via, slow
+    return None
 
 
 class ActionSelector:

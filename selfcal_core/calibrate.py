@@ -14,7 +14,7 @@ from typing import Callable
 import numpy as np
 
 from . import se3
-from .actions import ActionSelector, Candidates, SlideCommand, make_candidates, plan_slide
+from .actions import ActionSelector, Candidates, SlideCommand, make_candidates, plan_slide, transit_joint_path
 from .config import CalibrationConfig
 from .convergence import ConvergenceMonitor, Verdict
 from .environment import Environment, SdfGrid, build_sdf
@@ -146,21 +146,28 @@ class Planner:
 
         # keep the start and the transit clear by what the estimate may be off (translation std
         # plus the rotation's std at arm's length), capped at 1 cm so that early, uncertain
-        # actions stay possible: a collision on the way is detected and reported anyway
-        margin = 0.0
+        # actions stay possible: a collision on the way is detected and reported anyway, and the
+        # transit goes slowly where that uncertainty brings the object within reach
+        uncertainty = 0.0
         if covariance is not None:
             std = np.sqrt(np.diag(covariance))
-            margin = float(min(0.01, std[:3].max() + 0.5 * std[3:].max()))
+            uncertainty = float(std[:3].max() + 0.5 * std[3:].max())
+        margin = min(0.01, uncertainty)
+        slow_clearance = s.config.actions.slow_clearance + 2.0 * uncertainty
 
         arm_clearance = None
         if s.sdf is not None:  # (with the exact mesh distances of sdf.exact the arm is not checked)
             def arm_clearance(q):
                 return float(s.sdf.sample(se3.transform_points(est, s.robot.arm_points_base(q))).min())
 
+        def transit_path(way, q_start):  # what the driver will move along
+            qs = transit_joint_path(s.robot, way, q_start)
+            return None if qs is None else (qs, s.robot.fk(qs))
+
         def feasible(i, slide_world):
             plan, _ = plan_slide(self.action, c.r[i], c.n[i], slide_world, est, self._ik, clearance, s.robot.tip_ee,
                                  s.robot.config.approach_axis_ee, s.config.actions, s.robot.T_base_home, margin,
-                                 arm_clearance)
+                                 arm_clearance, slow_clearance, transit_path)
             return plan
 
         # candidates beyond the arm's reach from the estimated base are not worth an IK solve

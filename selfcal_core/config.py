@@ -173,6 +173,9 @@ class ActionConfig:
     max_slide: float = 0.08  # maximum sliding distance (m)
     event_spacing: float = 0.01  # one contact event per 1 cm of travel (Sec. V-A)
     clearance: float = 0.01  # the start pose must be this far from the estimated object
+    # the transit goes at the driver's near speed where the hand comes closer to the estimated
+    # object than this plus twice the estimate's uncertainty (an impact at full speed is ~80 N)
+    slow_clearance: float = 0.05  # m
     floor_height: float = 0.0  # z of the floor in the world frame: no candidates on or under it
     coacd_threshold: float = 0.08  # CoACD concavity threshold
     coacd_max_parts: int = 16
@@ -180,6 +183,7 @@ class ActionConfig:
 
     def __post_init__(self):
         _positive(self, "standoff", "overshoot", "max_slide", "event_spacing", "clearance", "coacd_threshold")
+        _check(self.slow_clearance >= 0, "actions.slow_clearance", self.slow_clearance, ">= 0 m")
         _check(isinstance(self.candidates, int) and self.candidates >= 1, "actions.candidates", self.candidates,
                "an integer >= 1")
         _check(0 <= self.switch_prob <= 1, "actions.switch_prob", self.switch_prob, "in [0, 1]")
@@ -266,6 +270,9 @@ class MujocoConfig:
     approach_speed: float = 0.02  # m/s along -n: a 5 cm/s impact peaks near 30 N
     slide_speed: float = 0.01  # m/s
     press_force: float = 4.0  # N along -n while sliding
+    # a slide that pushes the hand against something (a wall, a step) ends there: its events are
+    # good, and pushing on would only reach the force limit
+    slide_stop_force: float = 15.0  # N, measured
     # the simulated robot's own collision reflex (a real arm's joint-torque collision detection):
     # contact force on the arm's links, where the wrist sensor cannot see it, aborts the action
     arm_collision_force: float = 20.0  # N
@@ -280,6 +287,7 @@ class MujocoConfig:
     def __post_init__(self):
         _positive(self, "timestep", "solref_timeconst", "impratio", "stiffness_trans", "stiffness_rot",
                   "damping_ratio", "transit_speed", "near_speed", "approach_speed", "slide_speed", "press_force",
+                  "slide_stop_force",
                   "arm_collision_force", "max_action_time")
         _check(self.timestep <= 0.005, "mujoco.timestep", self.timestep, "<= 0.005 s for stable contact")
         _check(self.solref_timeconst >= 2 * self.timestep, "mujoco.solref_timeconst", self.solref_timeconst,
@@ -318,6 +326,10 @@ class CalibrationConfig:
                self.mujoco.press_force,
                f"between contact.off_threshold ({self.contact.off_threshold}) and contact.force_limit "
                f"({self.contact.force_limit}) N, or sliding would lose contact or abort")
+        _check(self.mujoco.press_force < self.mujoco.slide_stop_force < self.contact.force_limit,
+               "mujoco.slide_stop_force", self.mujoco.slide_stop_force,
+               f"between mujoco.press_force ({self.mujoco.press_force}) and contact.force_limit "
+               f"({self.contact.force_limit}) N")
 
     def to_dict(self) -> dict:
         """Plain nested dict (lists for tuples): the run's effective parameters, TOML/JSON-ready."""

@@ -71,6 +71,7 @@ class ContactDetector:
         self.collided = False  # a contact during transit
         self.lost = False  # contact lost during the slide
         self.overload = False  # the external force exceeded contact.force_limit
+        self.peak_force = 0.0  # the unfiltered force that tripped the limit (N)
 
     def set_phase(self, phase: str) -> None:
         if phase not in PHASES:
@@ -113,7 +114,9 @@ class ContactDetector:
         raw = active and self.force > (off if self.in_contact else on)
         was = self.in_contact
         # the limit acts on the unfiltered force: the low-pass would let an impact grow for ~30 ms
-        if active and max(self.force, float(np.linalg.norm(w[:3]))) > cfg.force_limit:
+        peak = max(self.force, float(np.linalg.norm(w[:3])))
+        if active and peak > cfg.force_limit:
+            self.peak_force = max(self.peak_force, peak)
             self.overload = True
             self.in_contact, self._pending = True, 0.0
         elif raw != self.in_contact:

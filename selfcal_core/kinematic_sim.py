@@ -125,7 +125,7 @@ class KinematicTouchSimulator:
         # space: the arm stops at that contact, reports it, and goes back.
         T_start = pose(p)
         hit = None
-        way = transit_waypoints(self.robot.T_base_home, T_start, n)
+        way = transit_waypoints(self.robot.T_base_home, T_start, n, cmd.via_base)
         for a, b in zip(way[:-1], way[1:]):
             hit = self._transit(a, b)
             if hit is not None:

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import se3
-from .actions import SlideCommand, ee_pose_for_tip, interpolate_poses, transit_waypoints
+from .actions import SlideCommand, ee_pose_for_tip, transit_joint_path, transit_waypoints
 from .config import ContactConfig, MujocoConfig, SdfConfig
 from .contact import ContactDetector, RobotState
 from .environment import Environment, collision_parts
@@ -264,7 +264,7 @@ class MujocoTouchDriver:
         contact = self.detector.update(state)
         if phase != "retract":  # moving away from a contact never makes it worse
             if self.detector.overload:
-                raise _Abort(f"force limit ({self.detector.force:.1f} N > {self.detector.config.force_limit:g} N)")
+                raise _Abort(f"force limit ({self.detector.peak_force:.1f} N > {self.detector.config.force_limit:g} N)")
             if arm_f > cfg.arm_collision_force:
                 raise _Abort(f"arm collision ({arm_f:.1f} N on the arm's links)")
         if self.last.sim_time_s > cfg.max_action_time:
@@ -329,38 +329,13 @@ class MujocoTouchDriver:
         for _ in range(int(round(duration / self.config.timestep))):
             self._step_joints(q, phase)
 
-    def _joint_path(self, poses: list[np.ndarray], q0: np.ndarray) -> np.ndarray | None:
-        """Joint angles along straight lines through base-frame hand poses, every 2 cm: each IK
-        solve seeded by the previous one, so the arm follows the line without flipping."""
-        path = [np.asarray(q0, dtype=np.float64)]
-        for a, b in zip(poses[:-1], poses[1:]):
-            for T in interpolate_poses(a, b, 0.02, 0.2)[1:]:
-                q = self.robot.ik(T, path[-1], restarts=0)
-                if q is None or np.max(np.abs(q - path[-1])) > 0.5:
-                    return None
-                path.append(q)
-        return np.stack(path)
-
-    def _transit_path(self, cmd: SlideCommand, T_start: np.ndarray, n: np.ndarray
-                      ) -> tuple[np.ndarray, np.ndarray] | None:
-        """Joint paths (far leg from home to the point behind the start, near leg from there to
-        the start): along the planner's Cartesian waypoints where the arm can follow them
-        continuously, else in joint space between IK solutions of the waypoints (near joint
-        limits a straight Cartesian line may not exist), else straight in joint space to the
-        start (the point behind it may be out of reach). None if the start is unreachable."""
-        robot = self.robot
-        home, pre, start = transit_waypoints(robot.T_base_home, T_start, n)
-        far = self._joint_path([home, pre], robot.q_neutral)
-        near = None if far is None else self._joint_path([pre, start], far[-1])
-        if near is not None:
-            return far, near
-        q_start = cmd.q_start if cmd.q_start is not None else robot.ik(T_start, None)
-        if q_start is None:
-            return None
-        q_pre = robot.ik(pre, q_start)
-        if q_pre is None:
-            return np.stack([robot.q_neutral, q_start]), np.stack([q_start, q_start])
-        return np.stack([robot.q_neutral, q_pre]), np.stack([q_pre, q_start])
+    def _split(self, path: np.ndarray, slow_distance: float) -> tuple[np.ndarray, np.ndarray]:
+        """(fast part, slow part) of a joint path, the slow part the last `slow_distance` (m) of the
+        tip's travel."""
+        tips = np.stack([self.robot.fk_rotation_translation(q)[1] for q in path])
+        to_go = np.concatenate([np.cumsum(np.linalg.norm(np.diff(tips, axis=0), axis=1)[::-1])[::-1], [0.0]])
+        k = min(int(np.argmax(to_go <= slow_distance)), len(path) - 2)  # the slow part at least one step
+        return path[:k + 1], path[k:]
 
     def _move_joints(self, path: np.ndarray, speed: float, phase: str, stop_on_contact: bool) -> int | None:
         """Track a joint path (joint impedance), timed so that the tip moves at about `speed`;
@@ -440,26 +415,32 @@ class MujocoTouchDriver:
         det.begin(cmd.action, cmd.event_spacing)
         r = np.asarray(cmd.r_base, dtype=np.float64)
         T_start, T_far = pose(r + cmd.standoff * n), pose(r - cmd.overshoot * n)
-        transit = self._transit_path(cmd, T_start, n)
+        way = transit_waypoints(robot.T_base_home, T_start, n, cmd.via_base)
+        transit = transit_joint_path(robot, way, cmd.q_start)
         if transit is None:
             return det.finish("refused: start pose unreachable")
-        far, near = transit
-        q_contact = robot.ik(pose(r), near[-1])
+        q_contact = robot.ik(pose(r), transit[-1])
         if q_contact is None:
             return det.finish("refused: contact pose unreachable")
+        far, near = self._split(transit, cmd.slow_distance)
         status, way_back = "touched", None
         try:
             self._hold(det.config.tare_time + 0.05, "tare")
             for leg, speed in ((far, cfg.transit_speed), (near, cfg.near_speed)):
+                if len(leg) < 2:  # all of the way is slow
+                    continue
                 reason = "contact on the way to the start"
                 try:
                     stopped = self._move_joints(leg, speed, "transit", True)
                 except _Abort as exc:  # the force limit or the arm's collision reflex
                     stopped, reason = self._passed, f"{exc} on the way to the start"
                 if stopped is not None:
-                    # back out the way it came, which was free
+                    # back out the way it came, which was free, from the path point nearest to where
+                    # the arm is: it lags its target, and the points it has not reached are in the object
                     passed = np.concatenate([far, near[: stopped + 1]]) if leg is near else far[: stopped + 1]
-                    way_back = np.concatenate([self._q()[None], passed[::-1]])
+                    q_now = self._q()
+                    j = int(np.argmin(np.linalg.norm(passed - q_now, axis=1)))
+                    way_back = np.concatenate([q_now[None], passed[:max(j, 1)][::-1]])
                     raise _Abort(reason)
             self._hold(det.config.tare_time + 0.05, "tare")
             touched = self._move_cartesian(T_start, T_far, q_contact, cfg.approach_speed, "approach", True)
@@ -472,14 +453,15 @@ class MujocoTouchDriver:
         except _Abort as exc:
             status = f"aborted: {exc}"
         events = det.finish(status)
-        self._retract(n, T_start, np.concatenate([far, near[1:]]), way_back)
+        self._retract(n, T_start, transit, way_back)
         self.sim_time_s += self.last.sim_time_s
         self.max_true_force_n = max(self.max_true_force_n, self.last.max_true_force_n)
         return events
 
     def _slide(self, cmd: SlideCommand, n: np.ndarray, d: np.ndarray, q_posture: np.ndarray) -> None:
         """Press along -n with a constant force while the tangential target moves along d; stop
-        when the detector loses contact, the hand sinks past the touch height, or at max_slide."""
+        when the detector loses contact, the hand sinks past the touch height, the hand is pushed
+        against something (slide_stop_force), or at max_slide."""
         cfg = self.config
         Rb = se3.as_matrix(self.T_world_base)[:3, :3]
         n_w, d_w = Rb @ n, Rb @ d
@@ -498,7 +480,8 @@ class MujocoTouchDriver:
         steps = int(np.ceil(cmd.max_slide / cfg.slide_speed / cfg.timestep))
         for k in range(1, steps + 1):
             self._step(target(k / steps * cmd.max_slide), R, q_posture, "slide", press)
-            if self.detector.lost or (self._tip_world() - p_touch) @ n_w < -_MAX_DROP:
+            if (self.detector.lost or (self._tip_world() - p_touch) @ n_w < -_MAX_DROP
+                    or self.detector.force > cfg.slide_stop_force):
                 return
 
     def _retract(self, n: np.ndarray, T_start: np.ndarray, way_in: np.ndarray, way_back: np.ndarray | None) -> None:

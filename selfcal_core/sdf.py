@@ -38,7 +38,7 @@ class SdfGrid:
         outside = np.linalg.norm(g - c, axis=-1) * self.resolution
         i0 = np.minimum(np.floor(c).astype(np.int64), np.asarray(self.shape) - 2)
         f = c - i0
-        v = self.values.astype(np.float64)
+        v = self.values  # float32; the gathered corners are promoted (converting the grid costs ~0.1 s)
         out = np.zeros(p.shape[:-1])
         for dx in (0, 1):
             wx = f[..., 0] if dx else 1.0 - f[..., 0]

@@ -159,7 +159,8 @@ def _launch(args) -> int:
     from .runspec import make_spec
 
     if args.command == "demo":
-        args.role, args.run_id, args.connect, args.listen, args.zenoh_config = None, None, None, None, None
+        args.role, args.run_id, args.connect, args.listen = None, None, None, None
+        args.zenoh_config = args.zenoh_credentials = None
         args.mode, args.multicast_scouting = "peer", False
     roles = topics.SERVICES if not args.role else [r.strip() for r in args.role.split(",")]
     bad = [r for r in roles if r not in topics.SERVICES]
@@ -185,13 +186,17 @@ def _router(args) -> int:
     return router(args)
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="selfcal", description="Touch-based robot-environment self-calibration")
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = parser.add_subparsers(dest="command", required=True)
     _calibrate_parser(sub)
     _launch_parser(sub)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     # a service logs what it does (launch keeps it in logs/NAME.log); the other commands print progress
     quiet = logging.INFO if args.command in ("service", "router") else logging.WARNING
     logging.basicConfig(level=logging.DEBUG if args.verbose else quiet,

@@ -60,7 +60,9 @@ def encode_command(c: SlideCommand, candidate: int = 0) -> pb.SlideCommand:
     return pb.SlideCommand(action=c.action, r_base=c.r_base, n_base=c.n_base, slide_base=c.slide_base,
                            quat_base_ee=c.quat_base_ee, standoff=c.standoff, overshoot=c.overshoot,
                            max_slide=c.max_slide, event_spacing=c.event_spacing,
-                           q_start=[] if c.q_start is None else c.q_start, candidate=candidate)
+                           q_start=[] if c.q_start is None else c.q_start, candidate=candidate,
+                           slow_distance=c.slow_distance,
+                           via_base=[] if c.via_base is None else np.asarray(c.via_base).ravel())
 
 
 def decode_command(m: pb.SlideCommand) -> SlideCommand:
@@ -68,13 +70,18 @@ def decode_command(m: pb.SlideCommand) -> SlideCommand:
     if abs(np.linalg.norm(n) - 1.0) > 1e-3:
         raise ValueError(f"SlideCommand.n_base {n.tolist()}: expected a unit vector")
     q_start = np.asarray(m.q_start, dtype=np.float64) if len(m.q_start) else None
-    for name in ("standoff", "overshoot", "max_slide", "event_spacing"):
+    via = None
+    if len(m.via_base):
+        if len(m.via_base) % 7:
+            raise ValueError(f"SlideCommand.via_base has {len(m.via_base)} numbers: expected poses of 7")
+        via = np.asarray(m.via_base, dtype=np.float64).reshape(-1, 7)
+    for name in ("standoff", "overshoot", "max_slide", "event_spacing", "slow_distance"):
         if not getattr(m, name) > 0:
             raise ValueError(f"SlideCommand.{name} = {getattr(m, name)!r}: expected > 0 m")
     return SlideCommand(m.action, _vec(m.r_base, 3, "SlideCommand.r_base"), n,
                         _vec(m.slide_base, 3, "SlideCommand.slide_base"),
                         _vec(m.quat_base_ee, 4, "SlideCommand.quat_base_ee"), m.standoff, m.overshoot, m.max_slide,
-                        m.event_spacing, q_start)
+                        m.event_spacing, q_start, m.slow_distance, via)
 
 
 def encode_events(e: ContactEvents) -> pb.ContactEvents:

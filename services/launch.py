@@ -96,6 +96,8 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
         zargs = ["--connect", args.listen[0]]
     if args.zenoh_config:
         zargs += ["--zenoh-config", args.zenoh_config]
+    if args.zenoh_credentials:
+        zargs += ["--zenoh-credentials", args.zenoh_credentials]
     node = Node("launch", spec.run_id, args)
     cfg = spec.calibration_config
     T_true, T_guess = np.array(spec.T_world_base_true), np.array(spec.T_world_base_guess)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import signal
 import threading
 import time
@@ -24,13 +25,39 @@ def add_zenoh_args(p: argparse.ArgumentParser) -> None:
                    "e.g. tcp/192.168.1.10:7447 (repeatable)")
     p.add_argument("--listen", "-l", action="append", metavar="ENDPOINT", help="endpoint to listen on (repeatable)")
     p.add_argument("--zenoh-config", metavar="FILE", help="a zenoh JSON5 config file; the flags above override it")
+    p.add_argument("--zenoh-credentials", metavar="FILE", help="`user:password` lines (zenoh's dictionary file): each "
+                   "service authenticates with the line of its own name")
     p.add_argument("--multicast-scouting", action="store_true",
                    help="find peers by UDP multicast (off by default: endpoints are explicit)")
 
 
-def zenoh_config(args) -> "zenoh.Config":  # noqa: F821
+# the config's file paths, resolved against the config file's folder when relative (zenoh would
+# take them relative to wherever the service happens to be started)
+_PATH_KEYS = ("transport/link/tls/root_ca_certificate", "transport/link/tls/listen_private_key",
+              "transport/link/tls/listen_certificate", "transport/link/tls/connect_private_key",
+              "transport/link/tls/connect_certificate", "transport/auth/usrpwd/dictionary_file")
+
+
+def credentials(path: str, user: str) -> str:
+    """The password of `user` in a `user:password` file."""
+    try:
+        with open(path) as f:
+            lines = [ln.strip() for ln in f if ln.strip() and not ln.lstrip().startswith("#")]
+    except OSError as exc:
+        raise ValueError(f"--zenoh-credentials {path}: {exc.strerror}") from None
+    for ln in lines:
+        name, sep, password = ln.partition(":")
+        if not sep:
+            raise ValueError(f"--zenoh-credentials {path}: line {ln!r} is not user:password")
+        if name == user:
+            return password
+    raise ValueError(f"--zenoh-credentials {path}: no line for user {user!r}")
+
+
+def zenoh_config(args, user: str | None = None) -> "zenoh.Config":  # noqa: F821
     """A zenoh.Config from the flags. Without any, an isolated peer: no multicast scouting, listening
-    on a free loopback port (peers of one machine find each other through --connect)."""
+    on a free loopback port (peers of one machine find each other through --connect). With
+    --zenoh-credentials, `user` (the service's name) authenticates with its password there."""
     import zenoh
 
     if getattr(args, "zenoh_config", None):
@@ -38,6 +65,14 @@ def zenoh_config(args) -> "zenoh.Config":  # noqa: F821
             conf = zenoh.Config.from_file(args.zenoh_config)
         except Exception as exc:  # zenoh raises its own ZError with the parser's message
             raise ValueError(f"--zenoh-config {args.zenoh_config}: {exc}") from None
+        folder = os.path.dirname(os.path.abspath(args.zenoh_config))
+        for k in _PATH_KEYS:
+            value = json.loads(conf.get_json(k))
+            if isinstance(value, str) and value and not os.path.isabs(value):
+                value = os.path.join(folder, value)
+                if not os.path.isfile(value):
+                    raise ValueError(f"--zenoh-config {args.zenoh_config}: {k} {value} does not exist")
+                conf.insert_json5(k, json.dumps(value))
     else:
         conf = zenoh.Config()
         conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
@@ -49,6 +84,9 @@ def zenoh_config(args) -> "zenoh.Config":  # noqa: F821
         conf.insert_json5("listen/endpoints", json.dumps(args.listen))
     if not getattr(args, "multicast_scouting", False):
         conf.insert_json5("scouting/multicast/enabled", "false")
+    if getattr(args, "zenoh_credentials", None) and user is not None:
+        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(credentials(args.zenoh_credentials, user)))
     return conf
 
 
@@ -61,7 +99,7 @@ class Node:
         import zenoh
 
         self.name, self.run_id = name, run_id
-        self.session = zenoh.open(zenoh_config(args))
+        self.session = zenoh.open(zenoh_config(args, name))
         self.stopped = threading.Event()
         self._publishers: dict[str, object] = {}
         self._keep: list[object] = []  # subscribers and tokens live as long as the node

@@ -1,17 +1,13 @@
 """The pipeline end to end: real service processes over real Zenoh sessions on loopback (free
-ports, no multicast), a real MCAP file; one launch, and two launches that only meet through a
-router."""
+ports, no multicast), a real MCAP file. (Two launches that only meet through a router:
+tests/deploy/test_deploy.py, with the secured deployment.)"""
 
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 
 import pytest
-
-from services.launch import free_port
 
 pytestmark = pytest.mark.slow
 
@@ -62,24 +58,3 @@ def test_launch_runs_six_processes_records_everything_and_leaves_none(tmp_path):
     assert counts["driver/status"] == 8  # accepted + done per action
     assert n == sum(counts.values())
     assert sum(h["events"] for h in result["history"]) > 0
-
-
-def test_two_machines_meet_only_through_a_router(tmp_path):
-    port = free_port()
-    router = selfcal("router", "--listen", f"tcp/127.0.0.1:{port}")
-    try:
-        time.sleep(1.0)
-        common = [*RUN, "--max-actions", "2", "--run-id", "two", "--connect", f"tcp/127.0.0.1:{port}"]
-        robot = selfcal("launch", *common, "--role", "driver,contact,recorder", "--out", str(tmp_path / "robot"))
-        gpu = selfcal("launch", *common, "--role", "estimator,verifier,planner", "--out", str(tmp_path / "gpu"))
-        log_gpu, _ = gpu.communicate(timeout=600)
-        log_robot, _ = robot.communicate(timeout=120)
-        assert gpu.returncode == 0, log_gpu
-        assert robot.returncode == 0, log_robot
-        result = json.loads((tmp_path / "gpu" / "result.json").read_text())
-        assert result["actions"] == 2
-        counts, _ = read_mcap(tmp_path / "robot" / "run.mcap")  # recorded on the robot host
-        assert counts["estimator/estimate"] == 2 and counts["driver/command"] == 2
-    finally:
-        router.send_signal(signal.SIGTERM)
-        router.wait(timeout=20)
