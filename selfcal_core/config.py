@@ -280,7 +280,9 @@ class MujocoConfig:
     wrench_noise_torque: float = 0.02  # N m
     encoder_noise: float = 1e-5  # rad, std on reported joint angles
     torque_noise: float = 0.05  # N m, std on reported joint torques
-    max_action_time: float = 60.0  # s of simulated time per action before it is aborted
+    # s of simulated time per action (to the end of the slide) before it is aborted: an early,
+    # uncertain action goes slowly most of the way (~40 s)
+    max_action_time: float = 120.0
     render_width: int = 640
     render_height: int = 480
 

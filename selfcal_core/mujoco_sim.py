@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import se3
-from .actions import SlideCommand, ee_pose_for_tip, transit_joint_path, transit_waypoints
+from .actions import TRANSIT_BACKOFF, SlideCommand, ee_pose_for_tip, transit_joint_path, transit_waypoints
 from .config import ContactConfig, MujocoConfig, SdfConfig
 from .contact import ContactDetector, RobotState
 from .environment import Environment, collision_parts
@@ -163,11 +163,13 @@ class _Abort(Exception):
 class MujocoTouchDriver:
     """Executes SlideCommands (base frame) on the simulated arm; `execute(cmd)` returns the
     action's ContactEvents as the contact detector made them from the raw stream.
-    `on_sample(state, phase)`, when given, sees every raw sample (the Zenoh driver publishes it)."""
+    `on_sample(state, phase)`, when given, sees every raw sample (the Zenoh driver publishes it);
+    `should_stop()`, when given and true, aborts the action under way (the service is shutting
+    down): the arm stops and goes home."""
 
     def __init__(self, robot: RobotModel, env: Environment, T_world_base_true: np.ndarray, config: MujocoConfig,
                  contact: ContactConfig, sdf_config: SdfConfig, seed: int = 0, on_sample=None,
-                 render_dir: str | None = None):
+                 render_dir: str | None = None, should_stop=None):
         import mujoco
 
         self.robot, self.config = robot, config
@@ -190,7 +192,7 @@ class MujocoTouchDriver:
         # a constant sensor offset, as real F/T sensors have: the tare must remove it
         self._sensor_offset = np.concatenate([self.rng.normal(scale=1.0, size=3), self.rng.normal(scale=0.05, size=3)])
         self.detector = ContactDetector(robot, contact)
-        self.on_sample = on_sample
+        self.on_sample, self.should_stop = on_sample, should_stop
         self.render_dir = render_dir
         self._renderer = None
         self.sim_time_s = 0.0
@@ -267,8 +269,11 @@ class MujocoTouchDriver:
                 raise _Abort(f"force limit ({self.detector.peak_force:.1f} N > {self.detector.config.force_limit:g} N)")
             if arm_f > cfg.arm_collision_force:
                 raise _Abort(f"arm collision ({arm_f:.1f} N on the arm's links)")
-        if self.last.sim_time_s > cfg.max_action_time:
+        # the way back is finite and must end at home, where the next action starts from
+        if phase != "retract" and self.last.sim_time_s > cfg.max_action_time:
             raise _Abort(f"took longer than {cfg.max_action_time:g} s")
+        if phase != "retract" and self.should_stop is not None and self.should_stop():
+            raise _Abort("stopped: the driver is shutting down")
         return contact
 
     def _step_joints(self, q_target: np.ndarray, phase: str) -> bool:
@@ -342,6 +347,8 @@ class MujocoTouchDriver:
         then settle. Returns None, or the last path point it passed when it stopped on a contact: then
         it holds the measured pose, so that the target does not keep pushing into the object."""
         cfg = self.config
+        if len(path) < 2:  # nothing to move along (all of a transit slow, or all fast)
+            return None
         tips = np.stack([self.robot.fk_rotation_translation(q)[1] for q in path])
         # segment lengths: the tip's travel, or the joints' at 0.2 m of lever where the tip barely moves
         seg = np.maximum(np.linalg.norm(np.diff(tips, axis=0), axis=1),
@@ -427,8 +434,6 @@ class MujocoTouchDriver:
         try:
             self._hold(det.config.tare_time + 0.05, "tare")
             for leg, speed in ((far, cfg.transit_speed), (near, cfg.near_speed)):
-                if len(leg) < 2:  # all of the way is slow
-                    continue
                 reason = "contact on the way to the start"
                 try:
                     stopped = self._move_joints(leg, speed, "transit", True)
@@ -488,21 +493,20 @@ class MujocoTouchDriver:
         """Back the way the hand came, which was free: after a collision on the way in, along
         `way_back` (slowly: it starts at the object); else along n to the start's distance from
         the surface, across to the start (a slide moved it sideways), then the transit reversed.
-        Contacts and the force limits do not stop it (it moves away from the object); only the
-        action's time limit does."""
+        Contacts, the force limits and the action's time limit do not stop it: it moves away from
+        the object, and the next action starts at home."""
         robot, cfg = self.robot, self.config
         # the action's events are out: the way home starts from a fresh detector state
         self.detector.begin(self.detector.action, self.detector.spacing)
-        try:
-            if way_back is not None:
-                self._move_joints(way_back, cfg.near_speed, "retract", False)
-                return
-            q_now = self._q()
-            T_now = robot.fk(q_now)
-            lift = max(0.05, float((T_start[:3] - T_now[:3]) @ n))
-            T_up = np.concatenate([T_now[:3] + lift * n, T_now[3:]])
-            self._move_cartesian(T_now, T_up, q_now, 0.05, "retract", False)
-            self._move_cartesian(T_up, T_start, way_in[-1], 0.05, "retract", False)
-            self._move_joints(np.concatenate([self._q()[None], way_in[::-1]]), cfg.transit_speed, "retract", False)
-        except _Abort as exc:
-            log.warning("action %d: retract: %s", self.detector.action, exc)
+        if way_back is not None:  # slowly off the object, then at transit speed
+            home_side, near_side = self._split(way_back[::-1], TRANSIT_BACKOFF)
+            self._move_joints(near_side[::-1], cfg.near_speed, "retract", False)
+            self._move_joints(home_side[::-1], cfg.transit_speed, "retract", False)
+            return
+        q_now = self._q()
+        T_now = robot.fk(q_now)
+        lift = max(0.05, float((T_start[:3] - T_now[:3]) @ n))
+        T_up = np.concatenate([T_now[:3] + lift * n, T_now[3:]])
+        self._move_cartesian(T_now, T_up, q_now, 0.05, "retract", False)
+        self._move_cartesian(T_up, T_start, way_in[-1], 0.05, "retract", False)
+        self._move_joints(np.concatenate([self._q()[None], way_in[::-1]]), cfg.transit_speed, "retract", False)

@@ -173,8 +173,9 @@ def so3_log(q) -> np.ndarray:
     theta = 2.0 * np.arctan2(s, w)  # well conditioned near 0 and near pi, unlike arccos(w)
     small = s < _SMALL_ANGLE
     safe = np.where(small, 1.0, s)
+    w_small = np.where(small, w, 1.0)  # w is 0 at a half turn, where the series is not taken
     # theta/s ~ (2/w)(1 - s^2/(3 w^2)) near identity, where w ~ 1.
-    k = np.where(small, 2.0 / w * (1.0 - s**2 / (3.0 * w**2)), theta / safe)
+    k = np.where(small, 2.0 / w_small * (1.0 - s**2 / (3.0 * w_small**2)), theta / safe)
     return k * v
 
 

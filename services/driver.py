@@ -36,7 +36,9 @@ def run(node, spec) -> int:
         current["seq"] += 1
         current["samples"] += 1
 
-    driver = spec.make_driver(robot, env, on_sample=on_sample if spec.driver == "mujoco" else None)
+    # on SIGINT/SIGTERM an action under way is cut short: the arm stops and goes home
+    driver = spec.make_driver(robot, env, on_sample=on_sample if spec.driver == "mujoco" else None,
+                              should_stop=node.stopped.is_set)
     commands: queue.Queue = queue.Queue()
     node.subscribe("driver/command", commands.put)
     log.info("driver: %s robot ready", spec.driver)

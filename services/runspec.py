@@ -41,14 +41,15 @@ class RunSpec:
 
         return load_environment([(self.object, se3.IDENTITY)])
 
-    def make_driver(self, robot, env, on_sample=None, render_dir: str | None = None):
-        """The simulated robot of this run, at its true pose."""
+    def make_driver(self, robot, env, on_sample=None, render_dir: str | None = None, should_stop=None):
+        """The simulated robot of this run, at its true pose. should_stop() (MuJoCo): abort the
+        action under way."""
         config, T_true = self.calibration_config, np.array(self.T_world_base_true)
         if self.driver == "mujoco":
             from selfcal_core.mujoco_sim import MujocoTouchDriver
 
             return MujocoTouchDriver(robot, env, T_true, config.mujoco, config.contact, config.sdf, self.seed,
-                                     on_sample=on_sample, render_dir=render_dir)
+                                     on_sample=on_sample, render_dir=render_dir, should_stop=should_stop)
         from selfcal_core.kinematic_sim import KinematicTouchSimulator
 
         return KinematicTouchSimulator(robot, env, T_true, config.sim, self.seed)

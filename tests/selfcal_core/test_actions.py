@@ -1,7 +1,7 @@
 import numpy as np
 
 from selfcal_core import se3
-from selfcal_core.actions import ActionSelector, Candidates, hand_quat
+from selfcal_core.actions import TRANSIT_BACKOFF, ActionSelector, Candidates, hand_quat, plan_slide
 from selfcal_core.config import ActionConfig
 
 
@@ -100,3 +100,34 @@ def test_interpolate_poses_spacing_and_ends():
         pts = se3.transform_points(path[:, None, :], np.array([[0.2, 0, 0], [0, 0.2, 0]]))
         assert np.linalg.norm(np.diff(pts, axis=0), axis=-1).max() <= 0.01 + 1e-9
     assert len(interpolate_poses(b, b_flipped, 0.01, 0.2)) == 2
+
+
+def test_plan_slide_enters_a_compartment_from_the_front_and_slows_near_the_object():
+    """Two boards of a shelf (base frame = world): a contact on the lower board under the upper
+    one. From home above the shelf's front the straight way to the point behind the start runs
+    through the upper board; the planned route goes to a point in front of it first, and the
+    transit slows down where it passes within slow_clearance of the boards."""
+    boards = [(np.array([0.3, -0.4, 0.42]), np.array([0.8, 0.4, 0.44])),
+              (np.array([0.3, -0.4, 0.78]), np.array([0.8, 0.4, 0.80]))]
+
+    def clearance_of(T):  # the hand as its frame origin: distance to the nearest board
+        p = np.atleast_2d(T)[:, :3]
+        return np.min([np.linalg.norm(np.maximum(np.maximum(lo - p, p - hi), 0.0), axis=1) for lo, hi in boards],
+                      axis=0)
+
+    home = np.array([0.2, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0])
+    args = (np.array([0.55, 0.0, 0.44]), np.array([0, 0, 1.0]), np.array([1.0, 0, 0]), se3.IDENTITY,
+            lambda T, seed: np.zeros(7), clearance_of, np.zeros(3), np.array([0, 0, 1.0]), ActionConfig())
+    plan, reason = plan_slide(1, *args, T_base_home=home, slow_clearance=0.15)
+    assert reason == "ok"
+    via = plan.via_base
+    assert via.shape == (2, 7)
+    pre = np.array([0.55, 0.0, 0.44 + plan.standoff + TRANSIT_BACKOFF])
+    np.testing.assert_allclose(via[1, :3], pre, atol=1e-9)
+    assert via[0, 0] < 0.3 and abs(via[0, 2] - pre[2]) < 1e-9  # in front of the shelf, at the start's height
+    # slow from where the way first comes within 15 cm of a board: at least the stretch under it
+    assert 0.35 <= plan.slow_distance < 0.35 + 0.25 + 0.46
+    # with no route that stays clear (the boards closer together), nothing is planned
+    boards[1] = (np.array([0.3, -0.4, 0.60]), np.array([0.8, 0.4, 0.62]))
+    plan, reason = plan_slide(1, *args, T_base_home=home, slow_clearance=0.15)
+    assert plan is None and reason in ("approach blocked", "transit blocked")

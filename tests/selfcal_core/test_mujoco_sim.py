@@ -107,3 +107,18 @@ def test_stats_report_simulated_time_and_forces(driver):
     assert s["sim_time_s"] > 10.0
     assert 0.0 < s["max_contact_force_n"] < CFG.contact.force_limit
     assert s["max_true_contact_force_n"] > 0.0
+
+
+def test_a_stop_request_cuts_the_action_short_and_the_arm_goes_home(robot, env):
+    calls = {"n": 0}
+
+    def should_stop():  # the service's SIGTERM arrives 2 s (simulated) into the action
+        calls["n"] += 1
+        return calls["n"] > 2000
+
+    drv = MujocoTouchDriver(robot, env, T_TRUE, CFG.mujoco, CFG.contact, CFG.sdf, seed=4, should_stop=should_stop)
+    ev = drv.execute(command(robot, [-0.45, 0.0, 0.75], [0, 0, 1], [-1, 0, 0]))
+    assert ev.status.startswith("aborted: stopped: the driver is shutting down"), ev.status
+    assert ev.count == 0  # it was still on its way to the start
+    assert np.max(np.abs(drv._q() - robot.q_neutral)) < 0.01  # back home
+    assert drv.last.sim_time_s < 10.0

@@ -2,8 +2,10 @@
 made from wire messages equal to the detector fed in process, and the MCAP log."""
 
 import os
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -173,3 +175,53 @@ def robot():
     from selfcal_core.robot import RobotModel
 
     return RobotModel.load(CalibrationConfig().robot)
+
+
+def test_a_service_drops_a_malformed_message_and_keeps_serving(tmp_path):
+    """The verifier as its own process: garbage on its input is logged and dropped, and the next
+    good Estimate still gets its Verdict."""
+    import zenoh
+
+    from selfcal_core import se3
+    from selfcal_core.config import CalibrationConfig
+    from services.launch import free_port
+    from services.runspec import RunSpec
+
+    spec = RunSpec("bad-input", "table", 1, "kinematic", tuple(se3.IDENTITY), tuple(se3.IDENTITY),
+                   CalibrationConfig().to_dict(), str(tmp_path))
+    spec.save(tmp_path / "spec.json")
+    port = free_port()
+    conf = zenoh.Config()
+    conf.insert_json5("listen/endpoints", f'["tcp/127.0.0.1:{port}"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    session = zenoh.open(conf)
+    log = open(tmp_path / "verifier.log", "w+")
+    p = subprocess.Popen([sys.executable, "-m", "services.cli", "service", "verifier", "--spec",
+                          str(tmp_path / "spec.json"), "--connect", f"tcp/127.0.0.1:{port}"], stdout=log,
+                         stderr=subprocess.STDOUT)
+    try:
+        verdicts = []
+        session.declare_subscriber(topics.key("bad-input", "verifier/verdict"),
+                                   lambda s: verdicts.append(pb.Verdict.FromString(s.payload.to_bytes())))
+        alive = topics.alive_key("bad-input", "verifier")
+        t_end = time.monotonic() + 60
+        while not list(session.liveliness().get(alive, timeout=1.0)) and time.monotonic() < t_end:
+            time.sleep(0.2)
+        key = topics.key("bad-input", "estimator/estimate")
+        session.put(key, b"\xff\xff\xff not protobuf")
+        good = pb.Estimate(action=1, T_world_base=codec.encode_pose(se3.IDENTITY), covariance=np.eye(6).ravel() * 1e-6,
+                           ess=100.0, stages=1, consistency_distance=[0.0], consistency_contact=[True])
+        session.put(key, good.SerializeToString())
+        t_end = time.monotonic() + 20
+        while not verdicts and time.monotonic() < t_end:
+            time.sleep(0.1)
+        assert [v.action for v in verdicts] == [1]
+        assert p.poll() is None  # still running
+        log.seek(0)
+        text = log.read()
+        assert "dropped a malformed Estimate" in text, text
+    finally:
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(timeout=20) == 0
+        log.close()
+        session.close()
