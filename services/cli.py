@@ -34,6 +34,16 @@ def _parse_set(items: list[str]) -> dict:
     return out
 
 
+def progress_line(r, consecutive: int) -> str:
+    """One action's line (calibrate, launch, replay)."""
+    v = r.verdict
+    error = "" if r.translation_error_m is None else (
+        f"  error {r.translation_error_m * 100:5.2f} cm {r.rotation_error_rad:.4f} rad")
+    return (f"action {r.action:3d}  {r.status:<12.40s} events {r.events:2d} ({r.contacts} contact)  "
+            f"sigma x{r.sigma_scale:.2f}  C{int(v.confident)} S{int(v.stable)} V{int(v.consistent)} "
+            f"[{v.consecutive}/{consecutive}]{error}  ({r.wall_time_s:.1f} s)")
+
+
 def _calibrate_parser(sub) -> None:
     p = sub.add_parser("calibrate", help="run one simulated calibration in this process",
                        description="Touch-based self-calibration of T_world_base against a known object, "
@@ -74,14 +84,8 @@ def _calibrate(args) -> int:
     say(f"device {setup.device}; initial error {e0[0] * 100:.1f} cm, {e0[1]:.3f} rad")
     driver = spec.make_driver(robot, env, render_dir=args.render)
 
-    def progress(r):
-        v = r.verdict
-        say(f"action {r.action:3d}  {r.status:<12.40s} events {r.events:2d} ({r.contacts} contact)  "
-            f"sigma x{r.sigma_scale:.2f}  C{int(v.confident)} S{int(v.stable)} V{int(v.consistent)} "
-            f"[{v.consecutive}/{config.convergence.consecutive}]  error {r.translation_error_m * 100:5.2f} cm "
-            f"{r.rotation_error_rad:.4f} rad  ({r.wall_time_s:.1f} s)")
-
-    result = run_calibration(setup, driver, T_guess, args.seed, T_true, progress)
+    result = run_calibration(setup, driver, T_guess, args.seed, T_true,
+                             lambda r: say(progress_line(r, config.convergence.consecutive)))
     path = os.path.join(out, "result.json")
     with open(path, "w") as f:
         json.dump(result, f, indent=2)
@@ -174,6 +178,63 @@ def _launch(args) -> int:
     return launch(spec, list(roles), args, say)
 
 
+def _replay_parser(sub) -> None:
+    from .node import add_zenoh_args
+
+    p = sub.add_parser("replay", help="re-run the estimator and verifier over a recorded run (run.mcap)",
+                       description="Replay a recorded run: its ContactEvents through the estimator and verifier. "
+                                   "Without --set the Estimates and Verdicts must come out as recorded; with --set "
+                                   "the run is re-estimated under the new parameters. --republish instead plays "
+                                   "the recorded messages back onto Zenoh.")
+    p.add_argument("mcap", help="the run's run.mcap")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="any config key, e.g. filter.particles=20000")
+    p.add_argument("--device", help="cpu, cuda, cuda:N or auto (default: the recorded run's)")
+    p.add_argument("--out", help="output folder (default: replay-<time> next to the recording)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--republish", action="store_true", help="publish the recorded messages onto Zenoh instead")
+    p.add_argument("--rate", type=float, default=1.0, help="with --republish: speed factor (0: as fast as possible)")
+    p.add_argument("--run-id", help="with --republish: publish under this run id (default: the recorded one)")
+    add_zenoh_args(p)
+
+
+def _replay(args) -> int:
+    from replay import SELECTION_SECTIONS, read_recording, replay, republish, result_json, write_mcap
+
+    rec = read_recording(args.mcap)
+    say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, flush=True))
+    if args.republish:
+        sent = republish(rec, args, args.run_id, args.rate)
+        say(f"republished {sent} messages of run {rec.info.run_id} as {args.run_id or rec.info.run_id}")
+        return 0
+    overrides = _parse_set(args.set)
+    out = args.out or os.path.join(os.path.dirname(os.path.abspath(args.mcap)),
+                                   f"replay-{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}")
+    say(f"selfcal replay: run {rec.info.run_id}, {len(rec.events)} recorded actions"
+        + (f", with {', '.join(f'{k}={v}' for k, v in overrides.items())}" if overrides else ""))
+    shaped = sorted(k for k in overrides if k.split(".")[0] in SELECTION_SECTIONS)
+    if shaped:
+        say(f"note: {', '.join(shaped)} shaped the actions and their observations on the robot; a replay reuses "
+            f"the recorded events, so this changes nothing here")
+    consecutive = overrides.get("convergence.consecutive", rec.config["convergence"]["consecutive"])
+    r = replay(rec, overrides, args.device, lambda a: say(progress_line(a, consecutive)))
+    os.makedirs(out, exist_ok=True)
+    result = result_json(rec, r)
+    with open(os.path.join(out, "result.json"), "w") as f:
+        json.dump(result, f, indent=2)
+    write_mcap(os.path.join(out, "replay.mcap"), rec, r)
+    recorded_wall = (rec.messages[-1][1] - rec.messages[0][1]) * 1e-9 if rec.messages else 0.0
+    say(f"replayed {len(r.records)} actions in {r.wall_time_s:.1f} s (the recorded run took {recorded_wall:.0f} s); "
+        f"{r.stop_reason}" + (f", error {result['translation_error_m'] * 100:.2f} cm "
+                               f"{result['rotation_error_rad']:.4f} rad" if result["translation_error_m"] is not None
+                               else ""))
+    if r.difference is None:
+        say("identical to the recording: every Estimate and Verdict bit for bit")
+    else:
+        say(f"differs from the recording, first at {r.difference}")
+    say(f"wrote {os.path.join(out, 'result.json')} and {os.path.join(out, 'replay.mcap')}")
+    return 0 if overrides or r.difference is None else 1
+
+
 def _service(args) -> int:
     from .launch import service
 
@@ -192,6 +253,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     _calibrate_parser(sub)
     _launch_parser(sub)
+    _replay_parser(sub)
     return parser
 
 
@@ -203,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(levelname)s %(name)s: %(message)s")
     try:
         return {"calibrate": _calibrate, "launch": _launch, "demo": _launch, "service": _service,
-                "router": _router}[args.command](args)
+                "router": _router, "replay": _replay}[args.command](args)
     except (UsageError, ValueError, FileNotFoundError) as exc:
         print(f"selfcal {args.command}: error: {exc}", file=sys.stderr)
         return 2

@@ -18,12 +18,23 @@ from selfcal_core.robot import RobotModel
 from . import codec
 from .proto import selfcal_v1_pb2 as pb
 
-__all__ = ["run"]
+__all__ = ["estimate_message", "run"]
 
 log = logging.getLogger(__name__)
 
 CLOUD_POINTS = 2000  # particles sent to viewers per update
 VERDICT_WAIT = 30.0  # s to wait for the previous action's verdict before updating without it
+
+
+def estimate_message(action: int, res, d_e: np.ndarray, c_e: np.ndarray, config, sigma_scale: float,
+                     update_time_s: float) -> pb.Estimate:
+    """The Estimate of one filter update (the service's and replay's)."""
+    f = config.filter
+    return pb.Estimate(action=action, T_world_base=codec.encode_pose(res.estimate), variance=res.variance,
+                       covariance=res.covariance.ravel(), sigma_trans=f.sigma_trans0 * sigma_scale,
+                       sigma_rot=f.sigma_rot0 * sigma_scale, particles=f.particles, ess=res.ess, stages=res.stages,
+                       consistency_distance=d_e, consistency_contact=np.asarray(c_e).astype(bool),
+                       update_time_s=update_time_s)
 
 
 def run(node, spec) -> int:
@@ -63,12 +74,7 @@ def run(node, spec) -> int:
         t0 = time.perf_counter()
         res, d_e, c_e = estimator.handle(ev)
         dt = time.perf_counter() - t0
-        f = config.filter
-        out = pb.Estimate(action=ev.action, T_world_base=codec.encode_pose(res.estimate), variance=res.variance,
-                          covariance=res.covariance.ravel(), sigma_trans=f.sigma_trans0 * estimator.sigma_scale,
-                          sigma_rot=f.sigma_rot0 * estimator.sigma_scale, particles=f.particles, ess=res.ess,
-                          stages=res.stages, consistency_distance=d_e, consistency_contact=c_e.astype(bool),
-                          update_time_s=dt)
+        out = estimate_message(ev.action, res, d_e, c_e, config, estimator.sigma_scale, dt)
         latest[0] = out
         node.publish("estimator/estimate", out)
         now = time.time()

@@ -82,6 +82,7 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
     """Run `roles` of `spec` as child processes until the run ends. args: zenoh flags."""
     from selfcal_core.calibrate import ActionRecord, make_result, pose_errors
 
+    from .cli import progress_line
     from .node import Node
 
     os.makedirs(os.path.join(spec.out, "logs"), exist_ok=True)
@@ -121,10 +122,7 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
                                time.monotonic() - state["t_cmd"].pop(k, time.monotonic()), stages=est.stages)
             rec.translation_error_m, rec.rotation_error_rad = pose_errors(T, T_true)
             history.append(rec)
-        say(f"action {k:3d}  {ev.status:<12.40s} events {rec.events:2d} ({rec.contacts} contact)  "
-            f"sigma x{v.sigma_scale:.2f}  C{int(v.confident)} S{int(v.stable)} V{int(v.consistent)} "
-            f"[{v.consecutive}/{cfg.convergence.consecutive}]  error {rec.translation_error_m * 100:5.2f} cm "
-            f"{rec.rotation_error_rad:.4f} rad  ({rec.wall_time_s:.1f} s)")
+        say(progress_line(rec, cfg.convergence.consecutive))
 
     def on_command(msg):
         with lock:

@@ -70,7 +70,8 @@ def run(node, spec) -> int:
     node.publish("run/info", pb.RunInfo(
         run_id=spec.run_id, config_json=json.dumps(spec.config), seed=spec.seed, git_revision=git_revision(),
         service_versions={s: __version__ for s in topics.SERVICES}, object=spec.object,
-        T_world_base_guess=codec.encode_pose(spec.T_world_base_guess)))
+        T_world_base_guess=codec.encode_pose(spec.T_world_base_guess),
+        T_world_base_true=codec.encode_pose(spec.T_world_base_true)))
 
     def finish(converged, reason, actions, T):
         node.publish("run/result", pb.RunResult(run_id=spec.run_id, converged=converged, stop_reason=reason,

@@ -11,3 +11,19 @@ os.environ["XDG_CACHE_HOME"] = _CACHE
 @pytest.fixture(scope="session")
 def cache_dir():
     return _CACHE
+
+
+@pytest.fixture(scope="session")
+def launched_run(tmp_path_factory):
+    """One `selfcal launch` (kinematic, M = 3000, 4 actions, six processes): its output folder,
+    printed log and the launcher's pid. Shared by the pipeline and the replay tests."""
+    import subprocess
+    import sys
+
+    out = tmp_path_factory.mktemp("launched") / "run"
+    p = subprocess.Popen([sys.executable, "-m", "services.cli", "launch", "--object", "table", "--seed", "2",
+                          "--particles", "3000", "--set", "sdf.resolution=0.004", "--max-actions", "4", "--out",
+                          str(out)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    log, _ = p.communicate(timeout=600)
+    assert p.returncode == 0, log
+    return out, log, p.pid

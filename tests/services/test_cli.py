@@ -61,6 +61,20 @@ def test_calibrate_table_end_to_end_converges_within_bounds(tmp_path):
 
 
 @pytest.mark.slow
+def test_calibrate_table_under_mujoco_converges_under_the_force_limit(tmp_path):
+    """The MuJoCo driver's acceptance run: physics, noisy sensors, the contact detector."""
+    out = selfcal("calibrate", "--object", "table", "--driver", "mujoco", "--seed", "1", "--out", str(tmp_path / "run"))
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    result = json.loads((tmp_path / "run" / "result.json").read_text())
+    assert result["converged"] is True
+    assert result["translation_error_m"] < 0.01 and result["rotation_error_rad"] < 0.02
+    limit = result["config"]["contact"]["force_limit"]
+    assert 0.0 < result["max_contact_force_n"] < limit
+    assert 0.0 < result["max_true_contact_force_n"] < limit  # the simulation's truth, not only what was measured
+    assert result["sim_time_s"] > result["actions"] * 5.0  # simulated seconds, not a placeholder
+
+
+@pytest.mark.slow
 def test_calibrate_user_mesh_with_true_pose(tmp_path):
     """A user's mesh file: an L-shaped desk (two boxes) exported as STL, robot placed by --true-pose."""
     top = trimesh.creation.box(extents=(1.0, 0.6, 0.05), transform=trimesh.transformations.translation_matrix((0, 0, 0.725)))

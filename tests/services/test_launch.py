@@ -4,20 +4,10 @@ tests/deploy/test_deploy.py, with the secured deployment.)"""
 
 import json
 import os
-import subprocess
-import sys
 
 import pytest
 
 pytestmark = pytest.mark.slow
-
-RUN = ["--object", "table", "--seed", "2", "--particles", "3000", "--set", "sdf.resolution=0.004"]
-
-
-def selfcal(*args, **kw):
-    return subprocess.Popen([sys.executable, "-m", "services.cli", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, **kw)
-
 
 def alive(pid):
     try:
@@ -39,15 +29,12 @@ def read_mcap(path):
     return counts, n
 
 
-def test_launch_runs_six_processes_records_everything_and_leaves_none(tmp_path):
-    out = tmp_path / "run"
-    p = selfcal("launch", *RUN, "--max-actions", "4", "--out", str(out))
-    log, _ = p.communicate(timeout=600)
-    assert p.returncode == 0, log
+def test_launch_runs_six_processes_records_everything_and_leaves_none(launched_run):
+    out, _, launcher = launched_run
     result = json.loads((out / "result.json").read_text())
     pids = result["services"]
     assert set(pids) == {"recorder", "driver", "contact", "estimator", "verifier", "planner"}
-    assert len(set(pids.values())) == 6 and p.pid not in pids.values()
+    assert len(set(pids.values())) == 6 and launcher not in pids.values()
     assert not [n for n, pid in pids.items() if alive(pid)]
     assert result["actions"] == len(result["history"]) == 4
     counts, n = read_mcap(out / "run.mcap")

@@ -1,0 +1,214 @@
+"""Offline replay of a recorded run: the recorded ContactEvents go through the same Estimator and
+Verifier handlers the live services run (`selfcal_core.calibrate`), as fast as the machine
+allows. With the recorded config the Estimates and Verdicts come out bit for bit as recorded
+(same device); with overrides (`filter.particles`, `filter.sigma_p`, `sdf.resolution`, ...) the
+run is re-estimated. The actions themselves cannot change: they were taken on the robot."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import time
+from typing import Callable
+
+import numpy as np
+
+from selfcal_core.calibrate import ActionRecord, Estimator, Verifier, make_result, pose_errors, prepare
+from selfcal_core.config import CalibrationConfig, ConfigError, load_config
+from services import codec, topics
+from services.estimator import estimate_message
+from services.proto import selfcal_v1_pb2 as pb
+
+__all__ = ["Recording", "Replayed", "SELECTION_SECTIONS", "read_recording", "replay", "result_json", "write_mcap"]
+
+log = logging.getLogger(__name__)
+
+# config sections that shaped the actions and their observations on the robot: overriding them
+# in a replay changes nothing (the recorded events are what they are)
+SELECTION_SECTIONS = ("actions", "sim", "mujoco", "contact", "robot")
+# Estimate fields that are measurements of the machine, not results
+_TIMING_FIELDS = ("update_time_s",)
+
+
+@dataclasses.dataclass
+class Recording:
+    """What a run's MCAP holds, decoded. messages: (topic, log time ns, payload bytes) of every
+    message, in log-time order (for republishing)."""
+
+    path: str
+    info: pb.RunInfo
+    events: dict[int, pb.ContactEvents]
+    commands: dict[int, pb.SlideCommand]
+    estimates: dict[int, pb.Estimate]
+    verdicts: dict[int, pb.Verdict]
+    result: pb.RunResult | None
+    messages: list[tuple[str, int, bytes]]
+
+    @property
+    def config(self) -> dict:
+        return json.loads(self.info.config_json)
+
+    @property
+    def T_world_base_true(self) -> np.ndarray | None:
+        return codec.decode_pose(self.info.T_world_base_true) if self.info.HasField("T_world_base_true") else None
+
+
+def read_recording(path: str) -> Recording:
+    """Decode a selfcal MCAP (CRCs checked). Raises ValueError naming the file when it is not one."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    if not os.path.isfile(path):
+        raise ValueError(f"{path}: no such file")
+    by_topic: dict[str, dict[int, object]] = {}
+    info, result, messages = None, None, []
+    try:
+        with open(path, "rb") as f:
+            for _schema, channel, message in make_reader(f, validate_crcs=True).iter_messages(log_time_order=True):
+                parts = channel.topic.split("/", 2)
+                if len(parts) != 3 or parts[0] != topics.PREFIX or parts[2] not in topics.TOPICS:
+                    continue
+                topic = topics.TOPICS[parts[2]]
+                messages.append((topic.name, message.log_time, message.data))
+                if topic.name == "run/info":
+                    info = pb.RunInfo.FromString(message.data)
+                elif topic.name == "run/result":
+                    result = pb.RunResult.FromString(message.data)
+                elif topic.name in ("contact/events", "driver/command", "estimator/estimate", "verifier/verdict"):
+                    msg = topic.message.FromString(message.data)
+                    by_topic.setdefault(topic.name, {}).setdefault(msg.action, msg)  # the first of each action
+    except (McapError, OSError, ValueError) as exc:
+        raise ValueError(f"{path}: not a readable MCAP file ({exc})") from None
+    if info is None:
+        raise ValueError(f"{path}: no run/info message: not a selfcal run")
+    return Recording(path, info, by_topic.get("contact/events", {}), by_topic.get("driver/command", {}),
+                     by_topic.get("estimator/estimate", {}), by_topic.get("verifier/verdict", {}), result, messages)
+
+
+@dataclasses.dataclass
+class Replayed:
+    config: CalibrationConfig
+    estimates: list[pb.Estimate]
+    verdicts: list[pb.Verdict]
+    records: list[ActionRecord]
+    converged: bool
+    stop_reason: str
+    wall_time_s: float
+    device: str
+    difference: str | None  # the first field that differs from the recording, with its action; None: none
+
+
+def _flatten(d: dict, head: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        out.update(_flatten(v, f"{head}{k}.") if isinstance(v, dict) else {f"{head}{k}": v})
+    return out
+
+
+def _first_difference(recorded, replayed) -> str | None:
+    """The name of the first field (of messages of one type) whose value differs, or None."""
+    for field in recorded.DESCRIPTOR.fields:
+        if field.name in _TIMING_FIELDS:
+            continue
+        if getattr(recorded, field.name) != getattr(replayed, field.name):
+            return field.name
+    return None
+
+
+def replay(rec: Recording, overrides: dict | None = None, device: str | None = None,
+           progress: Callable[[ActionRecord], None] | None = None) -> Replayed:
+    """Re-run estimator and verifier over the recorded events, in action order, until the
+    verifier terminates or the recording ends."""
+    from selfcal_core.environment import load_environment
+    from selfcal_core import se3
+
+    values = _flatten(rec.config)
+    values.update(overrides or {})
+    if device is not None:
+        values["device"] = device
+    try:
+        config = load_config(None, values)
+    except ConfigError as exc:
+        raise ValueError(str(exc)) from None
+    T_guess = codec.decode_pose(rec.info.T_world_base_guess)
+    T_true = rec.T_world_base_true
+    env = load_environment([(rec.info.object, se3.IDENTITY)])
+    t0 = time.perf_counter()
+    setup = prepare(config, env, None, T_guess)
+    estimator, verifier = Estimator(setup, T_guess, int(rec.info.seed)), Verifier(config)
+    out = Replayed(config, [], [], [], False, "recording ended", 0.0, setup.device, None)
+    sigma_scale = {0: 1.0}
+    for k in sorted(rec.events):
+        ta = time.perf_counter()
+        ev = codec.decode_events(rec.events[k], setup.robot.nq)
+        estimator.sigma_scale = sigma_scale.get(k - 1, estimator.sigma_scale)  # the service's rule
+        t_update = time.perf_counter()
+        res, d_e, c_e = estimator.handle(ev)
+        est = estimate_message(k, res, d_e, c_e, config, estimator.sigma_scale, time.perf_counter() - t_update)
+        v = verifier.handle(res, d_e, c_e)
+        verdict = codec.encode_verdict(k, v)
+        sigma_scale[k] = v.sigma_scale
+        out.estimates.append(est)
+        out.verdicts.append(verdict)
+        if out.difference is None:
+            for kind, recorded, mine in (("Estimate", rec.estimates.get(k), est), ("Verdict", rec.verdicts.get(k),
+                                                                                   verdict)):
+                field = "missing in the recording" if recorded is None else _first_difference(recorded, mine)
+                if field is not None:
+                    out.difference = f"action {k}: {kind}.{field}"
+                    break
+        cmd = rec.commands.get(k)
+        r = ActionRecord(k, cmd.candidate if cmd else -1, ev.status, ev.count, int(ev.contact.sum()),
+                         v.sigma_scale, v, res.estimate, res.ess, time.perf_counter() - ta, stages=res.stages)
+        if T_true is not None:
+            r.translation_error_m, r.rotation_error_rad = pose_errors(res.estimate, T_true)
+        out.records.append(r)
+        if progress:
+            progress(r)
+        if v.terminate:
+            out.converged, out.stop_reason = True, "converged"
+            break
+    if rec.result is not None and not out.converged and len(out.records) == rec.result.actions:
+        out.stop_reason = rec.result.stop_reason  # it ran out where the live run stopped (max_actions, ...)
+    if out.difference is None and rec.result is not None and len(out.records) != rec.result.actions:
+        out.difference = f"the recording ran {rec.result.actions} actions, the replay {len(out.records)}"
+    out.wall_time_s = time.perf_counter() - t0
+    return out
+
+
+def result_json(rec: Recording, r: Replayed) -> dict:
+    res = make_result(r.config, r.records, codec.decode_pose(rec.info.T_world_base_guess), rec.T_world_base_true,
+                      r.converged, r.stop_reason, r.wall_time_s, r.device, int(rec.info.seed))
+    res.update(replay_of=os.path.abspath(rec.path), run_id=rec.info.run_id, identical_to_recording=r.difference is None,
+               first_difference=r.difference)
+    return res
+
+
+def write_mcap(path: str, rec: Recording, r: Replayed) -> None:
+    """The replayed run as its own MCAP: RunInfo with the effective config, the recorded
+    commands and events, the replayed Estimates and Verdicts."""
+    from services.recorder import McapLog
+
+    run_id = rec.info.run_id
+    info = pb.RunInfo()
+    info.CopyFrom(rec.info)
+    info.config_json = json.dumps(r.config.to_dict())
+    log_ = McapLog(path, run_id)
+    try:
+        t = time.time_ns()
+        log_.write(topics.TOPICS["run/info"], info.SerializeToString(), t)
+        for est, verdict in zip(r.estimates, r.verdicts):
+            k = est.action
+            for name, msg in (("driver/command", rec.commands.get(k)), ("contact/events", rec.events.get(k)),
+                              ("estimator/estimate", est), ("verifier/verdict", verdict)):
+                if msg is not None:
+                    t += 1
+                    log_.write(topics.TOPICS[name], msg.SerializeToString(), t)
+        last = r.records[-1].estimate if r.records else codec.decode_pose(rec.info.T_world_base_guess)
+        result = pb.RunResult(run_id=run_id, converged=r.converged, stop_reason=r.stop_reason,
+                              actions=len(r.records), T_world_base=codec.encode_pose(last))
+        log_.write(topics.TOPICS["run/result"], result.SerializeToString(), t + 1)
+    finally:
+        log_.close()
