@@ -18,7 +18,7 @@ import numpy as np
 from selfcal_core.calibrate import ActionRecord, Estimator, Verifier, make_result, pose_errors, prepare
 from selfcal_core.config import CalibrationConfig, ConfigError, load_config
 from services import codec, topics
-from services.estimator import estimate_message
+from services.estimator import cloud_message, estimate_message
 from services.proto import selfcal_v1_pb2 as pb
 
 __all__ = ["Recording", "Replayed", "SELECTION_SECTIONS", "read_recording", "replay", "result_json", "write_mcap"]
@@ -92,6 +92,7 @@ class Replayed:
     config: CalibrationConfig
     estimates: list[pb.Estimate]
     verdicts: list[pb.Verdict]
+    clouds: list  # foxglove PointCloud per action, decimated as the live estimator does
     records: list[ActionRecord]
     converged: bool
     stop_reason: str
@@ -138,8 +139,9 @@ def replay(rec: Recording, overrides: dict | None = None, device: str | None = N
     t0 = time.perf_counter()
     setup = prepare(config, env, None, T_guess)
     estimator, verifier = Estimator(setup, T_guess, int(rec.info.seed)), Verifier(config)
-    out = Replayed(config, [], [], [], False, "recording ended", 0.0, setup.device, None)
+    out = Replayed(config, [], [], [], [], False, "recording ended", 0.0, setup.device, None)
     sigma_scale = {0: 1.0}
+    cloud_rng = np.random.default_rng(int(rec.info.seed))  # the live estimator's
     for k in sorted(rec.events):
         ta = time.perf_counter()
         ev = codec.decode_events(rec.events[k], setup.robot.nq)
@@ -152,6 +154,7 @@ def replay(rec: Recording, overrides: dict | None = None, device: str | None = N
         sigma_scale[k] = v.sigma_scale
         out.estimates.append(est)
         out.verdicts.append(verdict)
+        out.clouds.append(cloud_message(estimator, cloud_rng, time.time()))
         if out.difference is None:
             for kind, recorded, mine in (("Estimate", rec.estimates.get(k), est), ("Verdict", rec.verdicts.get(k),
                                                                                    verdict)):
@@ -188,7 +191,7 @@ def result_json(rec: Recording, r: Replayed) -> dict:
 
 def write_mcap(path: str, rec: Recording, r: Replayed) -> None:
     """The replayed run as its own MCAP: RunInfo with the effective config, the recorded
-    commands and events, the replayed Estimates and Verdicts."""
+    commands and events, the replayed Estimates, particle clouds and Verdicts."""
     from services.recorder import McapLog
 
     run_id = rec.info.run_id
@@ -199,10 +202,11 @@ def write_mcap(path: str, rec: Recording, r: Replayed) -> None:
     try:
         t = time.time_ns()
         log_.write(topics.TOPICS["run/info"], info.SerializeToString(), t)
-        for est, verdict in zip(r.estimates, r.verdicts):
+        for est, verdict, cloud in zip(r.estimates, r.verdicts, r.clouds):
             k = est.action
             for name, msg in (("driver/command", rec.commands.get(k)), ("contact/events", rec.events.get(k)),
-                              ("estimator/estimate", est), ("verifier/verdict", verdict)):
+                              ("estimator/estimate", est), ("estimator/particles", cloud),
+                              ("verifier/verdict", verdict)):
                 if msg is not None:
                     t += 1
                     log_.write(topics.TOPICS[name], msg.SerializeToString(), t)

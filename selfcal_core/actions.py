@@ -103,6 +103,8 @@ TRANSIT_BACKOFF = 0.1
 # or, where the straight way there is blocked (into a shelf's compartment from above, under a
 # table top), first to a point this far in front of that one, towards the base
 TRANSIT_RETREAT = (0.2, 0.35)
+# rad the hand may lean away from the base when it cannot face a surface squarely
+HAND_TILT = 0.7
 
 
 @dataclass(frozen=True)
@@ -128,6 +130,9 @@ class SlideCommand:
     q_start: np.ndarray | None = None  # IK solution of the approach start, a hint for the driver
     slow_distance: float = TRANSIT_BACKOFF
     via_base: np.ndarray | None = None  # None: the point TRANSIT_BACKOFF behind the start
+    # the hand point (ee frame, m) that r, the standoff and the overshoot refer to: the one that
+    # leads along -n (a tilted hand leads with a finger's edge); None: the robot's tip
+    lead_ee: np.ndarray | None = None
 
 
 def hand_quat(approach_axis_ee: np.ndarray, n: np.ndarray, slide: np.ndarray, yaw: float) -> np.ndarray:
@@ -243,6 +248,7 @@ def plan_slide(
     arm_clearance_of: Callable[[np.ndarray], float] | None = None,
     slow_clearance: float = 0.0,
     transit_path_of: Callable[[list[np.ndarray], np.ndarray], tuple[np.ndarray, np.ndarray] | None] | None = None,
+    hand_points_ee: np.ndarray | None = None,
 ) -> tuple[SlideCommand | None, str]:
     """The candidate as a sliding action under the estimate T_world_base, or (None, reason).
 
@@ -257,20 +263,26 @@ def plan_slide(
     (joint path (K, nq), hand poses (K, 7)) the very path the driver will move along, for the
     hand and (with arm_clearance_of) every link. The transit goes slowly from where the arm first
     comes within `slow_clearance` (m) of the object: an estimate that is off makes its
-    collisions there, and a slow one stays gentle."""
+    collisions there, and a slow one stays gentle. hand_points_ee (P, 3): the hand's shape, for
+    the point a tilted hand leads with (without it the hand is not tilted)."""
     T_base_world = se3.inverse(T_world_base)
     r = se3.transform_points(T_base_world, r_world)
     n = se3.quat_rotate(T_base_world[3:], n_world)
     d = se3.quat_rotate(T_base_world[3:], slide_world)
     reason = "unreachable"
-    # the full standoff at any hand yaw, else half of it (between a shelf's boards the hand and
-    # the wrist above it do not fit 12 cm above a board)
-    for standoff, yaw in itertools.product((config.standoff, 0.5 * config.standoff),
-                                           (0.0, np.pi, 0.5 * np.pi, -0.5 * np.pi)):
-        q = hand_quat(approach_axis_ee, n, d, yaw)
-        start = ee_pose_for_tip(r + standoff * n, q, tip_ee)
-        # approach: hand clear of the object along the way down, until the tip is 5 mm above r
-        path = [ee_pose_for_tip(r + s * n, q, tip_ee) for s in (standoff, 0.5 * standoff, 0.03, 0.005)]
+    # The hand square to the face, at the full standoff and any yaw, else at half of it; else
+    # tilted by HAND_TILT away from the base, the wrist coming from the robot's side: between a
+    # shelf's boards neither the hand 12 cm above a board nor the wrist stacked on it fit.
+    away = r - (r @ n) * n
+    tilts = (0.0, HAND_TILT) if np.linalg.norm(away) > 0.05 and hand_points_ee is not None else (0.0,)
+    for tilt, standoff, yaw in itertools.product(tilts, (config.standoff, 0.5 * config.standoff),
+                                                 (0.0, np.pi, 0.5 * np.pi, -0.5 * np.pi)):
+        facing = n - np.tan(tilt) * away / max(np.linalg.norm(away), 1e-9)
+        q = hand_quat(approach_axis_ee, facing / np.linalg.norm(facing), d, yaw)
+        lead = tip_ee if tilt == 0.0 else hand_points_ee[np.argmax(-se3.quat_rotate(q, hand_points_ee) @ n)]
+        start = ee_pose_for_tip(r + standoff * n, q, lead)
+        # approach: hand clear of the object along the way down, until its lead is 5 mm above r
+        path = [ee_pose_for_tip(r + s * n, q, lead) for s in (standoff, 0.5 * standoff, 0.03, 0.005)]
         gaps = clearance_of(np.stack(path))
         if gaps[0] < config.clearance + margin or np.any(gaps[1:] < 0.002):
             reason = "approach blocked"
@@ -278,7 +290,7 @@ def plan_slide(
         q_start = ik(start, None)
         if q_start is None:
             continue
-        q_contact = ik(ee_pose_for_tip(r, q, tip_ee), q_start)
+        q_contact = ik(ee_pose_for_tip(r, q, lead), q_start)
         if q_contact is None:
             continue
         if arm_clearance_of is not None and min(arm_clearance_of(q_start), arm_clearance_of(q_contact)) < (
@@ -287,30 +299,30 @@ def plan_slide(
             continue
         # slide: shorten it before anything the hand would run into (a wall, a board above)
         steps = np.arange(1, int(config.max_slide / 0.01) + 1) * 0.01
-        slide_gaps = clearance_of(np.stack([ee_pose_for_tip(r + s * d + 0.005 * n, q, tip_ee) for s in steps]))
+        slide_gaps = clearance_of(np.stack([ee_pose_for_tip(r + s * d + 0.005 * n, q, lead) for s in steps]))
         blocked = np.nonzero(slide_gaps < 0.002)[0]
         length = config.max_slide if len(blocked) == 0 else steps[blocked[0]] - 0.01
         if length < 0.02:
             reason = "slide blocked"
             continue
-        if ik(ee_pose_for_tip(r + length * d, q, tip_ee), q_contact) is None:
+        if ik(ee_pose_for_tip(r + length * d, q, lead), q_contact) is None:
             length *= 0.5
-            if ik(ee_pose_for_tip(r + length * d, q, tip_ee), q_contact) is None:
+            if ik(ee_pose_for_tip(r + length * d, q, lead), q_contact) is None:
                 continue
         via, slow = None, TRANSIT_BACKOFF
         if T_base_home is not None:
-            route = _transit_route(T_base_home, start, n, q_start, tip_ee, clearance_of, config.clearance + margin,
+            route = _transit_route(T_base_home, start, n, q_start, clearance_of, config.clearance + margin,
                                    slow_clearance, arm_clearance_of, transit_path_of)
             if route is None:
                 reason = "transit blocked"
                 continue
             via, slow = route
         return SlideCommand(action, r, n, d, q, standoff, config.overshoot, float(length),
-                            config.event_spacing, q_start, slow, via), "ok"
+                            config.event_spacing, q_start, slow, via, None if tilt == 0.0 else lead), "ok"
     return None, reason
 
 
-def _transit_route(T_base_home, start, n, q_start, tip_ee, clearance_of, clearance, slow_clearance,
+def _transit_route(T_base_home, start, n, q_start, clearance_of, clearance, slow_clearance,
                    arm_clearance_of, transit_path_of) -> tuple[np.ndarray, float] | None:
     """(via points, slow distance) of the first of `transit_routes` that keeps the hand (and the
     arm, given the driver's joint path) `clearance` away from the object, or None."""
@@ -327,13 +339,14 @@ def _transit_route(T_base_home, start, n, q_start, tip_ee, clearance_of, clearan
             gaps = clearance_of(poses)
             if arm_clearance_of is not None:
                 gaps = np.minimum(gaps, [arm_clearance_of(q) for q in qs])
-        if np.any(gaps < clearance):
+        # the arm is at home now, so home is free whatever the estimate says: where a poor estimate
+        # puts the object over it, the way out must only not go deeper than that
+        if np.any(gaps < min(clearance, gaps[0])):
             continue
-        tips = se3.transform_points(poses, tip_ee)
         near = np.nonzero(gaps < slow_clearance)[0]
         slow = TRANSIT_BACKOFF
-        if len(near):
-            slow = max(slow, float(np.linalg.norm(np.diff(tips[near[0]:], axis=0), axis=1).sum()))
+        if len(near):  # the hand's travel (its frame's), as the driver measures it
+            slow = max(slow, float(np.linalg.norm(np.diff(poses[near[0]:, :3], axis=0), axis=1).sum()))
         return via, slow
     return None
 

@@ -160,6 +160,8 @@ class Planner:
             def arm_clearance(q):
                 return float(s.sdf.sample(se3.transform_points(est, s.robot.arm_points_base(q))).min())
 
+        hand_points = s.robot.cloud.points.astype(np.float64)
+
         def transit_path(way, q_start):  # what the driver will move along
             qs = transit_joint_path(s.robot, way, q_start)
             return None if qs is None else (qs, s.robot.fk(qs))
@@ -167,7 +169,7 @@ class Planner:
         def feasible(i, slide_world):
             plan, _ = plan_slide(self.action, c.r[i], c.n[i], slide_world, est, self._ik, clearance, s.robot.tip_ee,
                                  s.robot.config.approach_axis_ee, s.config.actions, s.robot.T_base_home, margin,
-                                 arm_clearance, slow_clearance, transit_path)
+                                 arm_clearance, slow_clearance, transit_path, hand_points)
             return plan
 
         # candidates beyond the arm's reach from the estimated base are not worth an IK solve
@@ -203,10 +205,12 @@ def run_calibration(
     seed: int,
     T_world_base_true: np.ndarray | None = None,
     progress: Callable[[ActionRecord], None] | None = None,
+    observer: Callable[[ActionRecord, SlideCommand, ContactEvents, Estimator], None] | None = None,
 ) -> dict:
     """The loop of Alg. 1 until the verifier terminates or max_actions. `driver.execute(cmd)`
     returns ContactEvents, `driver.stats()` a dict of run statistics added to the result. The
-    truth, when given, is only used for reporting errors."""
+    truth, when given, is only used for reporting errors. observer(record, command, events,
+    estimator), when given, sees each action whole (a viewer)."""
     cfg = setup.config
     t0 = time.perf_counter()
     estimator, verifier, planner = Estimator(setup, T_world_base_guess, seed), Verifier(cfg), Planner(setup, seed)
@@ -233,6 +237,8 @@ def run_calibration(
         history.append(rec)
         if progress:
             progress(rec)
+        if observer:
+            observer(rec, cmd, events, estimator)
         if verdict.terminate:
             converged, stop_reason = True, "converged"
             break

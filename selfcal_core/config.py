@@ -271,8 +271,9 @@ class MujocoConfig:
     slide_speed: float = 0.01  # m/s
     press_force: float = 4.0  # N along -n while sliding
     # a slide that pushes the hand against something (a wall, a step) ends there: its events are
-    # good, and pushing on would only reach the force limit
-    slide_stop_force: float = 15.0  # N, measured
+    # good, and pushing on would only reach the force limit. Measured (30 ms low-pass): a free
+    # slide peaks at ~7.5 N; the unfiltered force there reaches 12.5 N
+    slide_stop_force: float = 12.0  # N
     # the simulated robot's own collision reflex (a real arm's joint-torque collision detection):
     # contact force on the arm's links, where the wrist sensor cannot see it, aborts the action
     arm_collision_force: float = 20.0  # N

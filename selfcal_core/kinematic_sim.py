@@ -108,7 +108,8 @@ class KinematicTouchSimulator:
     def execute(self, cmd: SlideCommand) -> ContactEvents:
         tol = self.config.contact_tol
         n, d = np.asarray(cmd.n_base, dtype=np.float64), np.asarray(cmd.slide_base, dtype=np.float64)
-        pose = lambda p: ee_pose_for_tip(p, cmd.quat_base_ee, self.robot.tip_ee)  # noqa: E731
+        lead = self.robot.tip_ee if cmd.lead_ee is None else cmd.lead_ee
+        pose = lambda p: ee_pose_for_tip(p, cmd.quat_base_ee, lead)  # noqa: E731
         qs: list[np.ndarray] = []
         cs: list[int] = []
 

@@ -336,9 +336,9 @@ class MujocoTouchDriver:
 
     def _split(self, path: np.ndarray, slow_distance: float) -> tuple[np.ndarray, np.ndarray]:
         """(fast part, slow part) of a joint path, the slow part the last `slow_distance` (m) of the
-        tip's travel."""
-        tips = np.stack([self.robot.fk_rotation_translation(q)[1] for q in path])
-        to_go = np.concatenate([np.cumsum(np.linalg.norm(np.diff(tips, axis=0), axis=1)[::-1])[::-1], [0.0]])
+        hand's travel (its frame's origin)."""
+        p = np.stack([self.robot.fk_rotation_translation(q)[1] for q in path])
+        to_go = np.concatenate([np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1)[::-1])[::-1], [0.0]])
         k = min(int(np.argmax(to_go <= slow_distance)), len(path) - 2)  # the slow part at least one step
         return path[:k + 1], path[k:]
 
@@ -418,7 +418,8 @@ class MujocoTouchDriver:
         cfg, robot, det = self.config, self.robot, self.detector
         self.last = ActionLog()
         n, d = np.asarray(cmd.n_base, dtype=np.float64), np.asarray(cmd.slide_base, dtype=np.float64)
-        pose = lambda p: ee_pose_for_tip(p, cmd.quat_base_ee, robot.tip_ee)  # noqa: E731
+        lead = robot.tip_ee if cmd.lead_ee is None else cmd.lead_ee
+        pose = lambda p: ee_pose_for_tip(p, cmd.quat_base_ee, lead)  # noqa: E731
         det.begin(cmd.action, cmd.event_spacing)
         r = np.asarray(cmd.r_base, dtype=np.float64)
         T_start, T_far = pose(r + cmd.standoff * n), pose(r - cmd.overshoot * n)

@@ -44,6 +44,52 @@ def progress_line(r, consecutive: int) -> str:
             f"[{v.consecutive}/{consecutive}]{error}  ({r.wall_time_s:.1f} s)")
 
 
+def _rerun_arg(p) -> None:
+    p.add_argument("--rerun", metavar="save:PATH|spawn|connect:ADDR",
+                   help="show the run in Rerun: write an .rrd file, spawn a viewer, or stream to a viewer's address "
+                        "(rerun+http://HOST:9876/proxy)")
+
+
+def rerun_stream(target: str | None, name: str):
+    """The Rerun RecordingStream --rerun asks for, or None."""
+    if not target:
+        return None
+    from replay.view import open_recording_stream
+
+    kind, _, arg = target.partition(":")
+    if kind == "save" and arg:
+        return open_recording_stream(name, save=arg)
+    if kind == "spawn" and not arg:
+        return open_recording_stream(name, spawn=True)
+    if kind == "connect" and arg:
+        return open_recording_stream(name, connect=arg)
+    raise UsageError(f"--rerun {target!r}: expected save:PATH, spawn or connect:ADDR")
+
+
+def _rerun_observer(stream, robot, env, T_true, T_guess, seed: int):
+    """run_calibration's observer that shows each action in Rerun (what the services would send)."""
+    import time
+
+    from replay.view import RunView, decode_point_cloud
+
+    from . import codec
+    from .estimator import cloud_message
+    from .proto import selfcal_v1_pb2 as pb
+
+    view = RunView(stream, robot, env, T_true)
+    view.prior(T_guess)
+    rng, prev = np.random.default_rng(seed), [np.asarray(T_guess)]
+
+    def observe(rec, cmd, events, estimator):
+        est = pb.Estimate(action=rec.action, T_world_base=codec.encode_pose(rec.estimate))
+        cloud = decode_point_cloud(cloud_message(estimator, rng, time.time()))
+        view.action(rec.action, time.time_ns(), codec.encode_command(cmd, rec.candidate), codec.encode_events(events),
+                    est, codec.encode_verdict(rec.action, rec.verdict), cloud, prev[0])
+        prev[0] = rec.estimate
+
+    return observe
+
+
 def _calibrate_parser(sub) -> None:
     p = sub.add_parser("calibrate", help="run one simulated calibration in this process",
                        description="Touch-based self-calibration of T_world_base against a known object, "
@@ -51,6 +97,7 @@ def _calibrate_parser(sub) -> None:
     _run_args(p, "kinematic")
     p.add_argument("--render", metavar="DIR", help="with --driver mujoco: save a few frames per action (needs EGL or "
                                                    "OSMesa; skipped with a warning where there is none)")
+    _rerun_arg(p)
 
 
 def _overrides(args) -> dict:
@@ -84,8 +131,12 @@ def _calibrate(args) -> int:
     say(f"device {setup.device}; initial error {e0[0] * 100:.1f} cm, {e0[1]:.3f} rad")
     driver = spec.make_driver(robot, env, render_dir=args.render)
 
+    stream = rerun_stream(args.rerun, os.path.basename(out))
+    observer = None
+    if stream is not None:
+        observer = _rerun_observer(stream, robot, env, T_true, T_guess, args.seed)
     result = run_calibration(setup, driver, T_guess, args.seed, T_true,
-                             lambda r: say(progress_line(r, config.convergence.consecutive)))
+                             lambda r: say(progress_line(r, config.convergence.consecutive)), observer)
     path = os.path.join(out, "result.json")
     with open(path, "w") as f:
         json.dump(result, f, indent=2)
@@ -137,6 +188,7 @@ def _launch_parser(sub) -> None:
             ("demo", "mujoco", "launch everything here: MuJoCo, the table, peers on 127.0.0.1, no router")):
         p = sub.add_parser(name, help=text, description=text)
         _run_args(p, default)
+        _rerun_arg(p)
         if name == "launch":
             p.add_argument("--role", help="comma-separated services to start here (default all: "
                                           "recorder,driver,contact,estimator,verifier,planner)")
@@ -194,7 +246,17 @@ def _replay_parser(sub) -> None:
     p.add_argument("--republish", action="store_true", help="publish the recorded messages onto Zenoh instead")
     p.add_argument("--rate", type=float, default=1.0, help="with --republish: speed factor (0: as fast as possible)")
     p.add_argument("--run-id", help="with --republish: publish under this run id (default: the recorded one)")
+    _rerun_arg(p)
     add_zenoh_args(p)
+    p = sub.add_parser("report", help="errors-vs-actions figure (errors.png) and report.md of a recorded run")
+    p.add_argument("mcap", help="the run's run.mcap (or a replay.mcap)")
+    p.add_argument("--out", help="output folder (default: next to the recording)")
+    p = sub.add_parser("view", help="show a recorded run (run.mcap) in Rerun")
+    p.add_argument("mcap", help="the run's run.mcap (or a replay.mcap)")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--save", metavar="RUN.rrd", help="write a Rerun file")
+    g.add_argument("--spawn", action="store_true", help="open a Rerun viewer")
+    g.add_argument("--connect", metavar="ADDR", help="stream to a viewer (rerun+http://HOST:9876/proxy)")
 
 
 def _replay(args) -> int:
@@ -222,6 +284,12 @@ def _replay(args) -> int:
     with open(os.path.join(out, "result.json"), "w") as f:
         json.dump(result, f, indent=2)
     write_mcap(os.path.join(out, "replay.mcap"), rec, r)
+    stream = rerun_stream(args.rerun, f"{rec.info.run_id}-replay")
+    if stream is not None:
+        from replay.view import view_recording
+
+        view_recording(read_recording(os.path.join(out, "replay.mcap")), stream)
+        stream.flush()
     recorded_wall = (rec.messages[-1][1] - rec.messages[0][1]) * 1e-9 if rec.messages else 0.0
     say(f"replayed {len(r.records)} actions in {r.wall_time_s:.1f} s (the recorded run took {recorded_wall:.0f} s); "
         f"{r.stop_reason}" + (f", error {result['translation_error_m'] * 100:.2f} cm "
@@ -233,6 +301,28 @@ def _replay(args) -> int:
         say(f"differs from the recording, first at {r.difference}")
     say(f"wrote {os.path.join(out, 'result.json')} and {os.path.join(out, 'replay.mcap')}")
     return 0 if overrides or r.difference is None else 1
+
+
+def _view(args) -> int:
+    from replay import read_recording
+    from replay.view import open_recording_stream, view_recording
+
+    rec = read_recording(args.mcap)
+    stream = open_recording_stream(rec.info.run_id, save=args.save, spawn=args.spawn, connect=args.connect)
+    shown = view_recording(rec, stream)
+    stream.flush()
+    print(f"selfcal view: run {rec.info.run_id}, {shown} actions" + (f"; wrote {args.save}" if args.save else ""),
+          flush=True)
+    return 0
+
+
+def _report(args) -> int:
+    from replay import read_recording, write_report
+
+    rec = read_recording(args.mcap)
+    png, md = write_report(rec, args.out or os.path.dirname(os.path.abspath(args.mcap)))
+    print(f"selfcal report: wrote {png} and {md}", flush=True)
+    return 0
 
 
 def _service(args) -> int:
@@ -265,7 +355,8 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(levelname)s %(name)s: %(message)s")
     try:
         return {"calibrate": _calibrate, "launch": _launch, "demo": _launch, "service": _service,
-                "router": _router, "replay": _replay}[args.command](args)
+                "router": _router, "replay": _replay, "view": _view,
+                "report": _report}[args.command](args)
     except (UsageError, ValueError, FileNotFoundError) as exc:
         print(f"selfcal {args.command}: error: {exc}", file=sys.stderr)
         return 2

@@ -62,7 +62,8 @@ def encode_command(c: SlideCommand, candidate: int = 0) -> pb.SlideCommand:
                            max_slide=c.max_slide, event_spacing=c.event_spacing,
                            q_start=[] if c.q_start is None else c.q_start, candidate=candidate,
                            slow_distance=c.slow_distance,
-                           via_base=[] if c.via_base is None else np.asarray(c.via_base).ravel())
+                           via_base=[] if c.via_base is None else np.asarray(c.via_base).ravel(),
+                           lead_ee=[] if c.lead_ee is None else c.lead_ee)
 
 
 def decode_command(m: pb.SlideCommand) -> SlideCommand:
@@ -81,7 +82,8 @@ def decode_command(m: pb.SlideCommand) -> SlideCommand:
     return SlideCommand(m.action, _vec(m.r_base, 3, "SlideCommand.r_base"), n,
                         _vec(m.slide_base, 3, "SlideCommand.slide_base"),
                         _vec(m.quat_base_ee, 4, "SlideCommand.quat_base_ee"), m.standoff, m.overshoot, m.max_slide,
-                        m.event_spacing, q_start, m.slow_distance, via)
+                        m.event_spacing, q_start, m.slow_distance, via,
+                        _vec(m.lead_ee, 3, "SlideCommand.lead_ee") if len(m.lead_ee) else None)
 
 
 def encode_events(e: ContactEvents) -> pb.ContactEvents:

@@ -18,7 +18,7 @@ from selfcal_core.robot import RobotModel
 from . import codec
 from .proto import selfcal_v1_pb2 as pb
 
-__all__ = ["estimate_message", "run"]
+__all__ = ["cloud_message", "estimate_message", "run"]
 
 log = logging.getLogger(__name__)
 
@@ -35,6 +35,13 @@ def estimate_message(action: int, res, d_e: np.ndarray, c_e: np.ndarray, config,
                        sigma_rot=f.sigma_rot0 * sigma_scale, particles=f.particles, ess=res.ess, stages=res.stages,
                        consistency_distance=d_e, consistency_contact=np.asarray(c_e).astype(bool),
                        update_time_s=update_time_s)
+
+
+def cloud_message(estimator: Estimator, rng: np.random.Generator, t: float):
+    """A decimated particle cloud (CLOUD_POINTS base positions) for viewers; `rng` decides which."""
+    particles = estimator.pf.particles_numpy()
+    pick = rng.choice(len(particles), size=min(CLOUD_POINTS, len(particles)), replace=False)
+    return codec.particle_cloud(particles[pick, :3], np.full(len(pick), 1.0 / len(particles)), t)
 
 
 def run(node, spec) -> int:
@@ -79,9 +86,6 @@ def run(node, spec) -> int:
         node.publish("estimator/estimate", out)
         now = time.time()
         node.publish("estimator/tf", codec.frame_transform(res.estimate, now))
-        particles = estimator.pf.particles_numpy()
-        pick = rng.choice(len(particles), size=min(CLOUD_POINTS, len(particles)), replace=False)
-        node.publish("estimator/particles", codec.particle_cloud(particles[pick, :3],
-                                                                 np.full(len(pick), 1.0 / len(particles)), now))
+        node.publish("estimator/particles", cloud_message(estimator, rng, now))
         log.info("estimator: action %d, %d events, update %.2f s, ESS %.0f", ev.action, ev.count, dt, res.ess)
     return 0

@@ -106,6 +106,9 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
     lock = threading.Lock()
     state = {"result": None, "status": {}, "events": {}, "estimate": {}, "verdict": {}, "command": {}, "t_cmd": {}}
     done = threading.Event()
+    view = _rerun_view(args, spec, T_true, T_guess)
+    latest_cloud = [None]
+    plan_from = {"T": T_guess}
 
     def complete(k: int) -> None:
         """Record action k once its events, estimate and verdict are all in (they come from three
@@ -122,6 +125,9 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
                                time.monotonic() - state["t_cmd"].pop(k, time.monotonic()), stages=est.stages)
             rec.translation_error_m, rec.rotation_error_rad = pose_errors(T, T_true)
             history.append(rec)
+            if view is not None:
+                view.action(k, time.time_ns(), cmd, ev, est, vm, latest_cloud[0], plan_from["T"])
+                plan_from["T"] = T
         say(progress_line(rec, cfg.convergence.consecutive))
 
     def on_command(msg):
@@ -150,6 +156,10 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
     node.subscribe("estimator/estimate", store("estimate"))
     node.subscribe("verifier/verdict", store("verdict"))
     node.subscribe("run/result", on_result)
+    if view is not None:
+        from replay.view import decode_point_cloud
+
+        node.subscribe("estimator/particles", lambda msg: latest_cloud.__setitem__(0, decode_point_cloud(msg)))
 
     procs: dict[str, subprocess.Popen] = {}
     logs = []
@@ -199,6 +209,21 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
         node.close()
         if "recorder" in roles:
             say(f"recorded {os.path.join(spec.out, 'run.mcap')}")
+
+
+def _rerun_view(args, spec: RunSpec, T_true: np.ndarray, T_guess: np.ndarray):
+    """A RunView of the run for --rerun (the launcher sees every action's messages), or None."""
+    from .cli import rerun_stream
+
+    stream = rerun_stream(getattr(args, "rerun", None), spec.run_id)
+    if stream is None:
+        return None
+    from replay.view import RunView
+    from selfcal_core.robot import RobotModel
+
+    view = RunView(stream, RobotModel.load(spec.calibration_config.robot), spec.environment(), T_true)
+    view.prior(T_guess)
+    return view
 
 
 def _stop(procs: dict[str, subprocess.Popen]) -> None:

@@ -1,4 +1,6 @@
 import os
+import shutil
+import subprocess
 import tempfile
 
 import pytest
@@ -6,6 +8,13 @@ import pytest
 # SDF/segmentation caches of the test session go to a temporary folder, never the user's cache.
 _CACHE = tempfile.mkdtemp(prefix="selfcal-test-cache-")
 os.environ["XDG_CACHE_HOME"] = _CACHE
+# Rerun keeps its analytics settings and id under the XDG config/data dirs: a fresh temporary
+# home per test session, with analytics off, never the user's
+_HOME = tempfile.mkdtemp(prefix="selfcal-test-home-")
+os.environ["XDG_CONFIG_HOME"] = os.path.join(_HOME, "config")
+os.environ["XDG_DATA_HOME"] = os.path.join(_HOME, "data")
+if shutil.which("rerun"):
+    subprocess.run(["rerun", "analytics", "disable"], capture_output=True, timeout=60)
 
 
 @pytest.fixture(scope="session")

@@ -1,7 +1,8 @@
 import numpy as np
 
 from selfcal_core import se3
-from selfcal_core.actions import TRANSIT_BACKOFF, ActionSelector, Candidates, hand_quat, plan_slide
+from selfcal_core.actions import (HAND_TILT, TRANSIT_BACKOFF, ActionSelector, Candidates, hand_quat,
+                                  plan_slide)
 from selfcal_core.config import ActionConfig
 
 
@@ -131,3 +132,36 @@ def test_plan_slide_enters_a_compartment_from_the_front_and_slows_near_the_objec
     boards[1] = (np.array([0.3, -0.4, 0.60]), np.array([0.8, 0.4, 0.62]))
     plan, reason = plan_slide(1, *args, T_base_home=home, slow_clearance=0.15)
     assert plan is None and reason in ("approach blocked", "transit blocked")
+
+
+def test_plan_slide_tilts_the_hand_away_from_the_base_when_it_cannot_face_the_surface():
+    """A board top 0.5 m in front of the base where a hand square to it does not fit (here: the
+    arm check refuses any upright hand): the plan leans the hand away from the base by HAND_TILT
+    and refers r to the hand point that then leads downwards."""
+    hand = np.array([[0.0, 0.0, 0.1], [0.0, 0.05, 0.08], [0.0, -0.05, 0.08], [0.03, 0.0, 0.0]])  # ee frame
+    tip = hand[0]
+    upright = {"q": None}
+
+    def ik(T, seed):
+        upright["q"] = T[3:]
+        return np.zeros(7)
+
+    def arm_clearance_of(q):  # blocked while the approach axis (ee z) points straight down
+        z = se3.quat_rotate(upright["q"], np.array([0, 0, 1.0]))
+        return -1.0 if z[2] < -0.99 else 1.0
+
+    plan, reason = plan_slide(1, np.array([0.5, 0.0, 0.3]), np.array([0, 0, 1.0]), np.array([0, 1.0, 0]),
+                              se3.IDENTITY, ik, lambda T: np.full(len(np.atleast_2d(T)), 1.0), tip,
+                              np.array([0, 0, 1.0]), ActionConfig(), arm_clearance_of=arm_clearance_of,
+                              hand_points_ee=hand)
+    assert reason == "ok"
+    z = se3.quat_rotate(plan.quat_base_ee, np.array([0, 0, 1.0]))
+    np.testing.assert_allclose(np.arccos(-z[2]), HAND_TILT, atol=1e-6)  # leaning by HAND_TILT ...
+    assert z[0] > 0  # ... with the fingers pointing away from the base, the wrist on its side
+    lowest = hand[np.argmin(se3.quat_rotate(plan.quat_base_ee, hand)[:, 2])]
+    np.testing.assert_array_equal(plan.lead_ee, lowest)
+    # without the hand's shape the planner does not tilt, and finds nothing
+    plan, reason = plan_slide(1, np.array([0.5, 0.0, 0.3]), np.array([0, 0, 1.0]), np.array([0, 1.0, 0]),
+                              se3.IDENTITY, ik, lambda T: np.full(len(np.atleast_2d(T)), 1.0), tip,
+                              np.array([0, 0, 1.0]), ActionConfig(), arm_clearance_of=arm_clearance_of)
+    assert plan is None and reason == "arm blocked"

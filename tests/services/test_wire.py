@@ -1,6 +1,7 @@
 """The wire format: generated code up to date, codec round trips, topics, the contact stream
 made from wire messages equal to the detector fed in process, and the MCAP log."""
 
+import dataclasses
 import os
 import signal
 import subprocess
@@ -45,11 +46,19 @@ def test_generated_code_matches_the_proto(tmp_path):
 def test_codec_round_trips():
     rng = np.random.default_rng(0)
     cmd = SlideCommand(3, rng.normal(size=3), np.array([0, 0, 1.0]), np.array([1.0, 0, 0]),
-                       np.array([0, 0, 0, 1.0]), 0.12, 0.2, 0.08, 0.01, rng.normal(size=7), 0.37)
+                       np.array([0, 0, 0, 1.0]), 0.12, 0.2, 0.08, 0.01, rng.normal(size=7), 0.37,
+                       rng.normal(size=(2, 7)), rng.normal(size=3))
     back = codec.decode_command(pb.SlideCommand.FromString(codec.encode_command(cmd, 17).SerializeToString()))
-    for f in ("r_base", "n_base", "slide_base", "quat_base_ee", "q_start"):
+    for f in ("r_base", "n_base", "slide_base", "quat_base_ee", "q_start", "via_base", "lead_ee"):
         assert np.array_equal(getattr(back, f), getattr(cmd, f))
     assert (back.action, back.standoff, back.max_slide, back.slow_distance) == (3, 0.12, 0.08, 0.37)
+    plain = codec.decode_command(pb.SlideCommand.FromString(codec.encode_command(
+        dataclasses.replace(cmd, via_base=None, lead_ee=None)).SerializeToString()))
+    assert plain.via_base is None and plain.lead_ee is None  # the defaults: behind the start, the tip
+    bad = codec.encode_command(cmd)
+    del bad.via_base[-1]
+    with pytest.raises(ValueError, match="via_base has 13 numbers"):
+        codec.decode_command(bad)
     ev = ContactEvents(4, rng.normal(size=(5, 7)), np.array([1, 1, 0, 1, 0], dtype=np.int32), "touched")
     ev2 = codec.decode_events(pb.ContactEvents.FromString(codec.encode_events(ev).SerializeToString()), 7)
     assert np.array_equal(ev2.q, ev.q) and np.array_equal(ev2.contact, ev.contact) and ev2.status == "touched"

@@ -1,0 +1,175 @@
+"""Runs in Rerun: `RunView` logs one run -- the environment, the robot at the estimated (and the
+true) base pose, the particle cloud, the reference contact and slide of each action, the contact
+events as red (contact) / green (no contact) points as in Fig. 2a of the paper, and plots of the
+errors, sigma_t, the criteria and the contacts -- on an `action` timeline and a `time` timeline.
+`view_recording` feeds it a recorded MCAP; `selfcal launch --rerun` feeds it live messages.
+
+Entities (world frame = the object's mesh frame):
+  world/environment                  Mesh3D (static)
+  world/estimate                     Transform3D T_world_base of the estimate after the action
+  world/estimate/robot/hand          Transform3D T_base_ee at the action's last event, Mesh3D (static)
+  world/estimate/robot/arm           Points3D, the arm's links at that configuration (base frame)
+  world/estimate/contacts            Points3D, the tip at every event (red: contact, green: none)
+  world/truth, world/truth/robot/... the same at the simulated truth (when the run knows it)
+  world/plan                         Transform3D, the estimate the action was planned from
+  world/plan/reference               Arrows3D, r and n of the command; world/plan/slide the slide
+  world/particles                    Points3D, the decimated particle cloud (base positions)
+  plots/error/translation_cm, plots/error/rotation_rad, plots/sigma_scale,
+  plots/criteria/{confident,stable,consistent}, plots/contacts   Scalars
+"""
+
+from __future__ import annotations
+
+import logging
+import numpy as np
+
+from selfcal_core import se3
+from services import codec
+from services.proto import selfcal_v1_pb2 as pb
+
+__all__ = ["RunView", "decode_point_cloud", "open_recording_stream", "view_recording"]
+
+log = logging.getLogger(__name__)
+
+RED, GREEN = (230, 40, 40), (40, 200, 70)
+
+
+def decode_point_cloud(msg) -> np.ndarray:
+    """(K, 3) float64 positions of a Foxglove PointCloud with float32 x, y, z fields."""
+    offsets = {f.name: f.offset for f in msg.fields}
+    if not {"x", "y", "z"} <= set(offsets) or msg.point_stride < 12:
+        raise ValueError(f"PointCloud: expected float32 x, y, z fields, got {sorted(offsets)}")
+    raw = np.frombuffer(msg.data, dtype=np.uint8).reshape(-1, msg.point_stride)
+    return np.stack([raw[:, offsets[a]:offsets[a] + 4].copy().view(np.float32)[:, 0] for a in "xyz"],
+                    axis=1).astype(np.float64)
+
+
+def open_recording_stream(name: str, save: str | None = None, spawn: bool = False, connect: str | None = None):
+    """A Rerun RecordingStream writing to an .rrd file, a spawned viewer or a viewer at `connect`
+    (rerun+http://HOST:PORT/proxy)."""
+    import rerun as rr
+
+    rec = rr.RecordingStream("selfcal", recording_id=name)
+    if save:
+        rec.save(save)
+    elif spawn:
+        rec.spawn()
+    elif connect:
+        rec.connect_grpc(connect)
+    else:
+        raise ValueError("rerun: give a file to save to, spawn, or an address to connect to")
+    return rec
+
+
+class RunView:
+    """Logs one run into a Rerun RecordingStream, an action at a time."""
+
+    def __init__(self, rec, robot, env=None, T_world_base_true: np.ndarray | None = None):
+        import rerun as rr
+
+        self.rr, self.rec, self.robot = rr, rec, robot
+        self.T_true = None if T_world_base_true is None else np.asarray(T_world_base_true, dtype=np.float64)
+        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        if env is not None:
+            m = env.mesh
+            rec.log("world/environment", rr.Mesh3D(vertex_positions=m.vertices, triangle_indices=m.faces,
+                                                    vertex_normals=m.vertex_normals, albedo_factor=[0.6, 0.45, 0.3]),
+                    static=True)
+        hand = robot.ee_mesh
+        for root in ("world/estimate", "world/truth") if self.T_true is not None else ("world/estimate",):
+            rec.log(f"{root}/robot/hand", rr.Mesh3D(vertex_positions=hand.vertices, triangle_indices=hand.faces,
+                                                     albedo_factor=[0.8, 0.8, 0.85]), static=True)
+        if self.T_true is not None:
+            rec.log("world/truth", rr.Transform3D(translation=self.T_true[:3],
+                                                  quaternion=rr.Quaternion(xyzw=self.T_true[3:])), static=True)
+            rec.log("world/truth", rr.TransformAxes3D(0.2), static=True)
+
+    def _transform(self, path: str, T: np.ndarray) -> None:
+        rr = self.rr
+        self.rec.log(path, rr.Transform3D(translation=T[:3], quaternion=rr.Quaternion(xyzw=T[3:])))
+
+    def prior(self, T_world_base: np.ndarray) -> None:
+        """The initial guess, at action 0."""
+        self.rec.set_time("action", sequence=0)
+        self._transform("world/estimate", np.asarray(T_world_base, dtype=np.float64))
+        self.rec.log("world/estimate", self.rr.TransformAxes3D(0.2), static=True)
+
+    def action(self, k: int, t_ns: int | None, command: pb.SlideCommand | None, events: pb.ContactEvents | None,
+               estimate: pb.Estimate, verdict: pb.Verdict | None, particles=None,
+               T_plan: np.ndarray | None = None) -> None:
+        """Everything of action k (messages as on the wire; particles: (K, 3) world positions)."""
+        rr, rec, robot = self.rr, self.rec, self.robot
+        rec.set_time("action", sequence=k)
+        if t_ns is not None:
+            rec.set_time("time", timestamp=np.datetime64(int(t_ns), "ns"))
+        T = codec.decode_pose(estimate.T_world_base)
+        self._transform("world/estimate", T)
+        if T_plan is not None and command is not None:
+            self._transform("world/plan", np.asarray(T_plan, dtype=np.float64))
+            r, n, d = (np.asarray(v, dtype=np.float64) for v in (command.r_base, command.n_base, command.slide_base))
+            rec.log("world/plan/reference", rr.Arrows3D(origins=[r + command.standoff * n], vectors=[-command.standoff * n],
+                                                        colors=[(255, 200, 0)], labels=[f"action {k}"]))
+            rec.log("world/plan/slide", rr.Arrows3D(origins=[r], vectors=[command.max_slide * d], colors=[(0, 160, 255)]))
+        if events is not None and len(events.events):
+            q = np.stack([np.asarray(e.q, dtype=np.float64) for e in events.events])
+            c = np.array([e.contact for e in events.events], dtype=bool)
+            R, p = zip(*(robot.fk_rotation_translation(qj) for qj in q))
+            tips = np.stack([pj + Rj @ robot.tip_ee for Rj, pj in zip(R, p)])
+            colors = np.where(c[:, None], np.array(RED)[None], np.array(GREEN)[None])
+            roots = ("world/estimate", "world/truth") if self.T_true is not None else ("world/estimate",)
+            T_ee = robot.fk(q[-1])
+            arm = robot.arm_points_base(q[-1])
+            for root in roots:
+                rec.log(f"{root}/contacts", rr.Points3D(tips, colors=colors, radii=0.004))
+                self._transform(f"{root}/robot/hand", T_ee)
+                rec.log(f"{root}/robot/arm", rr.Points3D(arm, colors=[(150, 150, 160)], radii=0.003))
+        if particles is not None:
+            rec.log("world/particles", rr.Points3D(np.asarray(particles), colors=[(120, 120, 255)], radii=0.002))
+        if self.T_true is not None:
+            e_t, e_r = np.linalg.norm(T[:3] - self.T_true[:3]), se3.geodesic_angle(T[3:], self.T_true[3:])
+            rec.log("plots/error/translation_cm", rr.Scalars(100.0 * float(e_t)))
+            rec.log("plots/error/rotation_rad", rr.Scalars(float(e_r)))
+        if verdict is not None:
+            rec.log("plots/sigma_scale", rr.Scalars(verdict.sigma_scale))
+            for name in ("confident", "stable", "consistent"):
+                rec.log(f"plots/criteria/{name}", rr.Scalars(float(getattr(verdict, name))))
+        if events is not None:
+            rec.log("plots/contacts", rr.Scalars(float(sum(e.contact for e in events.events))))
+
+
+def view_recording(recording, rec, robot=None) -> int:
+    """Log a recorded run (replay.Recording) into `rec`; returns the number of actions shown."""
+    from selfcal_core.config import load_config
+    from selfcal_core.environment import load_environment
+    from selfcal_core.robot import RobotModel
+
+    from .replay import _flatten
+
+    config = load_config(None, _flatten(recording.config))
+    robot = robot or RobotModel.load(config.robot)
+    env = load_environment([(recording.info.object, se3.IDENTITY)])
+    view = RunView(rec, robot, env, recording.T_world_base_true)
+    T_prev = codec.decode_pose(recording.info.T_world_base_guess)
+    view.prior(T_prev)
+    clouds, times = {}, {}
+    order = {}
+    for name, t_ns, payload in recording.messages:
+        if name == "estimator/estimate":
+            a = pb.Estimate.FromString(payload).action
+            times.setdefault(a, t_ns)
+            order[t_ns] = a
+        elif name == "estimator/particles":
+            # the cloud follows its action's Estimate: it belongs to the latest one before it
+            last = max((t for t in order if t <= t_ns), default=None)
+            if last is not None:
+                clouds.setdefault(order[last], payload)
+    from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+
+    shown = 0
+    for k in sorted(a for a in recording.estimates if a > 0):
+        cloud = decode_point_cloud(PointCloud.FromString(clouds[k])) if k in clouds else None
+        view.action(k, times.get(k), recording.commands.get(k), recording.events.get(k), recording.estimates[k],
+                    recording.verdicts.get(k), cloud, T_prev)
+        T_prev = codec.decode_pose(recording.estimates[k].T_world_base)
+        shown += 1
+    return shown

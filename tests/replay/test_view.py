@@ -1,0 +1,109 @@
+"""`selfcal view`: a recorded run as a Rerun file that `rerun rrd verify` accepts, read back with
+rerun.chunk.RrdReader: the entities and archetypes of replay/view.py with plausible contents."""
+
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.slow
+
+
+def columns(path):
+    """{entity path: {column name: per-row values in action order}} of every chunk (static rows
+    first; the timestamp timelines left out)."""
+    from rerun.chunk import RrdReader
+
+    rows = {}
+    for chunk in RrdReader(str(path)).stream():
+        batch = chunk.to_record_batch()
+        names = [n for n in batch.schema.names if n not in chunk.timeline_names and n != "rerun.controls.RowId"]
+        action = batch.column("action").to_pylist() if "action" in chunk.timeline_names else [-1] * batch.num_rows
+        for i in range(batch.num_rows):
+            rows.setdefault(chunk.entity_path, []).append((action[i], {n: batch.column(n)[i].as_py() for n in names}))
+    out = {}
+    for entity, rs in rows.items():
+        for _, values in sorted(rs, key=lambda r: r[0]):
+            for name, v in values.items():
+                if v is not None:
+                    out.setdefault(entity, {}).setdefault(name, []).append(v)
+    return out
+
+
+def test_view_writes_a_verified_rrd_with_the_run_in_it(launched_run, tmp_path):
+    out, _, _ = launched_run
+    rrd = tmp_path / "run.rrd"
+    p = subprocess.run([sys.executable, "-m", "services.cli", "view", str(out / "run.mcap"), "--save", str(rrd)],
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "4 actions" in p.stdout
+    verify = subprocess.run([shutil.which("rerun"), "rrd", "verify", str(rrd)], capture_output=True, text=True,
+                            timeout=120)
+    assert verify.returncode == 0, verify.stdout + verify.stderr
+
+    result = json.loads((out / "result.json").read_text())
+    c = columns(rrd)
+    env = c["/world/environment"]
+    assert len(env["Mesh3D:vertex_positions"][0]) > 8 and len(env["Mesh3D:triangle_indices"][0]) > 12
+    # the estimate: the prior, then one pose per action, the last one result.json's
+    est = [np.ravel(x) for x in c["/world/estimate"]["Transform3D:translation"]]
+    assert len(est) == 5
+    np.testing.assert_allclose(est[-1], result["estimate"]["xyz"], atol=1e-6)
+    np.testing.assert_allclose(np.ravel(c["/world/truth"]["Transform3D:translation"][0]), result["truth"]["xyz"],
+                               atol=1e-6)
+    # the particle cloud: min(2000, M = 3000) particles per action, near the estimate
+    clouds = c["/world/particles"]["Points3D:positions"]
+    assert [len(x) for x in clouds] == [2000] * 4
+    assert np.linalg.norm(np.mean(clouds[-1], axis=0) - est[-1]) < 0.1
+    # contact events: one point per event, red where in contact
+    contacts = c["/world/estimate/contacts"]
+    assert [len(x) for x in contacts["Points3D:positions"]] == [h["events"] for h in result["history"]]
+    red = [sum(1 for col in row if col == 0xE62828FF) for row in contacts["Points3D:colors"]]
+    assert red == [h["contacts"] for h in result["history"]]
+    assert len(c["/world/plan/reference"]["Arrows3D:vectors"]) == 4
+    assert len(c["/world/estimate/robot/arm"]["Points3D:positions"]) == 4
+    assert "Mesh3D:vertex_positions" in c["/world/estimate/robot/hand"]
+    errors = c["/plots/error/translation_cm"]["Scalars:scalars"]
+    np.testing.assert_allclose(np.ravel(errors)[-1], 100 * result["translation_error_m"], rtol=1e-6)
+    assert np.ravel(c["/plots/sigma_scale"]["Scalars:scalars"]).tolist() == [h["sigma_scale"] for h in result["history"]]
+    assert len(c["/plots/criteria/consistent"]["Scalars:scalars"]) == 4
+
+
+def test_calibrate_streams_the_same_entities_with_rerun_save(tmp_path):
+    rrd = tmp_path / "cal.rrd"
+    p = subprocess.run([sys.executable, "-m", "services.cli", "calibrate", "--object", "table", "--seed", "3",
+                        "--particles", "3000", "--set", "sdf.resolution=0.004", "--max-actions", "3", "--rerun",
+                        f"save:{rrd}", "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+    result = json.loads((tmp_path / "run" / "result.json").read_text())
+    c = columns(rrd)
+    est = [np.ravel(x) for x in c["/world/estimate"]["Transform3D:translation"]]
+    assert len(est) == 4  # the prior and three actions
+    np.testing.assert_allclose(est[-1], result["estimate"]["xyz"], atol=1e-6)
+    assert [len(x) for x in c["/world/particles"]["Points3D:positions"]] == [2000] * 3
+    assert [len(x) for x in c["/world/estimate/contacts"]["Points3D:positions"]] == [
+        h["events"] for h in result["history"] if h["events"]]
+
+
+def test_rerun_flag_is_checked():
+    p = subprocess.run([sys.executable, "-m", "services.cli", "calibrate", "--rerun", "sav:/tmp/x.rrd"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "expected save:PATH, spawn or connect:ADDR" in p.stderr
+
+
+def test_rerun_imports_the_raw_recording_with_the_foxglove_topics_as_3d(launched_run):
+    from rerun.chunk import McapReader
+
+    out, _, _ = launched_run
+    components = {}
+    for chunk in McapReader(str(out / "run.mcap")).stream():
+        names = chunk.to_record_batch().schema.names
+        components.setdefault(chunk.entity_path.rsplit("/", 2)[-2] + "/" + chunk.entity_path.rsplit("/", 1)[-1],
+                              set()).update(names)
+    assert {"Transform3D:translation", "Transform3D:quaternion"} <= components["estimator/tf"]
+    assert "Points3D:positions" in components["estimator/particles"]
+    assert "selfcal.v1.Estimate:message" in components["estimator/estimate"]
+    assert "selfcal.v1.ContactEvents:message" in components["contact/events"]
