@@ -153,7 +153,8 @@ class Planner:
             std = np.sqrt(np.diag(covariance))
             uncertainty = float(std[:3].max() + 0.5 * std[3:].max())
         margin = min(0.01, uncertainty)
-        slow_clearance = s.config.actions.slow_clearance + 2.0 * uncertainty
+        # three standard deviations: at two, a first action 17 cm off hit the shelf at full speed (36 N)
+        slow_clearance = s.config.actions.slow_clearance + 3.0 * uncertainty
 
         arm_clearance = None
         if s.sdf is not None:  # (with the exact mesh distances of sdf.exact the arm is not checked)

@@ -173,8 +173,8 @@ class ActionConfig:
     max_slide: float = 0.08  # maximum sliding distance (m)
     event_spacing: float = 0.01  # one contact event per 1 cm of travel (Sec. V-A)
     clearance: float = 0.01  # the start pose must be this far from the estimated object
-    # the transit goes at the driver's near speed where the hand comes closer to the estimated
-    # object than this plus twice the estimate's uncertainty (an impact at full speed is ~80 N)
+    # the transit goes at the driver's near speed where the arm comes closer to the estimated
+    # object than this plus three times the estimate's uncertainty (an impact at full speed is ~80 N)
     slow_clearance: float = 0.05  # m
     floor_height: float = 0.0  # z of the floor in the world frame: no candidates on or under it
     coacd_threshold: float = 0.08  # CoACD concavity threshold
@@ -266,7 +266,10 @@ class MujocoConfig:
     # joint impedance for free-space moves (Franka's joint impedance example gains)
     joint_stiffness: tuple[float, ...] = (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0)  # N m/rad
     transit_speed: float = 0.25  # m/s in free space
-    near_speed: float = 0.05  # m/s over the transit's last leg, near the object, where an error of the estimate hits
+    # m/s where the transit comes near the estimated object (actions.slow_clearance), where an
+    # error of the estimate makes its collisions: the hand hitting a face at 0.05 m/s peaked at
+    # 32.6 N (true contact force; the wrist read 30.8 N and aborted)
+    near_speed: float = 0.03
     approach_speed: float = 0.02  # m/s along -n: a 5 cm/s impact peaks near 30 N
     slide_speed: float = 0.01  # m/s
     press_force: float = 4.0  # N along -n while sliding

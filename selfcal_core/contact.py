@@ -108,10 +108,14 @@ class ContactDetector:
         if self.phase != "tare":
             self.max_force = max(self.max_force, self.force)
         on, off = cfg.on_threshold, cfg.off_threshold
+        decide = self.force
         if self.phase == "transit":
+            # a collision on the way: the unfiltered force decides (with the debouncing), or the
+            # low-pass lets a pushing contact grow for 30 ms before it is seen
             on, off = cfg.transit_threshold, cfg.transit_threshold * off / on
+            decide = float(np.linalg.norm(w[:3]))
         active = self.phase not in ("tare", "idle")  # no contacts while standing still to tare
-        raw = active and self.force > (off if self.in_contact else on)
+        raw = active and decide > (off if self.in_contact else on)
         was = self.in_contact
         # the limit acts on the unfiltered force: the low-pass would let an impact grow for ~30 ms
         peak = max(self.force, float(np.linalg.norm(w[:3])))

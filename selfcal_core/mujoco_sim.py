@@ -462,6 +462,8 @@ class MujocoTouchDriver:
         self._retract(n, T_start, transit, way_back)
         self.sim_time_s += self.last.sim_time_s
         self.max_true_force_n = max(self.max_true_force_n, self.last.max_true_force_n)
+        log.info("action %d: %s, %d events, %.1f s simulated, true peak contact force %.1f N", cmd.action, status,
+                 events.count, self.last.sim_time_s, self.last.max_true_force_n)
         return events
 
     def _slide(self, cmd: SlideCommand, n: np.ndarray, d: np.ndarray, q_posture: np.ndarray) -> None:

@@ -176,3 +176,22 @@ def test_config_errors_quote_the_value():
         ContactConfig(force_limit=2.0)
     with pytest.raises(ValueError, match="phase 'pressing'"):
         ContactDetector.__new__(ContactDetector).set_phase("pressing")
+
+
+def test_a_collision_on_the_way_is_seen_from_the_unfiltered_force(robot):
+    """In transit a hand pushed with 10 N is in contact after the 8 ms debounce, not after the
+    low-pass has caught up (the filtered force passes 8 N only after ~50 ms); in the approach
+    the filtered force decides, so its later onset shows the difference."""
+    cfg = ContactConfig()
+    f = np.zeros((600, 3))
+    f[300:, 0] = 10.0
+    samples = stream(robot, f, noise=0.3)
+    onsets = {}
+    for phase in ("transit", "approach"):
+        det = ContactDetector(robot, cfg)
+        det.begin(1, 0.01)
+        states = run(det, samples, [(0, "tare"), (200, phase)])
+        onsets[phase] = int(np.argmax(states)) - 300
+    assert cfg.debounce_on * RATE - 2 <= onsets["transit"] <= cfg.debounce_on * RATE + 2
+    # approach: the low-pass reaches the 3 N threshold after ~10 ms, plus the debounce
+    assert onsets["approach"] > onsets["transit"] + 5
