@@ -107,9 +107,11 @@ class RunView:
         if T_plan is not None and command is not None:
             self._transform("world/plan", np.asarray(T_plan, dtype=np.float64))
             r, n, d = (np.asarray(v, dtype=np.float64) for v in (command.r_base, command.n_base, command.slide_base))
-            rec.log("world/plan/reference", rr.Arrows3D(origins=[r + command.standoff * n], vectors=[-command.standoff * n],
-                                                        colors=[(255, 200, 0)], labels=[f"action {k}"]))
-            rec.log("world/plan/slide", rr.Arrows3D(origins=[r], vectors=[command.max_slide * d], colors=[(0, 160, 255)]))
+            rec.log("world/plan/reference", rr.Arrows3D(
+                origins=[r + command.standoff * n], vectors=[-command.standoff * n], colors=[(255, 200, 0)],
+                labels=[f"action {k}"]))
+            rec.log("world/plan/slide", rr.Arrows3D(origins=[r], vectors=[command.max_slide * d],
+                                                    colors=[(0, 160, 255)]))
         if events is not None and len(events.events):
             q = np.stack([np.asarray(e.q, dtype=np.float64) for e in events.events])
             c = np.array([e.contact for e in events.events], dtype=bool)

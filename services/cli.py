@@ -248,6 +248,15 @@ def _replay_parser(sub) -> None:
     p.add_argument("--run-id", help="with --republish: publish under this run id (default: the recorded one)")
     _rerun_arg(p)
     add_zenoh_args(p)
+    p = sub.add_parser("bench", help="benchmarks: `bench accuracy` (the paper's Table II)")
+    b = p.add_subparsers(dest="bench", required=True)
+    a = b.add_parser("accuracy", help="calibrate every object x seed, tabulate errors against the paper's")
+    a.add_argument("--objects", default="table,shelf,nightstand,winerack,beanbag")
+    a.add_argument("--seeds", type=int, default=5, help="seeds 1..N per object (default 5)")
+    a.add_argument("--driver", default="mujoco", choices=["kinematic", "mujoco"])
+    a.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any config key, for every run")
+    a.add_argument("--jobs", type=int, default=1, help="runs at a time (each its own process)")
+    a.add_argument("--out", default="bench/accuracy", help="output folder; an interrupted bench resumes there")
     p = sub.add_parser("report", help="errors-vs-actions figure (errors.png) and report.md of a recorded run")
     p.add_argument("mcap", help="the run's run.mcap (or a replay.mcap)")
     p.add_argument("--out", help="output folder (default: next to the recording)")
@@ -325,6 +334,17 @@ def _report(args) -> int:
     return 0
 
 
+def _bench(args) -> int:
+    from .bench import accuracy
+
+    objects = [o.strip() for o in args.objects.split(",") if o.strip()]
+    for item in args.set:
+        if "=" not in item:
+            raise UsageError(f"--set {item!r}: expected KEY=VALUE")
+    summary = accuracy(objects, args.seeds, args.driver, args.set, args.jobs, args.out, lambda m: print(m, flush=True))
+    return 0 if all(s["failed"] == 0 for s in summary.values()) else 1
+
+
 def _service(args) -> int:
     from .launch import service
 
@@ -356,7 +376,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return {"calibrate": _calibrate, "launch": _launch, "demo": _launch, "service": _service,
                 "router": _router, "replay": _replay, "view": _view,
-                "report": _report}[args.command](args)
+                "report": _report, "bench": _bench}[args.command](args)
     except (UsageError, ValueError, FileNotFoundError) as exc:
         print(f"selfcal {args.command}: error: {exc}", file=sys.stderr)
         return 2

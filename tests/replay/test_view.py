@@ -68,7 +68,8 @@ def test_view_writes_a_verified_rrd_with_the_run_in_it(launched_run, tmp_path):
     assert "Mesh3D:vertex_positions" in c["/world/estimate/robot/hand"]
     errors = c["/plots/error/translation_cm"]["Scalars:scalars"]
     np.testing.assert_allclose(np.ravel(errors)[-1], 100 * result["translation_error_m"], rtol=1e-6)
-    assert np.ravel(c["/plots/sigma_scale"]["Scalars:scalars"]).tolist() == [h["sigma_scale"] for h in result["history"]]
+    sigma = np.ravel(c["/plots/sigma_scale"]["Scalars:scalars"]).tolist()
+    assert sigma == [h["sigma_scale"] for h in result["history"]]
     assert len(c["/plots/criteria/consistent"]["Scalars:scalars"]) == 4
 
 
