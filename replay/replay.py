@@ -16,7 +16,7 @@ from typing import Callable
 import numpy as np
 
 from selfcal_core.calibrate import ActionRecord, Estimator, Verifier, make_result, pose_errors, prepare
-from selfcal_core.config import CalibrationConfig, ConfigError, load_config
+from selfcal_core.config import CalibrationConfig, ConfigError, from_dict
 from services import codec, topics
 from services.estimator import cloud_message, estimate_message
 from services.proto import selfcal_v1_pb2 as pb
@@ -101,13 +101,6 @@ class Replayed:
     difference: str | None  # the first field that differs from the recording, with its action; None: none
 
 
-def _flatten(d: dict, head: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        out.update(_flatten(v, f"{head}{k}.") if isinstance(v, dict) else {f"{head}{k}": v})
-    return out
-
-
 def _first_difference(recorded, replayed) -> str | None:
     """The name of the first field (of messages of one type) whose value differs, or None."""
     for field in recorded.DESCRIPTOR.fields:
@@ -125,12 +118,11 @@ def replay(rec: Recording, overrides: dict | None = None, device: str | None = N
     from selfcal_core.environment import load_environment
     from selfcal_core import se3
 
-    values = _flatten(rec.config)
-    values.update(overrides or {})
+    overrides = dict(overrides or {})
     if device is not None:
-        values["device"] = device
+        overrides["device"] = device
     try:
-        config = load_config(None, values)
+        config = from_dict(rec.config).replace(**overrides)
     except ConfigError as exc:
         raise ValueError(str(exc)) from None
     T_guess = codec.decode_pose(rec.info.T_world_base_guess)

@@ -141,13 +141,11 @@ class RunView:
 
 def view_recording(recording, rec, robot=None) -> int:
     """Log a recorded run (replay.Recording) into `rec`; returns the number of actions shown."""
-    from selfcal_core.config import load_config
+    from selfcal_core.config import from_dict
     from selfcal_core.environment import load_environment
     from selfcal_core.robot import RobotModel
 
-    from .replay import _flatten
-
-    config = load_config(None, _flatten(recording.config))
+    config = from_dict(recording.config)
     robot = robot or RobotModel.load(config.robot)
     env = load_environment([(recording.info.object, se3.IDENTITY)])
     view = RunView(rec, robot, env, recording.T_world_base_true)

@@ -12,7 +12,7 @@ import os
 import numpy as np
 
 from selfcal_core import se3
-from selfcal_core.config import CalibrationConfig, ConfigError, load_config
+from selfcal_core.config import CalibrationConfig, ConfigError, from_dict, load_config
 
 __all__ = ["RunSpec", "UsageError", "make_spec"]
 
@@ -34,7 +34,7 @@ class RunSpec:
 
     @property
     def calibration_config(self) -> CalibrationConfig:
-        return load_config(None, _flatten(self.config))
+        return from_dict(self.config)
 
     def environment(self):
         from selfcal_core.environment import load_environment
@@ -66,16 +66,6 @@ class RunSpec:
             return cls(**{k: tuple(v) if k.startswith("T_world") else v for k, v in d.items()})
         except (OSError, json.JSONDecodeError, TypeError) as exc:
             raise UsageError(f"--spec {path}: not a run spec ({exc})") from None
-
-
-def _flatten(d: dict, head: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flatten(v, f"{head}{k}."))
-        else:
-            out[f"{head}{k}"] = v
-    return out
 
 
 def _floats(values, n: int, name: str) -> np.ndarray:
