@@ -328,17 +328,17 @@ def _transit_route(T_base_home, start, n, q_start, clearance_of, clearance, slow
     arm, given the driver's joint path) `clearance` away from the object, or None."""
     for via in transit_routes(start, n):
         way = transit_waypoints(T_base_home, start, n, via)
+        qs = None
         if transit_path_of is None:
             poses = np.concatenate([interpolate_poses(a, b, 0.03, 0.2) for a, b in zip(way[:-1], way[1:])])
-            gaps = clearance_of(poses)
         else:
             planned = transit_path_of(way, q_start)
             if planned is None:
                 continue
             qs, poses = planned
-            gaps = clearance_of(poses)
-            if arm_clearance_of is not None:
-                gaps = np.minimum(gaps, [arm_clearance_of(q) for q in qs])
+        gaps = clearance_of(poses)
+        if qs is not None and arm_clearance_of is not None:
+            gaps = np.minimum(gaps, [arm_clearance_of(q) for q in qs])
         # the arm is at home now, so home is free whatever the estimate says: where a poor estimate
         # puts the object over it, the way out must only not go deeper than that
         if np.any(gaps < min(clearance, gaps[0])):

@@ -129,6 +129,7 @@ class Planner:
         self.selector = ActionSelector(setup.candidates, setup.config.actions,
                                        np.random.default_rng(seed + setup.config.actions.seed_offset))
         self.action = 0
+        self.hand_points = setup.robot.cloud.points.astype(np.float64)  # where a tilted hand leads
 
     def _ik(self, T_base_ee, q_seed):
         # fewer restarts than the driver: a candidate that needs many is not worth planning
@@ -161,8 +162,6 @@ class Planner:
             def arm_clearance(q):
                 return float(s.sdf.sample(se3.transform_points(est, s.robot.arm_points_base(q))).min())
 
-        hand_points = s.robot.cloud.points.astype(np.float64)
-
         def transit_path(way, q_start):  # what the driver will move along
             qs = transit_joint_path(s.robot, way, q_start)
             return None if qs is None else (qs, s.robot.fk(qs))
@@ -170,7 +169,7 @@ class Planner:
         def feasible(i, slide_world):
             plan, _ = plan_slide(self.action, c.r[i], c.n[i], slide_world, est, self._ik, clearance, s.robot.tip_ee,
                                  s.robot.config.approach_axis_ee, s.config.actions, s.robot.T_base_home, margin,
-                                 arm_clearance, slow_clearance, transit_path, hand_points)
+                                 arm_clearance, slow_clearance, transit_path, self.hand_points)
             return plan
 
         # candidates beyond the arm's reach from the estimated base are not worth an IK solve

@@ -264,16 +264,17 @@ class MujocoTouchDriver:
         if self.on_sample is not None:
             self.on_sample(state, phase)
         contact = self.detector.update(state)
-        if phase != "retract":  # moving away from a contact never makes it worse
+        # nothing stops the retract: moving away from a contact never makes it worse, and the way
+        # back is finite and must end at home, where the next action starts from
+        if phase != "retract":
             if self.detector.overload:
                 raise _Abort(f"force limit ({self.detector.peak_force:.1f} N > {self.detector.config.force_limit:g} N)")
             if arm_f > cfg.arm_collision_force:
                 raise _Abort(f"arm collision ({arm_f:.1f} N on the arm's links)")
-        # the way back is finite and must end at home, where the next action starts from
-        if phase != "retract" and self.last.sim_time_s > cfg.max_action_time:
-            raise _Abort(f"took longer than {cfg.max_action_time:g} s")
-        if phase != "retract" and self.should_stop is not None and self.should_stop():
-            raise _Abort("stopped: the driver is shutting down")
+            if self.last.sim_time_s > cfg.max_action_time:
+                raise _Abort(f"took longer than {cfg.max_action_time:g} s")
+            if self.should_stop is not None and self.should_stop():
+                raise _Abort("stopped: the driver is shutting down")
         return contact
 
     def _step_joints(self, q_target: np.ndarray, phase: str) -> bool:

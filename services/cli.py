@@ -338,9 +338,7 @@ def _bench(args) -> int:
     from .bench import accuracy
 
     objects = [o.strip() for o in args.objects.split(",") if o.strip()]
-    for item in args.set:
-        if "=" not in item:
-            raise UsageError(f"--set {item!r}: expected KEY=VALUE")
+    _parse_set(args.set)  # refused here, not once per run
     summary = accuracy(objects, args.seeds, args.driver, args.set, args.jobs, args.out, lambda m: print(m, flush=True))
     return 0 if all(s["failed"] == 0 for s in summary.values()) else 1
 
