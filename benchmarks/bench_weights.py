@@ -100,7 +100,7 @@ def main() -> None:
                     for cull in (True, False):
                         model = FilterModel(grid, cloud, FilterConfig(particles=M, cull=cull), a.device)
                         res[cull] = (timed(lambda: model.log_weights(parts, G, contact), a.device),
-                                     model.log_weights(parts, G, contact))
+                                     model.log_weights(parts, G, contact).numpy().astype(np.float64))
                     sub = min(M, a.numpy_sample)
                     t = time.perf_counter()
                     ref = numpy_log_weights(grid, cloud, X[:sub], G, contact, FilterConfig())

@@ -25,9 +25,10 @@ __all__ = ["Recording", "Replayed", "SELECTION_SECTIONS", "read_recording", "rep
 
 log = logging.getLogger(__name__)
 
-# config sections that shaped the actions and their observations on the robot: overriding them
-# in a replay changes nothing (the recorded events are what they are)
-SELECTION_SECTIONS = ("actions", "sim", "mujoco", "contact", "robot")
+# config sections that shaped only the actions and their observations on the robot: overriding
+# them in a replay changes nothing (the recorded events are what they are). Not `robot`: its
+# kinematics and P^e (ee_points) are the estimator's too.
+SELECTION_SECTIONS = ("actions", "sim", "mujoco", "contact")
 # Estimate fields that are measurements of the machine, not results
 _TIMING_FIELDS = ("update_time_s",)
 

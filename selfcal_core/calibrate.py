@@ -27,6 +27,7 @@ __all__ = [
     "Estimator",
     "Planner",
     "Setup",
+    "Update",
     "Verifier",
     "prepare",
     "make_result",
@@ -198,6 +199,18 @@ class ActionRecord:
     rotation_error_rad: float | None = None
 
 
+@dataclass
+class Update:
+    """One estimator update as the Estimate message reports it: the step, d^{E,j} and c_j of the
+    consistency window, the sigma_t scale the step used, its wall time (s)."""
+
+    result: StepResult
+    consistency_distance: np.ndarray
+    consistency_contact: np.ndarray
+    sigma_scale: float
+    update_time_s: float
+
+
 def run_calibration(
     setup: Setup,
     driver,
@@ -205,12 +218,12 @@ def run_calibration(
     seed: int,
     T_world_base_true: np.ndarray | None = None,
     progress: Callable[[ActionRecord], None] | None = None,
-    observer: Callable[[ActionRecord, SlideCommand, ContactEvents, Estimator], None] | None = None,
+    observer: Callable[[ActionRecord, SlideCommand, ContactEvents, Estimator, Update], None] | None = None,
 ) -> dict:
     """The loop of Alg. 1 until the verifier terminates or max_actions. `driver.execute(cmd)`
     returns ContactEvents, `driver.stats()` a dict of run statistics added to the result. The
     truth, when given, is only used for reporting errors. observer(record, command, events,
-    estimator), when given, sees each action whole (a viewer)."""
+    estimator, update), when given, sees each action whole (a viewer, a recorder)."""
     cfg = setup.config
     t0 = time.perf_counter()
     estimator, verifier, planner = Estimator(setup, T_world_base_guess, seed), Verifier(cfg), Planner(setup, seed)
@@ -226,7 +239,9 @@ def run_calibration(
             break
         events = driver.execute(cmd)
         planner.selector.report(cand, events.status)
+        sigma_scale, tu = estimator.sigma_scale, time.perf_counter()
         res, d_e, c_e = estimator.handle(events)
+        update = Update(res, d_e, c_e, sigma_scale, time.perf_counter() - tu)
         verdict = verifier.handle(res, d_e, c_e)
         estimator.sigma_scale = verdict.sigma_scale
         rec = ActionRecord(cmd.action, cand, events.status, events.count, int(events.contact.sum()),
@@ -238,7 +253,7 @@ def run_calibration(
         if progress:
             progress(rec)
         if observer:
-            observer(rec, cmd, events, estimator)
+            observer(rec, cmd, events, estimator, update)
         if verdict.terminate:
             converged, stop_reason = True, "converged"
             break

@@ -2,7 +2,12 @@
 
 Stages, one kernel each: `perturb_particles` (motion model), `event_distances` (d^{m,j} of
 Eq. hypo_dist, exact over all L points), `event_log_likelihood` (the log of one factor of
-Eq. weight, with culling), `sum_log_weights` (product over the action's events).
+Eq. weight, with culling), `sum_log_weights` (product over the action's events), then the
+weighted set's statistics without leaving the device: `chunk_max`, `tempering_sums` (ESS of
+candidate exponents), `moment_sums` (weights, mean translation, quaternion scatter),
+`tangent_sums` (6-vectors about the mean), `weight_cdf` and `systematic_resample`. Each reduction
+kernel gives one float64 partial per chunk of `REDUCE_CHUNK` particles, in a fixed order: the
+sums are the same on every run and on every device ordering (no atomics).
 
 Culling. The grid SDF Phi~ (trilinear over nodes that hold exact truncated distances) obeys
 |Phi~(p) - Phi~(c)| <= B(|p - c|) with B(r) = min(sqrt(3) r, r + 2 sqrt(3) Delta): each partial
@@ -24,13 +29,20 @@ import numpy as np
 import warp as wp
 
 __all__ = [
+    "REDUCE_CHUNK",
     "SdfField",
+    "chunk_max",
     "compute_sdf_grid",
     "event_distances",
     "event_log_likelihood",
     "perturb_particles",
     "points_signed_distance",
+    "moment_sums",
     "sum_log_weights",
+    "systematic_resample",
+    "tangent_sums",
+    "tempering_sums",
+    "weight_cdf",
 ]
 
 wp.config.quiet = True
@@ -231,6 +243,166 @@ def sum_log_weights(ll: wp.array2d(dtype=wp.float32), m_offset: int, out: wp.arr
     out[m] = s
 
 
+REDUCE_CHUNK = 256  # particles per partial sum
+
+
+@wp.func
+def chunk_range(c: int, chunk: int, n: int) -> wp.vec2i:
+    return wp.vec2i(c * chunk, wp.min(n, (c + 1) * chunk))
+
+
+@wp.func
+def tempered_weight(logl: float, lmax: float, lam: wp.float64) -> wp.float64:
+    """exp(lambda (log l - max log l)): the unnormalized weight of one stage, in (0, 1]."""
+    return wp.exp(lam * (wp.float64(logl) - wp.float64(lmax)))
+
+
+@wp.kernel
+def chunk_max(x: wp.array(dtype=wp.float32), chunk: int, out: wp.array(dtype=wp.float32)):
+    c = wp.tid()
+    r = chunk_range(c, chunk, x.shape[0])
+    best = float(-3.0e38)
+    for i in range(r[0], r[1]):
+        best = wp.max(best, x[i])
+    out[c] = best
+
+
+@wp.kernel
+def tempering_sums(
+    logl: wp.array(dtype=wp.float32),  # (M,) log-likelihood of the action
+    lmax: float,
+    lambdas: wp.array(dtype=wp.float64),  # (K,) candidate exponents
+    chunk: int,
+    out: wp.array2d(dtype=wp.float64),  # (chunks, 2K): sum w (first K), sum w^2 with w = exp(lambda_k (logl - lmax))
+):
+    c, k = wp.tid()
+    r = chunk_range(c, chunk, logl.shape[0])
+    s1 = wp.float64(0.0)
+    s2 = wp.float64(0.0)
+    for i in range(r[0], r[1]):
+        w = tempered_weight(logl[i], lmax, lambdas[k])
+        s1 += w
+        s2 += w * w
+    out[c, k] = s1
+    out[c, lambdas.shape[0] + k] = s2
+
+
+vec6d = wp.types.vector(length=6, dtype=wp.float64)
+mat66d = wp.types.matrix(shape=(6, 6), dtype=wp.float64)
+
+
+@wp.kernel
+def moment_sums(
+    particles: wp.array(dtype=wp.transform),
+    logl: wp.array(dtype=wp.float32),
+    lmax: float,
+    lam: wp.float64,
+    chunk: int,
+    out: wp.array2d(dtype=wp.float64),  # (chunks, 21): sum w, sum w^2, sum w t (3, m), sum w q q^T (16)
+):
+    c = wp.tid()
+    r = chunk_range(c, chunk, logl.shape[0])
+    sw = wp.vec2d()
+    st = wp.vec3d()
+    sq = wp.mat44d()
+    for i in range(r[0], r[1]):
+        w = tempered_weight(logl[i], lmax, lam)
+        t = wp.transform_get_translation(particles[i])
+        q = wp.transform_get_rotation(particles[i])
+        qd = wp.vec4d(wp.float64(q[0]), wp.float64(q[1]), wp.float64(q[2]), wp.float64(q[3]))
+        sw = sw + wp.vec2d(w, w * w)
+        st = st + w * wp.vec3d(wp.float64(t[0]), wp.float64(t[1]), wp.float64(t[2]))
+        sq = sq + w * wp.outer(qd, qd)
+    out[c, 0] = sw[0]
+    out[c, 1] = sw[1]
+    for a in range(3):
+        out[c, 2 + a] = st[a]
+    for a in range(4):
+        for b in range(4):
+            out[c, 5 + 4 * a + b] = sq[a, b]
+
+
+@wp.func
+def rpy_from_quat(q: wp.quat) -> wp.vec3:
+    """Roll, pitch, yaw with R = Rz(yaw) Ry(pitch) Rx(roll), as se3.rpy_from_quat."""
+    x = q[0]
+    y = q[1]
+    z = q[2]
+    w = q[3]
+    roll = wp.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = wp.asin(wp.clamp(2.0 * (w * y - z * x), -1.0, 1.0))
+    yaw = wp.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return wp.vec3(roll, pitch, yaw)
+
+
+@wp.kernel
+def tangent_sums(
+    particles: wp.array(dtype=wp.transform),
+    logl: wp.array(dtype=wp.float32),
+    lmax: float,
+    lam: wp.float64,
+    T_mean_inv: wp.transform,  # the inverse of the weighted mean pose
+    chunk: int,
+    out: wp.array2d(dtype=wp.float64),  # (chunks, 42): sum w v (6), sum w v v^T (36); v = 6-vector of mean^-1 X
+):
+    c = wp.tid()
+    r = chunk_range(c, chunk, logl.shape[0])
+    sv = vec6d()
+    svv = mat66d()
+    for i in range(r[0], r[1]):
+        w = tempered_weight(logl[i], lmax, lam)
+        rel = T_mean_inv * particles[i]
+        t = wp.transform_get_translation(rel)
+        e = rpy_from_quat(wp.transform_get_rotation(rel))
+        v = vec6d(wp.float64(t[0]), wp.float64(t[1]), wp.float64(t[2]),
+                  wp.float64(e[0]), wp.float64(e[1]), wp.float64(e[2]))
+        sv = sv + w * v
+        svv = svv + w * wp.outer(v, v)
+    for a in range(6):
+        out[c, a] = sv[a]
+        for b in range(6):
+            out[c, 6 + 6 * a + b] = svv[a, b]
+
+
+@wp.kernel
+def weight_cdf(
+    logl: wp.array(dtype=wp.float32),
+    lmax: float,
+    lam: wp.float64,
+    chunk_offset: wp.array(dtype=wp.float64),  # (chunks,) sum of the weights of the chunks before
+    chunk: int,
+    out: wp.array(dtype=wp.float64),  # (M,) running sum of the unnormalized weights
+):
+    c = wp.tid()
+    r = chunk_range(c, chunk, logl.shape[0])
+    s = chunk_offset[c]
+    for i in range(r[0], r[1]):
+        s += tempered_weight(logl[i], lmax, lam)
+        out[i] = s
+
+
+@wp.kernel
+def systematic_resample(
+    particles: wp.array(dtype=wp.transform),
+    cdf: wp.array(dtype=wp.float64),  # (M,) unnormalized, cdf[M-1] = total weight
+    offset: wp.float64,  # the one uniform draw in [0, 1)
+    out: wp.array(dtype=wp.transform),
+):
+    """Low-variance resampling: out[i] = the particle whose cdf interval holds (offset + i) / M."""
+    i = wp.tid()
+    n = cdf.shape[0]
+    u = (offset + wp.float64(i)) / wp.float64(n) * cdf[n - 1]
+    lo = int(0)
+    hi = n - 1
+    while lo < hi:  # the first index with cdf > u
+        mid = (lo + hi) // 2
+        if cdf[mid] > u:
+            hi = mid
+        else:
+            lo = mid + 1
+    out[i] = particles[lo]
+
+
 @wp.func
 def quat_from_rotvec(w: wp.vec3) -> wp.quat:
     angle = wp.length(w)
@@ -273,10 +445,10 @@ def points_signed_distance(
     out[i] = d
 
 
-# Coarse sign lattice step, in fine nodes. A node with no surface within the truncation takes the
-# sign of the nearest coarse node, at most (_COARSE/2) sqrt(3) Delta away: the segment between them
-# cannot cross the surface while that is below the truncation, so the sign is exact.
-_COARSE = 8
+# Coarse sign lattice step, in fine nodes (at most 8). A node with no surface within the truncation
+# takes the sign of the nearest coarse node, at most (step/2) sqrt(3) Delta away: the segment between
+# them cannot cross the surface while that is below the truncation, so the sign is exact.
+_COARSE_MAX = 8
 
 
 @wp.kernel
@@ -295,6 +467,7 @@ def _sdf_nodes(
     resolution: float,
     truncation: float,
     coarse_sign: wp.array3d(dtype=wp.float32),
+    coarse: int,  # the coarse lattice step, in nodes
     i_offset: int,
     out: wp.array3d(dtype=wp.float32),
 ):
@@ -307,8 +480,8 @@ def _sdf_nodes(
         d = wp.length(p - wp.mesh_eval_position(mesh, q.face, q.u, q.v)) * q.sign
         out[i, j, k] = wp.clamp(d, -truncation, truncation)
     else:
-        half = _COARSE // 2
-        out[i, j, k] = truncation * coarse_sign[(i + half) // _COARSE, (j + half) // _COARSE, (k + half) // _COARSE]
+        half = coarse // 2
+        out[i, j, k] = truncation * coarse_sign[(i + half) // coarse, (j + half) // coarse, (k + half) // coarse]
 
 
 def make_mesh(vertices: np.ndarray, faces: np.ndarray, device: str) -> wp.Mesh:
@@ -322,19 +495,22 @@ def compute_sdf_grid(mesh, origin, resolution: float, shape, truncation: float, 
                      threads: int = 0) -> np.ndarray:
     """Phi at every node of the grid, (nx, ny, nz) float32, clamped to +-truncation. On the CPU
     the node slabs are split over `threads` threads (0: all cores)."""
-    if truncation <= 0.5 * _COARSE * _SQRT3 * resolution:
-        raise ValueError(f"sdf.truncation {truncation} must exceed {0.5 * _COARSE * _SQRT3 * resolution:.4f} m "
-                         f"at resolution {resolution}")
+    # the largest step whose nearest coarse node is closer than the truncation
+    coarse = min(_COARSE_MAX, math.ceil(2.0 * truncation / (_SQRT3 * resolution)) - 1)
+    if coarse < 1:
+        raise ValueError(f"sdf.truncation {truncation} must exceed {0.5 * _SQRT3 * resolution:.4f} m "
+                         f"(half the diagonal of a cell of the resolution {resolution})")
     wmesh = make_mesh(mesh.vertices, mesh.faces, device)
     o = wp.vec3(*np.asarray(origin, dtype=np.float32))
-    cshape = tuple((n - 1 + _COARSE - 1) // _COARSE + 1 for n in shape)
-    coarse = wp.empty(cshape, dtype=wp.float32, device=device)
-    wp.launch(_sdf_coarse_sign, dim=cshape, inputs=[wmesh.id, o, float(resolution * _COARSE), coarse], device=device)
+    cshape = tuple((n - 1 + coarse - 1) // coarse + 1 for n in shape)
+    csign = wp.empty(cshape, dtype=wp.float32, device=device)
+    wp.launch(_sdf_coarse_sign, dim=cshape, inputs=[wmesh.id, o, float(resolution * coarse), csign], device=device)
     out = wp.empty(tuple(shape), dtype=wp.float32, device=device)
 
     def launch(i0: int, i1: int):
         wp.launch(_sdf_nodes, dim=(i1 - i0, shape[1], shape[2]),
-                  inputs=[wmesh.id, o, float(resolution), float(truncation), coarse, i0, out], device=device)
+                  inputs=[wmesh.id, o, float(resolution), float(truncation), csign, coarse, i0, out],
+                  device=device)
 
     run_split(launch, shape[0], device, threads)
     return out.numpy()

@@ -18,7 +18,7 @@ from .cloud import EndEffectorCloud
 from .config import FilterConfig
 from .sdf import SdfGrid
 
-__all__ = ["FilterModel", "ParticleFilter", "StepResult", "resolve_device"]
+__all__ = ["FilterModel", "ParticleFilter", "StepResult", "WeightedSet", "resolve_device"]
 
 
 def resolve_device(device: str) -> str:
@@ -110,12 +110,12 @@ class FilterModel:
         kernels.run_split(launch, m, self.device, self.config.threads)
         return out
 
-    def log_weights(self, particles: wp.array, T_base_ee: np.ndarray, contact: np.ndarray) -> np.ndarray:
-        """sum_j log-factors per particle, (M,) float64."""
+    def log_weights(self, particles: wp.array, T_base_ee: np.ndarray, contact: np.ndarray) -> wp.array:
+        """sum_j log-factors per particle, (M,) float32, on the device."""
         ll = self.log_likelihoods(particles, T_base_ee, contact)
         out = wp.empty(particles.shape[0], dtype=wp.float32, device=self.device)
         wp.launch(kernels.sum_log_weights, dim=particles.shape[0], inputs=[ll, 0, out], device=self.device)
-        return out.numpy().astype(np.float64)
+        return out
 
 
 @dataclass(frozen=True)
@@ -136,20 +136,98 @@ class StepResult:
         return np.diag(self.covariance).copy()
 
 
-def _ess(logw: np.ndarray) -> float:
-    w = np.exp(logw - logw.max())
-    return float(w.sum() ** 2 / np.sum(w**2))
+class WeightedSet:
+    """Statistics of the particles under one stage's weights w_m = exp(lambda (log l_m - max log l)),
+    computed where the particles are: chunked float64 sums in a fixed order (the same on every
+    run), read back as a few partial sums per chunk. Nothing of size M leaves the device."""
 
+    TEMPERING_GRID = 32  # exponents tried per round; two rounds resolve lambda to remaining / 1024
 
-def tempering_exponent(logl: np.ndarray, remaining: float, min_ess: float) -> float:
-    """The largest lambda <= remaining whose weights exp(lambda logl) keep ESS >= min_ess."""
-    if _ess(remaining * logl) >= min_ess:
-        return remaining
-    lo, hi = 0.0, remaining
-    for _ in range(30):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if _ess(mid * logl) >= min_ess else (lo, mid)
-    return max(lo, 1e-3 * remaining)
+    def __init__(self, particles: wp.array, logl: wp.array, device: str):
+        self.particles, self.logl, self.device = particles, logl, device
+        self.m = particles.shape[0]
+        # GPU: many short chunks keep the device busy; CPU (one thread per launch): few long ones
+        self.chunk = 1024 if wp.get_device(device).is_cpu else 64
+        self.chunks = (self.m + self.chunk - 1) // self.chunk
+        part = wp.empty(self.chunks, dtype=wp.float32, device=device)
+        wp.launch(kernels.chunk_max, dim=self.chunks, inputs=[logl, self.chunk, part], device=device)
+        self.lmax = float(part.numpy().max())
+        self.lam = 1.0
+        self._moments: np.ndarray | None = None
+
+    def _tempering_ess(self, lambdas: np.ndarray) -> np.ndarray:
+        lam = wp.array(lambdas, dtype=wp.float64, device=self.device)
+        out = wp.empty((self.chunks, 2 * len(lambdas)), dtype=wp.float64, device=self.device)
+        wp.launch(kernels.tempering_sums, dim=(self.chunks, len(lambdas)),
+                  inputs=[self.logl, self.lmax, lam, self.chunk, out], device=self.device)
+        s = out.numpy().sum(axis=0)
+        return s[: len(lambdas)] ** 2 / s[len(lambdas):]
+
+    def temper(self, remaining: float, min_ess: float) -> float:
+        """Set and return the largest lambda <= remaining (to remaining / 1024) whose weights
+        keep ESS >= min_ess; at least 1e-3 remaining."""
+        lo, hi = 0.0, remaining
+        for _ in range(2):
+            grid = lo + (hi - lo) * np.arange(1, self.TEMPERING_GRID + 1) / self.TEMPERING_GRID
+            ok = self._tempering_ess(grid) >= min_ess
+            # the ESS falls as lambda grows: the exponents that pass lead the grid
+            k = len(ok) if ok.all() else int(np.argmin(ok))
+            if k == len(ok):
+                lo = hi
+                break
+            lo, hi = (grid[k - 1] if k else lo), grid[k]
+        self.set_exponent(max(lo, 1e-3 * remaining))
+        return self.lam
+
+    def set_exponent(self, lam: float) -> None:
+        self.lam, self._moments = float(lam), None
+
+    def _launch_sums(self, kernel, width: int, extra: list) -> np.ndarray:
+        out = wp.empty((self.chunks, width), dtype=wp.float64, device=self.device)
+        wp.launch(kernel, dim=self.chunks,
+                  inputs=[self.particles, self.logl, self.lmax, wp.float64(self.lam), *extra, self.chunk, out],
+                  device=self.device)
+        return out.numpy()
+
+    @property
+    def moments(self) -> np.ndarray:
+        """(chunks, 21) partial sums of w, w^2, w t, w q q^T (kernels.moment_sums)."""
+        if self._moments is None:
+            self._moments = self._launch_sums(kernels.moment_sums, 21, [])
+        return self._moments
+
+    @property
+    def ess(self) -> float:
+        s = self.moments[:, :2].sum(axis=0)
+        return float(s[0] ** 2 / s[1])
+
+    def mean(self) -> np.ndarray:
+        """The weighted mean pose (7,), as se3.weighted_mean."""
+        s = self.moments.sum(axis=0)
+        t = s[2:5] / s[0]
+        _, vecs = np.linalg.eigh(s[5:].reshape(4, 4) / s[0])
+        q = vecs[:, -1]
+        return se3.pose(t, q if q[3] >= 0 else -q)
+
+    def covariance(self, mean: np.ndarray) -> np.ndarray:
+        """(6, 6) weighted covariance of the 6-vectors about `mean` (m, rad), as se3.tangent_covariance."""
+        inv = se3.inverse(mean).astype(np.float32)
+        s = self._launch_sums(kernels.tangent_sums, 42, [wp.transform(inv[:3], inv[3:])]).sum(axis=0)
+        total = self.moments[:, 0].sum()
+        ev = s[:6] / total
+        return s[6:].reshape(6, 6) / total - np.outer(ev, ev)
+
+    def resample(self, rng: np.random.Generator) -> wp.array:
+        """M particles by low-variance resampling (one uniform draw from rng)."""
+        w = self.moments[:, 0]
+        offsets = wp.array(np.concatenate([[0.0], np.cumsum(w)[:-1]]), dtype=wp.float64, device=self.device)
+        cdf = wp.empty(self.m, dtype=wp.float64, device=self.device)
+        wp.launch(kernels.weight_cdf, dim=self.chunks,
+                  inputs=[self.logl, self.lmax, wp.float64(self.lam), offsets, self.chunk, cdf], device=self.device)
+        out = wp.empty_like(self.particles)
+        wp.launch(kernels.systematic_resample, dim=self.m,
+                  inputs=[self.particles, cdf, wp.float64(rng.uniform()), out], device=self.device)
+        return out
 
 
 class ParticleFilter:
@@ -202,31 +280,22 @@ class ParticleFilter:
         remaining, stages = 1.0, 0
         while True:
             stages += 1
-            logl = self.model.log_weights(particles, T_base_ee, contact) if len(contact) else np.zeros(m)
-            last = stages >= cfg.max_stages or cfg.min_ess_fraction <= 0.0
-            lam = remaining if last else tempering_exponent(logl, remaining, cfg.min_ess_fraction * m)
-            logw = lam * logl
-            w = np.exp(logw - logw.max())
-            w /= w.sum()
-            host = particles.numpy().astype(np.float64)
-            remaining -= lam
+            logl = (self.model.log_weights(particles, T_base_ee, contact) if len(contact)
+                    else wp.zeros(m, dtype=wp.float32, device=self.device))
+            ws = WeightedSet(particles, logl, self.device)
+            if stages >= cfg.max_stages or cfg.min_ess_fraction <= 0.0:
+                ws.set_exponent(remaining)
+            else:
+                ws.temper(remaining, cfg.min_ess_fraction * m)
+            remaining -= ws.lam
             if remaining <= 1e-9:
                 break
-            mean = se3.weighted_mean(host, w)
-            std = np.sqrt(se3.tangent_variance(host, w, mean))
-            resampled = _transforms(host[low_variance_resample(w, self.rng)], self.device)
-            particles = self._perturb(resampled, self.bandwidth * std[:3].mean(), self.bandwidth * std[3:].mean())
-        estimate = se3.weighted_mean(host, w)
-        covariance = se3.tangent_covariance(host, w, estimate)
-        self.particles = _transforms(host[low_variance_resample(w, self.rng)], self.device)
-        return StepResult(estimate, covariance, _ess(logw), float(logw.max()), stages)
+            std = np.sqrt(np.diag(ws.covariance(ws.mean())))
+            particles = self._perturb(ws.resample(self.rng), self.bandwidth * std[:3].mean(),
+                                      self.bandwidth * std[3:].mean())
+        estimate = ws.mean()
+        covariance = ws.covariance(estimate)
+        self.particles = ws.resample(self.rng)
+        return StepResult(estimate, covariance, ws.ess, ws.lam * ws.lmax, stages)
 
 
-def low_variance_resample(weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Systematic resampling: M indices drawn with one random offset (Probabilistic Robotics,
-    Table 4.4): each particle is kept floor(M w) or ceil(M w) times."""
-    m = len(weights)
-    cdf = np.cumsum(weights)
-    cdf[-1] = 1.0
-    u = (rng.uniform() + np.arange(m)) / m
-    return np.minimum(np.searchsorted(cdf, u, side="right"), m - 1)

@@ -8,6 +8,7 @@ import json
 import logging
 import os
 import sys
+import time
 
 import numpy as np
 
@@ -66,28 +67,23 @@ def rerun_stream(target: str | None, name: str):
     raise UsageError(f"--rerun {target!r}: expected save:PATH, spawn or connect:ADDR")
 
 
-def _rerun_observer(stream, robot, env, T_true, T_guess, seed: int):
-    """run_calibration's observer that shows each action in Rerun (what the services would send)."""
-    import time
-
+def _rerun_view(stream, robot, env, T_true, T_guess):
+    """Shows each action in Rerun from the messages the recorder wrote: view(msgs by topic name)."""
     from replay.view import RunView, decode_point_cloud
-
-    from . import codec
-    from .estimator import cloud_message
-    from .proto import selfcal_v1_pb2 as pb
 
     view = RunView(stream, robot, env, T_true)
     view.prior(T_guess)
-    rng, prev = np.random.default_rng(seed), [np.asarray(T_guess)]
+    prev = [np.asarray(T_guess)]
 
-    def observe(rec, cmd, events, estimator):
-        est = pb.Estimate(action=rec.action, T_world_base=codec.encode_pose(rec.estimate))
-        cloud = decode_point_cloud(cloud_message(estimator, rng, time.time()))
-        view.action(rec.action, time.time_ns(), codec.encode_command(cmd, rec.candidate), codec.encode_events(events),
-                    est, codec.encode_verdict(rec.action, rec.verdict), cloud, prev[0])
-        prev[0] = rec.estimate
+    def show(msgs: dict):
+        from . import codec
 
-    return observe
+        est = msgs["estimator/estimate"]
+        view.action(est.action, time.time_ns(), msgs["driver/command"], msgs["contact/events"], est,
+                    msgs["verifier/verdict"], decode_point_cloud(msgs["estimator/particles"]), prev[0])
+        prev[0] = codec.decode_pose(est.T_world_base)
+
+    return show
 
 
 def _calibrate_parser(sub) -> None:
@@ -132,11 +128,22 @@ def _calibrate(args) -> int:
     driver = spec.make_driver(robot, env, render_dir=args.render)
 
     stream = rerun_stream(args.rerun, os.path.basename(out))
-    observer = None
-    if stream is not None:
-        observer = _rerun_observer(stream, robot, env, T_true, T_guess, args.seed)
-    result = run_calibration(setup, driver, T_guess, args.seed, T_true,
-                             lambda r: say(progress_line(r, config.convergence.consecutive)), observer)
+    show = None if stream is None else _rerun_view(stream, robot, env, T_true, T_guess)
+    from .recorder import RunRecorder
+
+    recorder = RunRecorder(os.path.join(out, "run.mcap"), spec)
+
+    def observe(*action):
+        msgs = recorder(*action)
+        if show:
+            show(msgs)
+
+    result = None
+    try:
+        result = run_calibration(setup, driver, T_guess, args.seed, T_true,
+                                 lambda r: say(progress_line(r, config.convergence.consecutive)), observe)
+    finally:
+        recorder.close(result)  # a run cut short keeps its recording up to there
     path = os.path.join(out, "result.json")
     with open(path, "w") as f:
         json.dump(result, f, indent=2)
@@ -152,7 +159,7 @@ def _calibrate(args) -> int:
             f"(limit {config.contact.force_limit:g} N)")
     say(f"estimate T_world_base xyz {np.round(result['estimate']['xyz'], 4).tolist()} "
         f"quat_xyzw {np.round(result['estimate']['quat_xyzw'], 4).tolist()}")
-    say(f"wrote {path}")
+    say(f"wrote {path} and {os.path.join(out, 'run.mcap')}")
     return 0
 
 

@@ -6,9 +6,7 @@ dies. Publishes RunInfo at the start and RunResult at the end."""
 
 from __future__ import annotations
 
-import json
 import logging
-import subprocess
 import threading
 import time
 
@@ -26,14 +24,6 @@ log = logging.getLogger(__name__)
 
 START_TIMEOUT = 120.0  # s for the other services to come up (the estimator builds its SDF)
 ACTION_TIMEOUT = 900.0  # s of wall time for one action's outcome, estimate and verdict
-
-
-def git_revision() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
-                              cwd=__file__.rsplit("/", 2)[0]).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return ""
 
 
 def run(node, spec) -> int:
@@ -65,13 +55,7 @@ def run(node, spec) -> int:
     node.subscribe("driver/status", on_status)
     node.subscribe("estimator/estimate", keep("estimate"))
     node.subscribe("verifier/verdict", keep("verdict"))
-    from . import __version__
-
-    node.publish("run/info", pb.RunInfo(
-        run_id=spec.run_id, config_json=json.dumps(spec.config), seed=spec.seed, git_revision=git_revision(),
-        service_versions={s: __version__ for s in topics.SERVICES}, object=spec.object,
-        T_world_base_guess=codec.encode_pose(spec.T_world_base_guess),
-        T_world_base_true=codec.encode_pose(spec.T_world_base_true)))
+    node.publish("run/info", spec.run_info())
 
     def finish(converged, reason, actions, T):
         node.publish("run/result", pb.RunResult(run_id=spec.run_id, converged=converged, stop_reason=reason,

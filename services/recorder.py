@@ -11,12 +11,13 @@ import os
 import queue
 import time
 
+import numpy as np
 from google.protobuf.descriptor_pb2 import FileDescriptorSet
 
 from . import topics
 from .proto import selfcal_v1_pb2 as pb
 
-__all__ = ["McapLog", "file_descriptor_set", "run"]
+__all__ = ["McapLog", "RunRecorder", "file_descriptor_set", "run"]
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +77,52 @@ class McapLog:
     def close(self) -> None:
         self._w.finish()
         self._f.close()
+
+
+class RunRecorder:
+    """`selfcal calibrate`'s run.mcap: per action the messages the services would have sent
+    (command, events, Estimate, tf, particle cloud, Verdict), built by the services' own
+    functions, so that `selfcal replay` reproduces it as it reproduces a pipeline's recording.
+    Use as run_calibration's observer; `close(result)` ends the file with the RunResult."""
+
+    def __init__(self, path: str, spec):
+        self.spec, self.config = spec, spec.calibration_config
+        self.log = McapLog(path, spec.run_id)
+        self.log.write(topics.TOPICS["run/info"], spec.run_info().SerializeToString(), time.time_ns())
+        self.rng = np.random.default_rng(spec.seed)  # the estimator service's cloud decimation
+
+    def __call__(self, rec, cmd, events, estimator, update) -> dict:
+        """Writes the action's messages; returns them by topic name."""
+        from . import codec
+        from .estimator import cloud_message, estimate_message
+
+        u = update
+        now = time.time()
+        msgs = {
+            "driver/command": codec.encode_command(cmd, rec.candidate),
+            "contact/events": codec.encode_events(events),
+            "estimator/estimate": estimate_message(rec.action, u.result, u.consistency_distance,
+                                                   u.consistency_contact, self.config, u.sigma_scale,
+                                                   u.update_time_s),
+            "estimator/tf": codec.frame_transform(u.result.estimate, now),
+            "estimator/particles": cloud_message(estimator, self.rng, now),
+            "verifier/verdict": codec.encode_verdict(rec.action, rec.verdict),
+        }
+        for name, msg in msgs.items():
+            self.log.write(topics.TOPICS[name], msg.SerializeToString(), time.time_ns())
+        return msgs
+
+    def close(self, result: dict | None) -> None:
+        """result: the run's result.json, or None for a run cut short (no RunResult)."""
+        from . import codec
+
+        if result is not None:
+            est = np.array(result["estimate"]["xyz"] + result["estimate"]["quat_xyzw"])
+            msg = pb.RunResult(run_id=self.spec.run_id, converged=result["converged"],
+                               stop_reason=result["stop_reason"], actions=result["actions"],
+                               T_world_base=codec.encode_pose(est))
+            self.log.write(topics.TOPICS["run/result"], msg.SerializeToString(), time.time_ns())
+        self.log.close()
 
 
 def run(node, spec) -> int:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import subprocess
 
 import numpy as np
 
@@ -15,6 +16,14 @@ from selfcal_core import se3
 from selfcal_core.config import CalibrationConfig, ConfigError, from_dict, load_config
 
 __all__ = ["RunSpec", "UsageError", "make_spec"]
+
+
+def git_revision() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+                              cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__)))).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return ""
 
 
 class UsageError(Exception):
@@ -53,6 +62,16 @@ class RunSpec:
         from selfcal_core.kinematic_sim import KinematicTouchSimulator
 
         return KinematicTouchSimulator(robot, env, T_true, config.sim, self.seed)
+
+    def run_info(self):
+        """The run's RunInfo message (what the planner publishes first and every MCAP starts with)."""
+        from . import __version__, codec, topics
+        from .proto import selfcal_v1_pb2 as pb
+
+        return pb.RunInfo(run_id=self.run_id, config_json=json.dumps(self.config), seed=self.seed,
+                          git_revision=git_revision(), service_versions={s: __version__ for s in topics.SERVICES},
+                          object=self.object, T_world_base_guess=codec.encode_pose(self.T_world_base_guess),
+                          T_world_base_true=codec.encode_pose(self.T_world_base_true))
 
     def save(self, path: str) -> None:
         with open(path, "w") as f:

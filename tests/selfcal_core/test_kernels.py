@@ -10,7 +10,7 @@ import warp as wp
 from selfcal_core import se3
 from selfcal_core.config import FilterConfig, SdfConfig
 from selfcal_core.environment import Environment, build_sdf
-from selfcal_core.particle_filter import FilterModel, ParticleFilter, low_variance_resample
+from selfcal_core.particle_filter import FilterModel, ParticleFilter
 from selfcal_core.cloud import EndEffectorCloud
 
 wp.init()
@@ -173,15 +173,3 @@ def test_motion_model_statistics_and_determinism(device, box_grid, cloud):
     np.testing.assert_array_equal(runs[0], runs[1])
     std = np.sqrt(se3.tangent_variance(runs[0], mean=center))
     np.testing.assert_allclose(std, [0.01] * 3 + [0.02] * 3, rtol=0.05)
-
-
-def test_low_variance_resample_keeps_proportions():
-    for seed in range(20):
-        rng = np.random.default_rng(seed)
-        w = rng.dirichlet(np.ones(1000))
-        w[::7] = 0.0
-        w /= w.sum()
-        counts = np.bincount(low_variance_resample(w, rng), minlength=1000)
-        assert counts.sum() == 1000
-        assert np.all(np.abs(counts - 1000 * w) < 1.0 + 1e-9)  # floor or ceil of M w
-        assert np.all(counts[::7] == 0)

@@ -6,18 +6,87 @@ from selfcal_core import se3
 from selfcal_core.cloud import EndEffectorCloud
 from selfcal_core.config import FilterConfig, SdfConfig
 from selfcal_core.environment import Environment, build_sdf
-from selfcal_core.particle_filter import FilterModel, ParticleFilter, _ess, tempering_exponent
+import warp as wp
+
+from selfcal_core.particle_filter import FilterModel, ParticleFilter, WeightedSet
+
+wp.init()
+DEVICES = (["cpu"] if wp.is_cpu_available() else []) + (["cuda"] if wp.get_cuda_device_count() > 0 else [])
 
 
-def test_tempering_exponent_keeps_the_effective_sample_size():
+def ess64(logw):
+    w = np.exp(logw - logw.max())
+    return w.sum() ** 2 / np.sum(w**2)
+
+
+def low_variance_resample64(w, u):
+    """Probabilistic Robotics, Table 4.4, float64: M indices from the one uniform draw u."""
+    cdf = np.cumsum(w / w.sum())
+    cdf[-1] = 1.0
+    return np.minimum(np.searchsorted(cdf, (u + np.arange(len(w))) / len(w), side="right"), len(w) - 1)
+
+
+def weighted_set(device, poses, logl):
+    parts = wp.array(poses.astype(np.float32), dtype=wp.transform, device=device)
+    return WeightedSet(parts, wp.array(logl.astype(np.float32), dtype=wp.float32, device=device), device)
+
+
+def random_poses(rng, m, spread=0.2):
+    base = se3.pose_from_xyz_rpy([0.3, -0.2, 0.8, 0.5, -0.4, 2.9])  # rpy far from 0: no wrap-around at the mean
+    return se3.compose(base, se3.pose_from_xyz_rpy(rng.uniform(-spread, spread, size=(m, 6))))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_weighted_statistics_match_float64_reference(device):
+    rng = np.random.default_rng(1)
+    m = 5000 + 37  # not a multiple of any chunk
+    poses = random_poses(rng, m)
+    logl = (-rng.exponential(20.0, size=m)).astype(np.float32).astype(np.float64)
+    ws = weighted_set(device, poses, logl)
+    ws.set_exponent(0.3)
+    w = np.exp(0.3 * (logl - logl.max()))
+    p32 = poses.astype(np.float32).astype(np.float64)
+    mean = se3.weighted_mean(p32, w)
+    np.testing.assert_allclose(ws.mean()[:3], mean[:3], atol=1e-6)
+    assert se3.geodesic_angle(ws.mean()[3:], mean[3:]) < 1e-6
+    np.testing.assert_allclose(ws.covariance(mean), se3.tangent_covariance(p32, w, mean), atol=1e-8, rtol=1e-4)
+    assert ws.ess == pytest.approx(ess64(0.3 * logl), rel=1e-9)
+    assert ws.lmax == logl.max()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_tempering_exponent_keeps_the_effective_sample_size(device):
     rng = np.random.default_rng(0)
     logl = -rng.exponential(500.0, size=10000)  # a sharp likelihood: ESS of the full step is tiny
-    assert _ess(logl) < 100
-    lam = tempering_exponent(logl, 1.0, 500.0)
-    assert 0 < lam < 1
-    assert _ess(lam * logl) >= 500.0
-    assert _ess(min(1.0, lam * 1.05) * logl) < 500.0 * 1.01  # the largest such lambda, to bisection precision
-    assert tempering_exponent(logl * 1e-6, 0.4, 500.0) == 0.4  # a flat likelihood goes in one stage
+    assert ess64(logl) < 100
+    ws = weighted_set(device, random_poses(rng, 10000), logl)
+    lam = ws.temper(1.0, 500.0)
+    assert 0 < lam < 1 and ws.lam == lam
+    l32 = logl.astype(np.float32).astype(np.float64)
+    assert ess64(lam * l32) >= 500.0
+    assert ess64((lam + 1.0 / 1024) * l32) < 500.0  # the largest such lambda, to the grid's resolution
+    assert ws.ess == pytest.approx(ess64(lam * l32), rel=1e-6)
+    flat = weighted_set(device, random_poses(rng, 10000), logl * 1e-6)
+    assert flat.temper(0.4, 500.0) == 0.4  # a flat likelihood goes in one stage
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_resampling_matches_the_float64_reference(device):
+    for seed in range(5):
+        rng = np.random.default_rng(seed)
+        m = 3000 + seed
+        logl = np.log(rng.dirichlet(np.ones(m)))
+        logl[::7] = -200.0  # weights that are zero in float64 after exp(-200 - max)... almost
+        poses = np.zeros((m, 7))
+        poses[:, 0] = np.arange(m)  # the particle's index, exact in float32
+        poses[:, 6] = 1.0
+        ws = weighted_set(device, poses, logl)
+        u = np.random.default_rng(seed + 100).uniform()
+        idx = ws.resample(np.random.default_rng(seed + 100)).numpy()[:, 0].astype(int)
+        w = np.exp(logl.astype(np.float32).astype(np.float64) - logl.max())
+        np.testing.assert_array_equal(idx, low_variance_resample64(w, u))
+        counts = np.bincount(idx, minlength=m)
+        assert np.all(np.abs(counts - m * w / w.sum()) < 1.0 + 1e-9)  # floor or ceil of M w
 
 
 @pytest.fixture(scope="module")
