@@ -37,7 +37,7 @@ def box_grid(resolution=0.002, truncation=0.05) -> SdfGrid:
     X, Y, Z = np.meshgrid(*axes, indexing="ij")
     q = np.stack([np.abs(X) - 0.6, np.abs(Y) - 0.4, np.abs(Z - 0.74) - 0.01], axis=-1)
     d = np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(axis=-1), 0)
-    return SdfGrid(np.clip(d, -truncation, truncation).astype(np.float32), lo, resolution, truncation)
+    return SdfGrid.from_values(d, lo, resolution, truncation)
 
 
 def hand_cloud(points: int) -> EndEffectorCloud:

@@ -34,6 +34,7 @@ __all__ = [
     "pose_errors",
     "reach_radius",
     "run_calibration",
+    "sdf_region",
 ]
 
 log = logging.getLogger(__name__)
@@ -60,6 +61,13 @@ def reach_radius(robot: RobotModel, samples: int = 3000, seed: int = 0) -> float
     return float(np.max(np.linalg.norm(se3.transform_points(T, robot.tip_ee), axis=1)))
 
 
+def sdf_region(config: CalibrationConfig, reach: float, T_world_base_guess: np.ndarray) -> tuple:
+    """(lower, upper) world corners of what the hand can reach from anywhere the base may be (m)."""
+    r = reach + np.sqrt(3) * config.initial_error_trans + 0.05
+    c = np.asarray(T_world_base_guess)[:3]
+    return c - r, c + r
+
+
 def prepare(config: CalibrationConfig, env: Environment, robot: RobotModel | None = None,
             T_world_base_guess: np.ndarray | None = None) -> Setup:
     device = resolve_device(config.device)
@@ -67,12 +75,7 @@ def prepare(config: CalibrationConfig, env: Environment, robot: RobotModel | Non
     reach = reach_radius(robot)
     sdf = None
     if not config.sdf.exact:
-        region = None
-        if T_world_base_guess is not None:
-            # what the hand can reach from anywhere the base may be
-            r = reach + np.sqrt(3) * config.initial_error_trans + 0.05
-            c = np.asarray(T_world_base_guess)[:3]
-            region = (c - r, c + r)
+        region = None if T_world_base_guess is None else sdf_region(config, reach, T_world_base_guess)
         sdf = build_sdf(env, config.sdf, device, region)
     candidates = make_candidates(env, config.actions, config.sdf)
     model = FilterModel(sdf, robot.cloud, config.filter, device, env=env)
@@ -101,11 +104,15 @@ class Estimator:
     def handle(self, events: ContactEvents) -> tuple[StepResult, np.ndarray, np.ndarray]:
         """-> (step result, d^{E,j} of the new estimate, c_j), over the events of the last
         `convergence.consistency_actions` actions (0: all) -- what the verifier checks."""
+        return self.update(self.setup.robot.fk(events.q) if events.count else np.zeros((0, 7)), events.contact)
+
+    def update(self, T_base_ee: np.ndarray, contact: np.ndarray) -> tuple[StepResult, np.ndarray, np.ndarray]:
+        """`handle` with the events' Gamma(q_j) (J, 7) already computed."""
         f = self.setup.config.filter
-        G = self.setup.robot.fk(events.q) if events.count else np.zeros((0, 7))
-        res = self.pf.step(G, events.contact, f.sigma_trans0 * self.sigma_scale, f.sigma_rot0 * self.sigma_scale)
+        G = np.asarray(T_base_ee, dtype=np.float64).reshape(-1, 7)
+        res = self.pf.step(G, contact, f.sigma_trans0 * self.sigma_scale, f.sigma_rot0 * self.sigma_scale)
         self.estimate, self.covariance = res.estimate, res.covariance
-        self.observed.append((G, np.asarray(events.contact)))
+        self.observed.append((G, np.asarray(contact)))
         window = self.setup.config.convergence.consistency_actions
         recent = self.observed[-window:] if window else self.observed
         G_all = np.concatenate([g for g, _ in recent])
@@ -291,7 +298,8 @@ def make_result(cfg: CalibrationConfig, history: list[ActionRecord], T_world_bas
                 "action": h.action, "status": h.status, "events": h.events, "contacts": h.contacts,
                 "sigma_scale": h.sigma_scale, "confident": h.verdict.confident, "stable": h.verdict.stable,
                 "consistent": h.verdict.consistent, "consecutive": h.verdict.consecutive,
-                "std": [float(x) for x in h.verdict.std], "ess": h.ess, "stages": h.stages, "wall_time_s": h.wall_time_s,
+                "std": [float(x) for x in h.verdict.std], "ess": h.ess, "stages": h.stages,
+                "wall_time_s": h.wall_time_s,
                 "translation_error_m": h.translation_error_m, "rotation_error_rad": h.rotation_error_rad,
             }
             for h in history

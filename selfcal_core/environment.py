@@ -16,14 +16,14 @@ import trimesh
 
 from . import se3
 from .config import SdfConfig
-from .sdf import SdfGrid
+from .sdf import BRICK, SdfGrid
 
 __all__ = ["Environment", "SdfGrid", "build_sdf", "collision_parts", "load_environment", "load_mesh_file",
            "save_cache"]
 
 log = logging.getLogger(__name__)
 
-_SDF_FORMAT = 1  # bump when the grid's meaning changes, so old cache files are not reused
+_SDF_FORMAT = 2  # bump when the grid's meaning changes, so old cache files are not reused
 
 
 @dataclass(frozen=True)
@@ -146,15 +146,6 @@ def collision_parts(env: Environment, config: SdfConfig) -> list[trimesh.Trimesh
     return hulls
 
 
-def _quantize(values: np.ndarray, truncation: float) -> np.ndarray:
-    """int16 over +-truncation: 1.5 um steps at 5 cm, half the bytes of float32, compresses well."""
-    return np.round(values / truncation * 32767.0).astype(np.int16)
-
-
-def _dequantize(q: np.ndarray, truncation: float) -> np.ndarray:
-    return q.astype(np.float32) * np.float32(truncation / 32767.0)
-
-
 def cache_dir(config: SdfConfig) -> str:
     """Where the SDF and segmentation caches live."""
     if config.cache_dir:
@@ -193,15 +184,15 @@ def build_sdf(env: Environment, config: SdfConfig, device: str = "cpu",
     if os.path.isfile(path):
         try:
             with np.load(path) as z:
-                q = z["q"]
-            if q.shape == shape:
-                return SdfGrid(_dequantize(q, config.truncation), origin, res, config.truncation)
+                bricks, pool = z["bricks"], z["pool"]
+            if bricks.shape == tuple((n + BRICK - 1) // BRICK for n in shape) and pool.shape[1:] == (BRICK**3,):
+                return SdfGrid(bricks, pool, shape, origin, res, config.truncation)
         except (OSError, ValueError, KeyError) as exc:
             log.warning("ignoring unreadable SDF cache %s: %s", path, exc)
     from .kernels import compute_sdf_grid
 
     log.info("building SDF of %s: %s nodes at %.1f mm", env.name, "x".join(map(str, shape)), res * 1e3)
-    q = _quantize(compute_sdf_grid(env.mesh, origin, res, shape, config.truncation, device), config.truncation)
-    save_cache(path, compressed=True, q=q)
-    # the quantized values either way, so that a cached and a fresh run are identical
-    return SdfGrid(_dequantize(q, config.truncation), origin, res, config.truncation)
+    grid = SdfGrid.from_values(compute_sdf_grid(env.mesh, origin, res, shape, config.truncation, device), origin, res,
+                               config.truncation)
+    save_cache(path, compressed=True, bricks=grid.bricks, pool=grid.pool)
+    return grid

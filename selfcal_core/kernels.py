@@ -55,7 +55,10 @@ _SQRT3 = math.sqrt(3.0)
 
 @wp.struct
 class SdfField:
-    values: wp.array3d(dtype=wp.float32)  # Phi~ at the nodes, m
+    bricks: wp.array3d(dtype=wp.int32)  # per brick of 8^3 nodes: its row in `pool`, or -1 / -2 (all +/- truncation)
+    pool: wp.array(dtype=wp.int16)  # quantized node values of the stored bricks, 512 per brick
+    scale: float  # m per quantization step
+    shape: wp.vec3i  # nodes per axis
     origin: wp.vec3  # world position of node (0, 0, 0), m
     resolution: float  # Delta, m
     inv_resolution: float
@@ -87,6 +90,18 @@ class LikelihoodParams:
 
 
 @wp.func
+def sdf_node(sdf: SdfField, i: int, j: int, k: int) -> float:
+    """Phi~ at node (i, j, k), as sdf.SdfGrid.nodes."""
+    b = sdf.bricks[i >> 3, j >> 3, k >> 3]
+    q = float(32767.0)
+    if b == -2:
+        q = -q
+    elif b >= 0:
+        q = float(sdf.pool[b * 512 + (((i & 7) * 8 + (j & 7)) * 8 + (k & 7))])
+    return q * sdf.scale
+
+
+@wp.func
 def sdf_sample(sdf: SdfField, p: wp.vec3) -> wp.vec2:
     """(Phi~(p), distance from p to the grid box); outside the box Phi~ is the value at the
     nearest grid point plus that distance."""
@@ -97,9 +112,9 @@ def sdf_sample(sdf: SdfField, p: wp.vec3) -> wp.vec2:
             d = wp.length(p - wp.mesh_eval_position(sdf.mesh, q.face, q.u, q.v)) * q.sign
         return wp.vec2(d, 0.0)
     g = (p - sdf.origin) * sdf.inv_resolution
-    nx = sdf.values.shape[0]
-    ny = sdf.values.shape[1]
-    nz = sdf.values.shape[2]
+    nx = sdf.shape[0]
+    ny = sdf.shape[1]
+    nz = sdf.shape[2]
     cx = wp.clamp(g[0], 0.0, float(nx - 1))
     cy = wp.clamp(g[1], 0.0, float(ny - 1))
     cz = wp.clamp(g[2], 0.0, float(nz - 1))
@@ -110,11 +125,10 @@ def sdf_sample(sdf: SdfField, p: wp.vec3) -> wp.vec2:
     fx = cx - float(i)
     fy = cy - float(j)
     fz = cz - float(k)
-    v = sdf.values
-    c00 = wp.lerp(v[i, j, k], v[i + 1, j, k], fx)
-    c10 = wp.lerp(v[i, j + 1, k], v[i + 1, j + 1, k], fx)
-    c01 = wp.lerp(v[i, j, k + 1], v[i + 1, j, k + 1], fx)
-    c11 = wp.lerp(v[i, j + 1, k + 1], v[i + 1, j + 1, k + 1], fx)
+    c00 = wp.lerp(sdf_node(sdf, i, j, k), sdf_node(sdf, i + 1, j, k), fx)
+    c10 = wp.lerp(sdf_node(sdf, i, j + 1, k), sdf_node(sdf, i + 1, j + 1, k), fx)
+    c01 = wp.lerp(sdf_node(sdf, i, j, k + 1), sdf_node(sdf, i + 1, j, k + 1), fx)
+    c11 = wp.lerp(sdf_node(sdf, i, j + 1, k + 1), sdf_node(sdf, i + 1, j + 1, k + 1), fx)
     return wp.vec2(wp.lerp(wp.lerp(c00, c10, fy), wp.lerp(c01, c11, fy), fz) + outside, outside)
 
 

@@ -47,7 +47,12 @@ class FilterModel:
         self.config, self.device, self.cloud = config, device, cloud
         field = kernels.SdfField()
         if sdf is not None:
-            field.values = wp.array(sdf.values, dtype=wp.float32, device=device)
+            field.bricks = wp.array(sdf.bricks, dtype=wp.int32, device=device)
+            # (a brick-less grid still needs a non-empty array)
+            field.pool = wp.array(sdf.pool.reshape(-1) if sdf.pool.size else np.zeros(1, np.int16), dtype=wp.int16,
+                                  device=device)
+            field.scale = float(np.float32(sdf.truncation / 32767.0))
+            field.shape = wp.vec3i(*sdf.shape)
             field.origin = wp.vec3(*sdf.origin.astype(np.float32))
             field.resolution = float(sdf.resolution)
             field.inv_resolution = 1.0 / float(sdf.resolution)
@@ -60,7 +65,10 @@ class FilterModel:
             if env is None:
                 raise ValueError("FilterModel needs an SDF grid, or the environment for exact distances")
             self._mesh = kernels.make_mesh(env.mesh.vertices, env.mesh.faces, device)
-            field.values = wp.zeros((2, 2, 2), dtype=wp.float32, device=device)
+            field.bricks = wp.full((1, 1, 1), -1, dtype=wp.int32, device=device)
+            field.pool = wp.zeros(1, dtype=wp.int16, device=device)
+            field.scale = 0.0
+            field.shape = wp.vec3i(2, 2, 2)
             field.origin = wp.vec3(0.0, 0.0, 0.0)
             field.resolution = field.inv_resolution = 1.0
             field.lipschitz, field.slack, field.exact = 1.0, 1e-5, 1

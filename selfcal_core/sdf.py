@@ -1,4 +1,10 @@
-"""The signed distance grid Phi_O (numpy only, so the filter imports without mesh libraries)."""
+"""The signed distance grid Phi_O (numpy only, so the filter imports without mesh libraries).
+
+Stored sparse: the nodes in bricks of 8^3, int16 over +-truncation (1.5 um steps at 5 cm). A
+brick whose nodes all sit at the truncation, far from the surface, is stored as its sign alone.
+The table's 2 mm grid of the robot's reach is ~234 MB as dense float32, ~30-40 MB so. Every node
+reads back as the same float32 as the dense grid of those quantized values would hold, so the
+filter's results do not depend on the storage."""
 
 from __future__ import annotations
 
@@ -6,27 +12,79 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["SdfGrid"]
+__all__ = ["BRICK", "FAR_INSIDE", "FAR_OUTSIDE", "SdfGrid", "dequantize", "quantize"]
+
+BRICK = 8  # nodes per brick edge
+FAR_OUTSIDE, FAR_INSIDE = -1, -2  # brick codes: every node +truncation / -truncation
+_Q = 32767.0
+
+
+def quantize(values: np.ndarray, truncation: float) -> np.ndarray:
+    """int16 over +-truncation: half the bytes of float32, compresses well."""
+    return np.round(np.clip(values, -truncation, truncation) / truncation * _Q).astype(np.int16)
+
+
+def dequantize(q: np.ndarray, truncation: float) -> np.ndarray:
+    """float32 metres of quantized values (the kernel computes the same product)."""
+    return q.astype(np.float32) * np.float32(truncation / _Q)
 
 
 @dataclass(frozen=True)
 class SdfGrid:
     """Phi_O at the nodes origin + (i, j, k) * resolution, clamped to +-truncation.
 
-    values: (nx, ny, nz) float32, m. origin: (3,) float64, m, world frame."""
+    bricks: (bx, by, bz) int32, for the brick of nodes [8b, 8b + 8) per axis: its row in `pool`,
+    or FAR_OUTSIDE / FAR_INSIDE. pool: (n, 512) int16, quantized node values of the stored
+    bricks, x-major within a brick. shape: nodes per axis. origin: (3,) float64, m, world frame."""
 
-    values: np.ndarray
+    bricks: np.ndarray
+    pool: np.ndarray
+    shape: tuple[int, int, int]
     origin: np.ndarray
     resolution: float
     truncation: float
 
-    @property
-    def shape(self) -> tuple[int, int, int]:
-        return tuple(self.values.shape)
+    @classmethod
+    def from_quantized(cls, q: np.ndarray, origin, resolution: float, truncation: float) -> "SdfGrid":
+        """From a dense (nx, ny, nz) int16 grid of quantize()d values."""
+        shape = tuple(int(n) for n in q.shape)
+        nb = [(n + BRICK - 1) // BRICK for n in shape]
+        padded = np.full([b * BRICK for b in nb], np.int16(_Q), dtype=np.int16)
+        padded[: shape[0], : shape[1], : shape[2]] = q
+        # (bx, by, bz, 8, 8, 8): brick index first, then the node within the brick
+        blocks = padded.reshape(nb[0], BRICK, nb[1], BRICK, nb[2], BRICK).transpose(0, 2, 4, 1, 3, 5)
+        far_out = (blocks == np.int16(_Q)).all(axis=(3, 4, 5))
+        far_in = (blocks == np.int16(-_Q)).all(axis=(3, 4, 5))
+        stored = ~(far_out | far_in)
+        bricks = np.where(far_out, FAR_OUTSIDE, FAR_INSIDE).astype(np.int32)
+        bricks[stored] = np.arange(int(stored.sum()), dtype=np.int32)
+        pool = np.ascontiguousarray(blocks[stored].reshape(-1, BRICK**3))
+        return cls(bricks, pool, shape, np.asarray(origin, dtype=np.float64), float(resolution), float(truncation))
+
+    @classmethod
+    def from_values(cls, values: np.ndarray, origin, resolution: float, truncation: float) -> "SdfGrid":
+        """From a dense float grid in metres (quantized)."""
+        return cls.from_quantized(quantize(values, truncation), origin, resolution, truncation)
 
     @property
     def upper(self) -> np.ndarray:
         return self.origin + (np.asarray(self.shape) - 1) * self.resolution
+
+    @property
+    def nbytes(self) -> int:
+        return self.bricks.nbytes + self.pool.nbytes
+
+    def nodes(self, i: np.ndarray, j: np.ndarray, k: np.ndarray) -> np.ndarray:
+        """float32 values at integer node indices (any shape, inside the grid)."""
+        b = self.bricks[i // BRICK, j // BRICK, k // BRICK]
+        q = self.pool.reshape(-1)[np.maximum(b, 0) * BRICK**3 + ((i % BRICK) * BRICK + j % BRICK) * BRICK + k % BRICK]
+        q = np.where(b == FAR_OUTSIDE, np.int16(_Q), np.where(b == FAR_INSIDE, np.int16(-_Q), q))
+        return dequantize(q, self.truncation)
+
+    def dense(self) -> np.ndarray:
+        """(nx, ny, nz) float32, m: the whole grid (for tests and small grids)."""
+        i, j, k = np.meshgrid(*[np.arange(n) for n in self.shape], indexing="ij")
+        return self.nodes(i, j, k)
 
     def sample(self, p_world: np.ndarray) -> np.ndarray:
         """Trilinear Phi at points (..., 3), float64: the reference for the warp `sdf_sample`.
@@ -38,7 +96,6 @@ class SdfGrid:
         outside = np.linalg.norm(g - c, axis=-1) * self.resolution
         i0 = np.minimum(np.floor(c).astype(np.int64), np.asarray(self.shape) - 2)
         f = c - i0
-        v = self.values  # float32; the gathered corners are promoted (converting the grid costs ~0.1 s)
         out = np.zeros(p.shape[:-1])
         for dx in (0, 1):
             wx = f[..., 0] if dx else 1.0 - f[..., 0]
@@ -46,5 +103,5 @@ class SdfGrid:
                 wy = f[..., 1] if dy else 1.0 - f[..., 1]
                 for dz in (0, 1):
                     wz = f[..., 2] if dz else 1.0 - f[..., 2]
-                    out += wx * wy * wz * v[i0[..., 0] + dx, i0[..., 1] + dy, i0[..., 2] + dz]
+                    out += wx * wy * wz * self.nodes(i0[..., 0] + dx, i0[..., 1] + dy, i0[..., 2] + dz)
         return out + outside

@@ -1,6 +1,7 @@
 """Warp kernels against float64 numpy references, on cpu and (where present) cuda."""
 
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -12,6 +13,7 @@ from selfcal_core.config import FilterConfig, SdfConfig
 from selfcal_core.environment import Environment, build_sdf
 from selfcal_core.particle_filter import FilterModel, ParticleFilter
 from selfcal_core.cloud import EndEffectorCloud
+from selfcal_core.sdf import FAR_INSIDE, FAR_OUTSIDE, SdfGrid, dequantize, quantize
 
 wp.init()
 # cpu needs warp's CPU compiler (the slim device wheel has none), cuda a GPU
@@ -21,7 +23,9 @@ DEVICES = (["cpu"] if wp.is_cpu_available() else []) + (["cuda"] if wp.get_cuda_
 @pytest.fixture(scope="module")
 def box_env():
     # 0.4 x 0.3 x 0.2 box centred at (0, 0, 0.1): its exact SDF is known in closed form.
-    return Environment(trimesh.creation.box(extents=(0.4, 0.3, 0.2), transform=trimesh.transformations.translation_matrix((0, 0, 0.1))), "box")
+    centre = trimesh.transformations.translation_matrix((0, 0, 0.1))
+    box = trimesh.creation.box(extents=(0.4, 0.3, 0.2), transform=centre)
+    return Environment(box, "box")
 
 
 def box_sdf(p):
@@ -31,8 +35,8 @@ def box_sdf(p):
 
 @pytest.fixture(scope="module")
 def box_grid(box_env, tmp_path_factory):
-    return build_sdf(box_env, SdfConfig(resolution=0.005, truncation=0.08, cache_dir=str(tmp_path_factory.mktemp("sdf"))),
-                     device=DEVICES[0])
+    cfg = SdfConfig(resolution=0.005, truncation=0.08, cache_dir=str(tmp_path_factory.mktemp("sdf")))
+    return build_sdf(box_env, cfg, device=DEVICES[0])
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +59,7 @@ def test_sdf_grid_matches_analytic_box(box_grid):
     # node values are exact up to quantization
     i = rng.integers(0, np.array(box_grid.shape), size=(2000, 3))
     nodes = box_grid.origin + i * box_grid.resolution
-    np.testing.assert_allclose(box_grid.values[i[:, 0], i[:, 1], i[:, 2]],
+    np.testing.assert_allclose(box_grid.nodes(i[:, 0], i[:, 1], i[:, 2]),
                                np.clip(box_sdf(nodes), -0.08, 0.08), atol=2e-5)
 
 
@@ -64,8 +68,36 @@ def test_sdf_cache_roundtrip(box_env, box_grid, tmp_path):
     a = build_sdf(box_env, cfg, device=DEVICES[0])
     b = build_sdf(box_env, cfg, device=DEVICES[0])  # from the cache file
     assert len(list(tmp_path.glob("sdf-*.npz"))) == 1
-    np.testing.assert_array_equal(a.values, b.values)
-    np.testing.assert_array_equal(a.values, box_grid.values)
+    np.testing.assert_array_equal(a.dense(), b.dense())
+    np.testing.assert_array_equal(a.dense(), box_grid.dense())
+
+
+def test_sparse_grid_holds_the_dense_values_in_less_memory():
+    """Every node reads back as the dense grid of the quantized values; bricks far from the
+    surface cost 4 bytes."""
+    rng = np.random.default_rng(0)
+    shape = (37, 20, 9)  # no axis a multiple of the brick
+    x = np.linspace(-1, 1, shape[0])[:, None, None]
+    values = np.broadcast_to(0.3 * x, shape) + rng.normal(0, 1e-3, size=shape)
+    values[:, :, 8:] = 0.05  # a far-outside layer of bricks (one node of it in the grid) ...
+    values[:8, :8, :8] = -0.05  # ... and a far-inside brick
+    grid = SdfGrid.from_values(values, np.zeros(3), 0.01, 0.05)
+    want = dequantize(quantize(values, 0.05), 0.05)
+    np.testing.assert_array_equal(grid.dense(), want)
+    assert grid.bricks[0, 0, 0] == FAR_INSIDE and np.all(grid.bricks[:, :, 1] == FAR_OUTSIDE)
+    assert (grid.bricks >= 0).sum() == len(grid.pool) < grid.bricks.size - 1 - grid.bricks[:, :, 1].size
+    saturated = np.abs(grid.pool.astype(int)) == 32767
+    assert not np.any(saturated.all(axis=1) & (np.abs(grid.pool.sum(axis=1)) == 32767 * 512))  # none stored in vain
+    assert grid.nbytes < 2 * want.size
+    p = rng.uniform(-0.05, 0.4, size=(500, 3))
+    dense = SimpleNamespace(shape=shape, origin=np.zeros(3), resolution=0.01)
+    g = np.clip(p / 0.01, 0, np.array(shape) - 1.0)
+    i0 = np.minimum(np.floor(g).astype(int), np.array(shape) - 2)
+    f = g - i0
+    ref = sum(np.prod([f[:, a] if d[a] else 1 - f[:, a] for a in range(3)], axis=0)
+              * want[i0[:, 0] + d[0], i0[:, 1] + d[1], i0[:, 2] + d[2]] for d in np.ndindex(2, 2, 2))
+    ref += np.linalg.norm(p / 0.01 - g, axis=1) * dense.resolution
+    np.testing.assert_allclose(grid.sample(p), ref, atol=1e-12)
 
 
 def random_particles(rng, m, spread=0.05):

@@ -1,5 +1,6 @@
 """`selfcal bench accuracy`, small: two objects x two seeds with the kinematic simulator at a
-reduced size; the table comes out with sane values, and a second call resumes (runs nothing)."""
+reduced size; the table comes out with sane values, and a second call resumes (runs nothing).
+Then `selfcal bench sweep` over its recordings."""
 
 import json
 import subprocess
@@ -25,8 +26,9 @@ def test_bench_accuracy_tabulates_every_run_and_resumes(tmp_path):
         assert s["runs"] == 2 and s["failed"] == 0 and 0.0 <= s["convergence_rate"] <= 1.0
         assert 0.0 < s["translation_cm"][0] < 15.0 and s["translation_cm"][1] >= 0.0
         assert 1 <= s["actions"][0] <= 10
-    for r in res["runs"]:  # the per-run result.json is kept
+    for r in res["runs"]:  # the per-run result.json and recording are kept
         assert (tmp_path / f"{r['object']}-s{r['seed']}" / "result.json").is_file()
+        assert (tmp_path / f"{r['object']}-s{r['seed']}" / "run.mcap").stat().st_size > 10_000
     table = (tmp_path / "table.md").read_text()
     assert "| table (paper, Gazebo) | | | | 0.51 ± 0.17 |" in table
     mean = res["summary"]["table"]["translation_cm"]
@@ -34,3 +36,45 @@ def test_bench_accuracy_tabulates_every_run_and_resumes(tmp_path):
     again = subprocess.run([sys.executable, "-m", "services.cli", *ARGS, "--out", str(tmp_path)], capture_output=True,
                            text=True, timeout=300)
     assert again.returncode == 0 and "4 done before" in again.stdout and "[1/4]" not in again.stdout
+
+    # the sweep: sigma_P at the recorded value (0.005) must give the recorded runs back exactly
+    sweep_out = tmp_path / "sweep"
+    p = subprocess.run([sys.executable, "-m", "services.cli", "bench", "sweep", "--param", "sigma_p=0.005,0.02",
+                        "--from", str(tmp_path), "--objects", "table,nightstand", "--seeds", "2", "--jobs", "2",
+                        "--out", str(sweep_out)], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    assert "[8/8]" in p.stdout and "ETA" in p.stdout
+    sw = json.loads((sweep_out / "results.json").read_text())
+    assert sw["key"] == "filter.sigma_p" and len(sw["runs"]) == 8
+    live = {(r["object"], r["seed"]): r for r in res["runs"]}
+    for r in sw["runs"]:
+        assert r["config"]["filter"]["sigma_p"] == r["value"]
+        if r["value"] == 0.005:
+            assert r["identical_to_recording"]
+            assert r["translation_error_m"] == live[(r["object"], r["seed"])]["translation_error_m"]
+    changed = [r for r in sw["runs"] if r["value"] == 0.02]
+    assert all(not r["identical_to_recording"] for r in changed)
+    assert any(r["translation_error_m"] != live[(r["object"], r["seed"])]["translation_error_m"] for r in changed)
+    for s in sw["summary"]:
+        errs = [100 * r["translation_error_m"] for r in sw["runs"] if r["value"] == s["value"]]
+        assert s["all"][0] == pytest.approx(sum(errs) / 4)
+        assert s["update_time_s"][0] > 0
+    md = (sweep_out / "sweep.md").read_text()
+    assert "| 0.005 |" in md and "| 0.02 |" in md
+    import matplotlib.image
+
+    img = matplotlib.image.imread(sweep_out / "sigma_p.png")
+    assert img.shape[0] > 300 and img[..., :3].std() > 0.05  # a drawn figure, not a blank page
+    # a sweep pack (no robot model, no MCAP needed to run it) gives the very same re-estimates
+    pack = tmp_path / "pack.npz"
+    p = subprocess.run([sys.executable, "-m", "services.cli", "bench", "sweep", "--pack", str(pack), "--from",
+                        str(tmp_path), "--objects", "table,nightstand", "--seeds", "2"], capture_output=True, text=True,
+                       timeout=600)
+    assert p.returncode == 0 and pack.is_file(), p.stdout[-3000:] + p.stderr[-3000:]
+    p = subprocess.run([sys.executable, "-m", "services.cli", "bench", "sweep", "--param", "sigma_p=0.005,0.02",
+                        "--from", str(pack), "--objects", "table,nightstand", "--seeds", "2", "--out",
+                        str(tmp_path / "sweep-pack")], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    packed = json.loads((tmp_path / "sweep-pack" / "results.json").read_text())
+    assert [r["translation_error_m"] for r in packed["runs"]] == [r["translation_error_m"] for r in sw["runs"]]
+    assert [r["actions"] for r in packed["runs"]] == [r["actions"] for r in sw["runs"]]
