@@ -125,6 +125,23 @@ def sdf_sample(sdf: SdfField, p: wp.vec3) -> wp.vec2:
     fx = cx - float(i)
     fy = cy - float(j)
     fz = cz - float(k)
+    if (i & 7) < 7 and (j & 7) < 7 and (k & 7) < 7:
+        # all eight corners in one brick (343 of 512 cells): one brick lookup, and none of the
+        # pool when the brick is a far one
+        b = sdf.bricks[i >> 3, j >> 3, k >> 3]
+        if b < 0:
+            far = float(32767.0) * sdf.scale
+            if b == -2:
+                far = -far
+            return wp.vec2(far + outside, outside)
+        # (each node scaled before the lerp, as sdf_node does: the same float32 result either way)
+        n = b * 512 + (((i & 7) * 8 + (j & 7)) * 8 + (k & 7))
+        h = sdf.scale
+        c00 = wp.lerp(float(sdf.pool[n]) * h, float(sdf.pool[n + 64]) * h, fx)
+        c10 = wp.lerp(float(sdf.pool[n + 8]) * h, float(sdf.pool[n + 72]) * h, fx)
+        c01 = wp.lerp(float(sdf.pool[n + 1]) * h, float(sdf.pool[n + 65]) * h, fx)
+        c11 = wp.lerp(float(sdf.pool[n + 9]) * h, float(sdf.pool[n + 73]) * h, fx)
+        return wp.vec2(wp.lerp(wp.lerp(c00, c10, fy), wp.lerp(c01, c11, fy), fz) + outside, outside)
     c00 = wp.lerp(sdf_node(sdf, i, j, k), sdf_node(sdf, i + 1, j, k), fx)
     c10 = wp.lerp(sdf_node(sdf, i, j + 1, k), sdf_node(sdf, i + 1, j + 1, k), fx)
     c01 = wp.lerp(sdf_node(sdf, i, j, k + 1), sdf_node(sdf, i + 1, j, k + 1), fx)

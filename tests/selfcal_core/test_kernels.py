@@ -72,15 +72,22 @@ def test_sdf_cache_roundtrip(box_env, box_grid, tmp_path):
     np.testing.assert_array_equal(a.dense(), box_grid.dense())
 
 
-def test_sparse_grid_holds_the_dense_values_in_less_memory():
-    """Every node reads back as the dense grid of the quantized values; bricks far from the
-    surface cost 4 bytes."""
+def sparse_values():
     rng = np.random.default_rng(0)
     shape = (37, 20, 9)  # no axis a multiple of the brick
     x = np.linspace(-1, 1, shape[0])[:, None, None]
     values = np.broadcast_to(0.3 * x, shape) + rng.normal(0, 1e-3, size=shape)
     values[:, :, 8:] = 0.05  # a far-outside layer of bricks (one node of it in the grid) ...
     values[:8, :8, :8] = -0.05  # ... and a far-inside brick
+    return values
+
+
+def test_sparse_grid_holds_the_dense_values_in_less_memory():
+    """Every node reads back as the dense grid of the quantized values; bricks far from the
+    surface cost 4 bytes."""
+    rng = np.random.default_rng(0)
+    values = sparse_values()
+    shape = values.shape
     grid = SdfGrid.from_values(values, np.zeros(3), 0.01, 0.05)
     want = dequantize(quantize(values, 0.05), 0.05)
     np.testing.assert_array_equal(grid.dense(), want)
@@ -98,6 +105,20 @@ def test_sparse_grid_holds_the_dense_values_in_less_memory():
               * want[i0[:, 0] + d[0], i0[:, 1] + d[1], i0[:, 2] + d[2]] for d in np.ndindex(2, 2, 2))
     ref += np.linalg.norm(p / 0.01 - g, axis=1) * dense.resolution
     np.testing.assert_allclose(grid.sample(p), ref, atol=1e-12)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_kernel_samples_the_sparse_grid_as_the_float64_reference(device):
+    """Phi~ at points inside cells of one brick (the one-brick path), across brick faces, in far
+    bricks and outside the grid: the kernel's trilinear sample of the bricks is SdfGrid.sample."""
+    rng = np.random.default_rng(3)
+    grid = SdfGrid.from_values(sparse_values(), np.zeros(3), 0.01, 0.05)
+    p = rng.uniform(-0.03, 0.4, size=(3000, 3)) * [1.0, 0.55, 0.28]
+    p[:1000] = np.round(p[:1000] / 0.08) * 0.08 + rng.normal(0, 0.004, size=(1000, 3))  # near brick faces
+    model = FilterModel(grid, EndEffectorCloud.from_points(np.zeros((1, 3))), FilterConfig(particles=10), device)
+    X = np.concatenate([p, np.tile([0, 0, 0, 1.0], (len(p), 1))], axis=1)
+    got = model.distances(X, se3.IDENTITY[None])[:, 0]
+    np.testing.assert_allclose(got, grid.sample(p), atol=2e-6)
 
 
 def random_particles(rng, m, spread=0.05):
