@@ -146,9 +146,12 @@ class Planner:
     def handle(self, T_world_base_estimate: np.ndarray, covariance: np.ndarray | None = None
                ) -> tuple[int, SlideCommand]:
         """The next action from the estimate and its particles' covariance (6, 6) (m, rad)."""
-        s, c = self.setup, self.setup.candidates
         self.action += 1
-        est = np.asarray(T_world_base_estimate)
+        return plan_with_fallback(lambda T, tries: self._plan(T, covariance, tries),
+                                  np.asarray(T_world_base_estimate), covariance, self.selector.rng)
+
+    def _plan(self, est: np.ndarray, covariance: np.ndarray | None, max_tries: int) -> tuple[int, SlideCommand]:
+        s, c = self.setup, self.setup.candidates
 
         def clearance(G):
             return s.model.distances(est[None], G)[0]
@@ -184,7 +187,37 @@ class Planner:
         r_base = se3.transform_points(se3.inverse(est), c.r)
         spread = None if covariance is None else self.selector.contact_spread(est, covariance)
         return self.selector.select(feasible, allowed=np.linalg.norm(r_base, axis=1) < 0.95 * s.reach,
-                                    spread=spread)
+                                    spread=spread, max_tries=max_tries)
+
+
+FALLBACK_POSES = 8  # poses drawn from the estimate's spread when nothing is feasible under its mean
+FALLBACK_TRIES = 100  # candidates checked under each
+
+
+def plan_with_fallback(plan_under: Callable[[np.ndarray, int], tuple[int, SlideCommand]], T_world_base: np.ndarray,
+                       covariance: np.ndarray | None, rng: np.random.Generator, tries: int = 400
+                       ) -> tuple[int, SlideCommand]:
+    """plan_under(T_world_base, max_tries) under the estimate, else under poses drawn from
+    N(estimate, covariance) in its tangent space (x, y, z, roll, pitch, yaw). The mean of a
+    spread posterior can be a pose under which no candidate is reachable and clear (the shelf,
+    15 cm off after an aborted first action: 1000 candidates, none feasible), while poses the
+    particles hold are as plausible and leave some; the driver guards the way under any of them.
+    Raises RuntimeError when none of them has a feasible candidate either."""
+    try:
+        return plan_under(T_world_base, tries)
+    except RuntimeError as exc:
+        if covariance is None:
+            raise
+        first = exc
+    for k in range(FALLBACK_POSES):
+        T = se3.compose(T_world_base, se3.pose_from_xyz_rpy(rng.multivariate_normal(np.zeros(6), covariance)))
+        try:
+            plan = plan_under(T, FALLBACK_TRIES)
+        except RuntimeError:
+            continue
+        log.info("%s under the estimate; planned under pose %d drawn from its spread", first, k + 1)
+        return plan
+    raise RuntimeError(f"{first} under the estimate, nor under {FALLBACK_POSES} poses drawn from its spread")
 
 
 @dataclass

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from selfcal_core import se3
 from selfcal_core.actions import (HAND_TILT, TRANSIT_BACKOFF, ActionSelector, Candidates, hand_quat,
@@ -165,3 +166,29 @@ def test_plan_slide_tilts_the_hand_away_from_the_base_when_it_cannot_face_the_su
                               se3.IDENTITY, ik, lambda T: np.full(len(np.atleast_2d(T)), 1.0), tip,
                               np.array([0, 0, 1.0]), ActionConfig(), arm_clearance_of=arm_clearance_of)
     assert plan is None and reason == "arm blocked"
+
+
+def test_planning_falls_back_to_poses_drawn_from_the_spread():
+    """Nothing feasible under the mean: poses drawn from N(mean, covariance) are tried, the
+    first with a feasible candidate plans; without a covariance, or when none has one, the
+    planner's error stands."""
+    from selfcal_core.calibrate import FALLBACK_POSES, plan_with_fallback
+
+    mean = se3.pose_from_xyz_rpy([0.5, 0.0, 0.3, 0.0, 0.0, 0.2])
+    cov = np.diag([0.05, 0.05, 0.05, 0.1, 0.1, 0.1]) ** 2
+    seen = []
+
+    def plan_under(T, tries):  # feasible only where the base is 2 cm further along x
+        seen.append((T, tries))
+        if T[0] < mean[0] + 0.02:
+            raise RuntimeError("no feasible contact candidate found")
+        return 7, T
+
+    i, T = plan_with_fallback(plan_under, mean, cov, np.random.default_rng(0))
+    assert i == 7 and T[0] >= mean[0] + 0.02 and seen[0][0] is mean and seen[0][1] == 400
+    offsets = se3.relative_6vec(mean, np.stack([t for t, _ in seen[1:]]))
+    assert 1 <= len(offsets) <= FALLBACK_POSES and np.all(np.abs(offsets[:, 3:]) < 0.5)  # drawn near the mean
+    with pytest.raises(RuntimeError, match="no feasible"):
+        plan_with_fallback(plan_under, mean, None, np.random.default_rng(0))
+    with pytest.raises(RuntimeError, match=f"nor under {FALLBACK_POSES} poses"):
+        plan_with_fallback(lambda T, tries: plan_under(mean, tries), mean, cov, np.random.default_rng(0))
