@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-__all__ = ["PAPER", "PAPER_TABLE_I", "SWEEPS", "Pack", "accuracy", "pack_replay", "summarize", "sweep",
+__all__ = ["PAPER", "PAPER_ALL", "PAPER_TABLE_I", "SWEEPS", "Pack", "accuracy", "pack_replay", "summarize", "sweep",
            "sweep_markdown", "table_markdown", "write_pack"]
 
 # Table II of the paper (Gazebo simulation): mean, std
@@ -30,6 +30,8 @@ PAPER = {
     "shelf": {"translation_cm": (0.53, 0.23), "rotation_1e2rad": (0.50, 0.20), "actions": (30.5, 8.3),
               "contacts_per_action": (5.3, 2.9)},
 }
+# the paper's mean over all five objects at a 2 mm SDF (Fig. 5 a)
+PAPER_ALL = {"translation_cm": (0.53, 0.22)}
 # Table I of the paper: particle evaluation time (s) per update for L end-effector points, mean, std
 PAPER_TABLE_I = {60: (2.7, 0.3), 100: (2.9, 0.1), 600: (5.5, 0.2), 1000: (7.8, 0.8), 2000: (12.4, 0.9)}
 # the paper's sweeps (Fig. 5 a-c): name -> (config key, its values, axis label, log axis)
@@ -115,11 +117,12 @@ def accuracy(objects: list[str], seeds: int, driver: str, sets: list[str], jobs:
     results.update(_spread(todo, _run, jobs, say,
                            lambda r, res, i: f"[{before + i}/{len(runs)}] {r[0]} seed {r[1]}: {_outcome(res)}"))
     summary = summarize(objects, results)
+    overall = summarize(["all"], {("all", k): r for k, r in results.items()})["all"]
     with open(os.path.join(out, "results.json"), "w") as f:
-        json.dump({"driver": driver, "seeds": seeds, "set": sets, "summary": summary,
+        json.dump({"driver": driver, "seeds": seeds, "set": sets, "summary": summary, "all_objects": overall,
                    "runs": [{"object": o, "seed": s, **results[(o, s)]} for o, s in runs]}, f, indent=1)
     with open(os.path.join(out, "table.md"), "w") as f:
-        f.write(table_markdown(summary, driver, seeds, sets))
+        f.write(table_markdown(summary, driver, seeds, sets, overall))
     say(f"wrote {os.path.join(out, 'results.json')} and {os.path.join(out, 'table.md')}")
     return summary
 
@@ -148,14 +151,15 @@ def summarize(objects: list[str], results: dict) -> dict:
     return out
 
 
-def table_markdown(summary: dict, driver: str, seeds: int, sets: list[str]) -> str:
+def table_markdown(summary: dict, driver: str, seeds: int, sets: list[str], overall: dict | None = None) -> str:
     def ms(v, digits=2):
         return "-" if v is None else f"{v[0]:.{digits}f} ± {v[1]:.{digits}f}"
 
     lines = [f"Driver {driver}, {seeds} seeds per object" + (f", --set {' '.join(sets)}" if sets else ""), "",
              "| object | runs | converged | false terminations | translation (cm) | rotation (1e-2 rad) | actions "
              "| contacts/action | wall (s) |", "|---|--:|--:|--:|--:|--:|--:|--:|--:|"]
-    for o, s in summary.items():
+    rows = list(summary.items()) + ([("all objects", overall)] if overall and len(summary) > 1 else [])
+    for o, s in rows:
         lines.append(f"| {o} | {s['runs']} | {100 * s['convergence_rate']:.0f}% | {s['false_terminations']} | "
                      f"{ms(s['translation_cm'])} | {ms(s['rotation_1e2rad'])} | {ms(s['actions'], 1)} | "
                      f"{ms(s['contacts_per_action'], 1)} | {ms(s['wall_time_s'], 0)} |")
@@ -163,6 +167,8 @@ def table_markdown(summary: dict, driver: str, seeds: int, sets: list[str]) -> s
             p = PAPER[o]
             lines.append(f"| {o} (paper, Gazebo) | | | | {ms(p['translation_cm'])} | {ms(p['rotation_1e2rad'])} | "
                          f"{ms(p['actions'], 1)} | {ms(p['contacts_per_action'], 1)} | |")
+        elif o == "all objects" and len(summary) == 5:  # the paper's figure is over its five objects
+            lines.append(f"| all objects (paper, Gazebo) | | | | {ms(PAPER_ALL['translation_cm'])} | | | | |")
     return "\n".join(lines) + "\n"
 
 

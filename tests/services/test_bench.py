@@ -33,6 +33,9 @@ def test_bench_accuracy_tabulates_every_run_and_resumes(tmp_path):
     assert "| table (paper, Gazebo) | | | | 0.51 ± 0.17 |" in table
     mean = res["summary"]["table"]["translation_cm"]
     assert "| table | 2 | " in table and f"{mean[0]:.2f} ± {mean[1]:.2f}" in table
+    every = [100 * r["translation_error_m"] for r in res["runs"]]
+    assert res["all_objects"]["runs"] == 4 and res["all_objects"]["translation_cm"][0] == pytest.approx(sum(every) / 4)
+    assert "| all objects | 4 | " in table
     again = subprocess.run([sys.executable, "-m", "services.cli", *ARGS, "--out", str(tmp_path)], capture_output=True,
                            text=True, timeout=300)
     assert again.returncode == 0 and "4 done before" in again.stdout and "[1/4]" not in again.stdout
