@@ -218,10 +218,13 @@ def sweep(param: str, values: list, source: str, objects: list[str], seeds: int,
         json.dump({"param": param, "key": key, "values": values, "source": os.path.abspath(source), "summary": summary,
                    "runs": [{"value": v, "object": o, "seed": s, **results[(v, o, s)]} for v, o, s in folder]},
                   f, indent=1)
-    png = os.path.join(out, f"{param}.png")
-    plot_sweep(param, key, summary, png)
     with open(os.path.join(out, "sweep.md"), "w") as f:
         f.write(sweep_markdown(param, key, summary, objects, seeds))
+    png = os.path.join(out, f"{param}.png")
+    try:
+        plot_sweep(param, key, summary, png)
+    except ImportError:  # a GPU box with numpy and warp alone: the same command where matplotlib is plots
+        png = "no plot (no matplotlib here: the same command elsewhere resumes and plots)"
     say(f"wrote {os.path.join(out, 'results.json')}, {os.path.join(out, 'sweep.md')} and {png}")
     return summary
 

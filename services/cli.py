@@ -188,7 +188,7 @@ def _run_args(p, driver_default: str) -> None:
 
 
 def _launch_parser(sub) -> None:
-    from .node import add_zenoh_args
+    from .zenoh_args import add_zenoh_args
 
     for name, default, text in (
             ("launch", "kinematic", "start this machine's services as processes, run one calibration, stop them"),
@@ -238,7 +238,7 @@ def _launch(args) -> int:
 
 
 def _replay_parser(sub) -> None:
-    from .node import add_zenoh_args
+    from .zenoh_args import add_zenoh_args
 
     p = sub.add_parser("replay", help="re-run the estimator and verifier over a recorded run (run.mcap)",
                        description="Replay a recorded run: its ContactEvents through the estimator and verifier. "

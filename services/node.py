@@ -3,7 +3,6 @@ a liveliness token, typed publishers and subscribers, and a clean stop on SIGINT
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import os
@@ -13,22 +12,11 @@ import time
 from typing import Callable
 
 from . import topics
+from .zenoh_args import add_zenoh_args
 
 __all__ = ["Node", "add_zenoh_args", "zenoh_config"]
 
 log = logging.getLogger(__name__)
-
-
-def add_zenoh_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--mode", choices=["peer", "client", "router"], help="zenoh mode (default peer)")
-    p.add_argument("--connect", "-e", action="append", metavar="ENDPOINT", help="endpoint to connect to, "
-                   "e.g. tcp/192.168.1.10:7447 (repeatable)")
-    p.add_argument("--listen", "-l", action="append", metavar="ENDPOINT", help="endpoint to listen on (repeatable)")
-    p.add_argument("--zenoh-config", metavar="FILE", help="a zenoh JSON5 config file; the flags above override it")
-    p.add_argument("--zenoh-credentials", metavar="FILE", help="`user:password` lines (zenoh's dictionary file): each "
-                   "service authenticates with the line of its own name")
-    p.add_argument("--multicast-scouting", action="store_true",
-                   help="find peers by UDP multicast (off by default: endpoints are explicit)")
 
 
 # the config's file paths, resolved against the config file's folder when relative (zenoh would

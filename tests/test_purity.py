@@ -29,3 +29,21 @@ def test_public_names_resolve_and_the_filter_needs_only_numpy_and_warp():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_a_sweep_from_a_pack_needs_neither_the_bus_nor_the_wire_format():
+    """`selfcal bench sweep --from PACK.npz` is for a GPU box with numpy, warp and trimesh alone:
+    the command line builds, and the pack replay imports, with zenoh, mcap, protobuf, the
+    Foxglove schemas, pinocchio and matplotlib blocked."""
+    blocked = ("zenoh", "mcap", "google.protobuf", "foxglove_schemas_protobuf", "pinocchio", "matplotlib", "rerun")
+    code = (
+        "import sys\n"
+        + "".join(f"sys.modules[{m!r}] = None\n" for m in blocked)
+        + "from services.cli import build_parser\n"
+        "a = build_parser().parse_args(['bench', 'sweep', '--param', 'sigma_p', '--from', 'p.npz'])\n"
+        "from services.bench import pack_replay, sweep\n"
+        "import selfcal_core.calibrate, selfcal_core.environment\n"
+        "print(a.source)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout.strip() == "p.npz", out.stdout + out.stderr
