@@ -167,7 +167,9 @@ def replay(rec: Recording, overrides: dict | None = None, device: str | None = N
             out.converged, out.stop_reason = True, "converged"
             break
     if rec.result is not None and not out.converged and len(out.records) == rec.result.actions:
-        out.stop_reason = rec.result.stop_reason  # it ran out where the live run stopped (max_actions, ...)
+        # it ran out where the live run stopped: for the live run's reason (max_actions, ...), or
+        # where the live run converged and this one did not
+        out.stop_reason = ("recording ended" if rec.result.stop_reason == "converged" else rec.result.stop_reason)
     if out.difference is None and rec.result is not None and len(out.records) != rec.result.actions:
         out.difference = f"the recording ran {rec.result.actions} actions, the replay {len(out.records)}"
     out.wall_time_s = time.perf_counter() - t0

@@ -254,6 +254,7 @@ def plot_sweep(param: str, key: str, summary: list[dict], path: str) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     values = [s["value"] for s in summary]
     label, log_x = SWEEPS[param][2:] if param in SWEEPS else (key, False)
@@ -266,6 +267,7 @@ def plot_sweep(param: str, key: str, summary: list[dict], path: str) -> None:
                 label="all objects")
     if log_x:
         ax.set_xscale("log")
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())  # the values are the ticks
     ax.set_xticks(values)
     ax.set_xticklabels([f"{v:g}" for v in values])
     ax.set_xlabel(label)
