@@ -90,15 +90,21 @@ class LikelihoodParams:
 
 
 @wp.func
-def sdf_node(sdf: SdfField, i: int, j: int, k: int) -> float:
-    """Phi~ at node (i, j, k), as sdf.SdfGrid.nodes."""
-    b = sdf.bricks[i >> 3, j >> 3, k >> 3]
+def far_value(sdf: SdfField, b: int) -> float:
+    """Phi~ at every node of far brick code b (-1: +truncation, -2: -truncation)."""
     q = float(32767.0)
     if b == -2:
         q = -q
-    elif b >= 0:
-        q = float(sdf.pool[b * 512 + (((i & 7) * 8 + (j & 7)) * 8 + (k & 7))])
     return q * sdf.scale
+
+
+@wp.func
+def sdf_node(sdf: SdfField, i: int, j: int, k: int) -> float:
+    """Phi~ at node (i, j, k), as sdf.SdfGrid.nodes."""
+    b = sdf.bricks[i >> 3, j >> 3, k >> 3]
+    if b < 0:
+        return far_value(sdf, b)
+    return float(sdf.pool[b * 512 + (((i & 7) * 8 + (j & 7)) * 8 + (k & 7))]) * sdf.scale
 
 
 @wp.func
@@ -130,10 +136,7 @@ def sdf_sample(sdf: SdfField, p: wp.vec3) -> wp.vec2:
         # pool when the brick is a far one
         b = sdf.bricks[i >> 3, j >> 3, k >> 3]
         if b < 0:
-            far = float(32767.0) * sdf.scale
-            if b == -2:
-                far = -far
-            return wp.vec2(far + outside, outside)
+            return wp.vec2(far_value(sdf, b) + outside, outside)
         # (each node scaled before the lerp, as sdf_node does: the same float32 result either way)
         n = b * 512 + (((i & 7) * 8 + (j & 7)) * 8 + (k & 7))
         h = sdf.scale

@@ -16,7 +16,7 @@ import warp as wp
 from . import kernels, se3
 from .cloud import EndEffectorCloud
 from .config import FilterConfig
-from .sdf import SdfGrid
+from .sdf import SdfGrid, quantum
 
 __all__ = ["FilterModel", "ParticleFilter", "StepResult", "WeightedSet", "resolve_device"]
 
@@ -51,7 +51,7 @@ class FilterModel:
             # (a brick-less grid still needs a non-empty array)
             field.pool = wp.array(sdf.pool.reshape(-1) if sdf.pool.size else np.zeros(1, np.int16), dtype=wp.int16,
                                   device=device)
-            field.scale = float(np.float32(sdf.truncation / 32767.0))
+            field.scale = float(quantum(sdf.truncation))
             field.shape = wp.vec3i(*sdf.shape)
             field.origin = wp.vec3(*sdf.origin.astype(np.float32))
             field.resolution = float(sdf.resolution)

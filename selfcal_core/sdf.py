@@ -2,7 +2,7 @@
 
 Stored sparse: the nodes in bricks of 8^3, int16 over +-truncation (1.5 um steps at 5 cm). A
 brick whose nodes all sit at the truncation, far from the surface, is stored as its sign alone.
-The table's 2 mm grid of the robot's reach is ~234 MB as dense float32, ~30-40 MB so. Every node
+The table's 2 mm grid of the robot's reach: 503 MB as dense float32, 74 MB so (bench_sdf.py). Every node
 reads back as the same float32 as the dense grid of those quantized values would hold, so the
 filter's results do not depend on the storage."""
 
@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["BRICK", "FAR_INSIDE", "FAR_OUTSIDE", "SdfGrid", "dequantize", "quantize"]
+__all__ = ["BRICK", "FAR_INSIDE", "FAR_OUTSIDE", "SdfGrid", "dequantize", "quantize", "quantum"]
 
 BRICK = 8  # nodes per brick edge
 FAR_OUTSIDE, FAR_INSIDE = -1, -2  # brick codes: every node +truncation / -truncation
@@ -26,7 +26,12 @@ def quantize(values: np.ndarray, truncation: float) -> np.ndarray:
 
 def dequantize(q: np.ndarray, truncation: float) -> np.ndarray:
     """float32 metres of quantized values (the kernel computes the same product)."""
-    return q.astype(np.float32) * np.float32(truncation / _Q)
+    return q.astype(np.float32) * quantum(truncation)
+
+
+def quantum(truncation: float) -> np.float32:
+    """m per quantization step (float32, as the kernels multiply)."""
+    return np.float32(truncation / _Q)
 
 
 @dataclass(frozen=True)

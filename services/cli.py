@@ -375,9 +375,8 @@ def _bench(args) -> int:
     name, sep, raw = args.param.partition("=")
     if not sep and name not in SWEEPS:
         raise UsageError(f"--param {args.param!r}: expected one of {', '.join(SWEEPS)} or KEY=V1,V2,...")
-    values = SWEEPS[name][1] if not sep else [
-        _parse_set([f"{SWEEPS[name][0] if name in SWEEPS else name}={v}"]).popitem()[1] for v in raw.split(",")]
     key = SWEEPS[name][0] if name in SWEEPS else name
+    values = [_parse_set([f"{key}={v}"]).popitem()[1] for v in raw.split(",")] if sep else SWEEPS[name][1]
     from selfcal_core.config import CalibrationConfig, ConfigError
 
     try:  # a bad key or value is refused before any replay
