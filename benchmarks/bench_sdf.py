@@ -1,6 +1,7 @@
 """The SDF of each built-in object: build time and memory, dense against sparse, one table.
 
-    python benchmarks/bench_sdf.py [--resolution 0.002] [--device cpu|cuda] [--objects table,shelf]
+    python benchmarks/bench_sdf.py [--resolution 0.002] [--truncation 0.05] [--device cpu|cuda]
+                                   [--objects table,shelf]
 
 The grid covers what the hand can reach with the base anywhere in the initial uncertainty about
 the object's default placement (as `selfcal calibrate` builds it). dense = a float32 array of
@@ -32,10 +33,11 @@ from selfcal_core.robot import RobotModel  # noqa: E402
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--resolution", type=float, default=0.002)
+    ap.add_argument("--truncation", type=float, default=0.05, help="sdf.truncation (m): how far the bricks reach")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--objects", default=",".join(BUILTIN_OBJECTS))
     a = ap.parse_args()
-    config = CalibrationConfig().replace(**{"sdf.resolution": a.resolution})
+    config = CalibrationConfig().replace(**{"sdf.resolution": a.resolution, "sdf.truncation": a.truncation})
     reach = reach_radius(RobotModel.load(config.robot))
     print(f"SDF at {a.resolution * 1e3:g} mm, truncation {config.sdf.truncation * 100:g} cm, device {a.device}")
     print("| object | nodes | dense float32 MB | sparse MB | stored bricks | build s |")

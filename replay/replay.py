@@ -15,7 +15,7 @@ from typing import Callable
 
 import numpy as np
 
-from selfcal_core.calibrate import ActionRecord, Estimator, Verifier, make_result, pose_errors, prepare
+from selfcal_core.calibrate import ActionRecord, EstimationLoop, event_poses, make_result, prepare
 from selfcal_core.config import CalibrationConfig, ConfigError, from_dict
 from services import codec, topics
 from services.estimator import cloud_message, estimate_message
@@ -131,23 +131,21 @@ def replay(rec: Recording, overrides: dict | None = None, device: str | None = N
     env = load_environment([(rec.info.object, se3.IDENTITY)])
     t0 = time.perf_counter()
     setup = prepare(config, env, None, T_guess)
-    estimator, verifier = Estimator(setup, T_guess, int(rec.info.seed)), Verifier(config)
-    out = Replayed(config, [], [], [], [], False, "recording ended", 0.0, setup.device, None)
-    sigma_scale = {0: 1.0}
+    loop = EstimationLoop(setup, T_guess, int(rec.info.seed), T_true)
+    out = Replayed(config, [], [], [], loop.records, False, "recording ended", 0.0, setup.device, None)
     cloud_rng = np.random.default_rng(int(rec.info.seed))  # the live estimator's
     for k in sorted(rec.events):
         ta = time.perf_counter()
         ev = codec.decode_events(rec.events[k], setup.robot.nq)
-        estimator.sigma_scale = sigma_scale.get(k - 1, estimator.sigma_scale)  # the service's rule
-        t_update = time.perf_counter()
-        res, d_e, c_e = estimator.handle(ev)
-        est = estimate_message(k, res, d_e, c_e, config, estimator.sigma_scale, time.perf_counter() - t_update)
-        v = verifier.handle(res, d_e, c_e)
+        cmd = rec.commands.get(k)
+        u, v = loop.update(k, cmd.candidate if cmd else -1, ev.status, event_poses(setup.robot, ev), ev.contact,
+                           t_start=ta)
+        est = estimate_message(k, u.result, u.consistency_distance, u.consistency_contact, config, u.sigma_scale,
+                               u.update_time_s)
         verdict = codec.encode_verdict(k, v)
-        sigma_scale[k] = v.sigma_scale
         out.estimates.append(est)
         out.verdicts.append(verdict)
-        out.clouds.append(cloud_message(estimator, cloud_rng, time.time()))
+        out.clouds.append(cloud_message(loop.estimator, cloud_rng, time.time()))
         if out.difference is None:
             for kind, recorded, mine in (("Estimate", rec.estimates.get(k), est), ("Verdict", rec.verdicts.get(k),
                                                                                    verdict)):
@@ -155,15 +153,9 @@ def replay(rec: Recording, overrides: dict | None = None, device: str | None = N
                 if field is not None:
                     out.difference = f"action {k}: {kind}.{field}"
                     break
-        cmd = rec.commands.get(k)
-        r = ActionRecord(k, cmd.candidate if cmd else -1, ev.status, ev.count, int(ev.contact.sum()),
-                         v.sigma_scale, v, res.estimate, res.ess, time.perf_counter() - ta, stages=res.stages)
-        if T_true is not None:
-            r.translation_error_m, r.rotation_error_rad = pose_errors(res.estimate, T_true)
-        out.records.append(r)
         if progress:
-            progress(r)
-        if v.terminate:
+            progress(loop.records[-1])
+        if loop.converged:
             out.converged, out.stop_reason = True, "converged"
             break
     if rec.result is not None and not out.converged and len(out.records) == rec.result.actions:

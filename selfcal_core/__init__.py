@@ -23,6 +23,7 @@ _EXPORTS = {
     "ConvergenceMonitor": "convergence",
     "EndEffectorCloud": "cloud",
     "Environment": "environment",
+    "EstimationLoop": "calibrate",
     "Estimator": "calibrate",
     "FilterConfig": "config",
     "FilterModel": "particle_filter",

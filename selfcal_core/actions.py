@@ -353,14 +353,16 @@ def _transit_route(T_base_home, start, n, q_start, clearance_of, clearance, slow
 
 class ActionSelector:
     """Chooses the next reference contact among the candidates (see `select`), remembering the
-    normals of previous actions (Eq. rho) and which candidates turned out infeasible."""
+    normals of previous actions (Eq. rho) and which candidates' actions failed on the robot."""
 
     def __init__(self, candidates: Candidates, config: ActionConfig, rng: np.random.Generator):
         self.c, self.config, self.rng = candidates, config, rng
         self.previous_normals: list[np.ndarray] = []
         self.tried = 0  # candidates checked for the last selection
-        # how often each candidate was found infeasible: the estimate moves little between actions,
-        # so one that failed twice is not checked again while others remain
+        # the failures of each candidate's actions on the robot (see `report`); one with two is
+        # checked only after the others. Not what the planner found infeasible: that holds under
+        # one estimate only, and remembered it starved a run (shelf, 47 actions of the same few
+        # touches with 1-3 mm predicted spread while reachable ones had 7-14 mm)
         self.failures = np.zeros(len(candidates.r), dtype=np.int32)
 
     def sparsity(self, idx: np.ndarray) -> np.ndarray:
@@ -427,7 +429,6 @@ class ActionSelector:
                     if plan is not None:
                         self.previous_normals.append(self.c.n[i])
                         return int(i), plan
-                    self.failures[i] += 1
                     if self.tried >= max_tries or self.rng.uniform() < self.config.switch_prob:
                         break
         raise RuntimeError(f"no feasible contact candidate found after checking {self.tried}")

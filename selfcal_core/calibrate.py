@@ -24,6 +24,7 @@ from .robot import RobotModel
 
 __all__ = [
     "ActionRecord",
+    "EstimationLoop",
     "Estimator",
     "Planner",
     "Setup",
@@ -32,6 +33,7 @@ __all__ = [
     "prepare",
     "make_result",
     "pose_errors",
+    "event_poses",
     "reach_radius",
     "run_calibration",
     "sdf_region",
@@ -88,6 +90,11 @@ def pose_errors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
             float(se3.geodesic_angle(np.asarray(T_est)[3:], np.asarray(T_true)[3:])))
 
 
+def event_poses(robot: RobotModel, events: ContactEvents) -> np.ndarray:
+    """Gamma(q_j) of the events, (J, 7) poses of the end effector in the base frame."""
+    return robot.fk(events.q) if events.count else np.zeros((0, 7))
+
+
 class Estimator:
     """Particle filter state; `handle(events)` is one update of Alg. 1 lines 7-15."""
 
@@ -104,7 +111,7 @@ class Estimator:
     def handle(self, events: ContactEvents) -> tuple[StepResult, np.ndarray, np.ndarray]:
         """-> (step result, d^{E,j} of the new estimate, c_j), over the events of the last
         `convergence.consistency_actions` actions (0: all) -- what the verifier checks."""
-        return self.update(self.setup.robot.fk(events.q) if events.count else np.zeros((0, 7)), events.contact)
+        return self.update(event_poses(self.setup.robot, events), events.contact)
 
     def update(self, T_base_ee: np.ndarray, contact: np.ndarray) -> tuple[StepResult, np.ndarray, np.ndarray]:
         """`handle` with the events' Gamma(q_j) (J, 7) already computed."""
@@ -251,6 +258,42 @@ class Update:
     update_time_s: float
 
 
+class EstimationLoop:
+    """The estimator and the verifier of one run, fed one action's events at a time: live
+    (run_calibration), in replay and in the sweep, so that all three compute the same. The
+    update of action k uses the sigma_t scale the verifier gave after action k-1, as the
+    estimator service applies it; `converged` once the verifier terminates. `records` holds an
+    ActionRecord per action, with the errors against the truth when it is known."""
+
+    def __init__(self, setup: Setup, T_world_base_guess: np.ndarray, seed: int,
+                 T_world_base_true: np.ndarray | None = None):
+        self.estimator, self.verifier = Estimator(setup, T_world_base_guess, seed), Verifier(setup.config)
+        self.T_world_base_true = T_world_base_true
+        self.records: list[ActionRecord] = []
+        self.converged = False
+        self._sigma_scale = {0: 1.0}  # the verdicts' sigma_t scale by action
+
+    def update(self, action: int, candidate: int, status: str, T_base_ee: np.ndarray, contact: np.ndarray,
+               t_start: float | None = None) -> tuple[Update, Verdict]:
+        """One action: its events' Gamma(q_j) (J, 7) and c_j (J,). t_start: when the action
+        began (perf_counter), for the record's wall time; default now."""
+        ta = time.perf_counter() if t_start is None else t_start
+        est = self.estimator
+        est.sigma_scale = self._sigma_scale.get(action - 1, est.sigma_scale)
+        tu = time.perf_counter()
+        res, d_e, c_e = est.update(T_base_ee, contact)
+        update = Update(res, d_e, c_e, est.sigma_scale, time.perf_counter() - tu)
+        v = self.verifier.handle(res, d_e, c_e)
+        self._sigma_scale[action] = v.sigma_scale
+        r = ActionRecord(action, candidate, status, len(contact), int(np.sum(contact)), v.sigma_scale, v,
+                         res.estimate, res.ess, time.perf_counter() - ta, stages=res.stages)
+        if self.T_world_base_true is not None:
+            r.translation_error_m, r.rotation_error_rad = pose_errors(res.estimate, self.T_world_base_true)
+        self.records.append(r)
+        self.converged = v.terminate
+        return update, v
+
+
 def run_calibration(
     setup: Setup,
     driver,
@@ -266,9 +309,9 @@ def run_calibration(
     estimator, update), when given, sees each action whole (a viewer, a recorder)."""
     cfg = setup.config
     t0 = time.perf_counter()
-    estimator, verifier, planner = Estimator(setup, T_world_base_guess, seed), Verifier(cfg), Planner(setup, seed)
-    history: list[ActionRecord] = []
-    converged, stop_reason = False, "max_actions"
+    loop, planner = EstimationLoop(setup, T_world_base_guess, seed, T_world_base_true), Planner(setup, seed)
+    estimator = loop.estimator
+    stop_reason = "max_actions"
     for _ in range(cfg.max_actions):
         ta = time.perf_counter()
         try:
@@ -279,24 +322,16 @@ def run_calibration(
             break
         events = driver.execute(cmd)
         planner.selector.report(cand, events.status)
-        sigma_scale, tu = estimator.sigma_scale, time.perf_counter()
-        res, d_e, c_e = estimator.handle(events)
-        update = Update(res, d_e, c_e, sigma_scale, time.perf_counter() - tu)
-        verdict = verifier.handle(res, d_e, c_e)
-        estimator.sigma_scale = verdict.sigma_scale
-        rec = ActionRecord(cmd.action, cand, events.status, events.count, int(events.contact.sum()),
-                           verdict.sigma_scale, verdict, res.estimate, res.ess, time.perf_counter() - ta,
-                           stages=res.stages)
-        if T_world_base_true is not None:
-            rec.translation_error_m, rec.rotation_error_rad = pose_errors(res.estimate, T_world_base_true)
-        history.append(rec)
+        update, _ = loop.update(cmd.action, cand, events.status, event_poses(setup.robot, events), events.contact,
+                                t_start=ta)
         if progress:
-            progress(rec)
+            progress(loop.records[-1])
         if observer:
-            observer(rec, cmd, events, estimator, update)
-        if verdict.terminate:
-            converged, stop_reason = True, "converged"
+            observer(loop.records[-1], cmd, events, estimator, update)
+        if loop.converged:
+            stop_reason = "converged"
             break
+    history, converged = loop.records, loop.converged
     result = make_result(cfg, history, T_world_base_guess, T_world_base_true, converged, stop_reason,
                          time.perf_counter() - t0, setup.device, seed)
     result.update(driver.stats())

@@ -137,6 +137,12 @@ class ConvergenceConfig:
     eps_mean_rot: float = 0.003
     eps_std_trans: float = 0.002  # epsilon_V: the spread changed < 2 mm over the window
     eps_std_rot: float = 0.003
+    # how S reads ran_V. "range": the paper's, max - min of the spread over the window. "growth":
+    # only how far the spread grew (latest - least), so a touch that narrows the particles does
+    # not count as instability: under "range" each informative touch after C restarted the five
+    # consecutive iterations (table, 5 MuJoCo runs: 25.8 actions, 22.6 by replay under "growth",
+    # same error); a spread that widens (alpha spreading, a set that splits) still fails S.
+    spread_stability: str = "growth"
     delta_e: float = 0.005  # delta_E: one sigma_P of disagreement with an observation is tolerated
     # V checks the estimate against the events of this many latest actions (0: all so far). The
     # paper checks Z_t alone (1), which a wrong pose that fits the last face passes; over all of
@@ -156,6 +162,8 @@ class ConvergenceConfig:
         _check(isinstance(self.consistency_actions, int) and self.consistency_actions >= 0,
                "convergence.consistency_actions", self.consistency_actions, "an integer >= 0")
         _check(0 < self.beta < 1, "convergence.beta", self.beta, "in (0, 1)")
+        _check(self.spread_stability in ("range", "growth"), "convergence.spread_stability", self.spread_stability,
+               '"range" (the paper\'s) or "growth"')
 
 
 @dataclass(frozen=True)

@@ -74,7 +74,7 @@ class ConvergenceMonitor:
             offsets = se3.relative_6vec(self.estimates[-1], np.stack(self.estimates))
             ran_m = offsets.max(axis=0) - offsets.min(axis=0)
             s = np.stack(self.stds)
-            ran_v = s.max(axis=0) - s.min(axis=0)
+            ran_v = (s.max(axis=0) if self.config.spread_stability == "range" else s[-1]) - s.min(axis=0)
             stable = bool(np.all(ran_m < eps_m) and np.all(ran_v < eps_v))
         consistent = consistency(d_estimate, contact, self.config.delta_e)
         # Eq. sigma_t: spread out when confident yet contradicted, tighten when stable and consistent.

@@ -379,7 +379,7 @@ class Pack:
 def pack_replay(pack: Pack, i: int, key: str, value, device: str | None) -> dict:
     """Re-estimate packed run i with key = value: `selfcal replay --set` without the robot model
     (the events' Gamma(q_j) come from the pack). Returns its result.json."""
-    from selfcal_core.calibrate import ActionRecord, Estimator, Setup, Verifier, make_result, pose_errors, sdf_region
+    from selfcal_core.calibrate import EstimationLoop, Setup, make_result, sdf_region
     from selfcal_core.config import from_dict
     from selfcal_core.environment import build_sdf
     from selfcal_core.particle_filter import FilterModel, resolve_device
@@ -393,21 +393,11 @@ def pack_replay(pack: Pack, i: int, key: str, value, device: str | None) -> dict
     env = pack.environment(run["object"])
     sdf = None if cfg.sdf.exact else build_sdf(env, cfg.sdf, dev, sdf_region(cfg, run["reach"], T_guess))
     model = FilterModel(sdf, pack.cloud(cfg.robot.ee_points), cfg.filter, dev, env=env)
-    estimator = Estimator(Setup(cfg, env, None, sdf, None, model, dev, run["reach"]), T_guess, run["seed"])
-    verifier, sigma_scale, records, converged = Verifier(cfg), {0: 1.0}, [], False
+    loop = EstimationLoop(Setup(cfg, env, None, sdf, None, model, dev, run["reach"]), T_guess, run["seed"], T_true)
     for k, status in run["actions"]:
-        ta = time.perf_counter()
-        G, c = pack.data[f"run{i}/G{k}"], pack.data[f"run{i}/c{k}"]
-        estimator.sigma_scale = sigma_scale.get(k - 1, estimator.sigma_scale)  # the service's rule
-        res, d_e, c_e = estimator.update(G, c)
-        v = verifier.handle(res, d_e, c_e)
-        sigma_scale[k] = v.sigma_scale
-        r = ActionRecord(k, -1, status, len(c), int(c.sum()), v.sigma_scale, v, res.estimate, res.ess,
-                         time.perf_counter() - ta, stages=res.stages)
-        r.translation_error_m, r.rotation_error_rad = pose_errors(res.estimate, T_true)
-        records.append(r)
-        if v.terminate:
-            converged = True
+        loop.update(k, -1, status, pack.data[f"run{i}/G{k}"], pack.data[f"run{i}/c{k}"])
+        if loop.converged:
             break
-    return make_result(cfg, records, T_guess, T_true, converged, "converged" if converged else "recording ended",
+    return make_result(cfg, loop.records, T_guess, T_true, loop.converged,
+                       "converged" if loop.converged else "recording ended",
                        time.perf_counter() - t0, dev, run["seed"])

@@ -89,6 +89,20 @@ def test_a_candidate_whose_action_aborted_is_not_chosen_again():
     assert j == 6
 
 
+def test_a_candidate_infeasible_under_one_estimate_is_tried_first_again_under_the_next():
+    """Planning infeasibility holds for the estimate it was found under: the most informative
+    candidate, unreachable twice, is still the first one checked at the next selection."""
+    sel = ActionSelector(box_candidates(), ActionConfig(strategy="uncertainty"), np.random.default_rng(6))
+    spread = np.array([0.001] * 5 + [0.01, 0.002])
+    allowed = np.array([False] * 5 + [True, True])
+    for _ in range(3):
+        tried = []
+        i, _ = sel.select(lambda i, d: tried.append(i) or (None if i == 5 else "ok"), spread=spread, allowed=allowed)
+        assert i == 6 and tried == [5, 6]
+    i, _ = sel.select(lambda i, d: "ok", spread=spread, allowed=allowed)  # reachable under this estimate
+    assert i == 5
+
+
 def test_interpolate_poses_spacing_and_ends():
     from selfcal_core.actions import interpolate_poses
 

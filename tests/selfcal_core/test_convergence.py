@@ -38,6 +38,17 @@ def test_stability_needs_a_full_window_of_steady_estimates():
     assert not mon.update(moved, var, np.zeros(0), np.zeros(0)).stable
 
 
+def test_spread_stability_growth_passes_a_narrowing_spread_and_fails_a_widening_one():
+    """A touch that narrows z from 5 to 2 mm: unstable under the paper's range rule, stable
+    under "growth"; the same change the other way round fails both."""
+    narrowing = [np.array([4e-3, 4e-3, s, 5e-3, 5e-3, 5e-3]) ** 2 for s in (5e-3, 4e-3, 2e-3)]
+    for rule, order, want in [("range", 1, False), ("growth", 1, True), ("range", -1, False), ("growth", -1, False)]:
+        mon = ConvergenceMonitor(ConvergenceConfig(spread_stability=rule), FilterConfig())
+        for var in narrowing[::order]:
+            v = mon.update(T0, var, np.zeros(0), np.zeros(0))
+        assert v.stable is want, (rule, order)
+
+
 def test_stability_reacts_to_rotation_jumps_across_the_euler_wrap():
     mon = ConvergenceMonitor(CFG, FilterConfig())
     var = np.full(6, 1e-6)
