@@ -93,13 +93,15 @@ def test_resampling_matches_the_float64_reference(device):
 def box_model_parts(tmp_path_factory):
     env = Environment(trimesh.creation.box(extents=(0.6, 0.6, 0.2),
                                            transform=trimesh.transformations.translation_matrix((0, 0, 0.1))), "box")
-    grid = build_sdf(env, SdfConfig(resolution=0.004, truncation=0.08, cache_dir=str(tmp_path_factory.mktemp("c"))))
+    grid = build_sdf(env, SdfConfig(resolution=0.004, truncation=0.08, cache_dir=str(tmp_path_factory.mktemp("c"))),
+                     DEVICES[0])  # the slim device wheel has no CPU compiler
     pts = trimesh.sample.sample_surface(trimesh.creation.box(extents=(0.04, 0.04, 0.04)), 100,
                                         seed=np.random.default_rng(0))[0]
     return grid, EndEffectorCloud.from_points(pts)
 
 
-def test_progressive_correction_avoids_collapse(box_model_parts):
+@pytest.mark.parametrize("device", DEVICES)
+def test_progressive_correction_avoids_collapse(box_model_parts, device):
     grid, cloud = box_model_parts
     truth = se3.IDENTITY
     # a small cube touching the top (z = 0.2) at 8 places, reported with joint-free poses
@@ -107,7 +109,7 @@ def test_progressive_correction_avoids_collapse(box_model_parts):
     contact = np.ones(len(G), dtype=int)
     results = {}
     for frac in (0.0, 0.05):
-        model = FilterModel(grid, cloud, FilterConfig(particles=5000, min_ess_fraction=frac), "cpu")
+        model = FilterModel(grid, cloud, FilterConfig(particles=5000, min_ess_fraction=frac), device)
         pf = ParticleFilter(model, seed=3)
         pf.initialize(truth, 0.05, 0.05)
         res = pf.step(G, contact, 1e-4, 1e-4)
