@@ -82,8 +82,9 @@ def test_calibrate_user_mesh_with_true_pose(tmp_path):
     desk = trimesh.boolean.union([top, side], engine="manifold")
     path = tmp_path / "desk.stl"
     desk.export(path)
+    # a third of the particles: the default size is what the table's end-to-end test runs
     out = selfcal("calibrate", "--object", str(path), "--true-pose", "-0.65", "0.05", "0.75", "0", "0", "0.1",
-                  "--seed", "2", "--out", str(tmp_path / "run"))
+                  "--seed", "2", "--set", "filter.particles=30000", "--out", str(tmp_path / "run"))
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     result = json.loads((tmp_path / "run" / "result.json").read_text())
     assert result["converged"] is True
