@@ -6,7 +6,8 @@ resample + estimate, one table.
 
 step = `ParticleFilter.step` with the default FilterConfig (progressive correction on: `stages`
 says how many weight evaluations it needed), median of --repeat after a warm-up, synchronized;
-weights = `FilterModel.log_weights` alone; stats = step minus weights x stages (motion model,
+weights = `FilterModel.log_weights` alone, anchored at the set's centre as the step's first stage
+is (no anchor: without the anchor's pruning); stats = step minus weights x stages (motion model,
 tempering, moments, covariance, resampling). The check runs one stage without motion noise and
 compares with float64 numpy: the log-weights on a subsample (|dlogw|) and the estimate from the
 device's weights (|dt| in m, |dR| in rad). numpy64 = the same step in float64 numpy (weights on a
@@ -47,6 +48,25 @@ def median_time(fn, device, repeat):
     return float(np.median(times))
 
 
+def profile(fn, device):
+    """GPU time of each kernel and copy in one call of fn (warp's activity timing), against its wall time."""
+    fn()
+    wp.synchronize_device(device)
+    t = time.perf_counter()
+    wp.timing_begin(cuda_filter=wp.TIMING_ALL)
+    fn()
+    results = wp.timing_end()
+    wall = time.perf_counter() - t
+    by_name: dict[str, list[float]] = {}
+    for r in results:
+        by_name.setdefault(r.name, []).append(r.elapsed)
+    rows = sorted(by_name.items(), key=lambda kv: -sum(kv[1]))
+    gpu = sum(sum(v) for v in by_name.values())
+    print(f"    profile: wall {wall * 1e3:.2f} ms, GPU busy {gpu:.2f} ms over {len(results)} activities")
+    for name, ms in rows:
+        print(f"      {sum(ms):8.3f} ms  x{len(ms):<3d} {name}")
+
+
 def numpy_stats(X, logl):
     """Normalize, estimate and resample in float64 numpy (the reference of the stats stages)."""
     w = np.exp(logl - logl.max())
@@ -67,6 +87,7 @@ def main() -> None:
     ap.add_argument("--spread", default="0.005,0.15", help="particle spread (m and rad per axis)")
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--numpy-sample", type=int, default=300, help="particles the numpy weights evaluate")
+    ap.add_argument("--profile", action="store_true", help="after each row, the GPU time of every kernel of one step")
     a = ap.parse_args()
     wp.init()
     grid = box_grid()
@@ -75,8 +96,9 @@ def main() -> None:
     print(f"device {a.device} ({wp.get_device(a.device).name}); warp {wp.config.version}; "
           f"table-top SDF {grid.shape} at {grid.resolution * 1e3:.0f} mm")
     print(f"| {'M':>8} | {'L':>5} | {'J':>3} | {'spread':>6} | {'step ms':>9} | {'stages':>6} | {'weights ms':>10} | "
-          f"{'stats ms':>8} | {'numpy64 s':>9} | {'max dlogw':>9} | {'d est m':>8} | {'d est rad':>9} |")
-    print("|" + "|".join("-" * (w + 2) for w in (8, 5, 3, 6, 9, 6, 10, 8, 9, 9, 8, 9)) + "|")
+          f"{'no anchor ms':>12} | {'stats ms':>8} | {'numpy64 s':>9} | {'max dlogw':>9} | {'d est m':>8} | "
+          f"{'d est rad':>9} |")
+    print("|" + "|".join("-" * (w + 2) for w in (8, 5, 3, 6, 9, 6, 10, 12, 8, 9, 9, 8, 9)) + "|")
     for L in map(int, a.points.split(",")):
         cloud = hand_cloud(L)
         for J in map(int, a.events.split(",")):
@@ -93,11 +115,14 @@ def main() -> None:
                     stages = []
 
                     def step():
-                        pf.particles = parts
+                        pf.particles, pf.estimate = parts, T_true  # the last estimate: the set's centre
                         stages.append(pf.step(G, contact, 0.002, 0.002).stages)
 
                     t_step = median_time(step, a.device, a.repeat)
-                    t_w = median_time(lambda: model.log_weights(parts, G, contact), a.device, a.repeat)
+                    t_w = median_time(lambda: model.log_weights(parts, G, contact, T_true), a.device, a.repeat)
+                    t_w0 = median_time(lambda: model.log_weights(parts, G, contact), a.device, a.repeat)
+                    if a.profile:
+                        profile(step, a.device)
                     n_st = int(np.median(stages))
                     # the check: one stage, no motion noise, against float64 numpy
                     one = ParticleFilter(FilterModel(grid, cloud, FilterConfig(particles=M, min_ess_fraction=0.0),
@@ -118,8 +143,8 @@ def main() -> None:
                     dt = float(np.linalg.norm(est[:3] - ref_mean[:3]))
                     dr = float(se3.geodesic_angle(est[3:], ref_mean[3:]))
                     print(f"| {M:>8} | {L:>5} | {J:>3} | {spread:>6.3f} | {t_step * 1e3:>9.2f} | {n_st:>6} | "
-                          f"{t_w * 1e3:>10.2f} | {(t_step - n_st * t_w) * 1e3:>8.2f} | {t_np:>9.2f} | {dlogw:>9.1e} | "
-                          f"{dt:>8.1e} | {dr:>9.1e} |", flush=True)
+                          f"{t_w * 1e3:>10.2f} | {t_w0 * 1e3:>12.2f} | {(t_step - n_st * t_w) * 1e3:>8.2f} | "
+                          f"{t_np:>9.2f} | {dlogw:>9.1e} | {dt:>8.1e} | {dr:>9.1e} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -3,9 +3,9 @@
 Stages, one kernel each: `perturb_particles` (motion model), `event_distances` (d^{m,j} of
 Eq. hypo_dist, exact over all L points), `event_log_likelihood` (the log of one factor of
 Eq. weight, with culling), `sum_log_weights` (product over the action's events), then the
-weighted set's statistics without leaving the device: `chunk_max`, `tempering_sums` (ESS of
+weighted set's statistics without leaving the device: `array_max`, `tempering_sums` (ESS of
 candidate exponents), `moment_sums` (weights, mean translation, quaternion scatter),
-`tangent_sums` (6-vectors about the mean), `weight_cdf` and `systematic_resample`. Each reduction
+`tangent_sums` (6-vectors about the mean), `chunk_offsets`, `weight_cdf` and `systematic_resample`. Each reduction
 kernel gives one float64 partial per chunk of `REDUCE_CHUNK` particles, in a fixed order: the
 sums are the same on every run and on every device ordering (no atomics).
 
@@ -16,9 +16,12 @@ and every node value is within sqrt(3) Delta of the true distance. So the SDF at
 cluster of radius r bounds the minimum over the cluster, and a cluster that cannot go below the
 running minimum is skipped: branch and bound, the same minimum as the full loop. With the centre
 outside the grid (where Phi~ is extended by the distance to the grid) the bound is
-min((1 + sqrt(3)) r, 2 r + 2 sqrt(3) Delta). Only a contact event whose whole-hand lower bound
-exceeds `far_contact` is not evaluated exactly: it gets the likelihood of its bound, an upper bound
-of a weight that is already below e^-32.
+min((1 + sqrt(3)) r, 2 r + 2 sqrt(3) Delta). The same bound taken about where an anchor pose (the
+last estimate) puts the cluster's centre, with r grown by how far the particle moves the hand from
+there (`anchor_offset`), needs no sample of its own: one sample per (event, cluster) serves all
+particles, and a converged set skips most clusters without touching the grid. Only a contact
+event whose whole-hand lower bound exceeds `far_contact` is not evaluated exactly: it gets the
+likelihood of its bound, an upper bound of a weight that is already below e^-32.
 """
 
 from __future__ import annotations
@@ -30,8 +33,11 @@ import warp as wp
 
 __all__ = [
     "REDUCE_CHUNK",
+    "Anchor",
+    "anchor_samples",
     "SdfField",
-    "chunk_max",
+    "array_max",
+    "chunk_offsets",
     "compute_sdf_grid",
     "event_distances",
     "event_log_likelihood",
@@ -77,6 +83,16 @@ class CloudArrays:
     cluster_radius: wp.array(dtype=wp.float32)
     center: wp.vec3  # bounding sphere of all points
     radius: float
+
+
+@wp.struct
+class Anchor:
+    """One pose near all particles (the last estimate) and, per event j and cluster c, Phi~ at
+    the cluster's centre under it: bounds that prune clusters without sampling the SDF."""
+
+    T_world_base: wp.transform
+    phi: wp.array2d(dtype=wp.vec2)  # (J, K) sdf_sample at T_world_base Gamma_j c_c
+    enabled: int  # 0: no anchor (phi is a placeholder)
 
 
 @wp.struct
@@ -184,27 +200,66 @@ def cluster_lower_bound(sdf: SdfField, T_world_ee: wp.transform, cloud: CloudArr
 
 
 @wp.func
-def ee_min_distance_culled(sdf: SdfField, T_world_ee: wp.transform, cloud: CloudArrays, stop_below: float) -> float:
+def anchor_offset(T_world_base: wp.transform, anchor: Anchor, T_base_ee: wp.transform, cloud: CloudArrays) -> float:
+    """An upper bound of how far any point of the hand lies from where the anchor puts it: the
+    hand's centre o moves by |T o - T_a o|, and a point u from it by |(R - R_a) u| <= 2 sin(theta / 2) |u|
+    (theta: the angle between the rotations, sin(theta / 2) the vector part of q_a^-1 q)."""
+    o = wp.transform_point(T_base_ee, cloud.center)
+    shift = wp.length(wp.transform_point(T_world_base, o) - wp.transform_point(anchor.T_world_base, o))
+    q = wp.quat_inverse(wp.transform_get_rotation(anchor.T_world_base)) * wp.transform_get_rotation(T_world_base)
+    return shift + 2.0 * wp.length(wp.vec3(q[0], q[1], q[2])) * cloud.radius + 1.0e-6
+
+
+@wp.func
+def anchored_lower_bound(sdf: SdfField, anchor: Anchor, j: int, c: int, offset: float, cloud: CloudArrays) -> float:
+    """Phi~ over cluster c is at least Phi~ at its centre under the anchor, less B(offset + radius);
+    no SDF sample."""
+    s = anchor.phi[j, c]
+    return s[0] - radius_bound(sdf, offset + cloud.cluster_radius[c], s[1])
+
+
+# Below this anchor offset the anchor's bounds pick the first cluster; beyond it they are too
+# loose to, and the particle's own bound at each cluster centre does.
+ANCHOR_FIRST = 0.01  # m
+
+
+@wp.func
+def ee_min_distance_culled(sdf: SdfField, T_world_base: wp.transform, T_base_ee: wp.transform, cloud: CloudArrays,
+                           anchor: Anchor, j: int, stop_below: float) -> float:
     """The same minimum as `ee_min_distance` by branch and bound over the clusters, or any value
-    below `stop_below` as soon as one is found (all the no-contact rule needs to know)."""
+    below `stop_below` as soon as one is found (all the no-contact rule needs to know). A cluster
+    is skipped when the anchor's bound (free) or else its own centre's (one sample) cannot go
+    below the running minimum."""
+    T = T_world_base * T_base_ee
     k = cloud.cluster_start.shape[0]
+    offset = float(1.0e9)
+    if anchor.enabled != 0:
+        offset = anchor_offset(T_world_base, anchor, T_base_ee, cloud)
     # Most promising cluster first, so that the running minimum prunes the rest.
     first = int(0)
     first_lb = float(1.0e9)
     for c in range(k):
-        lb = cluster_lower_bound(sdf, T_world_ee, cloud, c)
+        lb = float(0.0)
+        if offset < ANCHOR_FIRST:
+            lb = anchored_lower_bound(sdf, anchor, j, c, offset, cloud)
+        else:
+            lb = cluster_lower_bound(sdf, T, cloud, c)
         if lb < first_lb:
             first_lb = lb
             first = c
-    best = cluster_min(sdf, T_world_ee, cloud, first, float(1.0e9))
+    best = cluster_min(sdf, T, cloud, first, float(1.0e9))
     if best < stop_below:
         return best
     for c in range(k):
         if c != first:
-            if cluster_lower_bound(sdf, T_world_ee, cloud, c) < best:
-                best = cluster_min(sdf, T_world_ee, cloud, c, best)
-                if best < stop_below:
-                    return best
+            skip = False
+            if anchor.enabled != 0:  # (warp evaluates both sides of an `or`: phi is not read without an anchor)
+                skip = anchored_lower_bound(sdf, anchor, j, c, offset, cloud) >= best
+            if not skip:
+                if cluster_lower_bound(sdf, T, cloud, c) < best:
+                    best = cluster_min(sdf, T, cloud, c, best)
+                    if best < stop_below:
+                        return best
     return best
 
 
@@ -243,10 +298,13 @@ def event_log_likelihood(
     sdf: SdfField,
     cloud: CloudArrays,
     params: LikelihoodParams,
+    anchor: Anchor,
     m_offset: int,  # this launch covers particles m_offset .. m_offset + dim[0]
     out: wp.array2d(dtype=wp.float32),  # (M, J) log-likelihood of event j for particle m
 ):
-    tm, j = wp.tid()
+    # launched over (J, M): the threads of a warp take one event for 32 particles, the same branch
+    # (contact or not) and, once the particles are close, the same clusters and grid bricks
+    j, tm = wp.tid()
     m = tm + m_offset
     T = particles[m] * T_base_ee[j]
     c = contact[j]
@@ -259,12 +317,26 @@ def event_log_likelihood(
         if lower > params.far_contact:
             out[m, j] = contact_log_likelihood(lower, params)
         else:
-            out[m, j] = contact_log_likelihood(ee_min_distance_culled(sdf, T, cloud, -1.0e9), params)
+            d = ee_min_distance_culled(sdf, particles[m], T_base_ee[j], cloud, anchor, j, -1.0e9)
+            out[m, j] = contact_log_likelihood(d, params)
         return
     if lower >= -params.delta_p:
         out[m, j] = 0.0  # no point of the hand can be deeper than delta_p
         return
-    out[m, j] = event_ll_from_distance(ee_min_distance_culled(sdf, T, cloud, -params.delta_p), c, params)
+    d = ee_min_distance_culled(sdf, particles[m], T_base_ee[j], cloud, anchor, j, -params.delta_p)
+    out[m, j] = event_ll_from_distance(d, c, params)
+
+
+@wp.kernel
+def anchor_samples(
+    anchor_T_world_base: wp.transform,
+    T_base_ee: wp.array(dtype=wp.transform),
+    sdf: SdfField,
+    cloud: CloudArrays,
+    out: wp.array2d(dtype=wp.vec2),  # (J, K) Anchor.phi
+):
+    j, c = wp.tid()
+    out[j, c] = sdf_sample(sdf, wp.transform_point(anchor_T_world_base * T_base_ee[j], cloud.cluster_center[c]))
 
 
 @wp.kernel
@@ -292,19 +364,16 @@ def tempered_weight(logl: float, lmax: float, lam: wp.float64) -> wp.float64:
 
 
 @wp.kernel
-def chunk_max(x: wp.array(dtype=wp.float32), chunk: int, out: wp.array(dtype=wp.float32)):
-    c = wp.tid()
-    r = chunk_range(c, chunk, x.shape[0])
-    best = float(-3.0e38)
-    for i in range(r[0], r[1]):
-        best = wp.max(best, x[i])
-    out[c] = best
+def array_max(x: wp.array(dtype=wp.float32), out: wp.array(dtype=wp.float32)):
+    """out[0] = max(out[0], max x): stays on the device for the kernels that shift by it (a max
+    is exact in any order)."""
+    wp.atomic_max(out, 0, x[wp.tid()])
 
 
 @wp.kernel
 def tempering_sums(
     logl: wp.array(dtype=wp.float32),  # (M,) log-likelihood of the action
-    lmax: float,
+    lmax: wp.array(dtype=wp.float32),  # (1,) max log l (array_max)
     lambdas: wp.array(dtype=wp.float64),  # (K,) candidate exponents
     chunk: int,
     out: wp.array2d(dtype=wp.float64),  # (chunks, 2K): sum w (first K), sum w^2 with w = exp(lambda_k (logl - lmax))
@@ -314,7 +383,7 @@ def tempering_sums(
     s1 = wp.float64(0.0)
     s2 = wp.float64(0.0)
     for i in range(r[0], r[1]):
-        w = tempered_weight(logl[i], lmax, lambdas[k])
+        w = tempered_weight(logl[i], lmax[0], lambdas[k])
         s1 += w
         s2 += w * w
     out[c, k] = s1
@@ -329,7 +398,7 @@ mat66d = wp.types.matrix(shape=(6, 6), dtype=wp.float64)
 def moment_sums(
     particles: wp.array(dtype=wp.transform),
     logl: wp.array(dtype=wp.float32),
-    lmax: float,
+    lmax: wp.array(dtype=wp.float32),  # (1,) max log l (array_max)
     lam: wp.float64,
     chunk: int,
     out: wp.array2d(dtype=wp.float64),  # (chunks, 21): sum w, sum w^2, sum w t (3, m), sum w q q^T (16)
@@ -340,7 +409,7 @@ def moment_sums(
     st = wp.vec3d()
     sq = wp.mat44d()
     for i in range(r[0], r[1]):
-        w = tempered_weight(logl[i], lmax, lam)
+        w = tempered_weight(logl[i], lmax[0], lam)
         t = wp.transform_get_translation(particles[i])
         q = wp.transform_get_rotation(particles[i])
         qd = wp.vec4d(wp.float64(q[0]), wp.float64(q[1]), wp.float64(q[2]), wp.float64(q[3]))
@@ -373,7 +442,7 @@ def rpy_from_quat(q: wp.quat) -> wp.vec3:
 def tangent_sums(
     particles: wp.array(dtype=wp.transform),
     logl: wp.array(dtype=wp.float32),
-    lmax: float,
+    lmax: wp.array(dtype=wp.float32),  # (1,) max log l (array_max)
     lam: wp.float64,
     T_mean_inv: wp.transform,  # the inverse of the weighted mean pose
     chunk: int,
@@ -384,7 +453,7 @@ def tangent_sums(
     sv = vec6d()
     svv = mat66d()
     for i in range(r[0], r[1]):
-        w = tempered_weight(logl[i], lmax, lam)
+        w = tempered_weight(logl[i], lmax[0], lam)
         rel = T_mean_inv * particles[i]
         t = wp.transform_get_translation(rel)
         e = rpy_from_quat(wp.transform_get_rotation(rel))
@@ -399,9 +468,18 @@ def tangent_sums(
 
 
 @wp.kernel
+def chunk_offsets(sums: wp.array2d(dtype=wp.float64), out: wp.array(dtype=wp.float64)):
+    """out[c] = sum of sums[:c, 0] (one thread: the chunks' exclusive running sum, in order)."""
+    s = wp.float64(0.0)
+    for c in range(sums.shape[0]):
+        out[c] = s
+        s += sums[c, 0]
+
+
+@wp.kernel
 def weight_cdf(
     logl: wp.array(dtype=wp.float32),
-    lmax: float,
+    lmax: wp.array(dtype=wp.float32),  # (1,) max log l (array_max)
     lam: wp.float64,
     chunk_offset: wp.array(dtype=wp.float64),  # (chunks,) sum of the weights of the chunks before
     chunk: int,
@@ -411,7 +489,7 @@ def weight_cdf(
     r = chunk_range(c, chunk, logl.shape[0])
     s = chunk_offset[c]
     for i in range(r[0], r[1]):
-        s += tempered_weight(logl[i], lmax, lam)
+        s += tempered_weight(logl[i], lmax[0], lam)
         out[i] = s
 
 

@@ -103,24 +103,36 @@ class FilterModel:
                               self.cloud_arrays, out], device=self.device)
         return out.numpy().astype(np.float64)
 
-    def log_likelihoods(self, particles: wp.array, T_base_ee: np.ndarray, contact: np.ndarray) -> wp.array:
-        """(M, J) float32 log-factors of Eq. weight, on the device."""
+    def log_likelihoods(self, particles: wp.array, T_base_ee: np.ndarray, contact: np.ndarray,
+                        anchor: np.ndarray | None = None) -> wp.array:
+        """(M, J) float32 log-factors of Eq. weight, on the device. anchor: a T_world_base (7,)
+        near the particles (the last estimate) whose SDF samples prune clusters for all of them;
+        the result is the same with or without it, only faster where the particles are close."""
         m, j = particles.shape[0], len(contact)
         out = wp.empty((m, j), dtype=wp.float32, device=self.device)
         gam = _transforms(T_base_ee, self.device)
         con = wp.array(np.asarray(contact, dtype=np.int32), dtype=wp.int32, device=self.device)
+        a = kernels.Anchor()
+        a.enabled = 0 if anchor is None or not self.config.cull else 1
+        a.T_world_base = wp.transform(*np.split(np.asarray(anchor if a.enabled else se3.IDENTITY, np.float32), [3]))
+        k = len(self.cloud.cluster_start) if a.enabled else 1
+        a.phi = wp.zeros((max(j, 1), k), dtype=wp.vec2, device=self.device)
+        if a.enabled and j:
+            wp.launch(kernels.anchor_samples, dim=(j, k), inputs=[a.T_world_base, gam, self.sdf, self.cloud_arrays,
+                                                                  a.phi], device=self.device)
 
-        def launch(a: int, b: int):
-            wp.launch(kernels.event_log_likelihood, dim=(b - a, j),
-                      inputs=[particles, gam, con, self.sdf, self.cloud_arrays, self.params, a, out],
+        def launch(i0: int, i1: int):
+            wp.launch(kernels.event_log_likelihood, dim=(j, i1 - i0),
+                      inputs=[particles, gam, con, self.sdf, self.cloud_arrays, self.params, a, i0, out],
                       device=self.device)
 
         kernels.run_split(launch, m, self.device, self.config.threads)
         return out
 
-    def log_weights(self, particles: wp.array, T_base_ee: np.ndarray, contact: np.ndarray) -> wp.array:
-        """sum_j log-factors per particle, (M,) float32, on the device."""
-        ll = self.log_likelihoods(particles, T_base_ee, contact)
+    def log_weights(self, particles: wp.array, T_base_ee: np.ndarray, contact: np.ndarray,
+                    anchor: np.ndarray | None = None) -> wp.array:
+        """sum_j log-factors per particle, (M,) float32, on the device (anchor: as log_likelihoods)."""
+        ll = self.log_likelihoods(particles, T_base_ee, contact, anchor)
         out = wp.empty(particles.shape[0], dtype=wp.float32, device=self.device)
         wp.launch(kernels.sum_log_weights, dim=particles.shape[0], inputs=[ll, 0, out], device=self.device)
         return out
@@ -157,23 +169,31 @@ class WeightedSet:
         # GPU: many short chunks keep the device busy; CPU (one thread per launch): few long ones
         self.chunk = 1024 if wp.get_device(device).is_cpu else 64
         self.chunks = (self.m + self.chunk - 1) // self.chunk
-        part = wp.empty(self.chunks, dtype=wp.float32, device=device)
-        wp.launch(kernels.chunk_max, dim=self.chunks, inputs=[logl, self.chunk, part], device=device)
-        self.lmax = float(part.numpy().max())
+        self._lmax = wp.full(1, -3.0e38, dtype=wp.float32, device=device)
+        wp.launch(kernels.array_max, dim=self.m, inputs=[logl, self._lmax], device=device)
         self.lam = 1.0
-        self._moments: np.ndarray | None = None
+        self._moments: wp.array | None = None  # (chunks, 21) on the device
+        self._moments_host: np.ndarray | None = None
+
+    @property
+    def lmax(self) -> float:
+        """max_m log l_m (read from the device)."""
+        return float(self._lmax.numpy()[0])
 
     def _tempering_ess(self, lambdas: np.ndarray) -> np.ndarray:
         lam = wp.array(lambdas, dtype=wp.float64, device=self.device)
         out = wp.empty((self.chunks, 2 * len(lambdas)), dtype=wp.float64, device=self.device)
         wp.launch(kernels.tempering_sums, dim=(self.chunks, len(lambdas)),
-                  inputs=[self.logl, self.lmax, lam, self.chunk, out], device=self.device)
+                  inputs=[self.logl, self._lmax, lam, self.chunk, out], device=self.device)
         s = out.numpy().sum(axis=0)
         return s[: len(lambdas)] ** 2 / s[len(lambdas):]
 
     def temper(self, remaining: float, min_ess: float) -> float:
         """Set and return the largest lambda <= remaining (to remaining / 1024) whose weights
         keep ESS >= min_ess; at least 1e-3 remaining."""
+        self.set_exponent(remaining)
+        if self.ess >= min_ess:  # the usual case once the particles are near: no search
+            return self.lam
         lo, hi = 0.0, remaining
         for _ in range(2):
             grid = lo + (hi - lo) * np.arange(1, self.TEMPERING_GRID + 1) / self.TEMPERING_GRID
@@ -188,21 +208,24 @@ class WeightedSet:
         return self.lam
 
     def set_exponent(self, lam: float) -> None:
-        self.lam, self._moments = float(lam), None
+        if float(lam) != self.lam or self._moments is None:
+            self.lam, self._moments, self._moments_host = float(lam), None, None
 
-    def _launch_sums(self, kernel, width: int, extra: list) -> np.ndarray:
+    def _launch_sums(self, kernel, width: int, extra: list) -> wp.array:
         out = wp.empty((self.chunks, width), dtype=wp.float64, device=self.device)
         wp.launch(kernel, dim=self.chunks,
-                  inputs=[self.particles, self.logl, self.lmax, wp.float64(self.lam), *extra, self.chunk, out],
+                  inputs=[self.particles, self.logl, self._lmax, wp.float64(self.lam), *extra, self.chunk, out],
                   device=self.device)
-        return out.numpy()
+        return out
 
     @property
     def moments(self) -> np.ndarray:
         """(chunks, 21) partial sums of w, w^2, w t, w q q^T (kernels.moment_sums)."""
-        if self._moments is None:
-            self._moments = self._launch_sums(kernels.moment_sums, 21, [])
-        return self._moments
+        if self._moments_host is None:
+            if self._moments is None:
+                self._moments = self._launch_sums(kernels.moment_sums, 21, [])
+            self._moments_host = self._moments.numpy()
+        return self._moments_host
 
     @property
     def ess(self) -> float:
@@ -220,18 +243,20 @@ class WeightedSet:
     def covariance(self, mean: np.ndarray) -> np.ndarray:
         """(6, 6) weighted covariance of the 6-vectors about `mean` (m, rad), as se3.tangent_covariance."""
         inv = se3.inverse(mean).astype(np.float32)
-        s = self._launch_sums(kernels.tangent_sums, 42, [wp.transform(inv[:3], inv[3:])]).sum(axis=0)
+        s = self._launch_sums(kernels.tangent_sums, 42, [wp.transform(inv[:3], inv[3:])]).numpy().sum(axis=0)
         total = self.moments[:, 0].sum()
         ev = s[:6] / total
         return s[6:].reshape(6, 6) / total - np.outer(ev, ev)
 
     def resample(self, rng: np.random.Generator) -> wp.array:
         """M particles by low-variance resampling (one uniform draw from rng)."""
-        w = self.moments[:, 0]
-        offsets = wp.array(np.concatenate([[0.0], np.cumsum(w)[:-1]]), dtype=wp.float64, device=self.device)
+        if self._moments is None:
+            self._moments = self._launch_sums(kernels.moment_sums, 21, [])
+        offsets = wp.empty(self.chunks, dtype=wp.float64, device=self.device)
+        wp.launch(kernels.chunk_offsets, dim=1, inputs=[self._moments, offsets], device=self.device)
         cdf = wp.empty(self.m, dtype=wp.float64, device=self.device)
         wp.launch(kernels.weight_cdf, dim=self.chunks,
-                  inputs=[self.logl, self.lmax, wp.float64(self.lam), offsets, self.chunk, cdf], device=self.device)
+                  inputs=[self.logl, self._lmax, wp.float64(self.lam), offsets, self.chunk, cdf], device=self.device)
         out = wp.empty_like(self.particles)
         wp.launch(kernels.systematic_resample, dim=self.m,
                   inputs=[self.particles, cdf, wp.float64(rng.uniform()), out], device=self.device)
@@ -246,6 +271,7 @@ class ParticleFilter:
         self.device = model.device
         self.rng = np.random.default_rng(seed)
         self.particles: wp.array | None = None
+        self.estimate: np.ndarray | None = None  # the last step's, or the initial guess: the weights' anchor
         self.iteration = 0
         m = model.config.particles
         # Regularized-PF kernel bandwidth (Musso et al. 2001) for d = 6: h = A M^(-1/(d+4)).
@@ -256,6 +282,7 @@ class ParticleFilter:
         m = self.model.config.particles
         u = self.rng.uniform(-1.0, 1.0, size=(m, 6)) * np.array([half_width_trans] * 3 + [half_width_rot] * 3)
         self.set_particles(se3.compose(np.asarray(T_world_base_guess), se3.pose_from_xyz_rpy(u)))
+        self.estimate = np.asarray(T_world_base_guess, dtype=np.float64)
         self.iteration = 0
 
     def set_particles(self, T_world_base: np.ndarray) -> None:
@@ -285,10 +312,10 @@ class ParticleFilter:
         particles = self._perturb(self.particles, sigma_trans, sigma_rot)
         contact = np.asarray(contact, dtype=np.int32).reshape(-1)
         m = particles.shape[0]
-        remaining, stages = 1.0, 0
+        remaining, stages, anchor = 1.0, 0, self.estimate
         while True:
             stages += 1
-            logl = (self.model.log_weights(particles, T_base_ee, contact) if len(contact)
+            logl = (self.model.log_weights(particles, T_base_ee, contact, anchor) if len(contact)
                     else wp.zeros(m, dtype=wp.float32, device=self.device))
             ws = WeightedSet(particles, logl, self.device)
             if stages >= cfg.max_stages or cfg.min_ess_fraction <= 0.0:
@@ -298,12 +325,13 @@ class ParticleFilter:
             remaining -= ws.lam
             if remaining <= 1e-9:
                 break
-            std = np.sqrt(np.diag(ws.covariance(ws.mean())))
+            anchor = ws.mean()
+            std = np.sqrt(np.diag(ws.covariance(anchor)))
             particles = self._perturb(ws.resample(self.rng), self.bandwidth * std[:3].mean(),
                                       self.bandwidth * std[3:].mean())
         estimate = ws.mean()
         covariance = ws.covariance(estimate)
-        self.particles = ws.resample(self.rng)
+        self.particles, self.estimate = ws.resample(self.rng), estimate
         return StepResult(estimate, covariance, ws.ess, ws.lam * ws.lmax, stages)
 
 

@@ -121,9 +121,9 @@ def test_kernel_samples_the_sparse_grid_as_the_float64_reference(device):
     np.testing.assert_allclose(got, grid.sample(p), atol=2e-6)
 
 
-def random_particles(rng, m, spread=0.05):
+def random_particles(rng, m, spread=0.05, rot=0.1):
     center = se3.pose_from_xyz_rpy([0.0, 0.0, 0.0, 0, 0, 0])
-    d = rng.normal(size=(m, 6)) * [spread, spread, spread, 0.1, 0.1, 0.1]
+    d = rng.normal(size=(m, 6)) * [spread, spread, spread, rot, rot, rot]
     return se3.compose(center, se3.pose_from_xyz_rpy(d))
 
 
@@ -155,8 +155,9 @@ def reference_log_likelihood(d, contact, cfg):
 
 
 @pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("cull", [False, True])
-def test_log_likelihood_matches_reference(device, cull, box_grid, cloud):
+@pytest.mark.parametrize("cull,anchor", [(False, None), (True, None), (True, [0.01, -0.01, 0.0, 0.02, 0, 0.01]),
+                                         (True, [0.3, 0.2, -0.1, 0.5, 0, 0])])
+def test_log_likelihood_matches_reference(device, cull, anchor, box_grid, cloud):
     rng = np.random.default_rng(2)
     X, G = random_particles(rng, 400), random_events(rng, 9)
     contact = rng.integers(0, 2, size=9)
@@ -164,7 +165,8 @@ def test_log_likelihood_matches_reference(device, cull, box_grid, cloud):
     cfg = FilterConfig(particles=400, cull=cull, delta_p=0.003)
     model = FilterModel(box_grid, cloud, cfg, device)
     parts = _transforms_device(X, device)
-    got = model.log_likelihoods(parts, G, contact).numpy().astype(np.float64)
+    anchor = None if anchor is None else se3.pose_from_xyz_rpy(anchor)  # near the particles, or far from them
+    got = model.log_likelihoods(parts, G, contact, anchor).numpy().astype(np.float64)
     d = reference_distances(box_grid, cloud, X, G)
     want = reference_log_likelihood(d, contact, cfg)
     if not cull:
@@ -200,6 +202,25 @@ def test_culled_kernel_is_exact_on_near_surface_events(device, box_grid, cloud):
     got = model.log_likelihoods(_transforms_device(X, device), G, contact).numpy()
     want = reference_log_likelihood(reference_distances(box_grid, cloud, X, G), contact, cfg)
     np.testing.assert_allclose(got, want, atol=2e-3)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_anchor_prunes_without_changing_a_bit(device, box_grid, cloud):
+    """Converged particles (4 mm, 5 mrad) and an anchor among them: the clusters the anchor's bounds
+    skip could not hold the minimum, so every log-likelihood is bit for bit the unanchored one."""
+    rng = np.random.default_rng(6)
+    X = random_particles(rng, 2000, spread=0.004, rot=0.005)
+    # hands at or just above the top (z = 0.2), some touching
+    offsets = rng.uniform(-0.1, 0.1, (6, 4)) * [1, 1, 0.05, 1]
+    G = se3.pose_from_xyz_rpy([[x, y, 0.2 + z, 0, 0, yaw] for x, y, z, yaw in offsets])
+    contact = np.array([1, 1, 0, 1, 0, 1])
+    model = FilterModel(box_grid, cloud, FilterConfig(particles=2000), device)
+    parts = _transforms_device(X, device)
+    plain = model.log_likelihoods(parts, G, contact).numpy()
+    for anchor in (X[0], se3.IDENTITY, se3.pose_from_xyz_rpy([0.006, 0, -0.004, 0, 0.004, 0])):
+        np.testing.assert_array_equal(model.log_likelihoods(parts, G, contact, anchor).numpy(), plain)
+    want = reference_log_likelihood(reference_distances(box_grid, cloud, X, G), contact, FilterConfig())
+    np.testing.assert_allclose(plain, want, atol=2e-3)
 
 
 @pytest.mark.parametrize("device", DEVICES)
