@@ -364,6 +364,7 @@ class ActionSelector:
         # one estimate only, and remembered it starved a run (shelf, 47 actions of the same few
         # touches with 1-3 mm predicted spread while reachable ones had 7-14 mm)
         self.failures = np.zeros(len(candidates.r), dtype=np.int32)
+        self._slides: np.ndarray | None = None  # (D, 3) slide_direction of every candidate, world frame
 
     def sparsity(self, idx: np.ndarray) -> np.ndarray:
         if not self.previous_normals:
@@ -372,66 +373,86 @@ class ActionSelector:
         return np.arccos(cos).min(axis=1)
 
     def slide_direction(self, i: int) -> np.ndarray:
-        """Towards the segment's centre, within the tangent plane: long slides, ending at an edge."""
+        """Towards the segment's centre, within the tangent plane: long slides, ending at an edge
+        (from the centre itself, along a fixed tangent)."""
         n = self.c.n[i]
         v = self.c.segment_centroid[self.c.segment[i]] - self.c.r[i]
         v -= (v @ n) * n
         if np.linalg.norm(v) < 0.01:
-            a = np.eye(3)[np.argmin(np.abs(n))]
-            v = np.cross(n, a)
-            v = v if self.rng.uniform() < 0.5 else -v
+            v = np.cross(n, np.eye(3)[np.argmin(np.abs(n))])
         return v / np.linalg.norm(v)
 
-    def contact_spread(self, T_world_base: np.ndarray, covariance: np.ndarray) -> np.ndarray:
-        """(D,) predicted std (m) of where each candidate's contact happens along its normal, for
-        particles X = X_hat (dt, Exp(dw)) with (dt, dw) ~ N(0, covariance): the robot's point
-        r_b lands at r_b + dt + dw x r_b, so the offset along n_b is n_b . dt + (r_b x n_b) . dw."""
+    def variance_reduction(self, T_world_base: np.ndarray, covariance: np.ndarray, sigma: float,
+                           scale: np.ndarray) -> np.ndarray:
+        """(D,) how much each candidate's slide is expected to shrink sum_i Var_i / scale_i^2 of the
+        estimate's 6-vector (the variances in units of what convergence asks for), linearized:
+        particles X = X_hat (dt, Exp(dw)) with (dt, dw) ~ N(0, covariance) put the robot's point
+        r_b at r_b + dt + dw x r_b, so an event there observes n_b . dt + (r_b x n_b) . dw with
+        noise sigma (m). The slide's events lie at r_b + s_k v_b (s_k = 0, event_spacing, ...,
+        max_slide along its direction v_b): Kalman update of the covariance with those K rows.
+        A slide that sweeps a lever across an uncertain rotation beats a touch at one place, and
+        what is already known well enough counts for little."""
+        r, n, v = self._base_frame(T_world_base)
+        s = np.arange(0.0, self.config.max_slide + 1e-9, self.config.event_spacing)
+        rk = r[:, None, :] + s[None, :, None] * v[:, None, :]  # (D, K, 3)
+        J = np.concatenate([np.broadcast_to(n[:, None, :], rk.shape), np.cross(rk, n[:, None, :])], axis=2)
+        P = J @ covariance  # (D, K, 6)
+        A = P @ J.transpose(0, 2, 1) + sigma**2 * np.eye(len(s))
+        # diag(Sigma J^T A^-1 J Sigma): the variance each axis loses
+        lost = np.einsum("dki,dki->di", P, np.linalg.solve(A, P))
+        return lost @ (1.0 / np.asarray(scale, dtype=float) ** 2)
+
+    def _base_frame(self, T_world_base: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Candidates' points, normals and slide directions in the base frame of T_world_base, (D, 3) each."""
+        if self._slides is None:
+            self._slides = np.stack([self.slide_direction(i) for i in range(len(self.c.r))])
         T_base_world = se3.inverse(T_world_base)
-        r = se3.transform_points(T_base_world, self.c.r)
-        n = se3.quat_rotate(T_base_world[3:], self.c.n)
-        J = np.concatenate([n, np.cross(r, n)], axis=1)
-        return np.sqrt(np.maximum(np.einsum("di,ij,dj->d", J, covariance, J), 0.0))
+        return (se3.transform_points(T_base_world, self.c.r), se3.quat_rotate(T_base_world[3:], self.c.n),
+                se3.quat_rotate(T_base_world[3:], self._slides))
 
     def select(self, feasible: Callable[[int, np.ndarray], object | None], allowed: np.ndarray | None = None,
-               spread: np.ndarray | None = None, max_tries: int = 400):
+               score: np.ndarray | None = None, max_tries: int = 400):
         """(candidate index, plan) of the next action; `feasible(i, slide_dir)` returns a plan
         or None; `allowed` (D,) bool masks out candidates known to be useless (out of reach);
-        `spread` (D,) is `contact_spread`, used by the "uncertainty" strategy.
+        `score` (D,) is `variance_reduction`, used by the "uncertainty" strategy.
 
-        Both strategies pick a segment, then try its candidates best first, moving to another
-        segment with probability switch_prob after each infeasible one. "sparsity" (the paper):
-        segments uniformly, candidates by normal sparsity. "uncertainty": segments with
-        probability proportional to their largest predicted contact spread, candidates by spread.
-        Raises RuntimeError if nothing feasible is found."""
+        "uncertainty": the candidates by score, best first. "sparsity" (the paper): a segment
+        uniformly at random, its candidates by normal sparsity, moving to another segment with
+        probability switch_prob after each infeasible one. Candidates that failed on the robot
+        twice come last. Raises RuntimeError if nothing feasible is found."""
         allowed = np.ones(len(self.c.r), dtype=bool) if allowed is None else np.asarray(allowed, dtype=bool)
-        by_spread = self.config.strategy == "uncertainty" and spread is not None
+        score = score if self.config.strategy == "uncertainty" else None
         self.tried = 0
-        # candidates that failed twice before come last
         for untried in (allowed & (self.failures < 2), allowed & (self.failures >= 2)):
-            while self.tried < max_tries:
-                open_segments = np.array([s for s in range(self.c.segments) if np.any(untried & (self.c.segment == s))])
-                if len(open_segments) == 0:
+            for i in self._order(untried, score):
+                if self.tried >= max_tries:
                     break
-                if by_spread:
-                    best = np.array([spread[untried & (self.c.segment == s)].max() for s in open_segments])
-                    p = best / best.sum() if best.sum() > 0 else None
-                    seg = open_segments[self.rng.choice(len(open_segments), p=p)]
-                else:
-                    seg = open_segments[self.rng.integers(len(open_segments))]
-                idx = np.nonzero(untried & (self.c.segment == seg))[0]
-                # ties and near-ties are broken at random: different places of a face get touched
-                key = spread[idx] * self.rng.uniform(0.8, 1.0, len(idx)) if by_spread else (
-                    np.round(self.sparsity(idx), 3) + 1e-4 * self.rng.uniform(size=len(idx)))
-                for i in idx[np.argsort(-key)]:
-                    self.tried += 1
-                    untried[i] = False
-                    plan = feasible(int(i), self.slide_direction(int(i)))
-                    if plan is not None:
-                        self.previous_normals.append(self.c.n[i])
-                        return int(i), plan
-                    if self.tried >= max_tries or self.rng.uniform() < self.config.switch_prob:
-                        break
+                self.tried += 1
+                plan = feasible(int(i), self.slide_direction(int(i)))
+                if plan is not None:
+                    self.previous_normals.append(self.c.n[i])
+                    return int(i), plan
         raise RuntimeError(f"no feasible contact candidate found after checking {self.tried}")
+
+    def _order(self, untried: np.ndarray, score: np.ndarray | None):
+        """The candidates of `untried` (D,) bool in the order `select` checks them; the generator
+        goes on past one only when it was infeasible."""
+        if score is not None:
+            idx = np.nonzero(untried)[0]
+            # near-ties are broken at random: different places of a face get touched
+            yield from idx[np.argsort(-score[idx] * self.rng.uniform(0.8, 1.0, len(idx)))]
+            return
+        untried = untried.copy()
+        while True:
+            open_segments = np.array([s for s in range(self.c.segments) if np.any(untried & (self.c.segment == s))])
+            if len(open_segments) == 0:
+                return
+            idx = np.nonzero(untried & (self.c.segment == open_segments[self.rng.integers(len(open_segments))]))[0]
+            for i in idx[np.argsort(-(np.round(self.sparsity(idx), 3) + 1e-4 * self.rng.uniform(size=len(idx))))]:
+                untried[i] = False
+                yield i
+                if self.rng.uniform() < self.config.switch_prob:
+                    break
 
     def report(self, candidate: int, status: str) -> None:
         """What the driver made of the candidate's action. One that was aborted or refused is not

@@ -192,9 +192,13 @@ class Planner:
 
         # candidates beyond the arm's reach from the estimated base are not worth an IK solve
         r_base = se3.transform_points(se3.inverse(est), c.r)
-        spread = None if covariance is None else self.selector.contact_spread(est, covariance)
+        score = None
+        if covariance is not None:
+            cv = s.config.convergence
+            score = self.selector.variance_reduction(est, covariance, s.config.filter.sigma_p,
+                                                     np.array([cv.theta_std_trans] * 3 + [cv.theta_std_rot] * 3))
         return self.selector.select(feasible, allowed=np.linalg.norm(r_base, axis=1) < 0.95 * s.reach,
-                                    spread=spread, max_tries=max_tries)
+                                    score=score, max_tries=max_tries)
 
 
 FALLBACK_POSES = 8  # poses drawn from the estimate's spread when nothing is feasible under its mean

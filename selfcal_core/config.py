@@ -171,11 +171,11 @@ class ActionConfig:
     section = "actions"
     candidates: int = 1000  # D, over all segments
     # "sparsity": the paper's rule (random segment, the normal least like those touched before).
-    # "uncertainty": the candidate whose contact the particles disagree on most -- the predicted
-    # std of the contact offset along its normal, sqrt(J^T Sigma J) with J = (n, r x n) in the
-    # base frame -- so that touches go where the estimate is weakest.
+    # "uncertainty": the candidate whose slide is expected to shrink the estimate's variances most,
+    # each in units of its convergence threshold theta_V (a Kalman update, linearized about the
+    # estimate, of the events along the slide), so that touches go where the estimate is weakest.
     strategy: str = "uncertainty"
-    switch_prob: float = 0.1  # chance of moving to another segment after an infeasible candidate
+    switch_prob: float = 0.1  # "sparsity": chance of moving to another segment after an infeasible candidate
     standoff: float = 0.12  # approach starts this far from r along n (m)
     overshoot: float = 0.20  # and may go this far past r before it counts as a miss
     max_slide: float = 0.08  # maximum sliding distance (m)

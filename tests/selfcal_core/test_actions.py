@@ -64,28 +64,56 @@ def test_hand_quat_points_the_fingers_into_the_surface():
     np.testing.assert_allclose(se3.quat_rotate(q, [1.0, 0, 0]), d, atol=1e-9)
 
 
-def test_contact_spread_prefers_the_uncertain_direction():
+def test_variance_reduction_is_the_kalman_update_of_the_slides_events():
+    """Against the information form (Sigma^-1 + J^T J / sigma^2)^-1, events built one by one."""
+    c = box_candidates()
+    cfg = ActionConfig(strategy="uncertainty", max_slide=0.05, event_spacing=0.01)
+    sel = ActionSelector(c, cfg, np.random.default_rng(4))
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(6, 6)) * np.array([0.01] * 3 + [0.03] * 3)
+    cov = A @ A.T + 1e-8 * np.eye(6)
+    T = se3.pose_from_xyz_rpy([0.1, -0.2, 0.05, 0.1, -0.05, 0.3])
+    scale = np.array([0.005] * 3 + [0.01] * 3)
+    got = sel.variance_reduction(T, cov, 0.004, scale)
+    T_base_world = se3.inverse(T)
+    for i in range(len(c.r)):
+        n = se3.quat_rotate(T_base_world[3:], c.n[i])
+        v = se3.quat_rotate(T_base_world[3:], sel.slide_direction(i))
+        rows = [np.concatenate([n, np.cross(se3.transform_points(T_base_world, c.r[i]) + s * v, n)])
+                for s in np.arange(6) * 0.01]
+        J = np.stack(rows)
+        post = np.linalg.inv(np.linalg.inv(cov) + J.T @ J / 0.004**2)
+        np.testing.assert_allclose(got[i], ((np.diag(cov) - np.diag(post)) / scale**2).sum(), rtol=1e-6)
+
+
+def test_uncertainty_strategy_goes_where_the_estimate_is_weakest():
     c = box_candidates()
     sel = ActionSelector(c, ActionConfig(strategy="uncertainty"), np.random.default_rng(4))
+    scale = np.array([0.005] * 3 + [0.01] * 3)
     cov = np.diag([1e-6, 1e-4, 1e-6, 1e-8, 1e-8, 1e-8])  # y is the uncertain axis (1 cm std)
-    spread = sel.contact_spread(se3.IDENTITY, cov)
-    np.testing.assert_allclose(spread[6], 0.01, rtol=1e-3)  # the -y face sees the whole y spread
-    np.testing.assert_allclose(spread[:5], 1e-3, rtol=1e-3)
-    i, _ = sel.select(lambda i, d: "ok", spread=spread)
-    assert i == 6
-    # a yaw uncertainty is seen by side faces in proportion to their lever arm
+    score = sel.variance_reduction(se3.IDENTITY, cov, 0.005, scale)
+    i, _ = sel.select(lambda i, d: "ok", score=score)
+    assert i == 6  # the -y face
+    # a single event on it (no slide) sees the whole y variance: v^2 / (v + sigma^2)
+    one = ActionSelector(c, ActionConfig(strategy="uncertainty", max_slide=0.005, event_spacing=0.01),
+                         np.random.default_rng(4))
+    score = one.variance_reduction(se3.IDENTITY, cov, 0.005, scale)
+    np.testing.assert_allclose(score[6], (1e-4**2 / (1e-4 + 0.005**2) + 1e-12) / 0.005**2, rtol=1e-3)
+    # a yaw uncertainty: only side faces see it, through their lever arm (the +x face's contact
+    # at y = 0 has none at its start, and its slide towards y = -0.5 sweeps one)
     cov = np.diag([0, 0, 0, 0, 0, 1e-4])
-    spread = sel.contact_spread(se3.IDENTITY, cov)
-    np.testing.assert_allclose(spread[5:], [0.0, 0.005], atol=1e-9)
+    score = sel.variance_reduction(se3.IDENTITY, cov, 0.005, scale)
+    np.testing.assert_allclose(score[:5], 0.0, atol=1e-9)
+    assert score[6] > score[5] > 0.0
 
 
 def test_a_candidate_whose_action_aborted_is_not_chosen_again():
     sel = ActionSelector(box_candidates(), ActionConfig(strategy="uncertainty"), np.random.default_rng(5))
-    spread = np.array([0.001] * 5 + [0.01, 0.002])
-    i, _ = sel.select(lambda i, d: "ok", spread=spread, allowed=np.array([False] * 5 + [True, True]))
+    score = np.array([0.001] * 5 + [0.01, 0.002])
+    i, _ = sel.select(lambda i, d: "ok", score=score, allowed=np.array([False] * 5 + [True, True]))
     assert i == 5
     sel.report(i, "aborted: contact on the way to the start")
-    j, _ = sel.select(lambda i, d: "ok", spread=spread, allowed=np.array([False] * 5 + [True, True]))
+    j, _ = sel.select(lambda i, d: "ok", score=score, allowed=np.array([False] * 5 + [True, True]))
     assert j == 6
 
 
@@ -93,13 +121,13 @@ def test_a_candidate_infeasible_under_one_estimate_is_tried_first_again_under_th
     """Planning infeasibility holds for the estimate it was found under: the most informative
     candidate, unreachable twice, is still the first one checked at the next selection."""
     sel = ActionSelector(box_candidates(), ActionConfig(strategy="uncertainty"), np.random.default_rng(6))
-    spread = np.array([0.001] * 5 + [0.01, 0.002])
+    score = np.array([0.001] * 5 + [0.01, 0.002])
     allowed = np.array([False] * 5 + [True, True])
     for _ in range(3):
         tried = []
-        i, _ = sel.select(lambda i, d: tried.append(i) or (None if i == 5 else "ok"), spread=spread, allowed=allowed)
+        i, _ = sel.select(lambda i, d: tried.append(i) or (None if i == 5 else "ok"), score=score, allowed=allowed)
         assert i == 6 and tried == [5, 6]
-    i, _ = sel.select(lambda i, d: "ok", spread=spread, allowed=allowed)  # reachable under this estimate
+    i, _ = sel.select(lambda i, d: "ok", score=score, allowed=allowed)  # reachable under this estimate
     assert i == 5
 
 
