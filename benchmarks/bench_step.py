@@ -65,6 +65,21 @@ def profile(fn, device):
     print(f"    profile: wall {wall * 1e3:.2f} ms, GPU busy {gpu:.2f} ms over {len(results)} activities")
     for name, ms in rows:
         print(f"      {sum(ms):8.3f} ms  x{len(ms):<3d} {name}")
+    # and where the host spends its time meanwhile (Python's own profiler, over 5 calls)
+    import cProfile
+    import pstats
+
+    prof = cProfile.Profile()
+    prof.enable()
+    for _ in range(5):
+        fn()
+    wp.synchronize_device(device)
+    prof.disable()
+    st = pstats.Stats(prof)
+    top = sorted(st.stats.items(), key=lambda kv: -kv[1][2])[:12]
+    print("    host, per call (tottime; waits for the device or for worker threads show as C calls):")
+    for (file, line, func), (_cc, _nc, tt, _ct, _callers) in top:
+        print(f"      {tt / 5 * 1e3:8.3f} ms  {os.path.basename(file)}:{line}({func})")
 
 
 def numpy_stats(X, logl):

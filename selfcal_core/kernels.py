@@ -5,7 +5,7 @@ Eq. hypo_dist, exact over all L points), `event_log_likelihood` (the log of one 
 Eq. weight, with culling), `sum_log_weights` (product over the action's events), then the
 weighted set's statistics without leaving the device: `array_max`, `tempering_sums` (ESS of
 candidate exponents), `moment_sums` (weights, mean translation, quaternion scatter),
-`tangent_sums` (6-vectors about the mean), `chunk_offsets`, `weight_cdf` and `systematic_resample`. Each reduction
+`tangent_sums` (6-vectors about the mean), `weight_cdf` and `systematic_resample`. Each reduction
 kernel gives one float64 partial per chunk of `REDUCE_CHUNK` particles, in a fixed order: the
 sums are the same on every run and on every device ordering (no atomics).
 
@@ -37,7 +37,6 @@ __all__ = [
     "anchor_samples",
     "SdfField",
     "array_max",
-    "chunk_offsets",
     "compute_sdf_grid",
     "event_distances",
     "event_log_likelihood",
@@ -87,12 +86,13 @@ class CloudArrays:
 
 @wp.struct
 class Anchor:
-    """One pose near all particles (the last estimate) and, per event j and cluster c, Phi~ at
-    the cluster's centre under it: bounds that prune clusters without sampling the SDF."""
+    """One pose near all particles (the last estimate) and Phi~ at every point of the hand under
+    it, per event: bounds that prune clusters and points without sampling the SDF."""
 
     T_world_base: wp.transform
-    phi: wp.array2d(dtype=wp.vec2)  # (J, K) sdf_sample at T_world_base Gamma_j c_c
-    enabled: int  # 0: no anchor (phi is a placeholder)
+    points: wp.array2d(dtype=wp.vec2)  # (J, L) sdf_sample at T_world_base Gamma_j p_l
+    clusters: wp.array2d(dtype=wp.vec2)  # (J, K) min of points' values over cluster c, max of their outside
+    enabled: int  # 0: no anchor (the arrays are placeholders)
 
 
 @wp.struct
@@ -194,6 +194,17 @@ def cluster_min(sdf: SdfField, T_world_ee: wp.transform, cloud: CloudArrays, c: 
 
 
 @wp.func
+def cluster_min_anchored(sdf: SdfField, T_world_ee: wp.transform, cloud: CloudArrays, c: int, best: float,
+                         anchor: Anchor, j: int, offset: float) -> float:
+    """cluster_min, sampling only the points whose anchored bound is below the running minimum."""
+    start = cloud.cluster_start[c]
+    for i in range(start, start + cloud.cluster_count[c]):
+        if anchored_bound(sdf, anchor.points[j, i], offset) < best:
+            best = wp.min(best, sdf_sample(sdf, wp.transform_point(T_world_ee, cloud.points[i]))[0])
+    return best
+
+
+@wp.func
 def cluster_lower_bound(sdf: SdfField, T_world_ee: wp.transform, cloud: CloudArrays, c: int) -> float:
     s = sdf_sample(sdf, wp.transform_point(T_world_ee, cloud.cluster_center[c]))
     return s[0] - radius_bound(sdf, cloud.cluster_radius[c], s[1])
@@ -211,11 +222,9 @@ def anchor_offset(T_world_base: wp.transform, anchor: Anchor, T_base_ee: wp.tran
 
 
 @wp.func
-def anchored_lower_bound(sdf: SdfField, anchor: Anchor, j: int, c: int, offset: float, cloud: CloudArrays) -> float:
-    """Phi~ over cluster c is at least Phi~ at its centre under the anchor, less B(offset + radius);
-    no SDF sample."""
-    s = anchor.phi[j, c]
-    return s[0] - radius_bound(sdf, offset + cloud.cluster_radius[c], s[1])
+def anchored_bound(sdf: SdfField, s: wp.vec2, offset: float) -> float:
+    """Phi~ anywhere within `offset` of where the anchor sampled s = (value, outside): no SDF sample."""
+    return s[0] - radius_bound(sdf, offset, s[1])
 
 
 # Below this anchor offset the anchor's bounds pick the first cluster; beyond it they are too
@@ -229,37 +238,55 @@ def ee_min_distance_culled(sdf: SdfField, T_world_base: wp.transform, T_base_ee:
     """The same minimum as `ee_min_distance` by branch and bound over the clusters, or any value
     below `stop_below` as soon as one is found (all the no-contact rule needs to know). A cluster
     is skipped when the anchor's bound (free) or else its own centre's (one sample) cannot go
-    below the running minimum."""
+    below the running minimum, and within a cluster so is a point by the anchor's bound."""
     T = T_world_base * T_base_ee
     k = cloud.cluster_start.shape[0]
-    offset = float(1.0e9)
-    if anchor.enabled != 0:
-        offset = anchor_offset(T_world_base, anchor, T_base_ee, cloud)
-    # Most promising cluster first, so that the running minimum prunes the rest.
+    if anchor.enabled == 0:
+        return ee_min_distance_pruned(sdf, T, cloud, stop_below)
+    offset = anchor_offset(T_world_base, anchor, T_base_ee, cloud)
+    if offset >= ANCHOR_FIRST:  # too far from the anchor for its bounds to pick the first cluster
+        return ee_min_distance_pruned(sdf, T, cloud, stop_below)
     first = int(0)
     first_lb = float(1.0e9)
     for c in range(k):
-        lb = float(0.0)
-        if offset < ANCHOR_FIRST:
-            lb = anchored_lower_bound(sdf, anchor, j, c, offset, cloud)
-        else:
-            lb = cluster_lower_bound(sdf, T, cloud, c)
+        lb = anchored_bound(sdf, anchor.clusters[j, c], offset)
         if lb < first_lb:
             first_lb = lb
             first = c
-    best = cluster_min(sdf, T, cloud, first, float(1.0e9))
+    best = cluster_min_anchored(sdf, T, cloud, first, float(1.0e9), anchor, j, offset)
     if best < stop_below:
         return best
     for c in range(k):
         if c != first:
-            skip = False
-            if anchor.enabled != 0:  # (warp evaluates both sides of an `or`: phi is not read without an anchor)
-                skip = anchored_lower_bound(sdf, anchor, j, c, offset, cloud) >= best
-            if not skip:
+            if anchored_bound(sdf, anchor.clusters[j, c], offset) < best:
                 if cluster_lower_bound(sdf, T, cloud, c) < best:
-                    best = cluster_min(sdf, T, cloud, c, best)
+                    best = cluster_min_anchored(sdf, T, cloud, c, best, anchor, j, offset)
                     if best < stop_below:
                         return best
+    return best
+
+
+@wp.func
+def ee_min_distance_pruned(sdf: SdfField, T_world_ee: wp.transform, cloud: CloudArrays, stop_below: float) -> float:
+    """ee_min_distance_culled without an anchor: each cluster's own centre bounds it."""
+    k = cloud.cluster_start.shape[0]
+    # Most promising cluster first, so that the running minimum prunes the rest.
+    first = int(0)
+    first_lb = float(1.0e9)
+    for c in range(k):
+        lb = cluster_lower_bound(sdf, T_world_ee, cloud, c)
+        if lb < first_lb:
+            first_lb = lb
+            first = c
+    best = cluster_min(sdf, T_world_ee, cloud, first, float(1.0e9))
+    if best < stop_below:
+        return best
+    for c in range(k):
+        if c != first:
+            if cluster_lower_bound(sdf, T_world_ee, cloud, c) < best:
+                best = cluster_min(sdf, T_world_ee, cloud, c, best)
+                if best < stop_below:
+                    return best
     return best
 
 
@@ -333,10 +360,20 @@ def anchor_samples(
     T_base_ee: wp.array(dtype=wp.transform),
     sdf: SdfField,
     cloud: CloudArrays,
-    out: wp.array2d(dtype=wp.vec2),  # (J, K) Anchor.phi
+    points: wp.array2d(dtype=wp.vec2),  # (J, L) Anchor.points
+    clusters: wp.array2d(dtype=wp.vec2),  # (J, K) Anchor.clusters
 ):
     j, c = wp.tid()
-    out[j, c] = sdf_sample(sdf, wp.transform_point(anchor_T_world_base * T_base_ee[j], cloud.cluster_center[c]))
+    T = anchor_T_world_base * T_base_ee[j]
+    start = cloud.cluster_start[c]
+    lo = float(1.0e9)
+    outside = float(0.0)
+    for i in range(start, start + cloud.cluster_count[c]):
+        s = sdf_sample(sdf, wp.transform_point(T, cloud.points[i]))
+        points[j, i] = s
+        lo = wp.min(lo, s[0])
+        outside = wp.max(outside, s[1])
+    clusters[j, c] = wp.vec2(lo, outside)
 
 
 @wp.kernel
@@ -364,10 +401,14 @@ def tempered_weight(logl: float, lmax: float, lam: wp.float64) -> wp.float64:
 
 
 @wp.kernel
-def array_max(x: wp.array(dtype=wp.float32), out: wp.array(dtype=wp.float32)):
-    """out[0] = max(out[0], max x): stays on the device for the kernels that shift by it (a max
-    is exact in any order)."""
-    wp.atomic_max(out, 0, x[wp.tid()])
+def array_max(x: wp.array(dtype=wp.float32), chunk: int, out: wp.array(dtype=wp.float32)):
+    """out[0] = max(out[0], max x), one atomic per chunk: it stays on the device for the kernels
+    that shift by it (a max is exact in any order)."""
+    r = chunk_range(wp.tid(), chunk, x.shape[0])
+    best = float(-3.0e38)
+    for i in range(r[0], r[1]):
+        best = wp.max(best, x[i])
+    wp.atomic_max(out, 0, best)
 
 
 @wp.kernel
@@ -465,15 +506,6 @@ def tangent_sums(
         out[c, a] = sv[a]
         for b in range(6):
             out[c, 6 + 6 * a + b] = svv[a, b]
-
-
-@wp.kernel
-def chunk_offsets(sums: wp.array2d(dtype=wp.float64), out: wp.array(dtype=wp.float64)):
-    """out[c] = sum of sums[:c, 0] (one thread: the chunks' exclusive running sum, in order)."""
-    s = wp.float64(0.0)
-    for c in range(sums.shape[0]):
-        out[c] = s
-        s += sums[c, 0]
 
 
 @wp.kernel

@@ -106,8 +106,9 @@ class FilterModel:
     def log_likelihoods(self, particles: wp.array, T_base_ee: np.ndarray, contact: np.ndarray,
                         anchor: np.ndarray | None = None) -> wp.array:
         """(M, J) float32 log-factors of Eq. weight, on the device. anchor: a T_world_base (7,)
-        near the particles (the last estimate) whose SDF samples prune clusters for all of them;
-        the result is the same with or without it, only faster where the particles are close."""
+        near the particles (the last estimate) whose SDF samples at the hand's points prune clusters
+        and points for all of them; the result is the same with or without it, only faster where
+        the particles are close."""
         m, j = particles.shape[0], len(contact)
         out = wp.empty((m, j), dtype=wp.float32, device=self.device)
         gam = _transforms(T_base_ee, self.device)
@@ -115,11 +116,12 @@ class FilterModel:
         a = kernels.Anchor()
         a.enabled = 0 if anchor is None or not self.config.cull else 1
         a.T_world_base = wp.transform(*np.split(np.asarray(anchor if a.enabled else se3.IDENTITY, np.float32), [3]))
-        k = len(self.cloud.cluster_start) if a.enabled else 1
-        a.phi = wp.zeros((max(j, 1), k), dtype=wp.vec2, device=self.device)
+        n, k = (len(self.cloud.points), len(self.cloud.cluster_start)) if a.enabled else (1, 1)
+        a.points = wp.zeros((max(j, 1), n), dtype=wp.vec2, device=self.device)
+        a.clusters = wp.zeros((max(j, 1), k), dtype=wp.vec2, device=self.device)
         if a.enabled and j:
             wp.launch(kernels.anchor_samples, dim=(j, k), inputs=[a.T_world_base, gam, self.sdf, self.cloud_arrays,
-                                                                  a.phi], device=self.device)
+                                                                  a.points, a.clusters], device=self.device)
 
         def launch(i0: int, i1: int):
             wp.launch(kernels.event_log_likelihood, dim=(j, i1 - i0),
@@ -170,10 +172,9 @@ class WeightedSet:
         self.chunk = 1024 if wp.get_device(device).is_cpu else 64
         self.chunks = (self.m + self.chunk - 1) // self.chunk
         self._lmax = wp.full(1, -3.0e38, dtype=wp.float32, device=device)
-        wp.launch(kernels.array_max, dim=self.m, inputs=[logl, self._lmax], device=device)
+        wp.launch(kernels.array_max, dim=self.chunks, inputs=[logl, self.chunk, self._lmax], device=device)
         self.lam = 1.0
-        self._moments: wp.array | None = None  # (chunks, 21) on the device
-        self._moments_host: np.ndarray | None = None
+        self._moments: np.ndarray | None = None
 
     @property
     def lmax(self) -> float:
@@ -208,8 +209,7 @@ class WeightedSet:
         return self.lam
 
     def set_exponent(self, lam: float) -> None:
-        if float(lam) != self.lam or self._moments is None:
-            self.lam, self._moments, self._moments_host = float(lam), None, None
+        self.lam, self._moments = float(lam), None
 
     def _launch_sums(self, kernel, width: int, extra: list) -> wp.array:
         out = wp.empty((self.chunks, width), dtype=wp.float64, device=self.device)
@@ -221,11 +221,9 @@ class WeightedSet:
     @property
     def moments(self) -> np.ndarray:
         """(chunks, 21) partial sums of w, w^2, w t, w q q^T (kernels.moment_sums)."""
-        if self._moments_host is None:
-            if self._moments is None:
-                self._moments = self._launch_sums(kernels.moment_sums, 21, [])
-            self._moments_host = self._moments.numpy()
-        return self._moments_host
+        if self._moments is None:
+            self._moments = self._launch_sums(kernels.moment_sums, 21, []).numpy()
+        return self._moments
 
     @property
     def ess(self) -> float:
@@ -250,10 +248,8 @@ class WeightedSet:
 
     def resample(self, rng: np.random.Generator) -> wp.array:
         """M particles by low-variance resampling (one uniform draw from rng)."""
-        if self._moments is None:
-            self._moments = self._launch_sums(kernels.moment_sums, 21, [])
-        offsets = wp.empty(self.chunks, dtype=wp.float64, device=self.device)
-        wp.launch(kernels.chunk_offsets, dim=1, inputs=[self._moments, offsets], device=self.device)
+        w = self.moments[:, 0]
+        offsets = wp.array(np.concatenate([[0.0], np.cumsum(w)[:-1]]), dtype=wp.float64, device=self.device)
         cdf = wp.empty(self.m, dtype=wp.float64, device=self.device)
         wp.launch(kernels.weight_cdf, dim=self.chunks,
                   inputs=[self.logl, self._lmax, wp.float64(self.lam), offsets, self.chunk, cdf], device=self.device)
