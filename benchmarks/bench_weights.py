@@ -3,10 +3,12 @@
     python benchmarks/bench_weights.py [--device cpu|cuda] [--particles 10000,100000] [--points 60,600]
                                        [--events 6] [--spread 0.005,0.15]
 
-Compares, on the same inputs: the warp kernel with culling, the warp kernel without, and a
-vectorized float64 numpy implementation of the same equations (on a subsample, scaled up), and
-checks that they agree. Needs only numpy and warp (the SDF here is an analytic box sampled on a
-grid, the hand a box-shaped point cloud), so it runs on the device machine too."""
+Compares, on the same inputs: the warp kernel with culling and an anchor (the pose the filter
+passes: its last estimate, here the particles' centre), with culling alone, without culling, and
+a vectorized float64 numpy implementation of the same equations (on a subsample, scaled up), and
+checks that they agree (the anchored weights bit for bit with the culled ones). Needs only numpy
+and warp (the SDF here is an analytic box sampled on a grid, the hand the Panda's saved cloud),
+so it runs on the device machine too."""
 
 from __future__ import annotations
 
@@ -83,8 +85,8 @@ def main() -> None:
     rng = np.random.default_rng(1)
     T_true = se3.pose_from_xyz_rpy([-0.75, 0.05, 0.75, 0, 0, 0])
     print(f"device {a.device}; table-top SDF {grid.shape} at {grid.resolution * 1e3:.0f} mm")
-    print(f"{'M':>8} {'L':>5} {'J':>3} {'spread':>7} | {'culled s':>9} {'full s':>9} {'numpy64 s':>10} | "
-          f"{'speed-up':>8} {'max |dlogw|':>11}")
+    print(f"{'M':>8} {'L':>5} {'J':>3} {'spread':>7} | {'anchored s':>10} {'culled s':>9} {'full s':>9} "
+          f"{'numpy64 s':>10} | {'speed-up':>8} {'same bits':>9} {'max |dlogw|':>11}")
     for L in map(int, a.points.split(",")):
         cloud = hand_cloud(L)
         for J in map(int, a.events.split(",")):
@@ -97,19 +99,22 @@ def main() -> None:
                     X = se3.compose(T_true, se3.pose_from_xyz_rpy(rng.uniform(-1, 1, (M, 6)) * spread))
                     parts = _transforms(X, a.device)
                     res = {}
-                    for cull in (True, False):
+                    for key, cull, anchor in (("anchored", True, T_true), ("culled", True, None),
+                                              ("full", False, None)):
                         model = FilterModel(grid, cloud, FilterConfig(particles=M, cull=cull), a.device)
-                        res[cull] = (timed(lambda: model.log_weights(parts, G, contact), a.device),
-                                     model.log_weights(parts, G, contact).numpy().astype(np.float64))
+                        res[key] = (timed(lambda: model.log_weights(parts, G, contact, anchor), a.device),
+                                    model.log_weights(parts, G, contact, anchor).numpy().astype(np.float64))
                     sub = min(M, a.numpy_sample)
                     t = time.perf_counter()
                     ref = numpy_log_weights(grid, cloud, X[:sub], G, contact, FilterConfig())
                     t_np = (time.perf_counter() - t) * M / sub
                     # culling replaces only hopeless far-contact weights by their (larger) bound
                     ok = ref > -30.0
-                    err = float(np.max(np.abs(res[True][1][:sub][ok] - ref[ok]))) if ok.any() else 0.0
-                    print(f"{M:>8} {L:>5} {J:>3} {spread:>7.3f} | {res[True][0]:>9.3f} {res[False][0]:>9.3f} "
-                          f"{t_np:>10.2f} | {res[False][0] / res[True][0]:>7.1f}x {err:>11.2e}")
+                    err = float(np.max(np.abs(res["anchored"][1][:sub][ok] - ref[ok]))) if ok.any() else 0.0
+                    same = bool(np.array_equal(res["anchored"][1], res["culled"][1]))
+                    print(f"{M:>8} {L:>5} {J:>3} {spread:>7.3f} | {res['anchored'][0]:>10.3f} "
+                          f"{res['culled'][0]:>9.3f} {res['full'][0]:>9.3f} {t_np:>10.2f} | "
+                          f"{res['full'][0] / res['anchored'][0]:>7.1f}x {str(same):>9} {err:>11.2e}")
 
 
 if __name__ == "__main__":
