@@ -84,6 +84,11 @@ class CloudArrays:
     radius: float
 
 
+# Below this offset from the anchor its bounds pick the first cluster and prune; beyond it they are
+# too loose, and the particle's own bound at each cluster centre does.
+ANCHOR_NEAR = 0.02  # m
+
+
 @wp.struct
 class Anchor:
     """One pose near all particles (the last estimate) and Phi~ at every point of the hand under
@@ -93,6 +98,7 @@ class Anchor:
     points: wp.array2d(dtype=wp.vec2)  # (J, L) sdf_sample at T_world_base Gamma_j p_l
     clusters: wp.array2d(dtype=wp.vec2)  # (J, K) min of points' values over cluster c, max of their outside
     enabled: int  # 0: no anchor (the arrays are placeholders)
+    near: float  # m: a particle that moves the hand less than this from the anchor uses its bounds (ANCHOR_NEAR)
 
 
 @wp.struct
@@ -227,11 +233,6 @@ def anchored_bound(sdf: SdfField, s: wp.vec2, offset: float) -> float:
     return s[0] - radius_bound(sdf, offset, s[1])
 
 
-# Below this anchor offset the anchor's bounds pick the first cluster; beyond it they are too
-# loose to, and the particle's own bound at each cluster centre does.
-ANCHOR_FIRST = 0.01  # m
-
-
 @wp.func
 def ee_min_distance_culled(sdf: SdfField, T_world_base: wp.transform, T_base_ee: wp.transform, cloud: CloudArrays,
                            anchor: Anchor, j: int, stop_below: float) -> float:
@@ -244,7 +245,7 @@ def ee_min_distance_culled(sdf: SdfField, T_world_base: wp.transform, T_base_ee:
     if anchor.enabled == 0:
         return ee_min_distance_pruned(sdf, T, cloud, stop_below)
     offset = anchor_offset(T_world_base, anchor, T_base_ee, cloud)
-    if offset >= ANCHOR_FIRST:  # too far from the anchor for its bounds to pick the first cluster
+    if offset >= anchor.near:  # too far from the anchor for its bounds to pick the first cluster
         return ee_min_distance_pruned(sdf, T, cloud, stop_below)
     first = int(0)
     first_lb = float(1.0e9)

@@ -115,6 +115,7 @@ class FilterModel:
         con = wp.array(np.asarray(contact, dtype=np.int32), dtype=wp.int32, device=self.device)
         a = kernels.Anchor()
         a.enabled = 0 if anchor is None or not self.config.cull else 1
+        a.near = kernels.ANCHOR_NEAR
         a.T_world_base = wp.transform(*np.split(np.asarray(anchor if a.enabled else se3.IDENTITY, np.float32), [3]))
         n, k = (len(self.cloud.points), len(self.cloud.cluster_start)) if a.enabled else (1, 1)
         a.points = wp.zeros((max(j, 1), n), dtype=wp.vec2, device=self.device)
