@@ -176,6 +176,7 @@ class WeightedSet:
         wp.launch(kernels.array_max, dim=self.chunks, inputs=[logl, self.chunk, self._lmax], device=device)
         self.lam = 1.0
         self._moments: np.ndarray | None = None
+        self._totals: np.ndarray | None = None
 
     @property
     def lmax(self) -> float:
@@ -210,7 +211,7 @@ class WeightedSet:
         return self.lam
 
     def set_exponent(self, lam: float) -> None:
-        self.lam, self._moments = float(lam), None
+        self.lam, self._moments, self._totals = float(lam), None, None
 
     def _launch_sums(self, kernel, width: int, extra: list) -> wp.array:
         out = wp.empty((self.chunks, width), dtype=wp.float64, device=self.device)
@@ -227,13 +228,20 @@ class WeightedSet:
         return self._moments
 
     @property
+    def totals(self) -> np.ndarray:
+        """(21,) the moments summed over the chunks."""
+        if self._totals is None:
+            self._totals = self.moments.sum(axis=0)
+        return self._totals
+
+    @property
     def ess(self) -> float:
-        s = self.moments[:, :2].sum(axis=0)
+        s = self.totals
         return float(s[0] ** 2 / s[1])
 
     def mean(self) -> np.ndarray:
         """The weighted mean pose (7,), as se3.weighted_mean."""
-        s = self.moments.sum(axis=0)
+        s = self.totals
         t = s[2:5] / s[0]
         _, vecs = np.linalg.eigh(s[5:].reshape(4, 4) / s[0])
         q = vecs[:, -1]
