@@ -1,13 +1,14 @@
 """Warp kernels of the particle filter's hot path and of the SDF build.
 
 Stages, one kernel each: `perturb_particles` (motion model), `event_distances` (d^{m,j} of
-Eq. hypo_dist, exact over all L points), `event_log_likelihood` (the log of one factor of
-Eq. weight, with culling), `sum_log_weights` (product over the action's events), then the
-weighted set's statistics without leaving the device: `array_max`, `tempering_sums` (ESS of
-candidate exponents), `moment_sums` (weights, mean translation, quaternion scatter),
-`tangent_sums` (6-vectors about the mean), `weight_cdf` and `systematic_resample`. Each reduction
-kernel gives one float64 partial per chunk of `REDUCE_CHUNK` particles, in a fixed order: the
-sums are the same on every run and on every device ordering (no atomics).
+Eq. hypo_dist, exact over all L points), `anchor_samples` (the SDF at the hand's points under the
+anchor pose, for culling), `event_log_likelihood` (the log of one factor of Eq. weight, with
+culling), `sum_log_weights` (product over the action's events), then the weighted set's
+statistics without leaving the device: `array_max`, `tempering_sums` (ESS of candidate
+exponents), `moment_sums` (weights, mean translation, quaternion scatter), `tangent_sums`
+(6-vectors about the mean), `weight_cdf` and `systematic_resample`. Each reduction kernel gives
+one float64 partial per chunk of particles, in a fixed order: the sums are the same on every run
+and on every device ordering (no atomic adds; the max, exact in any order, is the one atomic).
 
 Culling. The grid SDF Phi~ (trilinear over nodes that hold exact truncated distances) obeys
 |Phi~(p) - Phi~(c)| <= B(|p - c|) with B(r) = min(sqrt(3) r, r + 2 sqrt(3) Delta): each partial
@@ -32,7 +33,6 @@ import numpy as np
 import warp as wp
 
 __all__ = [
-    "REDUCE_CHUNK",
     "Anchor",
     "anchor_samples",
     "SdfField",
@@ -385,9 +385,6 @@ def sum_log_weights(ll: wp.array2d(dtype=wp.float32), m_offset: int, out: wp.arr
     for j in range(ll.shape[1]):
         s += ll[m, j]
     out[m] = s
-
-
-REDUCE_CHUNK = 256  # particles per partial sum
 
 
 @wp.func

@@ -344,7 +344,12 @@ def write_pack(source: str, objects: list[str], seeds: int, path: str, say) -> N
             say(f"packed {mcap}: {len(actions)} actions")
     base = next(iter(robots.values())).config
     for L in PACK_POINTS:
-        arrays[f"cloud/{L}"] = RobotModel.load(dataclasses.replace(base, ee_points=L)).cloud.points
+        # the whole cloud, clusters and bounding sphere as the live run had them: re-deriving
+        # them from the float32 points moves the sphere by ~1e-8 m, and with it the far-contact
+        # likelihoods, so the re-estimates would not be the recordings' bit for bit
+        cloud = RobotModel.load(dataclasses.replace(base, ee_points=L)).cloud
+        for f in dataclasses.fields(cloud):
+            arrays[f"cloud/{L}/{f.name}"] = np.asarray(getattr(cloud, f.name))
     arrays["runs"] = np.frombuffer(json.dumps(runs).encode(), dtype=np.uint8)
     np.savez_compressed(path, **arrays)
     say(f"wrote {path} ({os.path.getsize(path) / 1e6:.1f} MB): {len(runs)} runs, P^e for L = "
@@ -353,6 +358,7 @@ def write_pack(source: str, objects: list[str], seeds: int, path: str, say) -> N
 
 class Pack:
     def __init__(self, path: str):
+        self.path = path
         self.data = np.load(path)
         self.runs = json.loads(self.data["runs"].tobytes())
         self._envs = {}
@@ -370,10 +376,14 @@ class Pack:
     def cloud(self, points: int):
         from selfcal_core.cloud import EndEffectorCloud
 
-        if f"cloud/{points}" not in self.data:
+        if f"cloud/{points}/points" not in self.data:
+            if f"cloud/{points}" in self.data:
+                raise ValueError(f"{self.path}: a pack of an older selfcal (P^e without its clusters); "
+                                 "make it again with `selfcal bench sweep --pack`")
             held = ", ".join(map(str, PACK_POINTS))
             raise ValueError(f"robot.ee_points = {points}: the pack holds P^e for L = {held}")
-        return EndEffectorCloud.from_points(self.data[f"cloud/{points}"])
+        fields = {f.name: self.data[f"cloud/{points}/{f.name}"] for f in dataclasses.fields(EndEffectorCloud)}
+        return EndEffectorCloud(**{k: (float(v) if v.ndim == 0 else v) for k, v in fields.items()})
 
 
 def pack_replay(pack: Pack, i: int, key: str, value, device: str | None) -> dict:
