@@ -197,10 +197,17 @@ class Planner:
             cv = s.config.convergence
             score = self.selector.variance_reduction(est, covariance, s.config.filter.sigma_p,
                                                      np.array([cv.theta_std_trans] * 3 + [cv.theta_std_rot] * 3))
-        return self.selector.select(feasible, allowed=np.linalg.norm(r_base, axis=1) < 0.95 * s.reach,
+        allowed = np.linalg.norm(r_base, axis=1) < 0.95 * s.reach
+        if uncertainty > UNDERSIDE_UNCERTAINTY:
+            # the way under a surface passes close beneath it: while its place is uncertain by more
+            # than that, the hand hits it on the way (table seed 1 under MuJoCo: 92 N true peak
+            # force, reaching under the top with a 9 cm std as its first action)
+            allowed &= c.n[:, 2] > -0.5
+        return self.selector.select(feasible, allowed=allowed,
                                     score=score, max_tries=max_tries)
 
 
+UNDERSIDE_UNCERTAINTY = 0.02  # m: no touch from below (world normal z < -0.5) while the estimate is less sure
 FALLBACK_POSES = 8  # poses drawn from the estimate's spread when nothing is feasible under its mean
 FALLBACK_TRIES = 100  # candidates checked under each
 
