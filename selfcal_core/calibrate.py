@@ -192,8 +192,8 @@ class Planner:
 
         # candidates beyond the arm's reach from the estimated base are not worth an IK solve
         r_base = se3.transform_points(se3.inverse(est), c.r)
-        score = None
-        if covariance is not None:
+        score = None  # (only the "uncertainty" strategy reads it)
+        if covariance is not None and s.config.actions.strategy == "uncertainty":
             cv = s.config.convergence
             score = self.selector.variance_reduction(est, covariance, s.config.filter.sigma_p,
                                                      np.array([cv.theta_std_trans] * 3 + [cv.theta_std_rot] * 3))
@@ -203,8 +203,7 @@ class Planner:
             # than that, the hand hits it on the way (table seed 1 under MuJoCo: 92 N true peak
             # force, reaching under the top with a 9 cm std as its first action)
             allowed &= c.n[:, 2] > -0.5
-        return self.selector.select(feasible, allowed=allowed,
-                                    score=score, max_tries=max_tries)
+        return self.selector.select(feasible, allowed=allowed, score=score, max_tries=max_tries)
 
 
 UNDERSIDE_UNCERTAINTY = 0.02  # m: no touch from below (world normal z < -0.5) while the estimate is less sure
