@@ -5,7 +5,7 @@
 
 The grid covers what the hand can reach with the base anywhere in the initial uncertainty about
 the object's default placement (as `selfcal calibrate` builds it). dense = a float32 array of
-every node (what the filter held before the sparse grid); sparse = int16 bricks of 8^3 nodes
+every node (what the filter held before the sparse grid); sparse = bricks of 8^3 one-byte nodes
 where the surface is within the truncation, 4 bytes per brick elsewhere. Built in a fresh cache
 folder each time. Needs the full install (object meshes, robot model for the reach)."""
 

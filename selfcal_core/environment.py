@@ -23,7 +23,7 @@ __all__ = ["Environment", "SdfGrid", "build_sdf", "collision_parts", "load_envir
 
 log = logging.getLogger(__name__)
 
-_SDF_FORMAT = 2  # bump when the grid's meaning changes, so old cache files are not reused
+_SDF_FORMAT = 3  # bump when the grid's meaning changes, so old cache files are not reused
 
 
 @dataclass(frozen=True)
@@ -184,9 +184,10 @@ def build_sdf(env: Environment, config: SdfConfig, device: str = "cpu",
     if os.path.isfile(path):
         try:
             with np.load(path) as z:
-                bricks, pool = z["bricks"], z["pool"]
-            if bricks.shape == tuple((n + BRICK - 1) // BRICK for n in shape) and pool.shape[1:] == (BRICK**3,):
-                return SdfGrid(bricks, pool, shape, origin, res, config.truncation)
+                bricks, pool, header = z["bricks"], z["pool"], z["header"]
+            if (bricks.shape == tuple((n + BRICK - 1) // BRICK for n in shape) and pool.shape[1:] == (BRICK**3,)
+                    and pool.dtype == np.uint8 and header.shape == pool.shape[:1]):
+                return SdfGrid(bricks, pool, header, shape, origin, res, config.truncation)
         except (OSError, ValueError, KeyError) as exc:
             log.warning("ignoring unreadable SDF cache %s: %s", path, exc)
     from .kernels import compute_sdf_grid
@@ -194,5 +195,5 @@ def build_sdf(env: Environment, config: SdfConfig, device: str = "cpu",
     log.info("building SDF of %s: %s nodes at %.1f mm", env.name, "x".join(map(str, shape)), res * 1e3)
     grid = SdfGrid.from_values(compute_sdf_grid(env.mesh, origin, res, shape, config.truncation, device), origin, res,
                                config.truncation)
-    save_cache(path, compressed=True, bricks=grid.bricks, pool=grid.pool)
+    save_cache(path, compressed=True, bricks=grid.bricks, pool=grid.pool, header=grid.header)
     return grid

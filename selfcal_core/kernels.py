@@ -12,8 +12,10 @@ and on every device ordering (no atomic adds; the max, exact in any order, is th
 
 Culling. The grid SDF Phi~ (trilinear over nodes that hold exact truncated distances) obeys
 |Phi~(p) - Phi~(c)| <= B(|p - c|) with B(r) = min(sqrt(3) r, r + 2 sqrt(3) Delta): each partial
-derivative of a trilinear interpolant is a convex combination of node differences, each <= 1,
-and every node value is within sqrt(3) Delta of the true distance. So the SDF at the centre of a
+derivative of a trilinear interpolant is a convex combination of node differences over Delta,
+each <= 1, and every interpolated value is within sqrt(3) Delta of the true distance; a node's
+quantization error e (sdf.SdfGrid.node_error) grows the first to sqrt(3) (1 + 2 e / Delta) and
+the slack to 2 (sqrt(3) Delta + e). So the SDF at the centre of a
 cluster of radius r bounds the minimum over the cluster, and a cluster that cannot go below the
 running minimum is skipped: branch and bound, the same minimum as the full loop. With the centre
 outside the grid (where Phi~ is extended by the distance to the grid) the bound is
@@ -61,14 +63,15 @@ _SQRT3 = math.sqrt(3.0)
 @wp.struct
 class SdfField:
     bricks: wp.array3d(dtype=wp.int32)  # per brick of 8^3 nodes: its row in `pool`, or -1 / -2 (all +/- truncation)
-    pool: wp.array(dtype=wp.int16)  # quantized node values of the stored bricks, 512 per brick
+    pool: wp.array(dtype=wp.uint8)  # the stored bricks' nodes, 512 per brick: strides above the brick's base
+    header: wp.array(dtype=wp.int32)  # per stored brick: base << 16 | stride, in quantization steps
     scale: float  # m per quantization step
     shape: wp.vec3i  # nodes per axis
     origin: wp.vec3  # world position of node (0, 0, 0), m
     resolution: float  # Delta, m
     inv_resolution: float
-    lipschitz: float  # sqrt(3) for the grid, 1 for the exact mesh distance
-    slack: float  # 2 sqrt(3) Delta for the grid (+ quantization), ~0 for the mesh
+    lipschitz: float  # sqrt(3) (1 + 2 e / Delta) for the grid with node error e, 1 for the exact mesh distance
+    slack: float  # 2 (sqrt(3) Delta + e) for the grid, ~0 for the mesh
     mesh: wp.uint64  # exact mode: the mesh BVH
     exact: int  # 1: distances from `mesh` instead of the grid
 
@@ -121,12 +124,18 @@ def far_value(sdf: SdfField, b: int) -> float:
 
 
 @wp.func
+def brick_value(sdf: SdfField, h: int, n: int) -> float:
+    """Node n of the pool, of the brick with header h, in m (integer steps first: exact, as sdf.SdfGrid.nodes)."""
+    return float((h >> 16) + int(sdf.pool[n]) * (h & 65535)) * sdf.scale
+
+
+@wp.func
 def sdf_node(sdf: SdfField, i: int, j: int, k: int) -> float:
     """Phi~ at node (i, j, k), as sdf.SdfGrid.nodes."""
     b = sdf.bricks[i >> 3, j >> 3, k >> 3]
     if b < 0:
         return far_value(sdf, b)
-    return float(sdf.pool[b * 512 + (((i & 7) * 8 + (j & 7)) * 8 + (k & 7))]) * sdf.scale
+    return brick_value(sdf, sdf.header[b], b * 512 + (((i & 7) * 8 + (j & 7)) * 8 + (k & 7)))
 
 
 @wp.func
@@ -159,13 +168,13 @@ def sdf_sample(sdf: SdfField, p: wp.vec3) -> wp.vec2:
         b = sdf.bricks[i >> 3, j >> 3, k >> 3]
         if b < 0:
             return wp.vec2(far_value(sdf, b) + outside, outside)
-        # (each node scaled before the lerp, as sdf_node does: the same float32 result either way)
+        # (each node decoded before the lerp, as sdf_node does: the same float32 result either way)
         n = b * 512 + (((i & 7) * 8 + (j & 7)) * 8 + (k & 7))
-        h = sdf.scale
-        c00 = wp.lerp(float(sdf.pool[n]) * h, float(sdf.pool[n + 64]) * h, fx)
-        c10 = wp.lerp(float(sdf.pool[n + 8]) * h, float(sdf.pool[n + 72]) * h, fx)
-        c01 = wp.lerp(float(sdf.pool[n + 1]) * h, float(sdf.pool[n + 65]) * h, fx)
-        c11 = wp.lerp(float(sdf.pool[n + 9]) * h, float(sdf.pool[n + 73]) * h, fx)
+        h = sdf.header[b]
+        c00 = wp.lerp(brick_value(sdf, h, n), brick_value(sdf, h, n + 64), fx)
+        c10 = wp.lerp(brick_value(sdf, h, n + 8), brick_value(sdf, h, n + 72), fx)
+        c01 = wp.lerp(brick_value(sdf, h, n + 1), brick_value(sdf, h, n + 65), fx)
+        c11 = wp.lerp(brick_value(sdf, h, n + 9), brick_value(sdf, h, n + 73), fx)
         return wp.vec2(wp.lerp(wp.lerp(c00, c10, fy), wp.lerp(c01, c11, fy), fz) + outside, outside)
     c00 = wp.lerp(sdf_node(sdf, i, j, k), sdf_node(sdf, i + 1, j, k), fx)
     c10 = wp.lerp(sdf_node(sdf, i, j + 1, k), sdf_node(sdf, i + 1, j + 1, k), fx)
@@ -192,20 +201,13 @@ def ee_min_distance(sdf: SdfField, T_world_ee: wp.transform, cloud: CloudArrays)
 
 
 @wp.func
-def cluster_min(sdf: SdfField, T_world_ee: wp.transform, cloud: CloudArrays, c: int, best: float) -> float:
+def cluster_min(sdf: SdfField, T_world_ee: wp.transform, cloud: CloudArrays, c: int, best: float,
+                anchor: Anchor, j: int, offset: float, anchored: int) -> float:
+    """min(best, Phi~ over cluster c's points), sampling (when anchored) only the points whose
+    anchored bound is below the running minimum."""
     start = cloud.cluster_start[c]
     for i in range(start, start + cloud.cluster_count[c]):
-        best = wp.min(best, sdf_sample(sdf, wp.transform_point(T_world_ee, cloud.points[i]))[0])
-    return best
-
-
-@wp.func
-def cluster_min_anchored(sdf: SdfField, T_world_ee: wp.transform, cloud: CloudArrays, c: int, best: float,
-                         anchor: Anchor, j: int, offset: float) -> float:
-    """cluster_min, sampling only the points whose anchored bound is below the running minimum."""
-    start = cloud.cluster_start[c]
-    for i in range(start, start + cloud.cluster_count[c]):
-        if anchored_bound(sdf, anchor.points[j, i], offset) < best:
+        if anchored == 0 or anchored_bound(sdf, anchor.points[j, i], offset) < best:
             best = wp.min(best, sdf_sample(sdf, wp.transform_point(T_world_ee, cloud.points[i]))[0])
     return best
 
@@ -237,57 +239,40 @@ def anchored_bound(sdf: SdfField, s: wp.vec2, offset: float) -> float:
 def ee_min_distance_culled(sdf: SdfField, T_world_base: wp.transform, T_base_ee: wp.transform, cloud: CloudArrays,
                            anchor: Anchor, j: int, stop_below: float) -> float:
     """The same minimum as `ee_min_distance` by branch and bound over the clusters, or any value
-    below `stop_below` as soon as one is found (all the no-contact rule needs to know). A cluster
-    is skipped when the anchor's bound (free) or else its own centre's (one sample) cannot go
-    below the running minimum, and within a cluster so is a point by the anchor's bound."""
+    below `stop_below` as soon as one is found (all the no-contact rule needs to know). The most
+    promising cluster goes first, so that the running minimum prunes the rest. A cluster is
+    skipped when its lower bound cannot go below the running minimum: the anchor's (free) where
+    the particle is within anchor.near of it, else or then its own centre's (one sample); within
+    a cluster so is a point by the anchor's bound."""
     T = T_world_base * T_base_ee
     k = cloud.cluster_start.shape[0]
-    if anchor.enabled == 0:
-        return ee_min_distance_pruned(sdf, T, cloud, stop_below)
-    offset = anchor_offset(T_world_base, anchor, T_base_ee, cloud)
-    if offset >= anchor.near:  # too far from the anchor for its bounds to pick the first cluster
-        return ee_min_distance_pruned(sdf, T, cloud, stop_below)
+    anchored = int(0)
+    offset = float(0.0)
+    if anchor.enabled != 0:
+        offset = anchor_offset(T_world_base, anchor, T_base_ee, cloud)
+        if offset < anchor.near:  # beyond it the anchor's bounds are too loose to pick the first cluster
+            anchored = 1
     first = int(0)
     first_lb = float(1.0e9)
     for c in range(k):
-        lb = anchored_bound(sdf, anchor.clusters[j, c], offset)
+        lb = float(0.0)
+        if anchored != 0:
+            lb = anchored_bound(sdf, anchor.clusters[j, c], offset)
+        else:
+            lb = cluster_lower_bound(sdf, T, cloud, c)
         if lb < first_lb:
             first_lb = lb
             first = c
-    best = cluster_min_anchored(sdf, T, cloud, first, float(1.0e9), anchor, j, offset)
+    best = cluster_min(sdf, T, cloud, first, float(1.0e9), anchor, j, offset, anchored)
     if best < stop_below:
         return best
     for c in range(k):
         if c != first:
-            if anchored_bound(sdf, anchor.clusters[j, c], offset) < best:
+            if anchored == 0 or anchored_bound(sdf, anchor.clusters[j, c], offset) < best:
                 if cluster_lower_bound(sdf, T, cloud, c) < best:
-                    best = cluster_min_anchored(sdf, T, cloud, c, best, anchor, j, offset)
+                    best = cluster_min(sdf, T, cloud, c, best, anchor, j, offset, anchored)
                     if best < stop_below:
                         return best
-    return best
-
-
-@wp.func
-def ee_min_distance_pruned(sdf: SdfField, T_world_ee: wp.transform, cloud: CloudArrays, stop_below: float) -> float:
-    """ee_min_distance_culled without an anchor: each cluster's own centre bounds it."""
-    k = cloud.cluster_start.shape[0]
-    # Most promising cluster first, so that the running minimum prunes the rest.
-    first = int(0)
-    first_lb = float(1.0e9)
-    for c in range(k):
-        lb = cluster_lower_bound(sdf, T_world_ee, cloud, c)
-        if lb < first_lb:
-            first_lb = lb
-            first = c
-    best = cluster_min(sdf, T_world_ee, cloud, first, float(1.0e9))
-    if best < stop_below:
-        return best
-    for c in range(k):
-        if c != first:
-            if cluster_lower_bound(sdf, T_world_ee, cloud, c) < best:
-                best = cluster_min(sdf, T_world_ee, cloud, c, best)
-                if best < stop_below:
-                    return best
     return best
 
 
@@ -665,16 +650,26 @@ def cpu_threads(threads: int = 0) -> int:
                                             else (os.cpu_count() or 1))
 
 
-def run_split(launch, n: int, device: str, threads: int = 0) -> None:
-    """Call launch(i0, i1) over [0, n): one range on a GPU; on the CPU, where warp runs a launch
-    on one thread and releases the GIL meanwhile, one range per worker thread."""
+def split_ranges(n: int, device: str, threads: int = 0) -> list[tuple[int, int]]:
+    """[0, n) in one range on a GPU; on the CPU, where warp runs a launch on one thread and
+    releases the GIL meanwhile, one range per worker thread."""
     k = 1 if not wp.get_device(device).is_cpu else min(cpu_threads(threads), max(1, n // 64))
-    if k == 1:
-        launch(0, n)
+    bounds = np.linspace(0, n, k + 1).astype(int)
+    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+
+
+def run_parallel(calls) -> None:
+    """Call each of `calls` (no arguments), on a thread each when there are several."""
+    if len(calls) == 1:
+        calls[0]()
         return
     from concurrent.futures import ThreadPoolExecutor
 
-    bounds = np.linspace(0, n, k + 1).astype(int)
-    with ThreadPoolExecutor(k) as pool:
-        for f in [pool.submit(launch, int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]:
+    with ThreadPoolExecutor(len(calls)) as pool:
+        for f in [pool.submit(c) for c in calls]:
             f.result()
+
+
+def run_split(launch, n: int, device: str, threads: int = 0) -> None:
+    """Call launch(i0, i1) over the split_ranges of [0, n)."""
+    run_parallel([lambda a=a, b=b: launch(a, b) for a, b in split_ranges(n, device, threads)])

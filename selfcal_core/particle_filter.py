@@ -18,7 +18,8 @@ from .cloud import EndEffectorCloud
 from .config import FilterConfig
 from .sdf import SdfGrid, quantum
 
-__all__ = ["FilterModel", "ParticleFilter", "StepResult", "WeightedSet", "resolve_device"]
+__all__ = ["FilterModel", "ParticleFilter", "StepBuffers", "StepResult", "WeightedSet", "WeightsPlan",
+           "resolve_device"]
 
 
 def resolve_device(device: str) -> str:
@@ -48,17 +49,21 @@ class FilterModel:
         field = kernels.SdfField()
         if sdf is not None:
             field.bricks = wp.array(sdf.bricks, dtype=wp.int32, device=device)
-            # (a brick-less grid still needs a non-empty array)
-            field.pool = wp.array(sdf.pool.reshape(-1) if sdf.pool.size else np.zeros(1, np.int16), dtype=wp.int16,
+            # (a brick-less grid still needs non-empty arrays)
+            field.pool = wp.array(sdf.pool.reshape(-1) if sdf.pool.size else np.zeros(1, np.uint8), dtype=wp.uint8,
                                   device=device)
+            field.header = wp.array(sdf.header if sdf.header.size else np.zeros(1, np.int32), dtype=wp.int32,
+                                    device=device)
             field.scale = float(quantum(sdf.truncation))
             field.shape = wp.vec3i(*sdf.shape)
             field.origin = wp.vec3(*sdf.origin.astype(np.float32))
             field.resolution = float(sdf.resolution)
             field.inv_resolution = 1.0 / float(sdf.resolution)
-            field.lipschitz = math.sqrt(3.0)
-            # node values are exact to the int16 step and float32 rounding: 1e-5 covers both
-            field.slack = 2.0 * math.sqrt(3.0) * float(sdf.resolution) + 1e-5
+            # the bounds of kernels.py's culling, with the nodes' quantization error; 1e-5 m and
+            # 1e-5 relative cover float32 rounding
+            e = sdf.node_error
+            field.lipschitz = math.sqrt(3.0) * (1.0 + 2.0 * e / sdf.resolution) * (1.0 + 1e-5)
+            field.slack = 2.0 * (math.sqrt(3.0) * float(sdf.resolution) + e) + 1e-5
             field.exact = 0
             field.mesh = wp.uint64(0)
         else:
@@ -66,7 +71,8 @@ class FilterModel:
                 raise ValueError("FilterModel needs an SDF grid, or the environment for exact distances")
             self._mesh = kernels.make_mesh(env.mesh.vertices, env.mesh.faces, device)
             field.bricks = wp.full((1, 1, 1), -1, dtype=wp.int32, device=device)
-            field.pool = wp.zeros(1, dtype=wp.int16, device=device)
+            field.pool = wp.zeros(1, dtype=wp.uint8, device=device)
+            field.header = wp.zeros(1, dtype=wp.int32, device=device)
             field.scale = 0.0
             field.shape = wp.vec3i(2, 2, 2)
             field.origin = wp.vec3(0.0, 0.0, 0.0)
@@ -103,41 +109,109 @@ class FilterModel:
                               self.cloud_arrays, out], device=self.device)
         return out.numpy().astype(np.float64)
 
+    def plan(self, m: int, j: int) -> "WeightsPlan":
+        """The weights of M particles under J events, packed for repeated calls (WeightsPlan)."""
+        return WeightsPlan(self, m, j)
+
     def log_likelihoods(self, particles: wp.array, T_base_ee: np.ndarray, contact: np.ndarray,
                         anchor: np.ndarray | None = None) -> wp.array:
-        """(M, J) float32 log-factors of Eq. weight, on the device. anchor: a T_world_base (7,)
-        near the particles (the last estimate) whose SDF samples at the hand's points prune clusters
-        and points for all of them; the result is the same with or without it, only faster where
-        the particles are close."""
-        m, j = particles.shape[0], len(contact)
-        out = wp.empty((m, j), dtype=wp.float32, device=self.device)
-        gam = _transforms(T_base_ee, self.device)
-        con = wp.array(np.asarray(contact, dtype=np.int32), dtype=wp.int32, device=self.device)
-        a = kernels.Anchor()
-        a.enabled = 0 if anchor is None or not self.config.cull else 1
-        a.near = kernels.ANCHOR_NEAR
-        a.T_world_base = wp.transform(*np.split(np.asarray(anchor if a.enabled else se3.IDENTITY, np.float32), [3]))
-        n, k = (len(self.cloud.points), len(self.cloud.cluster_start)) if a.enabled else (1, 1)
-        a.points = wp.zeros((max(j, 1), n), dtype=wp.vec2, device=self.device)
-        a.clusters = wp.zeros((max(j, 1), k), dtype=wp.vec2, device=self.device)
-        if a.enabled and j:
-            wp.launch(kernels.anchor_samples, dim=(j, k), inputs=[a.T_world_base, gam, self.sdf, self.cloud_arrays,
-                                                                  a.points, a.clusters], device=self.device)
-
-        def launch(i0: int, i1: int):
-            wp.launch(kernels.event_log_likelihood, dim=(j, i1 - i0),
-                      inputs=[particles, gam, con, self.sdf, self.cloud_arrays, self.params, a, i0, out],
-                      device=self.device)
-
-        kernels.run_split(launch, m, self.device, self.config.threads)
-        return out
+        """(M, J) float32 log-factors of Eq. weight, on the device, in a new array. anchor: a
+        T_world_base (7,) near the particles (the last estimate) whose SDF samples at the hand's
+        points prune clusters and points for all of them; the result is the same with or without
+        it, only faster where the particles are close."""
+        out = wp.empty((particles.shape[0], len(contact)), dtype=wp.float32, device=self.device)
+        plan = self.plan(particles.shape[0], len(contact))
+        plan.set_events(T_base_ee, contact)
+        return plan.log_likelihoods(particles, anchor, out)
 
     def log_weights(self, particles: wp.array, T_base_ee: np.ndarray, contact: np.ndarray,
                     anchor: np.ndarray | None = None) -> wp.array:
-        """sum_j log-factors per particle, (M,) float32, on the device (anchor: as log_likelihoods)."""
-        ll = self.log_likelihoods(particles, T_base_ee, contact, anchor)
+        """sum_j log-factors per particle, (M,) float32, on the device, in a new array (anchor: as
+        log_likelihoods)."""
         out = wp.empty(particles.shape[0], dtype=wp.float32, device=self.device)
-        wp.launch(kernels.sum_log_weights, dim=particles.shape[0], inputs=[ll, 0, out], device=self.device)
+        plan = self.plan(particles.shape[0], len(contact))
+        plan.set_events(T_base_ee, contact)
+        return plan.log_weights(particles, anchor, out)
+
+
+class _Packed:
+    """One kernel launch with its arguments packed once (warp's record_cmd): a call sets only the
+    arguments named and runs it. Packing the structs of a launch is most of its host time (on warp
+    1.4, ~15 us for the weight kernel against ~1 us packed), which a filter step pays a dozen times."""
+
+    def __init__(self, kernel, dim, inputs: list, device: str):
+        self.cmd = wp.launch(kernel, dim=dim, inputs=inputs, device=device, record_cmd=True)
+        self.index = {a.label: i for i, a in enumerate(kernel.adj.args)}
+
+    def __call__(self, **changed) -> None:
+        for name, value in changed.items():
+            self.cmd.set_param_at_index(self.index[name], value)
+        self.cmd.launch()
+
+
+def _upload(dst: wp.array, values: np.ndarray) -> None:
+    """values -> dst (same shape): in place on the CPU, one copy to a GPU."""
+    if dst.device.is_cpu:
+        dst.numpy()[...] = values
+    else:
+        wp.copy(dst, wp.array(np.ascontiguousarray(values), dtype=dst.dtype, device="cpu"))
+
+
+def _download(src: wp.array) -> np.ndarray:
+    """A host copy of src (on the CPU its numpy view would change with the next launch)."""
+    return src.numpy().copy() if src.device.is_cpu else src.numpy()
+
+
+def _wp_transform(T: np.ndarray) -> wp.transform:
+    # (from a list of floats: from numpy arrays warp 1.4 takes ~60 us)
+    return wp.transform(*np.asarray(T, dtype=np.float32).tolist())
+
+
+class WeightsPlan:
+    """Eq. weight for M particles and J events: the events and the anchor's samples on the device,
+    the launches packed once. `set_events` uploads an action's events; each evaluation then sets
+    only the particles, the anchor pose and the output."""
+
+    def __init__(self, model: FilterModel, m: int, j: int):
+        if m < 1 or j < 1:
+            raise ValueError(f"WeightsPlan needs at least one particle and one event, got M = {m}, J = {j}")
+        d, cloud = model.device, model.cloud
+        self.model, self.m, self.j = model, m, j
+        self.gamma = wp.empty(j, dtype=wp.transform, device=d)
+        self.contact = wp.empty(j, dtype=wp.int32, device=d)
+        a = kernels.Anchor()
+        a.enabled, a.near, a.T_world_base = 0, kernels.ANCHOR_NEAR, wp.transform_identity()
+        n, k = (len(cloud.points), len(cloud.cluster_start)) if model.config.cull else (1, 1)
+        a.points = wp.zeros((j, n), dtype=wp.vec2, device=d)
+        a.clusters = wp.zeros((j, k), dtype=wp.vec2, device=d)
+        self.anchor = a
+        self._anchor_samples = _Packed(kernels.anchor_samples, (j, k), [a.T_world_base, self.gamma, model.sdf,
+                                                                       model.cloud_arrays, a.points, a.clusters], d)
+        self._ll = [_Packed(kernels.event_log_likelihood, (j, i1 - i0),
+                            [None, self.gamma, self.contact, model.sdf, model.cloud_arrays, model.params, a, i0, None],
+                            d) for i0, i1 in kernels.split_ranges(m, d, model.config.threads)]
+        self.ll = wp.empty((m, j), dtype=wp.float32, device=d)
+        self._sum = _Packed(kernels.sum_log_weights, m, [self.ll, 0, None], d)
+
+    def set_events(self, T_base_ee: np.ndarray, contact: np.ndarray) -> None:
+        """The action's Gamma(q_j) (J, 7) and c_j (J,)."""
+        _upload(self.gamma, np.asarray(T_base_ee, dtype=np.float32).reshape(self.j, 7))
+        _upload(self.contact, np.asarray(contact, dtype=np.int32).reshape(self.j))
+
+    def log_likelihoods(self, particles: wp.array, anchor: np.ndarray | None, out: wp.array) -> wp.array:
+        """(M, J) log-factors into out (FilterModel.log_likelihoods)."""
+        a = self.anchor
+        a.enabled = 0 if anchor is None or not self.model.config.cull else 1
+        if a.enabled:
+            a.T_world_base = _wp_transform(anchor)
+            self._anchor_samples(anchor_T_world_base=a.T_world_base)
+        kernels.run_parallel([lambda f=f: f(particles=particles, anchor=a, out=out) for f in self._ll])
+        return out
+
+    def log_weights(self, particles: wp.array, anchor: np.ndarray | None, out: wp.array) -> wp.array:
+        """(M,) sums of the log-factors into out (FilterModel.log_weights)."""
+        self.log_likelihoods(particles, anchor, self.ll)
+        self._sum(out=out)
         return out
 
 
@@ -159,21 +233,58 @@ class StepResult:
         return np.diag(self.covariance).copy()
 
 
-class WeightedSet:
-    """Statistics of the particles under one stage's weights w_m = exp(lambda (log l_m - max log l)),
-    computed where the particles are: chunked float64 sums in a fixed order (the same on every
-    run), read back as a few partial sums per chunk. Nothing of size M leaves the device."""
+class StepBuffers:
+    """A filter step's device buffers and packed launches for M particles besides the weights':
+    the motion model, WeightedSet's statistics, and a pair of particle arrays that resampling and
+    the motion model alternate between. A filter reuses them every stage instead of allocating a
+    dozen arrays (each stage overwrites the chunk partials)."""
 
     TEMPERING_GRID = 32  # exponents tried per round; two rounds resolve lambda to remaining / 1024
 
-    def __init__(self, particles: wp.array, logl: wp.array, device: str):
-        self.particles, self.logl, self.device = particles, logl, device
-        self.m = particles.shape[0]
+    def __init__(self, m: int, device: str):
+        d = self.device = device
+        self.m = m
         # GPU: many short chunks keep the device busy; CPU (one thread per launch): few long ones
         self.chunk = 1024 if wp.get_device(device).is_cpu else 64
-        self.chunks = (self.m + self.chunk - 1) // self.chunk
-        self._lmax = wp.full(1, -3.0e38, dtype=wp.float32, device=device)
-        wp.launch(kernels.array_max, dim=self.chunks, inputs=[logl, self.chunk, self._lmax], device=device)
+        self.chunks = c = (m + self.chunk - 1) // self.chunk
+        self.lmax = wp.empty(1, dtype=wp.float32, device=d)
+        self.lambdas = wp.empty(self.TEMPERING_GRID, dtype=wp.float64, device=d)
+        self.tempering = wp.empty((c, 2 * self.TEMPERING_GRID), dtype=wp.float64, device=d)
+        self.moments = wp.empty((c, 21), dtype=wp.float64, device=d)
+        self.tangent = wp.empty((c, 42), dtype=wp.float64, device=d)
+        self.offsets = wp.empty(c, dtype=wp.float64, device=d)
+        self.cdf = wp.empty(m, dtype=wp.float64, device=d)
+        self.pair = (wp.empty(m, dtype=wp.transform, device=d), wp.empty(m, dtype=wp.transform, device=d))
+        ch, one = self.chunk, wp.float64(1.0)
+        self.array_max = _Packed(kernels.array_max, c, [None, ch, self.lmax], d)
+        self.tempering_sums = _Packed(kernels.tempering_sums, (c, self.TEMPERING_GRID),
+                                      [None, self.lmax, self.lambdas, ch, self.tempering], d)
+        self.moment_sums = _Packed(kernels.moment_sums, c, [None, None, self.lmax, one, ch, self.moments], d)
+        self.tangent_sums = _Packed(kernels.tangent_sums, c, [None, None, self.lmax, one, wp.transform_identity(),
+                                                              ch, self.tangent], d)
+        self.weight_cdf = _Packed(kernels.weight_cdf, c, [None, self.lmax, one, self.offsets, ch, self.cdf], d)
+        self.resample = _Packed(kernels.systematic_resample, m, [None, self.cdf, one, None], d)
+        self.perturb = _Packed(kernels.perturb_particles, m, [None, 0, 0.0, 0.0, None], d)
+
+    def other(self, particles: wp.array) -> wp.array:
+        """The array of the pair that is not `particles` (an output that cannot alias the input)."""
+        return self.pair[1] if particles is self.pair[0] else self.pair[0]
+
+
+class WeightedSet:
+    """Statistics of the particles under one stage's weights w_m = exp(lambda (log l_m - max log l)),
+    computed where the particles are: chunked float64 sums in a fixed order (the same on every
+    run), read back as a few partial sums per chunk. Nothing of size M leaves the device.
+    buffers: a filter's StepBuffers for M particles (new ones when omitted)."""
+
+    def __init__(self, particles: wp.array, logl: wp.array, device: str, buffers: StepBuffers | None = None):
+        self.particles, self.logl, self.device = particles, logl, device
+        self.m = particles.shape[0]
+        self.buffers = b = buffers or StepBuffers(self.m, device)
+        if b.m != self.m or b.device != device:
+            raise ValueError(f"StepBuffers for M = {b.m} on {b.device!r}, particles: M = {self.m} on {device!r}")
+        b.lmax.fill_(-3.0e38)
+        b.array_max(x=logl)
         self.lam = 1.0
         self._moments: np.ndarray | None = None
         self._totals: np.ndarray | None = None
@@ -181,14 +292,13 @@ class WeightedSet:
     @property
     def lmax(self) -> float:
         """max_m log l_m (read from the device)."""
-        return float(self._lmax.numpy()[0])
+        return float(self.buffers.lmax.numpy()[0])
 
     def _tempering_ess(self, lambdas: np.ndarray) -> np.ndarray:
-        lam = wp.array(lambdas, dtype=wp.float64, device=self.device)
-        out = wp.empty((self.chunks, 2 * len(lambdas)), dtype=wp.float64, device=self.device)
-        wp.launch(kernels.tempering_sums, dim=(self.chunks, len(lambdas)),
-                  inputs=[self.logl, self._lmax, lam, self.chunk, out], device=self.device)
-        s = out.numpy().sum(axis=0)
+        b = self.buffers
+        _upload(b.lambdas, lambdas)
+        b.tempering_sums(logl=self.logl)
+        s = _download(b.tempering).sum(axis=0)
         return s[: len(lambdas)] ** 2 / s[len(lambdas):]
 
     def temper(self, remaining: float, min_ess: float) -> float:
@@ -197,9 +307,10 @@ class WeightedSet:
         self.set_exponent(remaining)
         if self.ess >= min_ess:  # the usual case once the particles are near: no search
             return self.lam
+        grid_size = self.buffers.TEMPERING_GRID
         lo, hi = 0.0, remaining
         for _ in range(2):
-            grid = lo + (hi - lo) * np.arange(1, self.TEMPERING_GRID + 1) / self.TEMPERING_GRID
+            grid = lo + (hi - lo) * np.arange(1, grid_size + 1) / grid_size
             ok = self._tempering_ess(grid) >= min_ess
             # the ESS falls as lambda grows: the exponents that pass lead the grid
             k = len(ok) if ok.all() else int(np.argmin(ok))
@@ -213,18 +324,13 @@ class WeightedSet:
     def set_exponent(self, lam: float) -> None:
         self.lam, self._moments, self._totals = float(lam), None, None
 
-    def _launch_sums(self, kernel, width: int, extra: list) -> wp.array:
-        out = wp.empty((self.chunks, width), dtype=wp.float64, device=self.device)
-        wp.launch(kernel, dim=self.chunks,
-                  inputs=[self.particles, self.logl, self._lmax, wp.float64(self.lam), *extra, self.chunk, out],
-                  device=self.device)
-        return out
-
     @property
     def moments(self) -> np.ndarray:
         """(chunks, 21) partial sums of w, w^2, w t, w q q^T (kernels.moment_sums)."""
         if self._moments is None:
-            self._moments = self._launch_sums(kernels.moment_sums, 21, []).numpy()
+            b = self.buffers
+            b.moment_sums(particles=self.particles, logl=self.logl, lam=self.lam)
+            self._moments = _download(b.moments)
         return self._moments
 
     @property
@@ -249,22 +355,23 @@ class WeightedSet:
 
     def covariance(self, mean: np.ndarray) -> np.ndarray:
         """(6, 6) weighted covariance of the 6-vectors about `mean` (m, rad), as se3.tangent_covariance."""
-        inv = se3.inverse(mean).astype(np.float32)
-        s = self._launch_sums(kernels.tangent_sums, 42, [wp.transform(inv[:3], inv[3:])]).numpy().sum(axis=0)
+        b = self.buffers
+        b.tangent_sums(particles=self.particles, logl=self.logl, lam=self.lam,
+                       T_mean_inv=_wp_transform(se3.inverse(mean)))
+        s = _download(b.tangent).sum(axis=0)
         total = self.moments[:, 0].sum()
         ev = s[:6] / total
         return s[6:].reshape(6, 6) / total - np.outer(ev, ev)
 
     def resample(self, rng: np.random.Generator) -> wp.array:
-        """M particles by low-variance resampling (one uniform draw from rng)."""
+        """M particles by low-variance resampling (one uniform draw from rng), into the buffers'
+        particle array that is not this set's."""
+        b = self.buffers
         w = self.moments[:, 0]
-        offsets = wp.array(np.concatenate([[0.0], np.cumsum(w)[:-1]]), dtype=wp.float64, device=self.device)
-        cdf = wp.empty(self.m, dtype=wp.float64, device=self.device)
-        wp.launch(kernels.weight_cdf, dim=self.chunks,
-                  inputs=[self.logl, self._lmax, wp.float64(self.lam), offsets, self.chunk, cdf], device=self.device)
-        out = wp.empty_like(self.particles)
-        wp.launch(kernels.systematic_resample, dim=self.m,
-                  inputs=[self.particles, cdf, wp.float64(rng.uniform()), out], device=self.device)
+        _upload(b.offsets, np.concatenate([[0.0], np.cumsum(w)[:-1]]))
+        b.weight_cdf(logl=self.logl, lam=self.lam)
+        out = b.other(self.particles)
+        b.resample(particles=self.particles, offset=float(rng.uniform()), out=out)
         return out
 
 
@@ -281,6 +388,9 @@ class ParticleFilter:
         m = model.config.particles
         # Regularized-PF kernel bandwidth (Musso et al. 2001) for d = 6: h = A M^(-1/(d+4)).
         self.bandwidth = (4.0 / 8.0) ** 0.1 * m ** (-0.1)
+        self._buffers: StepBuffers | None = None
+        self._plan: WeightsPlan | None = None
+        self._logw: wp.array | None = None
 
     def initialize(self, T_world_base_guess: np.ndarray, half_width_trans: float, half_width_rot: float) -> None:
         """Particles uniform in U(+-e) per axis of the 6-vector about the initial guess X_0."""
@@ -296,11 +406,19 @@ class ParticleFilter:
     def particles_numpy(self) -> np.ndarray:
         return self.particles.numpy().astype(np.float64)
 
-    def _perturb(self, particles: wp.array, sigma_trans: float, sigma_rot: float) -> wp.array:
-        moved = wp.empty_like(particles)
-        wp.launch(kernels.perturb_particles, dim=particles.shape[0],
-                  inputs=[particles, int(self.rng.integers(0, 2**31 - 1)), float(sigma_trans), float(sigma_rot),
-                          moved], device=self.device)
+    def _work(self, m: int, j: int) -> tuple[StepBuffers, WeightsPlan | None, wp.array]:
+        """This filter's buffers for M particles and J events, made again only when M or J changes."""
+        if self._buffers is None or self._buffers.m != m:
+            self._buffers, self._plan = StepBuffers(m, self.device), None
+            self._logw = wp.empty(m, dtype=wp.float32, device=self.device)
+        if j and (self._plan is None or self._plan.j != j):
+            self._plan = self.model.plan(m, j)
+        return self._buffers, self._plan if j else None, self._logw
+
+    def _perturb(self, particles: wp.array, sigma_trans: float, sigma_rot: float, buffers: StepBuffers) -> wp.array:
+        moved = buffers.other(particles)
+        buffers.perturb(particles=particles, seed=int(self.rng.integers(0, 2**31 - 1)), sigma_trans=float(sigma_trans),
+                        sigma_rot=float(sigma_rot), out=moved)
         return moved
 
     def step(self, T_base_ee: np.ndarray, contact: np.ndarray, sigma_trans: float, sigma_rot: float) -> StepResult:
@@ -314,15 +432,20 @@ class ParticleFilter:
         instead of collapsing onto the few that happened to be closest."""
         cfg = self.model.config
         self.iteration += 1
-        particles = self._perturb(self.particles, sigma_trans, sigma_rot)
         contact = np.asarray(contact, dtype=np.int32).reshape(-1)
-        m = particles.shape[0]
+        m = self.particles.shape[0]
+        buffers, plan, logl = self._work(m, len(contact))
+        if plan is not None:  # before any launch: the copies need not wait for the device
+            plan.set_events(T_base_ee, contact)
+        else:
+            logl.zero_()
+        particles = self._perturb(self.particles, sigma_trans, sigma_rot, buffers)
         remaining, stages, anchor = 1.0, 0, self.estimate
         while True:
             stages += 1
-            logl = (self.model.log_weights(particles, T_base_ee, contact, anchor) if len(contact)
-                    else wp.zeros(m, dtype=wp.float32, device=self.device))
-            ws = WeightedSet(particles, logl, self.device)
+            if plan is not None:
+                plan.log_weights(particles, anchor, logl)
+            ws = WeightedSet(particles, logl, self.device, buffers)
             if stages >= cfg.max_stages or cfg.min_ess_fraction <= 0.0:
                 ws.set_exponent(remaining)
             else:
@@ -333,10 +456,8 @@ class ParticleFilter:
             anchor = ws.mean()
             std = np.sqrt(np.diag(ws.covariance(anchor)))
             particles = self._perturb(ws.resample(self.rng), self.bandwidth * std[:3].mean(),
-                                      self.bandwidth * std[3:].mean())
+                                      self.bandwidth * std[3:].mean(), buffers)
         estimate = ws.mean()
-        covariance = ws.covariance(estimate)
         self.particles, self.estimate = ws.resample(self.rng), estimate
+        covariance = ws.covariance(estimate)
         return StepResult(estimate, covariance, ws.ess, ws.lam * ws.lmax, stages)
-
-

@@ -56,11 +56,12 @@ def test_sdf_grid_matches_analytic_box(box_grid):
     # trilinear interpolation of an exact SDF: error below a cell diagonal, far below near faces
     assert err.max() < math.sqrt(3) * box_grid.resolution
     assert np.median(err) < 0.1 * box_grid.resolution
-    # node values are exact up to quantization
+    # node values are exact up to quantization: 2.4% of Delta at most
     i = rng.integers(0, np.array(box_grid.shape), size=(2000, 3))
     nodes = box_grid.origin + i * box_grid.resolution
+    assert box_grid.node_error < 0.025 * box_grid.resolution
     np.testing.assert_allclose(box_grid.nodes(i[:, 0], i[:, 1], i[:, 2]),
-                               np.clip(box_sdf(nodes), -0.08, 0.08), atol=2e-5)
+                               np.clip(box_sdf(nodes), -0.08, 0.08), atol=box_grid.node_error + 1e-7)
 
 
 def test_sdf_cache_roundtrip(box_env, box_grid, tmp_path):
@@ -83,19 +84,28 @@ def sparse_values():
 
 
 def test_sparse_grid_holds_the_dense_values_in_less_memory():
-    """Every node reads back as the dense grid of the quantized values; bricks far from the
-    surface cost 4 bytes."""
+    """Every node reads back within node_error of the dense grid of the quantized values, a byte
+    each; bricks far from the surface cost 4 bytes."""
     rng = np.random.default_rng(0)
     values = sparse_values()
     shape = values.shape
     grid = SdfGrid.from_values(values, np.zeros(3), 0.01, 0.05)
-    want = dequantize(quantize(values, 0.05), 0.05)
-    np.testing.assert_array_equal(grid.dense(), want)
+    q = quantize(values, 0.05)
+    got = grid.dense()
+    err = np.abs(got.astype(np.float64) - dequantize(q, 0.05))
+    # a brick's span is at most 7 sqrt(3) Delta (+ the noise): its stride about 0.13 m / 255 / 1.5 um
+    assert 0.0 < err.max() <= grid.node_error - 0.5 * float(dequantize(np.int16(1), 0.05)) + 1e-9
+    assert grid.node_error < 0.5 * 7 * math.sqrt(3) * 0.01 / 255 * 1.1
+    np.testing.assert_allclose(got, np.clip(values, -0.05, 0.05), atol=grid.node_error)
     assert grid.bricks[0, 0, 0] == FAR_INSIDE and np.all(grid.bricks[:, :, 1] == FAR_OUTSIDE)
-    assert (grid.bricks >= 0).sum() == len(grid.pool) < grid.bricks.size - 1 - grid.bricks[:, :, 1].size
-    saturated = np.abs(grid.pool.astype(int)) == 32767
-    assert not np.any(saturated.all(axis=1) & (np.abs(grid.pool.sum(axis=1)) == 32767 * 512))  # none stored in vain
-    assert grid.nbytes < 2 * want.size
+    far = 1 + grid.bricks[:, :, 1].size
+    assert (grid.bricks >= 0).sum() == len(grid.pool) == len(grid.header) < grid.bricks.size - far
+    stored = grid.bricks >= 0
+    blocks = np.pad(got, [(0, -n % 8) for n in shape], constant_values=0.05)
+    blocks = blocks.reshape(5, 8, 3, 8, 2, 8).transpose(0, 2, 4, 1, 3, 5).reshape(5, 3, 2, 512)[stored]
+    assert not np.any(np.all(np.abs(blocks) == np.float32(0.05), axis=1))  # none stored in vain
+    assert grid.nbytes < 0.6 * q.nbytes
+    want = got
     p = rng.uniform(-0.05, 0.4, size=(500, 3))
     dense = SimpleNamespace(shape=shape, origin=np.zeros(3), resolution=0.01)
     g = np.clip(p / 0.01, 0, np.array(shape) - 1.0)
