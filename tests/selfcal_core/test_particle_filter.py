@@ -8,7 +8,7 @@ from selfcal_core.config import FilterConfig, SdfConfig
 from selfcal_core.environment import Environment, build_sdf
 import warp as wp
 
-from selfcal_core.particle_filter import FilterModel, ParticleFilter, WeightedSet
+from selfcal_core.particle_filter import FilterModel, ParticleFilter, StepBuffers, WeightedSet
 
 wp.init()
 DEVICES = (["cpu"] if wp.is_cpu_available() else []) + (["cuda"] if wp.get_cuda_device_count() > 0 else [])
@@ -80,9 +80,15 @@ def test_resampling_matches_the_float64_reference(device):
         poses = np.zeros((m, 7))
         poses[:, 0] = np.arange(m)  # the particle's index, exact in float32
         poses[:, 6] = 1.0
-        ws = weighted_set(device, poses, logl)
+        # particles of a filter live in its buffers' pair: resampling must write the other one
+        buffers = StepBuffers(m, device)
+        parts = buffers.pair[seed % 2]
+        wp.copy(parts, wp.array(poses.astype(np.float32), dtype=wp.transform, device=device))
+        ws = WeightedSet(parts, wp.array(logl.astype(np.float32), dtype=wp.float32, device=device), device, buffers)
         u = np.random.default_rng(seed + 100).uniform()
-        idx = ws.resample(np.random.default_rng(seed + 100)).numpy()[:, 0].astype(int)
+        out = ws.resample(np.random.default_rng(seed + 100))
+        assert out is buffers.pair[1 - seed % 2]
+        idx = out.numpy()[:, 0].astype(int)
         w = np.exp(logl.astype(np.float32).astype(np.float64) - logl.max())
         np.testing.assert_array_equal(idx, low_variance_resample64(w, u))
         counts = np.bincount(idx, minlength=m)
@@ -122,3 +128,29 @@ def test_progressive_correction_avoids_collapse(box_model_parts, device):
     for r in (one, staged):
         off = se3.relative_6vec(truth, r.estimate)
         assert abs(off[2]) < 0.01 and np.all(np.abs(off[3:5]) < 0.03)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_reused_buffers_give_what_fresh_ones_do(box_model_parts, device):
+    """A filter reuses its packed launches and buffers from step to step (rebuilding them when
+    the number of events changes): each step is bit for bit the step of a fresh filter started
+    from the same particles, estimate and random state -- nothing stale leaks between steps."""
+    grid, cloud = box_model_parts
+    model = FilterModel(grid, cloud, FilterConfig(particles=3000, min_ess_fraction=0.05), device)
+    pf = ParticleFilter(model, seed=5)
+    pf.initialize(se3.pose_from_xyz_rpy([0.01, -0.02, 0.01, 0.02, 0.0, 0.01]), 0.05, 0.05)
+    stages = []
+    for j in (6, 3, 3, 0, 6):  # the plan is rebuilt for each new J; J = 0: no weights at all
+        G = se3.pose_from_xyz_rpy(np.array([[0.05 * k - 0.1, 0.03 * j - 0.05, 0.22, 0, 0, 0] for k in range(j)])
+                                  .reshape(-1, 6))
+        contact = (np.arange(j) % 3 != 2).astype(int)
+        fresh = ParticleFilter(model, seed=0)
+        fresh.set_particles(pf.particles_numpy())
+        fresh.estimate, fresh.rng.bit_generator.state = pf.estimate.copy(), pf.rng.bit_generator.state
+        got, want = pf.step(G, contact, 1e-3, 1e-3), fresh.step(G, contact, 1e-3, 1e-3)
+        np.testing.assert_array_equal(got.estimate, want.estimate)
+        np.testing.assert_array_equal(got.covariance, want.covariance)
+        assert (got.ess, got.max_log_weight, got.stages) == (want.ess, want.max_log_weight, want.stages)
+        np.testing.assert_array_equal(pf.particles_numpy(), fresh.particles_numpy())
+        stages.append(got.stages)
+    assert max(stages) > 1  # the staged path (resampling into the pair, perturbing back) is covered too
