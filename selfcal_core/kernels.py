@@ -6,9 +6,11 @@ anchor pose, for culling), `event_log_likelihood` (the log of one factor of Eq. 
 culling), `sum_log_weights` (product over the action's events), then the weighted set's
 statistics without leaving the device: `array_max`, `tempering_sums` (ESS of candidate
 exponents), `moment_sums` (weights, mean translation, quaternion scatter), `tangent_sums`
-(6-vectors about the mean), `weight_cdf` and `systematic_resample`. Each reduction kernel gives
-one float64 partial per chunk of particles, in a fixed order: the sums are the same on every run
-and on every device ordering (no atomic adds; the max, exact in any order, is the one atomic).
+(6-vectors about the mean), `sum_chunks` (the chunks' partials summed by groups), `chunk_offsets`,
+`weight_cdf` and `systematic_resample`. Each reduction kernel gives one float64 partial per chunk
+of particles, and `sum_chunks` one per group of chunks for the host to add, all in a fixed order:
+the sums are the same on every run and on every device ordering (no atomic adds; the max, exact
+in any order, is the one atomic).
 
 Culling. The grid SDF Phi~ (trilinear over nodes that hold exact truncated distances) obeys
 |Phi~(p) - Phi~(c)| <= B(|p - c|) with B(r) = min(sqrt(3) r, r + 2 sqrt(3) Delta): each partial
@@ -45,6 +47,8 @@ __all__ = [
     "perturb_particles",
     "points_signed_distance",
     "moment_sums",
+    "chunk_offsets",
+    "sum_chunks",
     "sum_log_weights",
     "systematic_resample",
     "tangent_sums",
@@ -489,6 +493,37 @@ def tangent_sums(
         out[c, a] = sv[a]
         for b in range(6):
             out[c, 6 + 6 * a + b] = svv[a, b]
+
+
+@wp.kernel
+def sum_chunks(
+    partials: wp.array2d(dtype=wp.float64),  # (chunks, W) one reduction kernel's output
+    group: int,
+    out: wp.array2d(dtype=wp.float64),  # (groups, W): the sum of each group of `group` chunks, in order
+):
+    g, w = wp.tid()
+    r = chunk_range(g, group, partials.shape[0])
+    s = wp.float64(0.0)
+    for i in range(r[0], r[1]):
+        s += partials[i, w]
+    out[g, w] = s
+
+
+@wp.kernel
+def chunk_offsets(
+    partials: wp.array2d(dtype=wp.float64),  # (chunks, W) of moment_sums: column 0 the chunk's weight
+    groups: wp.array2d(dtype=wp.float64),  # (groups, W) their sum_chunks
+    group: int,
+    out: wp.array(dtype=wp.float64),  # (chunks,) the sum of the weights of the chunks before
+):
+    c = wp.tid()
+    g = c // group
+    s = wp.float64(0.0)
+    for i in range(g):
+        s += groups[i, 0]
+    for i in range(g * group, c):
+        s += partials[i, 0]
+    out[c] = s
 
 
 @wp.kernel

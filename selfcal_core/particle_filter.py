@@ -237,34 +237,47 @@ class StepBuffers:
     """A filter step's device buffers and packed launches for M particles besides the weights':
     the motion model, WeightedSet's statistics, and a pair of particle arrays that resampling and
     the motion model alternate between. A filter reuses them every stage instead of allocating a
-    dozen arrays (each stage overwrites the chunk partials)."""
+    dozen arrays (each stage overwrites the partial sums)."""
 
     TEMPERING_GRID = 32  # exponents tried per round; two rounds resolve lambda to remaining / 1024
+    GROUP = 32  # chunks per row the host reads back
 
     def __init__(self, m: int, device: str):
         d = self.device = device
         self.m = m
         # GPU: many short chunks keep the device busy; CPU (one thread per launch): few long ones
         self.chunk = 1024 if wp.get_device(device).is_cpu else 64
-        self.chunks = c = (m + self.chunk - 1) // self.chunk
+        c = (m + self.chunk - 1) // self.chunk
+        g = (c + self.GROUP - 1) // self.GROUP
         self.lmax = wp.empty(1, dtype=wp.float32, device=d)
         self.lambdas = wp.empty(self.TEMPERING_GRID, dtype=wp.float64, device=d)
-        self.tempering = wp.empty((c, 2 * self.TEMPERING_GRID), dtype=wp.float64, device=d)
-        self.moments = wp.empty((c, 21), dtype=wp.float64, device=d)
-        self.tangent = wp.empty((c, 42), dtype=wp.float64, device=d)
         self.offsets = wp.empty(c, dtype=wp.float64, device=d)
         self.cdf = wp.empty(m, dtype=wp.float64, device=d)
         self.pair = (wp.empty(m, dtype=wp.transform, device=d), wp.empty(m, dtype=wp.transform, device=d))
+        self.moments_of: tuple[int, float] | None = None  # (id, exponent) of the WeightedSet the moments are of
         ch, one = self.chunk, wp.float64(1.0)
+        # each reduction: (chunks, W) partials on the device, (groups, W) for the host
+        self.tempering, self.moments, self.tangent = (
+            (wp.empty((c, w), dtype=wp.float64, device=d), wp.empty((g, w), dtype=wp.float64, device=d))
+            for w in (2 * self.TEMPERING_GRID, 21, 42))
         self.array_max = _Packed(kernels.array_max, c, [None, ch, self.lmax], d)
         self.tempering_sums = _Packed(kernels.tempering_sums, (c, self.TEMPERING_GRID),
-                                      [None, self.lmax, self.lambdas, ch, self.tempering], d)
-        self.moment_sums = _Packed(kernels.moment_sums, c, [None, None, self.lmax, one, ch, self.moments], d)
+                                      [None, self.lmax, self.lambdas, ch, self.tempering[0]], d)
+        self.moment_sums = _Packed(kernels.moment_sums, c, [None, None, self.lmax, one, ch, self.moments[0]], d)
         self.tangent_sums = _Packed(kernels.tangent_sums, c, [None, None, self.lmax, one, wp.transform_identity(),
-                                                              ch, self.tangent], d)
+                                                              ch, self.tangent[0]], d)
+        self._group = {id(r): _Packed(kernels.sum_chunks, r[1].shape, [r[0], self.GROUP, r[1]], d)
+                       for r in (self.tempering, self.moments, self.tangent)}
+        self.chunk_offsets = _Packed(kernels.chunk_offsets, c, [*self.moments, self.GROUP, self.offsets], d)
         self.weight_cdf = _Packed(kernels.weight_cdf, c, [None, self.lmax, one, self.offsets, ch, self.cdf], d)
         self.resample = _Packed(kernels.systematic_resample, m, [None, self.cdf, one, None], d)
         self.perturb = _Packed(kernels.perturb_particles, m, [None, 0, 0.0, 0.0, None], d)
+
+    def read(self, reduction: tuple[wp.array, wp.array]) -> np.ndarray:
+        """(W,) the sum of a reduction's (chunks, W) partials: by groups on the device, then the
+        groups on the host."""
+        self._group[id(reduction)]()
+        return _download(reduction[1]).sum(axis=0)
 
     def other(self, particles: wp.array) -> wp.array:
         """The array of the pair that is not `particles` (an output that cannot alias the input)."""
@@ -273,9 +286,9 @@ class StepBuffers:
 
 class WeightedSet:
     """Statistics of the particles under one stage's weights w_m = exp(lambda (log l_m - max log l)),
-    computed where the particles are: chunked float64 sums in a fixed order (the same on every
-    run), read back as a few partial sums per chunk. Nothing of size M leaves the device.
-    buffers: a filter's StepBuffers for M particles (new ones when omitted)."""
+    computed where the particles are: float64 sums over chunks of particles and then over groups
+    of chunks in a fixed order (the same on every run), read back as a few rows. Nothing of size
+    M leaves the device. buffers: a filter's StepBuffers for M particles (new ones when omitted)."""
 
     def __init__(self, particles: wp.array, logl: wp.array, device: str, buffers: StepBuffers | None = None):
         self.particles, self.logl, self.device = particles, logl, device
@@ -285,8 +298,8 @@ class WeightedSet:
             raise ValueError(f"StepBuffers for M = {b.m} on {b.device!r}, particles: M = {self.m} on {device!r}")
         b.lmax.fill_(-3.0e38)
         b.array_max(x=logl)
+        b.moments_of = None
         self.lam = 1.0
-        self._moments: np.ndarray | None = None
         self._totals: np.ndarray | None = None
 
     @property
@@ -298,7 +311,7 @@ class WeightedSet:
         b = self.buffers
         _upload(b.lambdas, lambdas)
         b.tempering_sums(logl=self.logl)
-        s = _download(b.tempering).sum(axis=0)
+        s = b.read(b.tempering)
         return s[: len(lambdas)] ** 2 / s[len(lambdas):]
 
     def temper(self, remaining: float, min_ess: float) -> float:
@@ -322,23 +335,22 @@ class WeightedSet:
         return self.lam
 
     def set_exponent(self, lam: float) -> None:
-        self.lam, self._moments, self._totals = float(lam), None, None
-
-    @property
-    def moments(self) -> np.ndarray:
-        """(chunks, 21) partial sums of w, w^2, w t, w q q^T (kernels.moment_sums)."""
-        if self._moments is None:
-            b = self.buffers
-            b.moment_sums(particles=self.particles, logl=self.logl, lam=self.lam)
-            self._moments = _download(b.moments)
-        return self._moments
+        self.lam, self._totals = float(lam), None
 
     @property
     def totals(self) -> np.ndarray:
-        """(21,) the moments summed over the chunks."""
+        """(21,) sums of w, w^2, w t (3), w q q^T (16) over the particles (kernels.moment_sums)."""
         if self._totals is None:
-            self._totals = self.moments.sum(axis=0)
+            self._moments()
+            self._totals = self.buffers.read(self.buffers.moments)
         return self._totals
+
+    def _moments(self) -> None:
+        """kernels.moment_sums of this set at its exponent into the buffers' partials, unless they hold them."""
+        b = self.buffers
+        if b.moments_of != (id(self), self.lam):
+            b.moment_sums(particles=self.particles, logl=self.logl, lam=self.lam)
+            b.moments_of = (id(self), self.lam)
 
     @property
     def ess(self) -> float:
@@ -358,8 +370,8 @@ class WeightedSet:
         b = self.buffers
         b.tangent_sums(particles=self.particles, logl=self.logl, lam=self.lam,
                        T_mean_inv=_wp_transform(se3.inverse(mean)))
-        s = _download(b.tangent).sum(axis=0)
-        total = self.moments[:, 0].sum()
+        s = b.read(b.tangent)
+        total = self.totals[0]
         ev = s[:6] / total
         return s[6:].reshape(6, 6) / total - np.outer(ev, ev)
 
@@ -367,8 +379,8 @@ class WeightedSet:
         """M particles by low-variance resampling (one uniform draw from rng), into the buffers'
         particle array that is not this set's."""
         b = self.buffers
-        w = self.moments[:, 0]
-        _upload(b.offsets, np.concatenate([[0.0], np.cumsum(w)[:-1]]))
+        self._moments()  # the chunks' weights, which the offsets sum
+        b.chunk_offsets()
         b.weight_cdf(logl=self.logl, lam=self.lam)
         out = b.other(self.particles)
         b.resample(particles=self.particles, offset=float(rng.uniform()), out=out)
