@@ -7,9 +7,10 @@ resample + estimate, one table.
 step = `ParticleFilter.step` with the default FilterConfig (progressive correction on: `stages`
 says how many weight evaluations it needed), median of --repeat after a warm-up, synchronized;
 weights = `FilterModel.log_weights` alone, anchored at the set's centre as the step's first stage
-is (no anchor: without the anchor's pruning); stats = step minus weights x stages (motion model,
-tempering, moments, covariance, resampling). The check runs one stage without motion noise and
-compares with float64 numpy: the log-weights on a subsample (|dlogw|) and the estimate from the
+is (no anchor: without the anchor's pruning); stats = step minus weights (motion model, tempering,
+moments, covariance, resampling), for one-stage steps only (a later stage weighs particles the
+earlier one moved, at another cost than the weights column's). The check runs one stage without
+motion noise and compares with float64 numpy: the log-weights on a subsample (|dlogw|) and the estimate from the
 device's weights (|dt| in m, |dR| in rad). numpy64 = the same step in float64 numpy (weights on a
 subsample, scaled to M). Needs only numpy and warp (the same table-top grid and Panda cloud as
 bench_weights.py), so it runs on the device machine too."""
@@ -156,9 +157,10 @@ def main() -> None:
                     ok = ref > -30.0  # culling gives hopeless far contacts the likelihood of their bound
                     dlogw = float(np.max(np.abs(logl[:sub][ok] - ref[ok]))) if ok.any() else 0.0
                     dt = float(np.linalg.norm(est[:3] - ref_mean[:3]))
+                    stats = f"{(t_step - t_w) * 1e3:.2f}" if n_st == 1 else "-"
                     dr = float(se3.geodesic_angle(est[3:], ref_mean[3:]))
                     print(f"| {M:>8} | {L:>5} | {J:>3} | {spread:>6.3f} | {t_step * 1e3:>9.2f} | {n_st:>6} | "
-                          f"{t_w * 1e3:>10.2f} | {t_w0 * 1e3:>12.2f} | {(t_step - n_st * t_w) * 1e3:>8.2f} | "
+                          f"{t_w * 1e3:>10.2f} | {t_w0 * 1e3:>12.2f} | {stats:>8} | "
                           f"{t_np:>9.2f} | {dlogw:>9.1e} | {dt:>8.1e} | {dr:>9.1e} |", flush=True)
 
 
