@@ -6,8 +6,8 @@ resample + estimate, one table.
 
 step = `ParticleFilter.step` with the default FilterConfig (progressive correction on: `stages`
 says how many weight evaluations it needed), median of --repeat after a warm-up, synchronized;
-weights = `FilterModel.log_weights` alone, anchored at the set's centre as the step's first stage
-is (no anchor: without the anchor's pruning); stats = step minus weights (motion model, tempering,
+weights = the log-weights alone as the step evaluates them (a packed WeightsPlan), anchored at
+the set's centre as the step's first stage is (no anchor: without the anchor's pruning); stats = step minus weights (motion model, tempering,
 moments, covariance, resampling), for one-stage steps only (a later stage weighs particles the
 earlier one moved, at another cost than the weights column's). The check runs one stage without
 motion noise and compares with float64 numpy: the log-weights on a subsample (|dlogw|) and the estimate from the
@@ -30,23 +30,10 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 import warp as wp  # noqa: E402
 
-from bench_weights import box_grid, hand_cloud, numpy_log_weights  # noqa: E402
+from bench_weights import box_grid, hand_cloud, numpy_log_weights, packed_weights, timed  # noqa: E402
 from selfcal_core import se3  # noqa: E402
 from selfcal_core.config import FilterConfig  # noqa: E402
 from selfcal_core.particle_filter import FilterModel, ParticleFilter, _transforms  # noqa: E402
-
-
-def median_time(fn, device, repeat):
-    fn()
-    wp.synchronize_device(device)
-    times = []
-    for _ in range(repeat):
-        wp.synchronize_device(device)
-        t = time.perf_counter()
-        fn()
-        wp.synchronize_device(device)
-        times.append(time.perf_counter() - t)
-    return float(np.median(times))
 
 
 def profile(fn, device):
@@ -134,9 +121,9 @@ def main() -> None:
                         pf.particles, pf.estimate = parts, T_true  # the last estimate: the set's centre
                         stages.append(pf.step(G, contact, 0.002, 0.002).stages)
 
-                    t_step = median_time(step, a.device, a.repeat)
-                    t_w = median_time(lambda: model.log_weights(parts, G, contact, T_true), a.device, a.repeat)
-                    t_w0 = median_time(lambda: model.log_weights(parts, G, contact), a.device, a.repeat)
+                    t_step = timed(step, a.device, a.repeat)
+                    t_w = timed(packed_weights(model, parts, G, contact, T_true), a.device, a.repeat)
+                    t_w0 = timed(packed_weights(model, parts, G, contact, None), a.device, a.repeat)
                     if a.profile:
                         profile(step, a.device)
                     n_st = int(np.median(stages))

@@ -6,7 +6,9 @@
 Compares, on the same inputs: the warp kernel with culling and an anchor (the pose the filter
 passes: its last estimate, here the particles' centre), with culling alone, without culling, and
 a vectorized float64 numpy implementation of the same equations (on a subsample, scaled up), and
-checks that they agree (the anchored weights bit for bit with the culled ones). Needs only numpy
+checks that they agree (the anchored weights bit for bit with the culled ones). The kernels are
+timed as a filter step launches them (`packed_weights`: a WeightsPlan made and its events
+uploaded once, then each call launches into one output array). Needs only numpy
 and warp (the SDF here is an analytic box sampled on a grid, the hand the Panda's saved cloud),
 so it runs on the device machine too."""
 
@@ -60,6 +62,7 @@ def numpy_log_weights(grid, cloud, X, G, contact, cfg):
 
 
 def timed(fn, device, repeat=3):
+    """Median wall time of fn() over `repeat` calls after a warm-up, each synchronized."""
     fn()
     wp.synchronize_device(device)
     times = []
@@ -69,6 +72,15 @@ def timed(fn, device, repeat=3):
         wp.synchronize_device(device)
         times.append(time.perf_counter() - t)
     return float(np.median(times))
+
+
+def packed_weights(model, particles, T_base_ee, contact, anchor):
+    """The log-weights as a filter step evaluates them: a WeightsPlan made once, its events
+    uploaded, then each call launches the kernels into one output array."""
+    plan = model.plan(particles.shape[0], len(contact))
+    plan.set_events(T_base_ee, contact)
+    out = wp.empty(particles.shape[0], dtype=wp.float32, device=model.device)
+    return lambda: plan.log_weights(particles, anchor, out)
 
 
 def main() -> None:
@@ -102,7 +114,7 @@ def main() -> None:
                     for key, cull, anchor in (("anchored", True, T_true), ("culled", True, None),
                                               ("full", False, None)):
                         model = FilterModel(grid, cloud, FilterConfig(particles=M, cull=cull), a.device)
-                        res[key] = (timed(lambda: model.log_weights(parts, G, contact, anchor), a.device),
+                        res[key] = (timed(packed_weights(model, parts, G, contact, anchor), a.device),
                                     model.log_weights(parts, G, contact, anchor).numpy().astype(np.float64))
                     sub = min(M, a.numpy_sample)
                     t = time.perf_counter()

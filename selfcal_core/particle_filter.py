@@ -273,10 +273,14 @@ class StepBuffers:
         self.resample = _Packed(kernels.systematic_resample, m, [None, self.cdf, one, None], d)
         self.perturb = _Packed(kernels.perturb_particles, m, [None, 0, 0.0, 0.0, None], d)
 
+    def group(self, reduction: tuple[wp.array, wp.array]) -> None:
+        """A reduction's (chunks, W) partials summed by groups of chunks, on the device."""
+        self._group[id(reduction)]()
+
     def read(self, reduction: tuple[wp.array, wp.array]) -> np.ndarray:
         """(W,) the sum of a reduction's (chunks, W) partials: by groups on the device, then the
         groups on the host."""
-        self._group[id(reduction)]()
+        self.group(reduction)
         return _download(reduction[1]).sum(axis=0)
 
     def other(self, particles: wp.array) -> wp.array:
@@ -342,14 +346,16 @@ class WeightedSet:
         """(21,) sums of w, w^2, w t (3), w q q^T (16) over the particles (kernels.moment_sums)."""
         if self._totals is None:
             self._moments()
-            self._totals = self.buffers.read(self.buffers.moments)
+            self._totals = _download(self.buffers.moments[1]).sum(axis=0)
         return self._totals
 
     def _moments(self) -> None:
-        """kernels.moment_sums of this set at its exponent into the buffers' partials, unless they hold them."""
+        """kernels.moment_sums of this set at its exponent into the buffers' partials and their
+        groups, unless they hold them."""
         b = self.buffers
         if b.moments_of != (id(self), self.lam):
             b.moment_sums(particles=self.particles, logl=self.logl, lam=self.lam)
+            b.group(b.moments)
             b.moments_of = (id(self), self.lam)
 
     @property
@@ -379,7 +385,7 @@ class WeightedSet:
         """M particles by low-variance resampling (one uniform draw from rng), into the buffers'
         particle array that is not this set's."""
         b = self.buffers
-        self._moments()  # the chunks' weights, which the offsets sum
+        self._moments()  # the chunks' weights and their groups', which the offsets sum
         b.chunk_offsets()
         b.weight_cdf(logl=self.logl, lam=self.lam)
         out = b.other(self.particles)

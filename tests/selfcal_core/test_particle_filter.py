@@ -72,9 +72,9 @@ def test_tempering_exponent_keeps_the_effective_sample_size(device):
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_resampling_matches_the_float64_reference(device):
-    for seed in range(5):
+    # 70001: several groups of chunks on either device (their sums feed the offsets)
+    for seed, m in enumerate((3000, 3001, 3002, 3003, 70001)):
         rng = np.random.default_rng(seed)
-        m = 3000 + seed
         logl = np.log(rng.dirichlet(np.ones(m)))
         logl[::7] = -200.0  # weights that are zero in float64 after exp(-200 - max)... almost
         poses = np.zeros((m, 7))
