@@ -7,12 +7,13 @@ resample + estimate, one table.
 step = `ParticleFilter.step` with the default FilterConfig (progressive correction on: `stages`
 says how many weight evaluations it needed), median of --repeat after a warm-up, synchronized;
 weights = the log-weights alone as the step evaluates them (a packed WeightsPlan), anchored at
-the set's centre as the step's first stage is (no anchor: without the anchor's pruning); stats = step minus weights (motion model, tempering,
-moments, covariance, resampling), for one-stage steps only (a later stage weighs particles the
-earlier one moved, at another cost than the weights column's). The check runs one stage without
-motion noise and compares with float64 numpy: the log-weights on a subsample (|dlogw|) and the estimate from the
-device's weights (|dt| in m, |dR| in rad). numpy64 = the same step in float64 numpy (weights on a
-subsample, scaled to M). Needs only numpy and warp (the same table-top grid and Panda cloud as
+the set's centre as the step's first stage is (no anchor: without the anchor's pruning);
+stats = step minus weights (motion model, tempering, moments, covariance, resampling), for
+one-stage steps only (a later stage weighs particles the earlier one moved, at another cost than
+the weights column's). The check runs one stage without motion noise and compares with float64
+numpy: the log-weights on a subsample (|dlogw|) and the estimate from the device's weights
+(|dt| in m, |dR| in rad). numpy64 = the same step in float64 numpy (weights on a subsample,
+scaled to M). Needs only numpy and warp (the same table-top grid and Panda cloud as
 bench_weights.py), so it runs on the device machine too."""
 
 from __future__ import annotations

@@ -120,18 +120,19 @@ class FilterModel:
         points prune clusters and points for all of them; the result is the same with or without
         it, only faster where the particles are close."""
         out = wp.empty((particles.shape[0], len(contact)), dtype=wp.float32, device=self.device)
-        plan = self.plan(particles.shape[0], len(contact))
-        plan.set_events(T_base_ee, contact)
-        return plan.log_likelihoods(particles, anchor, out)
+        return self._one_off(particles, T_base_ee, contact).log_likelihoods(particles, anchor, out)
 
     def log_weights(self, particles: wp.array, T_base_ee: np.ndarray, contact: np.ndarray,
                     anchor: np.ndarray | None = None) -> wp.array:
         """sum_j log-factors per particle, (M,) float32, on the device, in a new array (anchor: as
         log_likelihoods)."""
         out = wp.empty(particles.shape[0], dtype=wp.float32, device=self.device)
+        return self._one_off(particles, T_base_ee, contact).log_weights(particles, anchor, out)
+
+    def _one_off(self, particles: wp.array, T_base_ee: np.ndarray, contact: np.ndarray) -> "WeightsPlan":
         plan = self.plan(particles.shape[0], len(contact))
         plan.set_events(T_base_ee, contact)
-        return plan.log_weights(particles, anchor, out)
+        return plan
 
 
 class _Packed:
@@ -233,6 +234,26 @@ class StepResult:
         return np.diag(self.covariance).copy()
 
 
+class _Reduction:
+    """One reduction kernel's (chunks, W) float64 partials on the device, summed there by groups
+    of chunks (kernels.sum_chunks) into the (groups, W) rows the host reads and adds."""
+
+    def __init__(self, chunks: int, group: int, width: int, device: str):
+        g = (chunks + group - 1) // group
+        self.partials = wp.empty((chunks, width), dtype=wp.float64, device=device)
+        self.groups = wp.empty((g, width), dtype=wp.float64, device=device)
+        self.group = _Packed(kernels.sum_chunks, (g, width), [self.partials, group, self.groups], device)
+
+    def total(self) -> np.ndarray:
+        """(W,) the sum of the groups' rows (group() first)."""
+        return _download(self.groups).sum(axis=0)
+
+    def read(self) -> np.ndarray:
+        """(W,) the sum of the partials: by groups on the device, then the groups on the host."""
+        self.group()
+        return self.total()
+
+
 class StepBuffers:
     """A filter step's device buffers and packed launches for M particles besides the weights':
     the motion model, WeightedSet's statistics, and a pair of particle arrays that resampling and
@@ -248,40 +269,28 @@ class StepBuffers:
         # GPU: many short chunks keep the device busy; CPU (one thread per launch): few long ones
         self.chunk = 1024 if wp.get_device(device).is_cpu else 64
         c = (m + self.chunk - 1) // self.chunk
-        g = (c + self.GROUP - 1) // self.GROUP
         self.lmax = wp.empty(1, dtype=wp.float32, device=d)
         self.lambdas = wp.empty(self.TEMPERING_GRID, dtype=wp.float64, device=d)
         self.offsets = wp.empty(c, dtype=wp.float64, device=d)
         self.cdf = wp.empty(m, dtype=wp.float64, device=d)
+        self.logw = wp.empty(m, dtype=wp.float32, device=d)  # a stage's log-weights
         self.pair = (wp.empty(m, dtype=wp.transform, device=d), wp.empty(m, dtype=wp.transform, device=d))
         self.moments_of: tuple[int, float] | None = None  # (id, exponent) of the WeightedSet the moments are of
         ch, one = self.chunk, wp.float64(1.0)
-        # each reduction: (chunks, W) partials on the device, (groups, W) for the host
-        self.tempering, self.moments, self.tangent = (
-            (wp.empty((c, w), dtype=wp.float64, device=d), wp.empty((g, w), dtype=wp.float64, device=d))
-            for w in (2 * self.TEMPERING_GRID, 21, 42))
+        self.tempering, self.moments, self.tangent = (_Reduction(c, self.GROUP, w, d)
+                                                      for w in (2 * self.TEMPERING_GRID, 21, 42))
         self.array_max = _Packed(kernels.array_max, c, [None, ch, self.lmax], d)
         self.tempering_sums = _Packed(kernels.tempering_sums, (c, self.TEMPERING_GRID),
-                                      [None, self.lmax, self.lambdas, ch, self.tempering[0]], d)
-        self.moment_sums = _Packed(kernels.moment_sums, c, [None, None, self.lmax, one, ch, self.moments[0]], d)
+                                      [None, self.lmax, self.lambdas, ch, self.tempering.partials], d)
+        self.moment_sums = _Packed(kernels.moment_sums, c, [None, None, self.lmax, one, ch, self.moments.partials],
+                                   d)
         self.tangent_sums = _Packed(kernels.tangent_sums, c, [None, None, self.lmax, one, wp.transform_identity(),
-                                                              ch, self.tangent[0]], d)
-        self._group = {id(r): _Packed(kernels.sum_chunks, r[1].shape, [r[0], self.GROUP, r[1]], d)
-                       for r in (self.tempering, self.moments, self.tangent)}
-        self.chunk_offsets = _Packed(kernels.chunk_offsets, c, [*self.moments, self.GROUP, self.offsets], d)
+                                                              ch, self.tangent.partials], d)
+        self.chunk_offsets = _Packed(kernels.chunk_offsets, c, [self.moments.partials, self.moments.groups,
+                                                                self.GROUP, self.offsets], d)
         self.weight_cdf = _Packed(kernels.weight_cdf, c, [None, self.lmax, one, self.offsets, ch, self.cdf], d)
         self.resample = _Packed(kernels.systematic_resample, m, [None, self.cdf, one, None], d)
         self.perturb = _Packed(kernels.perturb_particles, m, [None, 0, 0.0, 0.0, None], d)
-
-    def group(self, reduction: tuple[wp.array, wp.array]) -> None:
-        """A reduction's (chunks, W) partials summed by groups of chunks, on the device."""
-        self._group[id(reduction)]()
-
-    def read(self, reduction: tuple[wp.array, wp.array]) -> np.ndarray:
-        """(W,) the sum of a reduction's (chunks, W) partials: by groups on the device, then the
-        groups on the host."""
-        self.group(reduction)
-        return _download(reduction[1]).sum(axis=0)
 
     def other(self, particles: wp.array) -> wp.array:
         """The array of the pair that is not `particles` (an output that cannot alias the input)."""
@@ -315,7 +324,7 @@ class WeightedSet:
         b = self.buffers
         _upload(b.lambdas, lambdas)
         b.tempering_sums(logl=self.logl)
-        s = b.read(b.tempering)
+        s = b.tempering.read()
         return s[: len(lambdas)] ** 2 / s[len(lambdas):]
 
     def temper(self, remaining: float, min_ess: float) -> float:
@@ -346,7 +355,7 @@ class WeightedSet:
         """(21,) sums of w, w^2, w t (3), w q q^T (16) over the particles (kernels.moment_sums)."""
         if self._totals is None:
             self._moments()
-            self._totals = _download(self.buffers.moments[1]).sum(axis=0)
+            self._totals = self.buffers.moments.total()
         return self._totals
 
     def _moments(self) -> None:
@@ -355,7 +364,7 @@ class WeightedSet:
         b = self.buffers
         if b.moments_of != (id(self), self.lam):
             b.moment_sums(particles=self.particles, logl=self.logl, lam=self.lam)
-            b.group(b.moments)
+            b.moments.group()
             b.moments_of = (id(self), self.lam)
 
     @property
@@ -376,7 +385,7 @@ class WeightedSet:
         b = self.buffers
         b.tangent_sums(particles=self.particles, logl=self.logl, lam=self.lam,
                        T_mean_inv=_wp_transform(se3.inverse(mean)))
-        s = b.read(b.tangent)
+        s = b.tangent.read()
         total = self.totals[0]
         ev = s[:6] / total
         return s[6:].reshape(6, 6) / total - np.outer(ev, ev)
@@ -408,7 +417,6 @@ class ParticleFilter:
         self.bandwidth = (4.0 / 8.0) ** 0.1 * m ** (-0.1)
         self._buffers: StepBuffers | None = None
         self._plan: WeightsPlan | None = None
-        self._logw: wp.array | None = None
 
     def initialize(self, T_world_base_guess: np.ndarray, half_width_trans: float, half_width_rot: float) -> None:
         """Particles uniform in U(+-e) per axis of the 6-vector about the initial guess X_0."""
@@ -424,14 +432,13 @@ class ParticleFilter:
     def particles_numpy(self) -> np.ndarray:
         return self.particles.numpy().astype(np.float64)
 
-    def _work(self, m: int, j: int) -> tuple[StepBuffers, WeightsPlan | None, wp.array]:
+    def _work(self, m: int, j: int) -> tuple[StepBuffers, WeightsPlan | None]:
         """This filter's buffers for M particles and J events, made again only when M or J changes."""
         if self._buffers is None or self._buffers.m != m:
             self._buffers, self._plan = StepBuffers(m, self.device), None
-            self._logw = wp.empty(m, dtype=wp.float32, device=self.device)
         if j and (self._plan is None or self._plan.j != j):
             self._plan = self.model.plan(m, j)
-        return self._buffers, self._plan if j else None, self._logw
+        return self._buffers, self._plan if j else None
 
     def _perturb(self, particles: wp.array, sigma_trans: float, sigma_rot: float, buffers: StepBuffers) -> wp.array:
         moved = buffers.other(particles)
@@ -452,7 +459,8 @@ class ParticleFilter:
         self.iteration += 1
         contact = np.asarray(contact, dtype=np.int32).reshape(-1)
         m = self.particles.shape[0]
-        buffers, plan, logl = self._work(m, len(contact))
+        buffers, plan = self._work(m, len(contact))
+        logl = buffers.logw
         if plan is not None:  # before any launch: the copies need not wait for the device
             plan.set_events(T_base_ee, contact)
         else:

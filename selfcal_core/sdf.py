@@ -29,7 +29,7 @@ def quantize(values: np.ndarray, truncation: float) -> np.ndarray:
 
 
 def dequantize(q: np.ndarray, truncation: float) -> np.ndarray:
-    """float32 metres of quantized values (the kernel computes the same product)."""
+    """float32 metres of values in quantization steps (the kernel computes the same product)."""
     return q.astype(np.float32) * quantum(truncation)
 
 
@@ -106,7 +106,7 @@ class SdfGrid:
         h = self.header[row] if len(self.header) else np.zeros_like(b)
         q = (h >> 16) + u.astype(np.int32) * (h & 0xFFFF)
         q = np.where(b == FAR_OUTSIDE, np.int32(_Q), np.where(b == FAR_INSIDE, np.int32(-_Q), q))
-        return q.astype(np.float32) * quantum(self.truncation)
+        return dequantize(q, self.truncation)
 
     def dense(self) -> np.ndarray:
         """(nx, ny, nz) float32, m: the whole grid (for tests and small grids)."""
