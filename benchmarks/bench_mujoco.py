@@ -18,10 +18,11 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from selfcal_core import se3  # noqa: E402
-from selfcal_core.actions import SlideCommand, hand_quat  # noqa: E402
+from selfcal_core.actions import hand_quat
+from selfcal_core.types import SlideCommand  # noqa: E402
 from selfcal_core.config import CalibrationConfig  # noqa: E402
 from selfcal_core.environment import load_environment  # noqa: E402
-from selfcal_core.mujoco_sim import MujocoTouchDriver  # noqa: E402
+from selfcal_core.drivers.mujoco import MujocoTouchDriver  # noqa: E402
 from selfcal_core.objects import BUILTIN_OBJECTS  # noqa: E402
 from selfcal_core.robot import RobotModel  # noqa: E402
 
@@ -56,9 +57,9 @@ def main() -> None:
         t = time.perf_counter()
         ev = driver.execute(cmd)
         wall = time.perf_counter() - t
-        sim = driver.last.sim_time_s
+        sim = driver.last.robot_time_s
         total_sim, total_wall = total_sim + sim, total_wall + wall
-        print(f"| {name} | {ev.status} | {ev.count} | {sim:.1f} | {wall:.2f} | {sim / wall:.1f} |")
+        print(f"| {name} | {str(ev.outcome)} | {ev.count} | {sim:.1f} | {wall:.2f} | {sim / wall:.1f} |")
     print(f"| all | | | {total_sim:.1f} | {total_wall:.2f} | {total_sim / total_wall:.1f} |")
 
 

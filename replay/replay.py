@@ -15,11 +15,12 @@ from typing import Callable
 
 import numpy as np
 
-from selfcal_core.calibrate import ActionRecord, EstimationLoop, event_poses, make_result, prepare
+from selfcal_core.calibrate import EstimationLoop, event_poses, make_result, prepare
 from selfcal_core.config import CalibrationConfig, ConfigError, from_dict
-from services import codec, topics
-from services.estimator import cloud_message, estimate_message
-from services.proto import selfcal_v1_pb2 as pb
+from selfcal_core.types import ActionRecord
+from services.wire import codec, topics
+from services.wire.mcap import McapLog, Recording, read_recording
+from services.wire.proto import selfcal_v1_pb2 as pb
 
 __all__ = ["Recording", "Replayed", "SELECTION_SECTIONS", "read_recording", "replay", "result_json", "write_mcap"]
 
@@ -31,61 +32,6 @@ log = logging.getLogger(__name__)
 SELECTION_SECTIONS = ("actions", "sim", "mujoco", "contact")
 # Estimate fields that are measurements of the machine, not results
 _TIMING_FIELDS = ("update_time_s",)
-
-
-@dataclasses.dataclass
-class Recording:
-    """What a run's MCAP holds, decoded. messages: (topic, log time ns, payload bytes) of every
-    message, in log-time order (for republishing)."""
-
-    path: str
-    info: pb.RunInfo
-    events: dict[int, pb.ContactEvents]
-    commands: dict[int, pb.SlideCommand]
-    estimates: dict[int, pb.Estimate]
-    verdicts: dict[int, pb.Verdict]
-    result: pb.RunResult | None
-    messages: list[tuple[str, int, bytes]]
-
-    @property
-    def config(self) -> dict:
-        return json.loads(self.info.config_json)
-
-    @property
-    def T_world_base_true(self) -> np.ndarray | None:
-        return codec.decode_pose(self.info.T_world_base_true) if self.info.HasField("T_world_base_true") else None
-
-
-def read_recording(path: str) -> Recording:
-    """Decode a selfcal MCAP (CRCs checked). Raises ValueError naming the file when it is not one."""
-    from mcap.exceptions import McapError
-    from mcap.reader import make_reader
-
-    if not os.path.isfile(path):
-        raise ValueError(f"{path}: no such file")
-    by_topic: dict[str, dict[int, object]] = {}
-    info, result, messages = None, None, []
-    try:
-        with open(path, "rb") as f:
-            for _schema, channel, message in make_reader(f, validate_crcs=True).iter_messages(log_time_order=True):
-                parts = channel.topic.split("/", 2)
-                if len(parts) != 3 or parts[0] != topics.PREFIX or parts[2] not in topics.TOPICS:
-                    continue
-                topic = topics.TOPICS[parts[2]]
-                messages.append((topic.name, message.log_time, message.data))
-                if topic.name == "run/info":
-                    info = pb.RunInfo.FromString(message.data)
-                elif topic.name == "run/result":
-                    result = pb.RunResult.FromString(message.data)
-                elif topic.name in ("contact/events", "driver/command", "estimator/estimate", "verifier/verdict"):
-                    msg = topic.message.FromString(message.data)
-                    by_topic.setdefault(topic.name, {}).setdefault(msg.action, msg)  # the first of each action
-    except (McapError, OSError, ValueError) as exc:
-        raise ValueError(f"{path}: not a readable MCAP file ({exc})") from None
-    if info is None:
-        raise ValueError(f"{path}: no run/info message: not a selfcal run")
-    return Recording(path, info, by_topic.get("contact/events", {}), by_topic.get("driver/command", {}),
-                     by_topic.get("estimator/estimate", {}), by_topic.get("verifier/verdict", {}), result, messages)
 
 
 @dataclasses.dataclass
@@ -138,14 +84,13 @@ def replay(rec: Recording, overrides: dict | None = None, device: str | None = N
         ta = time.perf_counter()
         ev = codec.decode_events(rec.events[k], setup.robot.nq)
         cmd = rec.commands.get(k)
-        u, v = loop.update(k, cmd.candidate if cmd else -1, ev.status, event_poses(setup.robot, ev), ev.contact,
+        u, v = loop.update(k, cmd.candidate if cmd else -1, ev.outcome, event_poses(setup.robot, ev), ev.contact,
                            t_start=ta)
-        est = estimate_message(k, u.result, u.consistency_distance, u.consistency_contact, config, u.sigma_scale,
-                               u.update_time_s)
+        est = codec.encode_update(u, config)
         verdict = codec.encode_verdict(k, v)
         out.estimates.append(est)
         out.verdicts.append(verdict)
-        out.clouds.append(cloud_message(loop.estimator, cloud_rng, time.time()))
+        out.clouds.append(codec.cloud_message(loop.estimator.pf.particles_numpy(), cloud_rng, time.time()))
         if out.difference is None:
             for kind, recorded, mine in (("Estimate", rec.estimates.get(k), est), ("Verdict", rec.verdicts.get(k),
                                                                                    verdict)):
@@ -179,8 +124,6 @@ def result_json(rec: Recording, r: Replayed) -> dict:
 def write_mcap(path: str, rec: Recording, r: Replayed) -> None:
     """The replayed run as its own MCAP: RunInfo with the effective config, the recorded
     commands and events, the replayed Estimates, particle clouds and Verdicts."""
-    from services.recorder import McapLog
-
     run_id = rec.info.run_id
     info = pb.RunInfo()
     info.CopyFrom(rec.info)

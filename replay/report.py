@@ -9,9 +9,9 @@ import os
 import numpy as np
 
 from selfcal_core import se3
-from services import codec
+from services.wire import codec
 
-from .replay import Recording
+from services.wire.mcap import Recording
 
 __all__ = ["write_report"]
 

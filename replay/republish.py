@@ -7,9 +7,8 @@ from __future__ import annotations
 import logging
 import time
 
-from services import topics
-
-from .replay import Recording
+from services.wire import topics
+from services.wire.mcap import Recording
 
 __all__ = ["republish"]
 
@@ -22,7 +21,7 @@ def republish(rec: Recording, zenoh_args, run_id: str | None = None, rate: float
     offset divided by `rate` (0: as fast as possible). Returns how many were sent."""
     import zenoh
 
-    from services.node import zenoh_config
+    from services.wire.session import zenoh_config
 
     if rate < 0:
         raise ValueError(f"--rate {rate}: expected >= 0 (0: as fast as possible)")

@@ -24,24 +24,14 @@ import logging
 import numpy as np
 
 from selfcal_core import se3
-from services import codec
-from services.proto import selfcal_v1_pb2 as pb
+from services.wire import codec
+from services.wire.proto import selfcal_v1_pb2 as pb
 
-__all__ = ["RunView", "decode_point_cloud", "open_recording_stream", "view_recording"]
+__all__ = ["RunView", "open_recording_stream", "view_recording"]
 
 log = logging.getLogger(__name__)
 
 RED, GREEN = (230, 40, 40), (40, 200, 70)
-
-
-def decode_point_cloud(msg) -> np.ndarray:
-    """(K, 3) float64 positions of a Foxglove PointCloud with float32 x, y, z fields."""
-    offsets = {f.name: f.offset for f in msg.fields}
-    if not {"x", "y", "z"} <= set(offsets) or msg.point_stride < 12:
-        raise ValueError(f"PointCloud: expected float32 x, y, z fields, got {sorted(offsets)}")
-    raw = np.frombuffer(msg.data, dtype=np.uint8).reshape(-1, msg.point_stride)
-    return np.stack([raw[:, offsets[a]:offsets[a] + 4].copy().view(np.float32)[:, 0] for a in "xyz"],
-                    axis=1).astype(np.float64)
 
 
 def open_recording_stream(name: str, save: str | None = None, spawn: bool = False, connect: str | None = None):
@@ -167,7 +157,7 @@ def view_recording(recording, rec, robot=None) -> int:
 
     shown = 0
     for k in sorted(a for a in recording.estimates if a > 0):
-        cloud = decode_point_cloud(PointCloud.FromString(clouds[k])) if k in clouds else None
+        cloud = codec.decode_point_cloud(PointCloud.FromString(clouds[k])) if k in clouds else None
         view.action(k, times.get(k), recording.commands.get(k), recording.events.get(k), recording.estimates[k],
                     recording.verdicts.get(k), cloud, T_prev)
         T_prev = codec.decode_pose(recording.estimates[k].T_world_base)

@@ -18,8 +18,9 @@ import trimesh
 from . import se3
 from .config import ActionConfig, SdfConfig
 from .environment import Environment, cache_dir, save_cache
+from .types import TRANSIT_BACKOFF, Outcome, OutcomeKind, SlideCommand
 
-__all__ = ["ActionSelector", "Candidates", "SlideCommand", "make_candidates", "plan_slide"]
+__all__ = ["ActionSelector", "Candidates", "make_candidates", "plan_slide"]
 
 log = logging.getLogger(__name__)
 
@@ -97,42 +98,11 @@ def make_candidates(env: Environment, config: ActionConfig, sdf_config: SdfConfi
     return Candidates(r, n, lab, centroid)
 
 
-# The hand travels between actions via the home pose and a point this far behind the start
-# along n, so that it comes to the start from free space.
-TRANSIT_BACKOFF = 0.1
-# or, where the straight way there is blocked (into a shelf's compartment from above, under a
+# The hand travels via a point TRANSIT_BACKOFF behind the start (types.py); or, where the straight way there is blocked (into a shelf's compartment from above, under a
 # table top), first to a point this far in front of that one, towards the base
 TRANSIT_RETREAT = (0.2, 0.35)
 # rad the hand may lean away from the base when it cannot face a surface squarely
 HAND_TILT = 0.7
-
-
-@dataclass(frozen=True)
-class SlideCommand:
-    """A sliding action in the base frame, as the planner sends it to the driver.
-
-    r_base: (3,) reference contact, n_base: (3,) its normal, slide_base: (3,) unit slide
-    direction perpendicular to n, quat_base_ee: (4,) hand orientation (xyzw) for the whole
-    action; standoff, overshoot, max_slide, event_spacing in metres. The hand goes from home
-    through the poses via_base (K, 7) to the start (`transit_waypoints`); slow_distance (m): the
-    last stretch of that way, which comes near the estimated object and so goes at the driver's
-    near speed."""
-
-    action: int
-    r_base: np.ndarray
-    n_base: np.ndarray
-    slide_base: np.ndarray
-    quat_base_ee: np.ndarray
-    standoff: float
-    overshoot: float
-    max_slide: float
-    event_spacing: float
-    q_start: np.ndarray | None = None  # IK solution of the approach start, a hint for the driver
-    slow_distance: float = TRANSIT_BACKOFF
-    via_base: np.ndarray | None = None  # None: the point TRANSIT_BACKOFF behind the start
-    # the hand point (ee frame, m) that r, the standoff and the overshoot refer to: the one that
-    # leads along -n (a tilted hand leads with a finger's edge); None: the robot's tip
-    lead_ee: np.ndarray | None = None
 
 
 def hand_quat(approach_axis_ee: np.ndarray, n: np.ndarray, slide: np.ndarray, yaw: float) -> np.ndarray:
@@ -454,13 +424,13 @@ class ActionSelector:
                 if self.rng.uniform() < self.config.switch_prob:
                     break
 
-    def report(self, candidate: int, status: str) -> None:
+    def report(self, candidate: int, outcome: Outcome) -> None:
         """What the driver made of the candidate's action. One that was aborted or refused is not
         chosen again soon (its place looked free under the estimate but was not, or could not be
         reached). A miss counts once for every candidate within 3 cm: under a spread posterior the
         mean estimate keeps predicting that surface where the particles now say it is not, and
         the arm would go back to the same place."""
-        if status.startswith(("aborted", "refused")):
+        if outcome.failed:
             self.failures[candidate] += 2
-        elif status.startswith("missed"):
+        elif outcome.kind is OutcomeKind.MISSED:
             self.failures[np.linalg.norm(self.c.r - self.c.r[candidate], axis=1) < 0.03] += 1

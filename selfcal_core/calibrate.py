@@ -1,8 +1,10 @@
-"""One whole calibration in one process (Alg. 1): plan a slide from the estimate, execute it on
-a driver, update the particle filter, verify, adapt sigma_t, stop by the criteria.
+"""Alg. 1's iteration, once: plan a slide from the estimate, execute it on a driver, update the
+particle filter with sigma_t from the previous verdict, verify, record, stop by the criteria.
 
-The three roles are pure handlers over their own state -- `Estimator`, `Verifier`, `Planner` --
-so that the Zenoh services and offline replay can run the very same code."""
+The roles are pure handlers over their own state -- `Estimator`, `Verifier`, `Planner` and the
+planner's `RunControl` (the next command, when and why the run stops) -- and `EstimationLoop`
+chains the estimator and the verifier. `run_calibration` (one process), the Zenoh services
+(each its role), replay and the sweep bench run these same objects, so they cannot drift apart."""
 
 from __future__ import annotations
 
@@ -14,46 +16,59 @@ from typing import Callable
 import numpy as np
 
 from . import se3
-from .actions import ActionSelector, Candidates, SlideCommand, make_candidates, plan_slide, transit_joint_path
+from .actions import ActionSelector, Candidates, make_candidates, plan_slide, transit_joint_path
 from .config import CalibrationConfig
-from .convergence import ConvergenceMonitor, Verdict
+from .convergence import ConvergenceMonitor
 from .environment import Environment, SdfGrid, build_sdf
-from .kinematic_sim import ContactEvents
 from .particle_filter import FilterModel, ParticleFilter, StepResult, resolve_device
 from .robot import RobotModel
+from .types import ActionRecord, ContactEvents, Outcome, SlideCommand, Verdict
 
 __all__ = [
-    "ActionRecord",
+    "STOP_CONVERGED",
+    "STOP_MAX_ACTIONS",
     "EstimationLoop",
     "Estimator",
     "Planner",
+    "RunControl",
     "Setup",
     "Update",
     "Verifier",
-    "prepare",
+    "event_poses",
+    "make_record",
     "make_result",
     "pose_errors",
-    "event_poses",
+    "prepare",
     "reach_radius",
     "run_calibration",
     "sdf_region",
 ]
+
+STOP_CONVERGED = "converged"  # the verifier terminated the run
+STOP_MAX_ACTIONS = "max_actions"  # the configured number of actions ran out
 
 log = logging.getLogger(__name__)
 
 
 @dataclass
 class Setup:
-    """Everything fixed for a run: environment, robot, SDF, candidates, uploaded filter data."""
+    """Everything fixed for a run: environment, robot, SDF, candidates, uploaded filter data.
+    robot and candidates are None for an estimation alone from events' Gamma(q_j) already
+    computed (`estimation_only`: the sweep over a pack, where there is no robot model)."""
 
     config: CalibrationConfig
     env: Environment
-    robot: RobotModel
+    robot: RobotModel | None
     sdf: SdfGrid | None
-    candidates: Candidates
+    candidates: Candidates | None
     model: FilterModel
     device: str
     reach: float  # how far the hand's tip gets from the base origin (m)
+
+    @classmethod
+    def estimation_only(cls, config: CalibrationConfig, env: Environment, sdf: SdfGrid | None, model: FilterModel,
+                        device: str, reach: float) -> "Setup":
+        return cls(config, env, None, sdf, None, model, device, reach)
 
 
 def reach_radius(robot: RobotModel, samples: int = 3000, seed: int = 0) -> float:
@@ -96,7 +111,9 @@ def event_poses(robot: RobotModel, events: ContactEvents) -> np.ndarray:
 
 
 class Estimator:
-    """Particle filter state; `handle(events)` is one update of Alg. 1 lines 7-15."""
+    """Particle filter state; `update(action, Gamma(q_j), c_j)` is one update of Alg. 1 lines
+    7-15, with the motion noise sigma_t the verifier set after the previous action
+    (`take_verdict`)."""
 
     def __init__(self, setup: Setup, T_world_base_guess: np.ndarray, seed: int):
         cfg = setup.config
@@ -106,16 +123,24 @@ class Estimator:
         self.estimate = np.asarray(T_world_base_guess, dtype=np.float64)
         self.covariance = se3.tangent_covariance(self.pf.particles_numpy())
         self.sigma_scale = 1.0
+        self.sigma_scales = {0: 1.0}  # the verdicts' sigma_t scale by action
         self.observed: list[tuple[np.ndarray, np.ndarray]] = []  # (Gamma(q_j), c_j) per action
 
-    def handle(self, events: ContactEvents) -> tuple[StepResult, np.ndarray, np.ndarray]:
-        """-> (step result, d^{E,j} of the new estimate, c_j), over the events of the last
-        `convergence.consistency_actions` actions (0: all) -- what the verifier checks."""
-        return self.update(event_poses(self.setup.robot, events), events.contact)
+    def take_verdict(self, action: int, sigma_scale: float) -> None:
+        self.sigma_scales[action] = sigma_scale
 
-    def update(self, T_base_ee: np.ndarray, contact: np.ndarray) -> tuple[StepResult, np.ndarray, np.ndarray]:
-        """`handle` with the events' Gamma(q_j) (J, 7) already computed."""
+    def has_verdict_before(self, action: int) -> bool:
+        """Whether the verdict the update of `action` takes its sigma_t from is in."""
+        return action - 1 in self.sigma_scales
+
+    def update(self, action: int, T_base_ee: np.ndarray, contact: np.ndarray) -> "Update":
+        """The events' Gamma(q_j) (J, 7) and c_j (J,) of `action`; sigma_t from the verdict of
+        action - 1 (or, when it never came, the last one). The Update carries d^{E,j} of the new
+        estimate and c_j over the events of the last `convergence.consistency_actions` actions
+        (0: all) -- what the verifier checks."""
         f = self.setup.config.filter
+        self.sigma_scale = self.sigma_scales.get(action - 1, self.sigma_scale)
+        t0 = time.perf_counter()
         G = np.asarray(T_base_ee, dtype=np.float64).reshape(-1, 7)
         res = self.pf.step(G, contact, f.sigma_trans0 * self.sigma_scale, f.sigma_rot0 * self.sigma_scale)
         self.estimate, self.covariance = res.estimate, res.covariance
@@ -125,15 +150,17 @@ class Estimator:
         G_all = np.concatenate([g for g, _ in recent])
         c_all = np.concatenate([c for _, c in recent])
         d_e = self.setup.model.distances(res.estimate, G_all)[0] if len(c_all) else np.zeros(0)
-        return res, d_e, c_all
+        return Update(action, res, d_e, c_all, self.sigma_scale, time.perf_counter() - t0)
 
 
 class Verifier:
     def __init__(self, config: CalibrationConfig):
         self.monitor = ConvergenceMonitor(config.convergence, config.filter)
 
-    def handle(self, res: StepResult, d_e: np.ndarray, contact: np.ndarray) -> Verdict:
-        return self.monitor.update(res.estimate, res.variance, d_e, contact)
+    def handle(self, update: "Update") -> Verdict:
+        res = update.result
+        return self.monitor.update(res.estimate, res.variance, update.consistency_distance,
+                                   update.consistency_contact)
 
 
 class Planner:
@@ -238,34 +265,29 @@ def plan_with_fallback(plan_under: Callable[[np.ndarray, int], tuple[int, SlideC
 
 
 @dataclass
-class ActionRecord:
-    """What one iteration did and concluded (for progress, result.json and plots)."""
-
-    action: int
-    candidate: int
-    status: str
-    events: int
-    contacts: int
-    sigma_scale: float
-    verdict: Verdict
-    estimate: np.ndarray
-    ess: float
-    wall_time_s: float
-    stages: int = 1
-    translation_error_m: float | None = None
-    rotation_error_rad: float | None = None
-
-
-@dataclass
 class Update:
     """One estimator update as the Estimate message reports it: the step, d^{E,j} and c_j of the
     consistency window, the sigma_t scale the step used, its wall time (s)."""
 
+    action: int
     result: StepResult
     consistency_distance: np.ndarray
     consistency_contact: np.ndarray
     sigma_scale: float
     update_time_s: float
+
+
+def make_record(action: int, candidate: int, outcome: Outcome, contact: np.ndarray, estimate: np.ndarray, ess: float,
+                stages: int, verdict: Verdict, wall_time_s: float,
+                T_world_base_true: np.ndarray | None = None) -> ActionRecord:
+    """The ActionRecord of one iteration, from its parts wherever they were computed (in this
+    process, or in three services whose messages the launcher follows). contact: c_j (J,)."""
+    contact = np.asarray(contact)
+    r = ActionRecord(action, candidate, outcome, len(contact), int(np.sum(contact)), verdict.sigma_scale, verdict,
+                     np.asarray(estimate), ess, wall_time_s, stages=stages)
+    if T_world_base_true is not None:
+        r.translation_error_m, r.rotation_error_rad = pose_errors(estimate, T_world_base_true)
+    return r
 
 
 class EstimationLoop:
@@ -281,27 +303,55 @@ class EstimationLoop:
         self.T_world_base_true = T_world_base_true
         self.records: list[ActionRecord] = []
         self.converged = False
-        self._sigma_scale = {0: 1.0}  # the verdicts' sigma_t scale by action
 
-    def update(self, action: int, candidate: int, status: str, T_base_ee: np.ndarray, contact: np.ndarray,
+    def update(self, action: int, candidate: int, outcome: Outcome, T_base_ee: np.ndarray, contact: np.ndarray,
                t_start: float | None = None) -> tuple[Update, Verdict]:
         """One action: its events' Gamma(q_j) (J, 7) and c_j (J,). t_start: when the action
         began (perf_counter), for the record's wall time; default now."""
         ta = time.perf_counter() if t_start is None else t_start
-        est = self.estimator
-        est.sigma_scale = self._sigma_scale.get(action - 1, est.sigma_scale)
-        tu = time.perf_counter()
-        res, d_e, c_e = est.update(T_base_ee, contact)
-        update = Update(res, d_e, c_e, est.sigma_scale, time.perf_counter() - tu)
-        v = self.verifier.handle(res, d_e, c_e)
-        self._sigma_scale[action] = v.sigma_scale
-        r = ActionRecord(action, candidate, status, len(contact), int(np.sum(contact)), v.sigma_scale, v,
-                         res.estimate, res.ess, time.perf_counter() - ta, stages=res.stages)
-        if self.T_world_base_true is not None:
-            r.translation_error_m, r.rotation_error_rad = pose_errors(res.estimate, self.T_world_base_true)
-        self.records.append(r)
+        update = self.estimator.update(action, T_base_ee, contact)
+        v = self.verifier.handle(update)
+        self.estimator.take_verdict(action, v.sigma_scale)
+        res = update.result
+        self.records.append(make_record(action, candidate, outcome, contact, res.estimate, res.ess, res.stages, v,
+                                        time.perf_counter() - ta, self.T_world_base_true))
         self.converged = v.terminate
         return update, v
+
+
+class RunControl:
+    """The planner's side of the loop: `next(estimate, covariance)` gives the next (candidate,
+    command), or None once the run stops, with `stop_reason` saying why; `done(candidate,
+    outcome, verdict)` takes each action's end. The planner service and run_calibration share it."""
+
+    def __init__(self, planner: Planner, max_actions: int):
+        self.planner, self.max_actions = planner, max_actions
+        self.actions = 0  # completed
+        self.converged = False
+        self.stop_reason: str | None = None
+
+    def next(self, T_world_base: np.ndarray, covariance: np.ndarray | None) -> tuple[int, SlideCommand] | None:
+        if self.stop_reason is None and self.actions >= self.max_actions:
+            self.stop_reason = STOP_MAX_ACTIONS
+        if self.stop_reason is not None:
+            return None
+        try:
+            return self.planner.handle(T_world_base, covariance)
+        except RuntimeError as exc:
+            log.warning("stopping: %s", exc)
+            self.stop_reason = f"planner: {exc}"
+            return None
+
+    def stop(self, reason: str) -> None:
+        """End the run from outside the loop (a dead service, a timeout, a stop request)."""
+        if self.stop_reason is None:
+            self.stop_reason = reason
+
+    def done(self, candidate: int, outcome: Outcome, verdict: Verdict) -> None:
+        self.planner.selector.report(candidate, outcome)
+        self.actions += 1
+        if verdict.terminate:
+            self.converged, self.stop_reason = True, STOP_CONVERGED
 
 
 def run_calibration(
@@ -313,37 +363,31 @@ def run_calibration(
     progress: Callable[[ActionRecord], None] | None = None,
     observer: Callable[[ActionRecord, SlideCommand, ContactEvents, Estimator, Update], None] | None = None,
 ) -> dict:
-    """The loop of Alg. 1 until the verifier terminates or max_actions. `driver.execute(cmd)`
-    returns ContactEvents, `driver.stats()` a dict of run statistics added to the result. The
-    truth, when given, is only used for reporting errors. observer(record, command, events,
-    estimator, update), when given, sees each action whole (a viewer, a recorder)."""
+    """The loop of Alg. 1 until the verifier terminates or max_actions. `driver` is a
+    drivers.TouchDriver; its `stats()` are added to the result. The truth, when given, is only
+    used for reporting errors. observer(record, command, events, estimator, update), when given,
+    sees each action whole (a viewer, a recorder)."""
     cfg = setup.config
     t0 = time.perf_counter()
-    loop, planner = EstimationLoop(setup, T_world_base_guess, seed, T_world_base_true), Planner(setup, seed)
+    loop = EstimationLoop(setup, T_world_base_guess, seed, T_world_base_true)
+    control = RunControl(Planner(setup, seed), cfg.max_actions)
     estimator = loop.estimator
-    stop_reason = "max_actions"
-    for _ in range(cfg.max_actions):
+    while True:
         ta = time.perf_counter()
-        try:
-            cand, cmd = planner.handle(estimator.estimate, estimator.covariance)
-        except RuntimeError as exc:
-            log.warning("stopping: %s", exc)
-            stop_reason = f"planner: {exc}"
+        planned = control.next(estimator.estimate, estimator.covariance)
+        if planned is None:
             break
+        cand, cmd = planned
         events = driver.execute(cmd)
-        planner.selector.report(cand, events.status)
-        update, _ = loop.update(cmd.action, cand, events.status, event_poses(setup.robot, events), events.contact,
-                                t_start=ta)
+        update, verdict = loop.update(cmd.action, cand, events.outcome, event_poses(setup.robot, events),
+                                      events.contact, t_start=ta)
+        control.done(cand, events.outcome, verdict)
         if progress:
             progress(loop.records[-1])
         if observer:
             observer(loop.records[-1], cmd, events, estimator, update)
-        if loop.converged:
-            stop_reason = "converged"
-            break
-    history, converged = loop.records, loop.converged
-    result = make_result(cfg, history, T_world_base_guess, T_world_base_true, converged, stop_reason,
-                         time.perf_counter() - t0, setup.device, seed)
+    result = make_result(cfg, loop.records, T_world_base_guess, T_world_base_true, control.converged,
+                         control.stop_reason, time.perf_counter() - t0, setup.device, seed)
     result.update(driver.stats())
     return result
 
@@ -373,7 +417,7 @@ def make_result(cfg: CalibrationConfig, history: list[ActionRecord], T_world_bas
         "config": cfg.to_dict(),
         "history": [
             {
-                "action": h.action, "status": h.status, "events": h.events, "contacts": h.contacts,
+                "action": h.action, "status": str(h.outcome), "events": h.events, "contacts": h.contacts,
                 "sigma_scale": h.sigma_scale, "confident": h.verdict.confident, "stable": h.verdict.stable,
                 "consistent": h.verdict.consistent, "consecutive": h.verdict.consecutive,
                 "std": [float(x) for x in h.verdict.std], "ess": h.ess, "stages": h.stages,

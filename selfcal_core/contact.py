@@ -11,32 +11,17 @@ state only changes once the new one has persisted (debouncing)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from .config import ContactConfig
-from .kinematic_sim import ContactEvents
 from .robot import RobotModel
+from .types import ContactEvents, Outcome, RobotState
 
-__all__ = ["PHASES", "ContactDetector", "ContactStream", "RobotState"]
+__all__ = ["PHASES", "ContactDetector", "ContactStream"]
 
 # What the driver is doing; the detector only emits events in "transit" (an unexpected
 # collision), "approach" (the touch, or a miss) and "slide".
 PHASES = ("idle", "tare", "transit", "approach", "slide", "retract")
-
-
-@dataclass(frozen=True)
-class RobotState:
-    """One sample of the raw stream. stamp: s. q, dq: (nq,) rad, rad/s (encoders). tau: (nq,)
-    N m, measured joint torques. wrench_ee: (6,) force (N) then torque (N m) that the load below
-    the wrist sensor exerts on it, in the ee frame: in free space, the hand's weight."""
-
-    stamp: float
-    q: np.ndarray
-    dq: np.ndarray
-    tau: np.ndarray
-    wrench_ee: np.ndarray
 
 
 class ContactDetector:
@@ -163,7 +148,7 @@ class ContactDetector:
         self._q.append(q.copy())
         self._c.append(c)
 
-    def finish(self, status: str) -> ContactEvents:
+    def finish(self, outcome: Outcome) -> ContactEvents:
         """Z_t of the action. A miss (an approach without a touch) reports no contact over the
         last `miss_window` of the way down, where the surface was expected."""
         if not self.touched and not self.collided and self._approach:
@@ -172,7 +157,7 @@ class ContactDetector:
                 if travel >= end - self.config.miss_window:
                     self._emit(q, 0)
         q = np.stack(self._q) if self._q else np.zeros((0, self.robot.nq))
-        return ContactEvents(self.action, q, np.asarray(self._c, dtype=np.int32), status)
+        return ContactEvents(self.action, q, np.asarray(self._c, dtype=np.int32), outcome)
 
 
 class ContactStream:
@@ -191,7 +176,7 @@ class ContactStream:
         self.action = -1
         self.received = 0
         self.finished = False  # the retract's samples after the detector finished are not fed
-        self._done: tuple[str, int] | None = None  # (outcome, expected samples)
+        self._done: tuple[Outcome, int] | None = None  # (outcome, expected samples)
 
     def state(self, action: int, phase: str, event_spacing: float, sample: RobotState) -> ContactEvents | None:
         if action != self.action:
@@ -208,7 +193,7 @@ class ContactStream:
                 self.detector.update(sample)
         return self._complete()
 
-    def done(self, action: int, outcome: str, samples: int) -> ContactEvents | None:
+    def done(self, action: int, outcome: Outcome, samples: int) -> ContactEvents | None:
         if action != self.action:  # nothing of it arrived (refused, or every sample lost)
             if action < self.action:
                 return None

@@ -7,30 +7,14 @@ The paper's thresholds are variances; `ConvergenceConfig` states them as standar
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass
 
 import numpy as np
 
 from . import se3
 from .config import ConvergenceConfig, FilterConfig
+from .types import Verdict
 
-__all__ = ["ConvergenceMonitor", "Verdict", "consistency"]
-
-
-@dataclass(frozen=True)
-class Verdict:
-    """confident, stable, consistent: C, S, V at this iteration. consecutive: how many
-    iterations in a row met all three. sigma_scale: the factor on sigma_0 for the next motion
-    update. terminate: consecutive reached the configured count."""
-
-    iteration: int
-    confident: bool
-    stable: bool
-    consistent: bool
-    consecutive: int
-    sigma_scale: float
-    terminate: bool
-    std: np.ndarray  # (6,) m and rad, sqrt of the dimension-wise variance
+__all__ = ["ConvergenceMonitor", "consistency"]
 
 
 def consistency(d_estimate: np.ndarray, contact: np.ndarray, delta_e: float) -> bool:

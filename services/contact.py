@@ -6,16 +6,17 @@ on driver/events and they are passed on as they are."""
 from __future__ import annotations
 
 import logging
-import threading
 import time
 
 from selfcal_core.contact import ContactStream
+from selfcal_core.drivers import driver_info
 from selfcal_core.robot import RobotModel
+from selfcal_core.types import Outcome
 
-from . import codec
-from .proto import selfcal_v1_pb2 as pb
+from .wire import codec
+from .wire.proto import selfcal_v1_pb2 as pb
 
-__all__ = ["run"]
+__all__ = ["FLUSH_AFTER", "run"]
 
 log = logging.getLogger(__name__)
 
@@ -27,14 +28,13 @@ def run(node, spec) -> int:
     robot = RobotModel.load(config.robot)
     stream = ContactStream(robot, config.contact)
     spacing = {}  # action -> event spacing, from the commands
-    lock = threading.Lock()
     waiting_since = [None]
 
     def out(events):
         if events is not None:
             waiting_since[0] = None
             node.publish("contact/events", codec.encode_events(events))
-            log.info("contact: action %d %s, %d events (%d in contact)", events.action, events.status, events.count,
+            log.info("contact: action %d %s, %d events (%d in contact)", events.action, events.outcome, events.count,
                      int(events.contact.sum()))
 
     def on_command(msg):
@@ -42,28 +42,28 @@ def run(node, spec) -> int:
 
     def on_state(msg):
         s = codec.decode_state(msg, robot.nq)
-        with lock:
-            out(stream.state(msg.action, msg.phase, spacing.get(msg.action, config.actions.event_spacing), s))
+        out(stream.state(msg.action, msg.phase, spacing.get(msg.action, config.actions.event_spacing), s))
 
     def on_status(msg):
         if msg.state in (pb.ActionStatus.DONE, pb.ActionStatus.REFUSED):
-            with lock:
-                out(stream.done(msg.action, msg.reason, msg.samples))
-                if stream.pending() is not None:
-                    waiting_since[0] = time.monotonic()
+            out(stream.done(msg.action, Outcome.parse(msg.reason), msg.samples))
+            if stream.pending() is not None:
+                waiting_since[0] = time.monotonic()
 
-    if spec.driver == "mujoco":
+    def flush_late():
+        pending = stream.pending()
+        if pending and waiting_since[0] is not None and time.monotonic() - waiting_since[0] > FLUSH_AFTER:
+            action, got, expected = pending
+            log.warning("contact: action %d: %d of %d samples arrived; its events are made from those",
+                        action, got, expected)
+            out(stream.flush(action))
+
+    if driver_info(spec.driver).streams_samples:
         node.subscribe("driver/command", on_command)
         node.subscribe("robot/state", on_state)
         node.subscribe("driver/status", on_status)
     else:  # the driver detects contact itself: its events are the observation
         node.subscribe("driver/events", lambda msg: node.publish("contact/events", msg))
-    while not node.stopped.wait(0.2):
-        with lock:
-            pending = stream.pending()
-            if pending and waiting_since[0] is not None and time.monotonic() - waiting_since[0] > FLUSH_AFTER:
-                action, got, expected = pending
-                log.warning("contact: action %d: %d of %d samples arrived; its events are made from those",
-                            action, got, expected)
-                out(stream.flush(action))
+    node.ready()
+    node.spin(idle=flush_late)
     return 0

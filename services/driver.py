@@ -1,18 +1,18 @@
-"""`selfcal service driver`: executes SlideCommands on the simulated robot (MuJoCo or the
-kinematic simulator, from the run spec). MuJoCo: every raw sample goes out on robot/state and the
-contact service makes the observation; the kinematic simulator detects contact itself and sends
-its events on driver/events. Commands run one at a time, in arrival order, on the main thread
-(not in Zenoh's callbacks)."""
+"""`selfcal service driver`: executes SlideCommands on the run's arm (a driver of
+`selfcal_core.drivers`, named by the run spec). A driver that streams its raw samples sends each
+on robot/state and the contact service makes the observation; one that detects contact itself
+sends its events on driver/events. Commands run one at a time, in arrival order, on the main
+thread."""
 
 from __future__ import annotations
 
 import logging
-import queue
 
-from selfcal_core.robot import RobotModel
+from selfcal_core.drivers import driver_info
+from selfcal_core.types import OutcomeKind
 
-from . import codec
-from .proto import selfcal_v1_pb2 as pb
+from .wire import codec
+from .wire.proto import selfcal_v1_pb2 as pb
 
 __all__ = ["run"]
 
@@ -22,9 +22,7 @@ _STATES = {"approach": pb.ActionStatus.TOUCHING, "slide": pb.ActionStatus.SLIDIN
 
 
 def run(node, spec) -> int:
-    env = spec.environment()
-    config = spec.calibration_config
-    robot = RobotModel.load(config.robot)
+    streams = driver_info(spec.driver).streams_samples
     current = {"action": 0, "phase": "idle", "seq": 0, "samples": 0}
 
     def on_sample(state, phase):
@@ -37,35 +35,35 @@ def run(node, spec) -> int:
         current["samples"] += 1
 
     # on SIGINT/SIGTERM an action under way is cut short: the arm stops and goes home
-    driver = spec.make_driver(robot, env, on_sample=on_sample if spec.driver == "mujoco" else None,
-                              should_stop=node.stopped.is_set)
-    commands: queue.Queue = queue.Queue()
-    node.subscribe("driver/command", commands.put)
-    log.info("driver: %s robot ready", spec.driver)
-    while not node.stopped.is_set():
-        try:
-            msg = commands.get(timeout=0.2)
-        except queue.Empty:
-            continue
+    driver = spec.make_driver(on_sample=on_sample if streams else None, should_stop=node.stopped.is_set)
+
+    def on_command(msg):
         try:
             cmd = codec.decode_command(msg)
         except ValueError as exc:
             log.error("driver: refused command %d: %s", msg.action, exc)
             node.publish("driver/status", pb.ActionStatus(action=msg.action, state=pb.ActionStatus.REFUSED,
                                                           reason=f"refused: bad command: {exc}"))
-            continue
+            return
         current.update(action=cmd.action, phase="idle", samples=0)
         node.publish("driver/status", pb.ActionStatus(action=cmd.action, state=pb.ActionStatus.ACCEPTED))
         events = driver.execute(cmd)
-        if spec.driver != "mujoco":
+        if not streams:
             node.publish("driver/events", codec.encode_events(events))
         stats = driver.stats()
-        state = pb.ActionStatus.REFUSED if events.status.startswith("refused") else pb.ActionStatus.DONE
-        status = pb.ActionStatus(action=cmd.action, state=state, reason=events.status, samples=current["samples"],
-                                 max_contact_force_n=stats.get("max_contact_force_n", 0.0),
-                                 max_true_contact_force_n=stats.get("max_true_contact_force_n", 0.0),
-                                 sim_time_s=stats.get("sim_time_s", 0.0))
-        node.publish("driver/status", status)
-        log.info("driver: action %d %s (%d samples, %d events)", cmd.action, events.status, current["samples"],
+        state = pb.ActionStatus.REFUSED if events.outcome.kind is OutcomeKind.REFUSED else pb.ActionStatus.DONE
+        node.publish("driver/status", pb.ActionStatus(
+            action=cmd.action, state=state, reason=str(events.outcome), samples=current["samples"],
+            max_contact_force_n=stats.get("max_contact_force_n", 0.0),
+            max_true_contact_force_n=stats.get("max_true_contact_force_n", 0.0), sim_time_s=stats.get("sim_time_s", 0.0)))
+        log.info("driver: action %d %s (%d samples, %d events)", cmd.action, events.outcome, current["samples"],
                  events.count)
+
+    node.subscribe("driver/command", on_command)
+    node.ready()
+    log.info("driver: %s robot ready", spec.driver)
+    try:
+        node.spin()
+    finally:
+        driver.close()
     return 0

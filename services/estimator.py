@@ -6,86 +6,84 @@ for its latest Estimate (the prior, before the first action)."""
 from __future__ import annotations
 
 import logging
-import queue
-import threading
 import time
 
 import numpy as np
 
-from selfcal_core.calibrate import Estimator, prepare
-from selfcal_core.robot import RobotModel
+from selfcal_core.calibrate import Estimator, Setup, event_poses
 
-from . import codec
-from .proto import selfcal_v1_pb2 as pb
+from .wire import codec
+from .wire.proto import selfcal_v1_pb2 as pb
 
-__all__ = ["cloud_message", "estimate_message", "run"]
+__all__ = ["VERDICT_WAIT", "EstimatorHandler", "run"]
 
 log = logging.getLogger(__name__)
 
-CLOUD_POINTS = 2000  # particles sent to viewers per update
 VERDICT_WAIT = 30.0  # s to wait for the previous action's verdict before updating without it
 
 
-def estimate_message(action: int, res, d_e: np.ndarray, c_e: np.ndarray, config, sigma_scale: float,
-                     update_time_s: float) -> pb.Estimate:
-    """The Estimate of one filter update (the service's and replay's)."""
-    f = config.filter
-    return pb.Estimate(action=action, T_world_base=codec.encode_pose(res.estimate), variance=res.variance,
-                       covariance=res.covariance.ravel(), sigma_trans=f.sigma_trans0 * sigma_scale,
-                       sigma_rot=f.sigma_rot0 * sigma_scale, particles=f.particles, ess=res.ess, stages=res.stages,
-                       consistency_distance=d_e, consistency_contact=np.asarray(c_e).astype(bool),
-                       update_time_s=update_time_s)
+class EstimatorHandler:
+    """The service's state and its reaction to each message, without Zenoh: `on_events` queues
+    an action's events, `on_verdict` takes a verdict, and `poll(now)` updates the filter for each
+    queued action whose previous verdict is in (or was waited for VERDICT_WAIT s) and returns the
+    messages to publish, as (topic, message)."""
 
+    def __init__(self, setup: Setup, T_world_base_guess: np.ndarray, seed: int):
+        self.setup = setup
+        self.estimator = Estimator(setup, T_world_base_guess, seed)
+        self.rng = np.random.default_rng(seed)  # which particles the viewers' cloud shows
+        e = self.estimator
+        self.latest = pb.Estimate(action=0, T_world_base=codec.encode_pose(e.estimate),
+                                  variance=np.diag(e.covariance), covariance=e.covariance.ravel(),
+                                  particles=setup.config.filter.particles)
+        self._pending: list[tuple[float, object]] = []  # (arrival time, ContactEvents)
 
-def cloud_message(estimator: Estimator, rng: np.random.Generator, t: float):
-    """A decimated particle cloud (CLOUD_POINTS base positions) for viewers; `rng` decides which."""
-    particles = estimator.pf.particles_numpy()
-    pick = rng.choice(len(particles), size=min(CLOUD_POINTS, len(particles)), replace=False)
-    return codec.particle_cloud(particles[pick, :3], np.full(len(pick), 1.0 / len(particles)), t)
+    def on_verdict(self, msg: pb.Verdict) -> None:
+        self.estimator.take_verdict(msg.action, msg.sigma_scale)
+
+    def on_events(self, msg: pb.ContactEvents, now: float) -> None:
+        self._pending.append((now, codec.decode_events(msg, self.setup.robot.nq)))
+
+    def poll(self, now: float) -> list[tuple[str, object]]:
+        out = []
+        while self._pending:
+            t_arrived, ev = self._pending[0]
+            if not self.estimator.has_verdict_before(ev.action):
+                if now - t_arrived < VERDICT_WAIT:
+                    break
+                log.warning("estimator: no verdict for action %d; sigma_t stays x%.2f", ev.action - 1,
+                            self.estimator.sigma_scale)
+            self._pending.pop(0)
+            u = self.estimator.update(ev.action, event_poses(self.setup.robot, ev), ev.contact)
+            self.latest = codec.encode_update(u, self.setup.config)
+            t = time.time()
+            out += [("estimator/estimate", self.latest),
+                    ("estimator/tf", codec.frame_transform(u.result.estimate, t)),
+                    ("estimator/particles", codec.cloud_message(self.estimator.pf.particles_numpy(), self.rng, t))]
+            log.info("estimator: action %d, %d events, update %.2f s, ESS %.0f", ev.action, ev.count,
+                     u.update_time_s, u.result.ess)
+        return out
 
 
 def run(node, spec) -> int:
-    config = spec.calibration_config
-    env, robot = spec.environment(), RobotModel.load(config.robot)
-    T_guess = np.array(spec.T_world_base_guess)
-    setup = prepare(config, env, robot, T_guess)
-    estimator = Estimator(setup, T_guess, spec.seed)
-    rng = np.random.default_rng(spec.seed)
-    latest = [pb.Estimate(action=0, T_world_base=codec.encode_pose(estimator.estimate),
-                          variance=np.diag(estimator.covariance), covariance=estimator.covariance.ravel(),
-                          particles=config.filter.particles)]
-    verdicts: dict[int, float] = {0: 1.0}
-    have_verdict = threading.Condition()
-    events: queue.Queue = queue.Queue()
+    handler = EstimatorHandler(spec.setup(), np.array(spec.T_world_base_guess), spec.seed)
+
+    def publish_ready():
+        for topic, msg in handler.poll(time.monotonic()):
+            node.publish(topic, msg)
 
     def on_verdict(msg):
-        with have_verdict:
-            verdicts[msg.action] = msg.sigma_scale
-            have_verdict.notify_all()
+        handler.on_verdict(msg)
+        publish_ready()
+
+    def on_events(msg):
+        handler.on_events(msg, time.monotonic())
+        publish_ready()
 
     node.subscribe("verifier/verdict", on_verdict)
-    node.subscribe("contact/events", events.put)
-    node.serve("estimator/estimate", lambda: latest[0])
-    log.info("estimator: %d particles on %s", config.filter.particles, setup.device)
-    while not node.stopped.is_set():
-        try:
-            msg = events.get(timeout=0.2)
-        except queue.Empty:
-            continue
-        ev = codec.decode_events(msg, robot.nq)
-        with have_verdict:
-            if not have_verdict.wait_for(lambda: ev.action - 1 in verdicts, VERDICT_WAIT):
-                log.warning("estimator: no verdict for action %d; sigma_t stays x%.2f", ev.action - 1,
-                            estimator.sigma_scale)
-            estimator.sigma_scale = verdicts.get(ev.action - 1, estimator.sigma_scale)
-        t0 = time.perf_counter()
-        res, d_e, c_e = estimator.handle(ev)
-        dt = time.perf_counter() - t0
-        out = estimate_message(ev.action, res, d_e, c_e, config, estimator.sigma_scale, dt)
-        latest[0] = out
-        node.publish("estimator/estimate", out)
-        now = time.time()
-        node.publish("estimator/tf", codec.frame_transform(res.estimate, now))
-        node.publish("estimator/particles", cloud_message(estimator, rng, now))
-        log.info("estimator: action %d, %d events, update %.2f s, ESS %.0f", ev.action, ev.count, dt, res.ess)
+    node.subscribe("contact/events", on_events)
+    node.serve("estimator/estimate", lambda: handler.latest)
+    node.ready()
+    log.info("estimator: %d particles on %s", spec.calibration_config.filter.particles, handler.setup.device)
+    node.spin(idle=publish_ready, idle_period=1.0)
     return 0

@@ -1,87 +1,34 @@
 """The shell every service shares: Zenoh flags in the zenoh-python examples' style, a session,
-a liveliness token, typed publishers and subscribers, and a clean stop on SIGINT/SIGTERM."""
+typed publishers and subscribers, one event loop, a liveliness token, and a clean stop on
+SIGINT/SIGTERM.
+
+Every service has the same life: build the node and subscribe (configure), `ready()` (declare
+liveliness: others may now count on it), then `spin()`: the messages that arrived, decoded, are
+handled one at a time on the main thread, in arrival order. Zenoh's callbacks only decode and
+queue, so handlers need no locks."""
 
 from __future__ import annotations
 
-import json
 import logging
-import os
+import queue
 import signal
 import threading
 import time
 from typing import Callable
 
-from . import topics
-from .zenoh_args import add_zenoh_args
+from .wire import topics
+from .wire.session import zenoh_config
 
-__all__ = ["Node", "add_zenoh_args", "zenoh_config"]
+__all__ = ["Node"]
 
 log = logging.getLogger(__name__)
 
 
-# the config's file paths, resolved against the config file's folder when relative (zenoh would
-# take them relative to wherever the service happens to be started)
-_PATH_KEYS = ("transport/link/tls/root_ca_certificate", "transport/link/tls/listen_private_key",
-              "transport/link/tls/listen_certificate", "transport/link/tls/connect_private_key",
-              "transport/link/tls/connect_certificate", "transport/auth/usrpwd/dictionary_file")
-
-
-def credentials(path: str, user: str) -> str:
-    """The password of `user` in a `user:password` file."""
-    try:
-        with open(path) as f:
-            lines = [ln.strip() for ln in f if ln.strip() and not ln.lstrip().startswith("#")]
-    except OSError as exc:
-        raise ValueError(f"--zenoh-credentials {path}: {exc.strerror}") from None
-    for ln in lines:
-        name, sep, password = ln.partition(":")
-        if not sep:
-            raise ValueError(f"--zenoh-credentials {path}: line {ln!r} is not user:password")
-        if name == user:
-            return password
-    raise ValueError(f"--zenoh-credentials {path}: no line for user {user!r}")
-
-
-def zenoh_config(args, user: str | None = None) -> "zenoh.Config":  # noqa: F821
-    """A zenoh.Config from the flags. Without any, an isolated peer: no multicast scouting, listening
-    on a free loopback port (peers of one machine find each other through --connect). With
-    --zenoh-credentials, `user` (the service's name) authenticates with its password there."""
-    import zenoh
-
-    if getattr(args, "zenoh_config", None):
-        try:
-            conf = zenoh.Config.from_file(args.zenoh_config)
-        except Exception as exc:  # zenoh raises its own ZError with the parser's message
-            raise ValueError(f"--zenoh-config {args.zenoh_config}: {exc}") from None
-        folder = os.path.dirname(os.path.abspath(args.zenoh_config))
-        for k in _PATH_KEYS:
-            value = json.loads(conf.get_json(k))
-            if isinstance(value, str) and value and not os.path.isabs(value):
-                value = os.path.join(folder, value)
-                if not os.path.isfile(value):
-                    raise ValueError(f"--zenoh-config {args.zenoh_config}: {k} {value} does not exist")
-                conf.insert_json5(k, json.dumps(value))
-    else:
-        conf = zenoh.Config()
-        conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
-    if getattr(args, "mode", None):
-        conf.insert_json5("mode", json.dumps(args.mode))
-    if getattr(args, "connect", None):
-        conf.insert_json5("connect/endpoints", json.dumps(args.connect))
-    if getattr(args, "listen", None):
-        conf.insert_json5("listen/endpoints", json.dumps(args.listen))
-    if not getattr(args, "multicast_scouting", False):
-        conf.insert_json5("scouting/multicast/enabled", "false")
-    if getattr(args, "zenoh_credentials", None) and user is not None:
-        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
-        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(credentials(args.zenoh_credentials, user)))
-    return conf
-
-
 class Node:
     """One service's Zenoh presence for one run. `publish(topic, msg)` serializes the message;
-    `subscribe(topic, fn)` calls fn(msg) with the decoded message, and logs and drops a payload
-    that does not decode, so one bad message never stops the service."""
+    `subscribe(topic, fn)` has `spin` call fn(msg) with the decoded message. A payload that does
+    not decode is logged and dropped, and so is a message whose handler raises: one bad message
+    never stops the service."""
 
     def __init__(self, name: str, run_id: str, args, install_signals: bool = True):
         import zenoh
@@ -91,11 +38,54 @@ class Node:
         self.stopped = threading.Event()
         self._publishers: dict[str, object] = {}
         self._keep: list[object] = []  # subscribers and tokens live as long as the node
+        self._inbox: queue.Queue = queue.Queue()  # (handler, message, what) for spin()
+        self._token = None
         if install_signals:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: self.stopped.set())
-        self._token = self.session.liveliness().declare_token(topics.alive_key(run_id, name))
-        log.info("%s: up (zenoh id %s)", name, self.session.info.zid())
+        log.info("%s: session open (zenoh id %s)", name, self.session.info.zid())
+
+    def ready(self) -> None:
+        """Declare this service's liveliness token: it subscribes and can act from now on."""
+        if self._token is None:
+            self._token = self.session.liveliness().declare_token(topics.alive_key(self.run_id, self.name))
+            log.info("%s: ready", self.name)
+
+    def spin(self, until: Callable[[], bool] | None = None, timeout: float | None = None,
+             idle: Callable[[], None] | None = None, idle_period: float = 0.2) -> bool:
+        """Handle queued messages on this thread until the node is stopped, until() holds
+        (checked after each message) or timeout (s) passes; idle() every idle_period (s) without
+        a message. Returns whether until() held."""
+        t_end = None if timeout is None else time.monotonic() + timeout
+        while not self.stopped.is_set():
+            if until is not None and until():
+                return True
+            wait = idle_period if t_end is None else min(idle_period, t_end - time.monotonic())
+            if wait <= 0:
+                return False
+            try:
+                item = self._inbox.get(timeout=wait)
+            except queue.Empty:
+                if idle is not None:
+                    idle()
+                continue
+            self._handle(*item)
+        return until is not None and until()
+
+    def drain(self) -> None:
+        """Handle what is queued now (after a stop: the last messages that arrived)."""
+        while True:
+            try:
+                item = self._inbox.get_nowait()
+            except queue.Empty:
+                return
+            self._handle(*item)
+
+    def _handle(self, fn, msg, what: str) -> None:
+        try:
+            fn(msg)
+        except Exception:
+            log.exception("%s: handling %s failed; message dropped", self.name, what)
 
     def _publisher(self, topic: str):
         import zenoh
@@ -124,11 +114,7 @@ class Node:
             except Exception as exc:  # a malformed payload: say what arrived, keep running
                 log.error("%s: dropped a malformed %s on %s: %s", self.name, message.__name__, sample.key_expr, exc)
                 return
-            try:
-                fn(msg)
-            except Exception:
-                log.exception("%s: handling %s on %s failed; message dropped", self.name, message.__name__,
-                              sample.key_expr)
+            self._inbox.put((fn, msg, f"{message.__name__} on {sample.key_expr}"))
 
         self._keep.append(self.session.declare_subscriber(topics.key(self.run_id, topic), on_sample))
 
@@ -154,9 +140,12 @@ class Node:
             time.sleep(0.1)
         return None
 
-    def subscribe_raw(self, key_expr: str, fn: Callable[[object], None]) -> None:
-        """fn(zenoh.Sample) for every sample on key_expr (the recorder)."""
-        self._keep.append(self.session.declare_subscriber(key_expr, fn))
+    def subscribe_raw(self, key_expr: str, fn: Callable[[tuple[str, bytes, int]], None]) -> None:
+        """fn((key, payload bytes, arrival time ns)) for every sample on key_expr (the recorder)."""
+        def on_sample(sample):
+            self._inbox.put((fn, (str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()), key_expr))
+
+        self._keep.append(self.session.declare_subscriber(key_expr, on_sample))
 
     def alive(self) -> set[str]:
         """Services of this run whose liveliness token is visible now."""
@@ -165,13 +154,14 @@ class Node:
                 if r.ok is not None}
 
     def watch_alive(self, fn: Callable[[str, bool], None]) -> None:
-        """fn(service, alive) whenever a service of this run appears or goes."""
+        """fn(service, alive), through spin(), whenever a service of this run appears or goes."""
         import zenoh
 
         head = topics.alive_key(self.run_id, "")
 
         def on(sample):
-            fn(str(sample.key_expr)[len(head):], sample.kind == zenoh.SampleKind.PUT)
+            change = (str(sample.key_expr)[len(head):], sample.kind == zenoh.SampleKind.PUT)
+            self._inbox.put((lambda c: fn(*c), change, "a liveliness change"))
 
         self._keep.append(self.session.liveliness().declare_subscriber(head + "*", on, history=True))
 
@@ -187,7 +177,8 @@ class Node:
 
     def close(self) -> None:
         try:
-            self._token.undeclare()
+            if self._token is not None:
+                self._token.undeclare()
             for k in self._keep:
                 k.undeclare()
             for p in self._publishers.values():

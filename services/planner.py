@@ -7,18 +7,17 @@ dies. Publishes RunInfo at the start and RunResult at the end."""
 from __future__ import annotations
 
 import logging
-import threading
 import time
 
 import numpy as np
 
-from selfcal_core.calibrate import Planner, prepare
-from selfcal_core.robot import RobotModel
+from selfcal_core.calibrate import STOP_CONVERGED, STOP_MAX_ACTIONS, Planner, RunControl, Setup
+from selfcal_core.types import Outcome
 
-from . import codec, topics
-from .proto import selfcal_v1_pb2 as pb
+from .wire import codec, topics
+from .wire.proto import selfcal_v1_pb2 as pb
 
-__all__ = ["run"]
+__all__ = ["ACTION_TIMEOUT", "START_TIMEOUT", "PlannerHandler", "run"]
 
 log = logging.getLogger(__name__)
 
@@ -26,20 +25,54 @@ START_TIMEOUT = 120.0  # s for the other services to come up (the estimator buil
 ACTION_TIMEOUT = 900.0  # s of wall time for one action's outcome, estimate and verdict
 
 
+class PlannerHandler:
+    """The planner's side of the run, without Zenoh: `start(prior)` and `on_action(status,
+    estimate, verdict)` each return the next SlideCommand, or None once the run stops; `stop(reason)`
+    ends it from outside (a dead service, a timeout); `result()` is the RunResult."""
+
+    def __init__(self, setup: Setup, run_id: str, seed: int):
+        self.run_id = run_id
+        self.control = RunControl(Planner(setup, seed), setup.config.max_actions)
+        self.T = None
+        self.covariance = None
+        self._candidate = -1
+
+    def start(self, prior: pb.Estimate) -> pb.SlideCommand | None:
+        return self._next(prior)
+
+    def on_action(self, status: pb.ActionStatus, estimate: pb.Estimate, verdict: pb.Verdict) -> pb.SlideCommand | None:
+        self.control.done(self._candidate, Outcome.parse(status.reason), codec.decode_verdict(verdict))
+        return self._next(estimate)
+
+    def _next(self, estimate: pb.Estimate) -> pb.SlideCommand | None:
+        self.T, self.covariance = codec.decode_pose(estimate.T_world_base), np.asarray(estimate.covariance).reshape(6, 6)
+        planned = self.control.next(self.T, self.covariance)
+        if planned is None:
+            return None
+        self._candidate, cmd = planned
+        return codec.encode_command(cmd, self._candidate)
+
+    def stop(self, reason: str) -> None:
+        self.control.stop(reason)
+
+    def result(self) -> pb.RunResult:
+        c = self.control
+        return pb.RunResult(run_id=self.run_id, converged=c.converged, stop_reason=c.stop_reason, actions=c.actions,
+                            T_world_base=codec.encode_pose(self.T))
+
+    @property
+    def exit_code(self) -> int:
+        return 0 if self.control.stop_reason in (STOP_CONVERGED, STOP_MAX_ACTIONS) else 1
+
+
 def run(node, spec) -> int:
-    config = spec.calibration_config
-    env, robot = spec.environment(), RobotModel.load(config.robot)
-    setup = prepare(config, env, robot, np.array(spec.T_world_base_guess))
-    planner = Planner(setup, spec.seed)
+    handler = PlannerHandler(spec.setup(), spec.run_id, spec.seed)
     got: dict[tuple[str, int], object] = {}
-    cond = threading.Condition()
     dead: list[str] = []
 
     def keep(kind):
         def fn(msg):
-            with cond:
-                got[(kind, msg.action)] = msg
-                cond.notify_all()
+            got[(kind, msg.action)] = msg
         return fn
 
     def on_status(msg):
@@ -48,20 +81,19 @@ def run(node, spec) -> int:
 
     def on_alive(service, alive):
         if not alive and service in topics.SERVICES:
-            with cond:
-                dead.append(service)
-                cond.notify_all()
+            dead.append(service)
 
     node.subscribe("driver/status", on_status)
     node.subscribe("estimator/estimate", keep("estimate"))
     node.subscribe("verifier/verdict", keep("verdict"))
+    node.ready()
     node.publish("run/info", spec.run_info())
 
-    def finish(converged, reason, actions, T):
-        node.publish("run/result", pb.RunResult(run_id=spec.run_id, converged=converged, stop_reason=reason,
-                                                actions=actions, T_world_base=codec.encode_pose(T)))
-        log.info("planner: run ends after %d actions: %s", actions, reason)
-        return 0 if converged or reason == "max_actions" else 1
+    def finish():
+        res = handler.result()
+        node.publish("run/result", res)
+        log.info("planner: run ends after %d actions: %s", res.actions, res.stop_reason)
+        return handler.exit_code
 
     others = [s for s in topics.SERVICES if s != "planner"]
     missing = node.wait_for(others, START_TIMEOUT)
@@ -69,30 +101,27 @@ def run(node, spec) -> int:
     if missing or prior is None:
         reason = f"services not up after {START_TIMEOUT:g} s: {', '.join(sorted(missing)) or 'estimator'}"
         log.error("planner: %s", reason)
-        return finish(False, reason, 0, np.array(spec.T_world_base_guess))
+        handler.T = np.array(spec.T_world_base_guess)
+        handler.stop(reason)
+        return finish()
     node.watch_alive(on_alive)
-    T = codec.decode_pose(prior.T_world_base)
-    cov = np.asarray(prior.covariance).reshape(6, 6)
-    for k in range(1, config.max_actions + 1):
+    cmd = handler.start(prior)
+    while cmd is not None:
         if node.stopped.is_set():
-            return finish(False, "stopped", k - 1, T)
-        try:
-            cand, cmd = planner.handle(T, cov)
-        except RuntimeError as exc:
-            return finish(False, f"planner: {exc}", k - 1, T)
-        node.publish("driver/command", codec.encode_command(cmd, cand))
-        t_end = time.monotonic() + ACTION_TIMEOUT
-        with cond:
-            ok = cond.wait_for(lambda: dead or node.stopped.is_set() or time.monotonic() > t_end or all(
-                (kind, cmd.action) in got for kind in ("status", "estimate", "verdict")), ACTION_TIMEOUT)
-            if dead:
-                return finish(False, f"service {dead[0]} died during action {cmd.action}", k - 1, T)
-            if not ok or node.stopped.is_set():
-                return finish(False, f"action {cmd.action} got no outcome, estimate and verdict within "
-                                     f"{ACTION_TIMEOUT:g} s", k - 1, T)
-            status, est, verdict = (got.pop((kind, cmd.action)) for kind in ("status", "estimate", "verdict"))
-        planner.selector.report(cand, status.reason)
-        T, cov = codec.decode_pose(est.T_world_base), np.asarray(est.covariance).reshape(6, 6)
-        if verdict.terminate:
-            return finish(True, "converged", k, T)
-    return finish(False, "max_actions", config.max_actions, T)
+            handler.stop("stopped")
+            break
+        node.publish("driver/command", cmd)
+        k, t_end = cmd.action, time.monotonic() + ACTION_TIMEOUT
+        complete = node.spin(until=lambda: dead or all((kind, k) in got for kind in ("status", "estimate", "verdict")),
+                             timeout=ACTION_TIMEOUT)
+        if dead:
+            handler.stop(f"service {dead[0]} died during action {k}")
+            break
+        if node.stopped.is_set():
+            handler.stop("stopped")
+            break
+        if not complete or time.monotonic() > t_end:
+            handler.stop(f"action {k} got no outcome, estimate and verdict within {ACTION_TIMEOUT:g} s")
+            break
+        cmd = handler.on_action(*(got.pop((kind, k)) for kind in ("status", "estimate", "verdict")))
+    return finish()

@@ -41,7 +41,7 @@ def test_a_sweep_from_a_pack_needs_neither_the_bus_nor_the_wire_format():
         + "".join(f"sys.modules[{m!r}] = None\n" for m in blocked)
         + "from services.cli import build_parser\n"
         "a = build_parser().parse_args(['bench', 'sweep', '--param', 'sigma_p', '--from', 'p.npz'])\n"
-        "from services.bench import pack_replay, sweep\n"
+        "from services.cli.bench_runs import pack_replay, sweep\n"
         "import selfcal_core.calibrate, selfcal_core.environment\n"
         "print(a.source)\n"
     )

@@ -18,11 +18,12 @@ import time
 import numpy as np
 import pytest
 
-from services import codec
+from selfcal_core.types import SlideCommand
 from services.cli import build_parser
-from services.launch import free_port
-from services.node import Node, zenoh_config
-from selfcal_core.actions import SlideCommand
+from services.cli.launch import free_port
+from services.node import Node
+from services.wire import codec
+from services.wire.session import zenoh_config
 
 zenoh = pytest.importorskip("zenoh")
 
@@ -97,20 +98,23 @@ def test_secured_router_authenticates_and_only_the_planner_commands(secure):
         got = []
         driver.subscribe("driver/command", lambda m: got.append(m.candidate))
         driver.subscribe("estimator/estimate", lambda m: got.append(("estimate", m.action)))
+        driver.ready()
         time.sleep(0.5)
         planner = Node("planner", "acl", zargs(**client), install_signals=False)
         estimator = Node("estimator", "acl", zargs(**client), install_signals=False)
         nodes += [planner, estimator]
+        planner.ready()
+        estimator.ready()
         cmd = SlideCommand(1, np.zeros(3), np.array([0, 0, 1.0]), np.array([1.0, 0, 0]), np.array([0, 0, 0, 1.0]),
                            0.12, 0.2, 0.08, 0.01)
         assert wait_until(lambda: {"driver", "planner", "estimator"} <= driver.alive())
         estimator.publish("driver/command", codec.encode_command(cmd, candidate=666))
         planner.publish("driver/command", codec.encode_command(cmd, candidate=7))
-        from services.proto import selfcal_v1_pb2 as pb
+        from services.wire.proto import selfcal_v1_pb2 as pb
 
         estimator.publish("estimator/estimate", pb.Estimate(action=3))
-        assert wait_until(lambda: len(got) == 2)
-        time.sleep(0.5)
+        assert driver.spin(until=lambda: len(got) == 2, timeout=10.0)
+        driver.spin(timeout=0.5)
         assert sorted(got, key=str) == sorted([7, ("estimate", 3)], key=str)  # the estimator's command never arrived
         # a wrong password, or a plain TCP connection, gets no session
         (secure / "wrong.txt").write_text("planner:not-the-password\n")

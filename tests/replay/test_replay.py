@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from replay import read_recording, replay
-from services import topics
-from services.launch import free_port
+from services.wire import topics
+from services.cli.launch import free_port
 
 pytestmark = pytest.mark.slow
 

@@ -2,9 +2,10 @@ import numpy as np
 import pytest
 
 from selfcal_core import se3
-from selfcal_core.actions import (HAND_TILT, TRANSIT_BACKOFF, ActionSelector, Candidates, hand_quat,
+from selfcal_core.actions import (HAND_TILT, ActionSelector, Candidates, hand_quat,
                                   plan_slide)
 from selfcal_core.config import ActionConfig
+from selfcal_core.types import TRANSIT_BACKOFF, Outcome
 
 
 def box_candidates():
@@ -112,7 +113,7 @@ def test_a_candidate_whose_action_aborted_is_not_chosen_again():
     score = np.array([0.001] * 5 + [0.01, 0.002])
     i, _ = sel.select(lambda i, d: "ok", score=score, allowed=np.array([False] * 5 + [True, True]))
     assert i == 5
-    sel.report(i, "aborted: contact on the way to the start")
+    sel.report(i, Outcome.aborted("contact on the way to the start"))
     j, _ = sel.select(lambda i, d: "ok", score=score, allowed=np.array([False] * 5 + [True, True]))
     assert j == 6
 

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from selfcal_core.config import ContactConfig, RobotConfig
-from selfcal_core.contact import ContactDetector, RobotState
+from selfcal_core.contact import ContactDetector
+from selfcal_core.types import Outcome, RobotState
 from selfcal_core.robot import RobotModel
 
 RATE = 1000.0
@@ -52,7 +53,7 @@ def test_noise_only_gives_no_contact_and_the_tare_removes_the_bias(robot):
     det.begin(1, 0.01)
     states = run(det, samples, [(0, "tare"), (200, "approach")])
     assert not states.any()
-    assert det.finish("missed").contact.sum() == 0
+    assert det.finish(Outcome.missed()).contact.sum() == 0
     untared = ContactDetector(robot, cfg)
     untared.begin(1, 0.01)
     assert run(untared, samples, [(0, "approach")]).any()
@@ -69,7 +70,7 @@ def test_step_is_detected_after_the_filter_and_debounce_delay(robot):
     assert not states[:1000].any()
     # the low-pass reaches 3 N of 10 N after tau ln(10/7) = 11 ms, plus 8 ms of debouncing
     assert 1000 + 12 <= onset <= 1000 + 35, onset
-    ev = det.finish("touched")
+    ev = det.finish(Outcome.touched())
     assert ev.contact.tolist() == [1] and np.allclose(ev.q[0], robot.q_neutral)
 
 
@@ -102,7 +103,7 @@ def test_chattering_contact_stays_one_contact_and_a_release_is_a_loss(robot):
     states = run(det, stream(robot, f), [(0, "tare"), (200, "approach"), (700, "slide")])
     assert states[400:2500].all()
     assert not states[2600:].any()
-    ev = det.finish("touched")
+    ev = det.finish(Outcome.touched())
     assert ev.contact.tolist() == [1, 0]  # the touch, then the loss (the hand did not move)
     assert det.lost
 
@@ -119,7 +120,7 @@ def test_slide_events_are_spaced_by_the_tips_displacement(robot):
     det = ContactDetector(robot, cfg)
     det.begin(2, 0.01)
     run(det, stream(robot, f, q=q), [(0, "tare"), (300, "approach"), (1000, "slide")])
-    ev = det.finish("touched")
+    ev = det.finish(Outcome.touched())
     tips = np.stack([p + R @ robot.tip_ee for R, p in map(robot.fk_rotation_translation, ev.q)])
     steps = np.linalg.norm(np.diff(tips[1:], axis=0), axis=1)
     R0, p0 = robot.fk_rotation_translation(robot.q_neutral)
@@ -138,11 +139,11 @@ def test_a_miss_reports_no_contact_over_the_last_stretch_of_the_approach(robot):
     det = ContactDetector(robot, cfg)
     det.begin(3, 0.01)
     run(det, stream(robot, np.zeros((K, 3)), q=q), [(0, "tare"), (500, "approach")])
-    ev = det.finish("missed")
+    ev = det.finish(Outcome.missed())
     tips = np.stack([p + R @ robot.tip_ee for R, p in map(robot.fk_rotation_translation, ev.q)])
     R, p = robot.fk_rotation_translation(q[-1])
     end = p + R @ robot.tip_ee
-    assert ev.status == "missed" and ev.contact.sum() == 0
+    assert str(ev.outcome) == "missed" and ev.contact.sum() == 0
     assert len(ev.contact) >= 2
     assert np.all(np.linalg.norm(tips - end, axis=1) < 0.05 + 0.021)  # within the window (+ one spacing)
     assert np.all(np.linalg.norm(np.diff(tips, axis=0), axis=1) > 0.015)  # every 2 spacings

@@ -1,5 +1,6 @@
 """Conversions between selfcal_core's types and the wire messages, one pair per type. The only
-place that knows both sides, so that services and replay decode alike."""
+place that knows both sides, so that services and replay decode alike. Each decode checks the
+lengths it needs and raises ValueError naming the field."""
 
 from __future__ import annotations
 
@@ -8,18 +9,20 @@ from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 
-from selfcal_core.actions import SlideCommand
-from selfcal_core.contact import RobotState
-from selfcal_core.convergence import Verdict
-from selfcal_core.kinematic_sim import ContactEvents
+from selfcal_core.calibrate import Update
+from selfcal_core.config import CalibrationConfig
+from selfcal_core.particle_filter import StepResult
+from selfcal_core.types import ContactEvents, Outcome, RobotState, SlideCommand, Verdict
 
 from .proto import selfcal_v1_pb2 as pb
 
 __all__ = [
-    "decode_command", "decode_events", "decode_pose", "decode_state", "decode_verdict",
-    "encode_command", "encode_events", "encode_pose", "encode_state", "encode_verdict",
-    "frame_transform", "particle_cloud", "stamp",
+    "CLOUD_POINTS", "cloud_message", "decode_command", "decode_events", "decode_point_cloud", "decode_pose",
+    "decode_state", "decode_update", "decode_verdict", "encode_command", "encode_events", "encode_pose",
+    "encode_state", "encode_update", "encode_verdict", "frame_transform", "particle_cloud", "stamp",
 ]
+
+CLOUD_POINTS = 2000  # particles sent to viewers per update
 
 
 def stamp(msg_field, t: float) -> None:
@@ -87,14 +90,37 @@ def decode_command(m: pb.SlideCommand) -> SlideCommand:
 
 
 def encode_events(e: ContactEvents) -> pb.ContactEvents:
-    return pb.ContactEvents(action=e.action, status=e.status, events=[
+    return pb.ContactEvents(action=e.action, status=str(e.outcome), events=[
         pb.ContactEvents.Event(q=q, contact=bool(c)) for q, c in zip(e.q, e.contact)])
 
 
 def decode_events(m: pb.ContactEvents, nq: int) -> ContactEvents:
     q = np.stack([_vec(ev.q, nq, f"ContactEvents.events[{j}].q") for j, ev in enumerate(m.events)]) if m.events \
         else np.zeros((0, nq))
-    return ContactEvents(m.action, q, np.array([int(ev.contact) for ev in m.events], dtype=np.int32), m.status)
+    return ContactEvents(m.action, q, np.array([int(ev.contact) for ev in m.events], dtype=np.int32),
+                         Outcome.parse(m.status))
+
+
+def encode_update(u: Update, config: CalibrationConfig) -> pb.Estimate:
+    """The Estimate of one filter update (the estimator service's, in-process runs' and replay's)."""
+    f, res = config.filter, u.result
+    return pb.Estimate(action=u.action, T_world_base=encode_pose(res.estimate), variance=res.variance,
+                       covariance=res.covariance.ravel(), sigma_trans=f.sigma_trans0 * u.sigma_scale,
+                       sigma_rot=f.sigma_rot0 * u.sigma_scale, particles=f.particles, ess=res.ess, stages=res.stages,
+                       consistency_distance=u.consistency_distance,
+                       consistency_contact=np.asarray(u.consistency_contact).astype(bool),
+                       update_time_s=u.update_time_s)
+
+
+def decode_update(m: pb.Estimate, config: CalibrationConfig) -> Update:
+    """The filter update an Estimate reports, as the verifier judges it."""
+    cov = _vec(m.covariance, 36, "Estimate.covariance")
+    d = np.asarray(m.consistency_distance, dtype=np.float64)
+    c = np.asarray(m.consistency_contact, dtype=np.int32)
+    if len(d) != len(c):
+        raise ValueError(f"Estimate.consistency_distance has {len(d)} values, consistency_contact {len(c)}")
+    res = StepResult(decode_pose(m.T_world_base), cov.reshape(6, 6), m.ess, 0.0, m.stages)
+    return Update(m.action, res, d, c, m.sigma_trans / config.filter.sigma_trans0, m.update_time_s)
 
 
 def encode_verdict(action: int, v: Verdict) -> pb.Verdict:
@@ -126,3 +152,20 @@ def particle_cloud(positions_world: np.ndarray, weights: np.ndarray, t: float) -
     stamp(m.timestamp, t)
     m.pose.orientation.w = 1.0
     return m
+
+
+def decode_point_cloud(msg: PointCloud) -> np.ndarray:
+    """(K, 3) float64 positions of a Foxglove PointCloud with float32 x, y, z fields."""
+    offsets = {f.name: f.offset for f in msg.fields}
+    if not {"x", "y", "z"} <= set(offsets) or msg.point_stride < 12:
+        raise ValueError(f"PointCloud: expected float32 x, y, z fields, got {sorted(offsets)}")
+    raw = np.frombuffer(msg.data, dtype=np.uint8).reshape(-1, msg.point_stride)
+    return np.stack([raw[:, offsets[a]:offsets[a] + 4].copy().view(np.float32)[:, 0] for a in "xyz"],
+                    axis=1).astype(np.float64)
+
+
+def cloud_message(particles: np.ndarray, rng: np.random.Generator, t: float) -> PointCloud:
+    """A decimated particle cloud (CLOUD_POINTS base positions of the (M, 7) particles) for
+    viewers; `rng` decides which."""
+    pick = rng.choice(len(particles), size=min(CLOUD_POINTS, len(particles)), replace=False)
+    return particle_cloud(particles[pick, :3], np.full(len(pick), 1.0 / len(particles)), t)

@@ -1,4 +1,4 @@
-"""`selfcal launch`, `selfcal demo`, `selfcal service NAME` and `selfcal router`.
+"""`selfcal launch` and `selfcal demo`.
 
 launch starts this machine's services as child processes (each its own OS process and Zenoh
 session), waits for their liveliness tokens, follows the run on the bus, prints progress, writes
@@ -16,16 +16,17 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 
 import numpy as np
 
-from . import codec, topics
-from .proto import selfcal_v1_pb2 as pb
-from .runspec import RunSpec, UsageError
+from selfcal_core.drivers import driver_info
 
-__all__ = ["free_port", "launch", "router", "service"]
+from ..wire.runspec import RunSpec, UsageError
+from .common import add_rerun_arg, add_run_args, make_spec, out_dir, overrides, rerun_stream
+from .progress import progress_line, sayer
+
+__all__ = ["add_parser", "free_port", "launch", "run"]
 
 log = logging.getLogger(__name__)
 
@@ -38,41 +39,6 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def service(name: str, args) -> int:
-    """One service in this process (what `launch` starts as a child)."""
-    from . import contact, driver, estimator, planner, recorder, verifier
-    from .node import Node
-
-    runs = {"driver": driver.run, "contact": contact.run, "estimator": estimator.run, "planner": planner.run,
-            "verifier": verifier.run, "recorder": recorder.run}
-    if name not in runs:
-        raise UsageError(f"unknown service {name!r}: expected one of {', '.join(topics.SERVICES)}")
-    spec = RunSpec.load(args.spec)
-    node = Node(name, spec.run_id, args)
-    try:
-        return runs[name](node, spec)
-    finally:
-        node.close()
-
-
-def router(args) -> int:
-    """A Zenoh router (a Python session in router mode; there is no zenohd on PyPI)."""
-    import zenoh
-
-    from .node import zenoh_config
-
-    args.mode = "router"
-
-    session = zenoh.open(zenoh_config(args))
-    stopped = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stopped.set())
-    print(f"selfcal router: listening on {', '.join(args.listen or ['tcp/127.0.0.1 (a free port)'])}", flush=True)
-    stopped.wait()
-    session.close()
-    return 0
-
-
 def _die_with_parent() -> None:
     libc = ctypes.CDLL("libc.so.6", use_errno=True)
     libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
@@ -80,10 +46,12 @@ def _die_with_parent() -> None:
 
 def launch(spec: RunSpec, roles: list[str], args, say) -> int:
     """Run `roles` of `spec` as child processes until the run ends. args: zenoh flags."""
-    from selfcal_core.calibrate import ActionRecord, make_result, pose_errors
+    from selfcal_core.calibrate import make_result
 
-    from .cli import progress_line
-    from .node import Node
+    from ..follower import RunFollower
+    from ..node import Node
+    from ..wire import codec, topics
+    from ..wire.proto import selfcal_v1_pb2 as pb
 
     os.makedirs(os.path.join(spec.out, "logs"), exist_ok=True)
     spec_path = os.path.join(spec.out, "spec.json")
@@ -102,64 +70,33 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
     node = Node("launch", spec.run_id, args)
     cfg = spec.calibration_config
     T_true, T_guess = np.array(spec.T_world_base_true), np.array(spec.T_world_base_guess)
-    history: list[ActionRecord] = []
-    lock = threading.Lock()
-    state = {"result": None, "status": {}, "events": {}, "estimate": {}, "verdict": {}, "command": {}, "t_cmd": {}}
-    done = threading.Event()
+    follower = RunFollower(T_true)
+    state = {"result": None, "status": {}, "cloud": None, "plan_from": T_guess}
     view = _rerun_view(args, spec, T_true, T_guess)
-    latest_cloud = [None]
-    plan_from = {"T": T_guess}
 
-    def complete(k: int) -> None:
-        """Record action k once its events, estimate and verdict are all in (they come from three
-        processes and may arrive in any order)."""
-        with lock:
-            if not all(k in state[kind] for kind in ("events", "estimate", "verdict")):
-                return
-            ev, est, vm = (state[kind].pop(k) for kind in ("events", "estimate", "verdict"))
-            cmd = state["command"].pop(k, None)
-            v = codec.decode_verdict(vm)
-            T = codec.decode_pose(est.T_world_base)
-            rec = ActionRecord(k, cmd.candidate if cmd else -1, ev.status, len(ev.events),
-                               sum(e.contact for e in ev.events), v.sigma_scale, v, T, est.ess,
-                               time.monotonic() - state["t_cmd"].pop(k, time.monotonic()), stages=est.stages)
-            rec.translation_error_m, rec.rotation_error_rad = pose_errors(T, T_true)
-            history.append(rec)
-            if view is not None:
-                view.action(k, time.time_ns(), cmd, ev, est, vm, latest_cloud[0], plan_from["T"])
-                plan_from["T"] = T
-        say(progress_line(rec, cfg.convergence.consecutive))
-
-    def on_command(msg):
-        with lock:
-            state["command"][msg.action], state["t_cmd"][msg.action] = msg, time.monotonic()
-
-    def store(kind):
+    def follow(topic):
         def fn(msg):
-            with lock:
-                state[kind][msg.action] = msg
-            complete(msg.action)
+            done = follower.on(topic, msg, time.monotonic())
+            if done is None:
+                return
+            if view is not None:
+                view.action(done.record.action, time.time_ns(), done.command, done.events, done.estimate,
+                            done.verdict, state["cloud"], state["plan_from"])
+                state["plan_from"] = done.record.estimate
+            say(progress_line(done.record, cfg.convergence.consecutive))
         return fn
 
     def on_status(msg):
         if msg.state in (pb.ActionStatus.DONE, pb.ActionStatus.REFUSED):
-            with lock:
-                state["status"][msg.action] = msg
+            state["status"][msg.action] = msg
 
-    def on_result(msg):
-        state["result"] = msg
-        done.set()
-
-    node.subscribe("driver/command", on_command)
+    for topic in ("driver/command", *RunFollower.KINDS):
+        node.subscribe(topic, follow(topic))
     node.subscribe("driver/status", on_status)
-    node.subscribe("contact/events", store("events"))
-    node.subscribe("estimator/estimate", store("estimate"))
-    node.subscribe("verifier/verdict", store("verdict"))
-    node.subscribe("run/result", on_result)
+    node.subscribe("run/result", lambda msg: state.__setitem__("result", msg))
     if view is not None:
-        from replay.view import decode_point_cloud
-
-        node.subscribe("estimator/particles", lambda msg: latest_cloud.__setitem__(0, decode_point_cloud(msg)))
+        node.subscribe("estimator/particles", lambda msg: state.__setitem__("cloud", codec.decode_point_cloud(msg)))
+    node.ready()
 
     procs: dict[str, subprocess.Popen] = {}
     logs = []
@@ -173,26 +110,29 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
             procs[name] = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, preexec_fn=_die_with_parent,
                                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
         say(f"started {', '.join(f'{n} (pid {p.pid})' for n, p in procs.items())}; logs in {spec.out}/logs")
-        while not done.wait(0.5):
+
+        def child_died():
             for name, p in procs.items():
                 if p.poll() is not None:
-                    say(f"selfcal launch: service {name} died (exit {p.returncode}); aborting the run, see "
-                        f"{spec.out}/logs/{name}.log")
-                    return 1
-            if node.stopped.is_set():
-                say("selfcal launch: interrupted; stopping the services")
-                return 130
+                    state["died"] = (name, p.returncode)
+
+        node.spin(until=lambda: state["result"] is not None or "died" in state, idle=child_died, idle_period=0.5)
+        if "died" in state:
+            name, rc = state["died"]
+            say(f"selfcal launch: service {name} died (exit {rc}); aborting the run, see {spec.out}/logs/{name}.log")
+            return 1
+        if state["result"] is None:
+            say("selfcal launch: interrupted; stopping the services")
+            return 130
         res = state["result"]
-        t_end = time.monotonic() + 10.0  # the last action's messages come from other processes than the result
-        while len(history) < res.actions and time.monotonic() < t_end:
-            time.sleep(0.05)
+        # the last action's messages come from other processes than the result
+        node.spin(until=lambda: len(follower.records) >= res.actions, timeout=10.0)
         say(f"run ended: {res.stop_reason} after {res.actions} actions")
         if "planner" in roles:
-            with lock:
-                result = make_result(cfg, history, T_guess, T_true, res.converged, res.stop_reason,
-                                     time.monotonic() - t0, cfg.device, spec.seed)
-                last = max(state["status"].values(), key=lambda m: m.action, default=None)
-            if last is not None and spec.driver == "mujoco":
+            result = make_result(cfg, follower.records, T_guess, T_true, res.converged, res.stop_reason,
+                                 time.monotonic() - t0, cfg.device, spec.seed)
+            last = max(state["status"].values(), key=lambda m: m.action, default=None)
+            if last is not None and driver_info(spec.driver).streams_samples:
                 result.update(max_contact_force_n=last.max_contact_force_n,
                               max_true_contact_force_n=last.max_true_contact_force_n, sim_time_s=last.sim_time_s)
             result["run_id"], result["services"] = spec.run_id, {n: p.pid for n, p in procs.items()}
@@ -213,8 +153,6 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
 
 def _rerun_view(args, spec: RunSpec, T_true: np.ndarray, T_guess: np.ndarray):
     """A RunView of the run for --rerun (the launcher sees every action's messages), or None."""
-    from .cli import rerun_stream
-
     stream = rerun_stream(getattr(args, "rerun", None), spec.run_id)
     if stream is None:
         return None
@@ -245,3 +183,39 @@ def _terminate(ps: list[subprocess.Popen]) -> None:
             log.warning("launch: pid %d did not stop; killing it", p.pid)
             p.kill()
             p.wait()
+
+
+def add_parser(sub) -> None:
+    from .zenoh_args import add_zenoh_args
+
+    for name, default, text in (
+            ("launch", "kinematic", "start this machine's services as processes, run one calibration, stop them"),
+            ("demo", "mujoco", "launch everything here: MuJoCo, the table, peers on 127.0.0.1, no router")):
+        p = sub.add_parser(name, help=text, description=text)
+        add_run_args(p, default)
+        add_rerun_arg(p)
+        if name == "launch":
+            p.add_argument("--role", help="comma-separated services to start here (default all: "
+                                          "recorder,driver,contact,estimator,verifier,planner)")
+            p.add_argument("--run-id", help="the run's name on the bus (two launches of one run must agree; "
+                                            "default: the output folder's name)")
+            add_zenoh_args(p)
+
+
+def run(args) -> int:
+    from ..wire import topics
+
+    if args.command == "demo":
+        args.role, args.run_id, args.connect, args.listen = None, None, None, None
+        args.zenoh_config = args.zenoh_credentials = None
+        args.mode, args.multicast_scouting = "peer", False
+    roles = topics.SERVICES if not args.role else [r.strip() for r in args.role.split(",")]
+    bad = [r for r in roles if r not in topics.SERVICES]
+    if bad:
+        raise UsageError(f"--role {args.role}: unknown {', '.join(bad)}; expected some of {', '.join(topics.SERVICES)}")
+    out = out_dir(args)
+    spec = make_spec(args, overrides(args), args.run_id or os.path.basename(out.rstrip("/")), out)
+    say = sayer(args.quiet)
+    say(f"selfcal {args.command}: run {spec.run_id}, {spec.object}, {spec.driver} driver, "
+        f"M={spec.calibration_config.filter.particles}, services here: {', '.join(roles)}")
+    return launch(spec, list(roles), args, say)

@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 
 from selfcal_core import se3
-from selfcal_core.actions import SlideCommand, hand_quat
+from selfcal_core.actions import hand_quat
+from selfcal_core.types import SlideCommand
 from selfcal_core.config import CalibrationConfig
 from selfcal_core.environment import load_environment
-from selfcal_core.mujoco_sim import MujocoTouchDriver
+from selfcal_core.drivers.mujoco import MujocoTouchDriver
 from selfcal_core.objects import BUILTIN_OBJECTS
 from selfcal_core.robot import RobotModel
 
@@ -54,27 +55,27 @@ def tips_world(robot, q):
 
 
 def test_scene_collides_with_the_exact_parts_and_the_arm_rests_free(driver, env):
-    m = driver.model
+    m = driver.arm.model
     env_body = m.body("environment").id
     assert np.sum(m.geom_bodyid == env_body) == len(env.convex_parts) == 9
-    assert driver.data.ncon == 0  # at home: no self-contact, no contact with the table
+    assert driver.arm.data.ncon == 0  # at home: no self-contact, no contact with the table
     assert driver.detector.force < 1.0  # the hand's weight is compensated
 
 
 def test_single_touch_finds_the_table_top(driver, robot):
     ev = driver.execute(command(robot, [-0.45, 0.0, 0.75], [0, 0, 1], [-1, 0, 0], max_slide=0.03))
-    assert ev.status == "touched"
+    assert str(ev.outcome) == "touched"
     assert ev.contact[0] == 1
     tip = tips_world(robot, ev.q[:1])[0]
     assert abs(tip[2] - 0.75) < 0.003, tip
     assert np.linalg.norm(tip[:2] - [-0.45, 0.0]) < 0.005
-    assert driver.last.max_true_force_n < CFG.contact.force_limit
+    assert driver.arm.action_true_force_n < CFG.contact.force_limit
 
 
 def test_slide_keeps_contact_on_the_face_and_reports_the_edge(driver, robot):
     ev = driver.execute(command(robot, [-0.45, -0.33, 0.75], [0, 0, 1], [0, -1, 0], action=2))
     tips = tips_world(robot, ev.q)
-    assert ev.status == "touched"
+    assert str(ev.outcome) == "touched"
     assert ev.contact[:-1].all() and ev.contact[-1] == 0, ev.contact
     assert len(ev.contact) >= 7  # the touch, then one per cm up to the edge 7 cm away
     assert np.all(np.abs(tips[:-1, 2] - 0.75) < 0.003)
@@ -85,21 +86,21 @@ def test_slide_keeps_contact_on_the_face_and_reports_the_edge(driver, robot):
 def test_force_limit_aborts_an_action_commanded_into_a_wall(robot, env):
     fast = make_driver(robot, env, approach_speed=0.3)
     ev = fast.execute(command(robot, [-0.6, 0.0, 0.73], [-1, 0, 0], [0, 1, 0]))
-    assert ev.status.startswith("aborted: force limit"), ev.status
+    assert str(ev.outcome).startswith("aborted: force limit"), str(ev.outcome)
     assert ev.contact.tolist()[-1] == 1  # the hit itself is observed
     assert abs(tips_world(robot, ev.q[-1:])[0][0] + 0.6) < 0.005
     # the arm backed off and went home: the next, gentle action works
     ok = fast.execute(dataclasses.replace(command(robot, [-0.45, 0.0, 0.75], [0, 0, 1], [-1, 0, 0], 2,
                                                   max_slide=0.02)))
     assert fast.stats()["max_contact_force_n"] > CFG.contact.force_limit
-    assert ok.contact[0] == 1 or ok.status == "touched"
+    assert ok.contact[0] == 1 or str(ok.outcome) == "touched"
 
 
 def test_unreachable_commands_are_refused_before_moving(driver, robot):
-    t0 = driver.sim_time_s
+    t0 = driver.robot_time_s
     ev = driver.execute(command(robot, [1.5, 0.0, 0.75], [0, 0, 1], [1, 0, 0], action=3))
-    assert ev.status.startswith("refused"), ev.status
-    assert ev.count == 0 and driver.sim_time_s == t0
+    assert str(ev.outcome).startswith("refused"), str(ev.outcome)
+    assert ev.count == 0 and driver.robot_time_s == t0
 
 
 def test_stats_report_simulated_time_and_forces(driver):
@@ -118,7 +119,7 @@ def test_a_stop_request_cuts_the_action_short_and_the_arm_goes_home(robot, env):
 
     drv = MujocoTouchDriver(robot, env, T_TRUE, CFG.mujoco, CFG.contact, CFG.sdf, seed=4, should_stop=should_stop)
     ev = drv.execute(command(robot, [-0.45, 0.0, 0.75], [0, 0, 1], [-1, 0, 0]))
-    assert ev.status.startswith("aborted: stopped: the driver is shutting down"), ev.status
+    assert str(ev.outcome).startswith("aborted: stopped: the driver is shutting down"), str(ev.outcome)
     assert ev.count == 0  # it was still on its way to the start
-    assert np.max(np.abs(drv._q() - robot.q_neutral)) < 0.01  # back home
-    assert drv.last.sim_time_s < 10.0
+    assert np.max(np.abs(drv.arm.q() - robot.q_neutral)) < 0.01  # back home
+    assert drv.last.robot_time_s < 10.0

@@ -2,10 +2,11 @@ import numpy as np
 import pytest
 
 from selfcal_core import se3
-from selfcal_core.actions import SlideCommand, hand_quat
+from selfcal_core.actions import hand_quat
+from selfcal_core.types import SlideCommand
 from selfcal_core.config import RobotConfig, SimConfig
 from selfcal_core.environment import load_environment
-from selfcal_core.kinematic_sim import KinematicTouchSimulator
+from selfcal_core.drivers.kinematic import KinematicTouchSimulator
 from selfcal_core.objects import BUILTIN_OBJECTS
 from selfcal_core.robot import RobotModel
 
@@ -37,7 +38,7 @@ def test_touch_on_the_top_stops_at_the_true_surface(setup):
     # commanded with a 3 cm wrong belief of the height: the sim still stops on the real top
     T_belief = se3.compose(T_true, se3.pose_from_xyz_rpy([0, 0, 0.03, 0, 0, 0]))
     ev = sim.execute(command(T_belief, [-0.3, 0.0, TABLE_TOP], [0, 0, 1], [1, 0, 0], robot=robot))
-    assert ev.status == "touched" and ev.contact[0] == 1
+    assert str(ev.outcome) == "touched" and ev.contact[0] == 1
     tip = tip_world(sim, robot, T_true, ev.q[0])
     assert abs(tip[2] - TABLE_TOP) < 1e-3  # the finger tips rest on the top, within 1 mm
     # the sim's exact gap agrees: in contact, not penetrating
@@ -62,7 +63,7 @@ def test_approach_into_nothing_is_a_miss_with_free_events(setup):
     robot, env, T_true, sim = setup
     # a belief that puts the table 20 cm further to -y: the hand descends beside it
     ev = sim.execute(command(T_true, [-0.3, -0.6, TABLE_TOP], [0, 0, 1], [1, 0, 0], robot=robot))
-    assert ev.status.startswith("missed")
+    assert str(ev.outcome).startswith("missed")
     assert ev.count >= 1 and np.all(ev.contact == 0)
 
 
@@ -81,6 +82,6 @@ def test_hitting_the_object_on_the_way_to_the_start_is_reported_as_a_contact(set
     sim = KinematicTouchSimulator(robot, env, T_true, SimConfig(), seed=0)
     # a belief of the top 15 cm too low puts the approach start (12 cm above it) inside the top
     ev = sim.execute(command(T_true, [-0.3, 0.0, TABLE_TOP - 0.15], [0, 0, 1], [1, 0, 0], robot=robot))
-    assert ev.status == "aborted: contact on the way to the start"
+    assert str(ev.outcome) == "aborted: contact on the way to the start"
     assert list(ev.contact) == [1]
     assert -1.5e-3 <= sim.gap(robot.fk(ev.q[0])) <= SimConfig().contact_tol + 1e-4  # touching the true table

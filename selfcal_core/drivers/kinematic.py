@@ -7,38 +7,21 @@ hand's true pose, and whether it is in contact, at fixed intervals of travel."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import trimesh
 import warp as wp
 
-from . import kernels, se3
-from .actions import SlideCommand, ee_pose_for_tip, interpolate_poses, transit_waypoints
-from .config import SimConfig
-from .environment import Environment
-from .robot import RobotModel
+from .. import kernels, se3
+from ..actions import ee_pose_for_tip, interpolate_poses, transit_waypoints
+from ..config import SimConfig
+from ..environment import Environment
+from ..robot import RobotModel
+from ..types import ContactEvents, Outcome, SlideCommand
 
-__all__ = ["ContactEvents", "KinematicTouchSimulator"]
+__all__ = ["KinematicTouchSimulator", "make"]
 
 _STEP = 0.002  # slide step (m): the hand follows the surface at this granularity
 _MAX_LIFT = 0.02  # a slide that has to climb more than this is blocked
-
-
-@dataclass(frozen=True)
-class ContactEvents:
-    """Z_t of one action: q (J, nq) float64 rad and contact (J,) int32 in {0, 1}.
-    status: "touched", "missed", "aborted: <reason>" (stopped while moving) or "refused: <reason>"
-    (never started)."""
-
-    action: int
-    q: np.ndarray
-    contact: np.ndarray
-    status: str
-
-    @property
-    def count(self) -> int:
-        return len(self.contact)
 
 
 class KinematicTouchSimulator:
@@ -61,6 +44,9 @@ class KinematicTouchSimulator:
     def stats(self) -> dict:
         """Run statistics for result.json (none: no physics here)."""
         return {}
+
+    def close(self) -> None:
+        """Nothing to release."""
 
     def gap(self, T_base_ee: np.ndarray) -> float:
         """Signed distance between the true hand and the true object (m, < 0 in penetration):
@@ -113,14 +99,14 @@ class KinematicTouchSimulator:
         qs: list[np.ndarray] = []
         cs: list[int] = []
 
-        def done(status: str) -> ContactEvents:
+        def done(outcome: Outcome) -> ContactEvents:
             q = np.stack([self._report(q) for q in qs]) if qs else np.zeros((0, self.robot.nq))
-            return ContactEvents(cmd.action, q, np.asarray(cs, dtype=np.int32), status)
+            return ContactEvents(cmd.action, q, np.asarray(cs, dtype=np.int32), outcome)
 
         p = np.asarray(cmd.r_base, dtype=np.float64) + cmd.standoff * n
         q = cmd.q_start if cmd.q_start is not None else self.robot.ik(pose(p), None)
         if q is None:
-            return done("aborted: start pose unreachable")
+            return done(Outcome.aborted("start pose unreachable"))
         # Each action starts from home and returns there the way it came (so that way back is
         # free). On the way to the start the hand may hit the object where the estimate saw free
         # space: the arm stops at that contact, reports it, and goes back.
@@ -136,7 +122,7 @@ class KinematicTouchSimulator:
             if q_hit is not None:
                 qs.append(q_hit)
                 cs.append(1)
-            return done("aborted: contact on the way to the start")
+            return done(Outcome.aborted("contact on the way to the start"))
         g = self.gap(T_start)
         # Approach along -n by sphere tracing (moving less than the gap cannot penetrate),
         # checking every centimetre that the arm can still follow.
@@ -164,10 +150,10 @@ class KinematicTouchSimulator:
                     qs.append(q)
                     cs.append(0)
                     last = t
-            return done("missed" if reachable else "missed: approach left the workspace")
+            return done(Outcome.missed("" if reachable else "approach left the workspace"))
         q = self.robot.ik(pose(p), q)
         if q is None:
-            return done("aborted: contact pose unreachable")
+            return done(Outcome.aborted("contact pose unreachable"))
         qs.append(q)
         cs.append(1)
         # Slide perpendicular to n, pressing lightly: follow the surface down by at most
@@ -190,15 +176,20 @@ class KinematicTouchSimulator:
                     break
                 g = self.gap(pose(p))
             if g < -tol or lifted > _MAX_LIFT:
-                return done("touched")  # blocked by a step or a wall
+                return done(Outcome.touched())  # blocked by a step or a wall
             in_contact = g <= tol
             if s >= next_event - 1e-9 or not in_contact:
                 q = self.robot.ik(pose(p), q)
                 if q is None:
-                    return done("touched")
+                    return done(Outcome.touched())
                 qs.append(q)
                 cs.append(int(in_contact))
                 next_event += cmd.event_spacing
             if not in_contact:
                 break
-        return done("touched")
+        return done(Outcome.touched())
+
+
+def make(ctx) -> KinematicTouchSimulator:
+    """The registry's factory (`drivers.DRIVERS`)."""
+    return KinematicTouchSimulator(ctx.robot, ctx.env, ctx.T_world_base_true, ctx.config.sim, ctx.seed)

@@ -11,19 +11,17 @@ import time
 import numpy as np
 import pytest
 
-from selfcal_core.actions import SlideCommand
 from selfcal_core.config import ContactConfig
-from selfcal_core.contact import ContactDetector, ContactStream, RobotState
-from selfcal_core.convergence import Verdict
-from selfcal_core.kinematic_sim import ContactEvents
-from services import codec, topics
-from services.proto import selfcal_v1_pb2 as pb
-from services.recorder import McapLog
+from selfcal_core.contact import ContactDetector, ContactStream
+from selfcal_core.types import ContactEvents, Outcome, RobotState, SlideCommand, Verdict
+from services.wire import codec, topics
+from services.wire.mcap import McapLog
+from services.wire.proto import selfcal_v1_pb2 as pb
 
 
 def test_generated_code_matches_the_proto(tmp_path):
     pytest.importorskip("grpc_tools")
-    from services.proto.generate import protoc
+    from services.wire.proto.generate import protoc
 
     protoc(f"--descriptor_set_out={tmp_path / 'fds.bin'}")
     from google.protobuf.descriptor_pb2 import FileDescriptorSet
@@ -40,7 +38,7 @@ def test_generated_code_matches_the_proto(tmp_path):
             strip_json_names(m.nested_type)
 
     strip_json_names(fresh.message_type)
-    assert fresh == checked_in, "services/proto/selfcal_v1_pb2.py is stale: run python -m services.proto.generate"
+    assert fresh == checked_in, "services/wire/proto/selfcal_v1_pb2.py is stale: run python -m services.wire.proto.generate"
 
 
 def test_codec_round_trips():
@@ -59,9 +57,9 @@ def test_codec_round_trips():
     del bad.via_base[-1]
     with pytest.raises(ValueError, match="via_base has 13 numbers"):
         codec.decode_command(bad)
-    ev = ContactEvents(4, rng.normal(size=(5, 7)), np.array([1, 1, 0, 1, 0], dtype=np.int32), "touched")
+    ev = ContactEvents(4, rng.normal(size=(5, 7)), np.array([1, 1, 0, 1, 0], dtype=np.int32), Outcome.touched())
     ev2 = codec.decode_events(pb.ContactEvents.FromString(codec.encode_events(ev).SerializeToString()), 7)
-    assert np.array_equal(ev2.q, ev.q) and np.array_equal(ev2.contact, ev.contact) and ev2.status == "touched"
+    assert np.array_equal(ev2.q, ev.q) and np.array_equal(ev2.contact, ev.contact) and str(ev2.outcome) == "touched"
     v = Verdict(5, True, False, True, 2, 0.49, False, rng.normal(size=6))
     v2 = codec.decode_verdict(pb.Verdict.FromString(codec.encode_verdict(5, v).SerializeToString()))
     assert v2.consecutive == 2 and np.array_equal(v2.std, v.std) and not v2.stable
@@ -121,8 +119,8 @@ def test_contact_stream_over_the_wire_equals_the_detector_in_process(robot):
             det.update(s)
         wire = codec.decode_state(pb.RobotState.FromString(codec.encode_state(s, k, 1, phase).SerializeToString()), 7)
         assert stream.state(1, phase, 0.01, wire) is None
-    expected = det.finish("touched")
-    out = stream.done(1, "touched", K)
+    expected = det.finish(Outcome.touched())
+    out = stream.done(1, Outcome.touched(), K)
     assert out is not None and expected.count > 2
     assert np.array_equal(out.contact, expected.contact) and np.array_equal(out.q, expected.q)
 
@@ -134,7 +132,7 @@ def test_contact_stream_waits_for_late_samples_and_flushes(robot):
     assert stream.done(1, "missed", 3) is None and stream.pending() == (1, 1, 3)  # two still on the way
     assert stream.state(1, "tare", 0.01, s) is None
     ev = stream.flush(1)
-    assert ev is not None and ev.status == "missed" and stream.pending() is None
+    assert ev is not None and str(ev.outcome) == "missed" and stream.pending() is None
     assert stream.state(1, "retract", 0.01, s) is None  # later samples of a finished action are ignored
 
 
@@ -160,7 +158,7 @@ def test_mcap_log_is_readable_with_crcs_and_after_a_kill(tmp_path):
 
     # a recorder killed mid-run: the chunks it completed can still be read
     code = (f"import sys; sys.path.insert(0, {os.getcwd()!r}); import os\n"
-            f"from services.recorder import McapLog; from services import topics\n"
+            f"from services.wire.mcap import McapLog; from services.wire import topics\n"
             f"log = McapLog({str(tmp_path / 'killed.mcap')!r}, 'r1')\n"
             f"for i in range(20000): log.write(topics.TOPICS['robot/state'], bytes(os.urandom(200)), i)\n"
             f"os._exit(9)\n")
@@ -193,8 +191,8 @@ def test_a_service_drops_a_malformed_message_and_keeps_serving(tmp_path):
 
     from selfcal_core import se3
     from selfcal_core.config import CalibrationConfig
-    from services.launch import free_port
-    from services.runspec import RunSpec
+    from services.cli.launch import free_port
+    from services.wire.runspec import RunSpec
 
     spec = RunSpec("bad-input", "table", 1, "kinematic", tuple(se3.IDENTITY), tuple(se3.IDENTITY),
                    CalibrationConfig().to_dict(), str(tmp_path))

@@ -310,14 +310,14 @@ PACK_POINTS = (60, 100, 600, 1000, 2000)
 
 
 def write_pack(source: str, objects: list[str], seeds: int, path: str, say) -> None:
-    from replay import read_recording
     from selfcal_core import se3
     from selfcal_core.calibrate import reach_radius
     from selfcal_core.config import from_dict
     from selfcal_core.environment import load_environment
     from selfcal_core.robot import RobotModel
 
-    from . import codec
+    from ..wire import codec
+    from ..wire.mcap import read_recording
 
     arrays, runs, robots = {}, [], {}
     for o in objects:
@@ -337,7 +337,7 @@ def write_pack(source: str, objects: list[str], seeds: int, path: str, say) -> N
                 ev = codec.decode_events(rec.events[k], robot.nq)
                 arrays[f"run{i}/G{k}"] = robot.fk(ev.q) if ev.count else np.zeros((0, 7))
                 arrays[f"run{i}/c{k}"] = np.asarray(ev.contact, dtype=np.int32)
-                actions.append([k, ev.status])
+                actions.append([k, str(ev.outcome)])
             runs.append({"object": o, "seed": s, "config": rec.config, "actions": actions,
                          "T_world_base_guess": codec.decode_pose(rec.info.T_world_base_guess).tolist(),
                          "T_world_base_true": rec.T_world_base_true.tolist(), "reach": reach_radius(robot)})
@@ -390,6 +390,7 @@ def pack_replay(pack: Pack, i: int, key: str, value, device: str | None) -> dict
     """Re-estimate packed run i with key = value: `selfcal replay --set` without the robot model
     (the events' Gamma(q_j) come from the pack). Returns its result.json."""
     from selfcal_core.calibrate import EstimationLoop, Setup, make_result, sdf_region
+    from selfcal_core.types import Outcome
     from selfcal_core.config import from_dict
     from selfcal_core.environment import build_sdf
     from selfcal_core.particle_filter import FilterModel, resolve_device
@@ -403,9 +404,9 @@ def pack_replay(pack: Pack, i: int, key: str, value, device: str | None) -> dict
     env = pack.environment(run["object"])
     sdf = None if cfg.sdf.exact else build_sdf(env, cfg.sdf, dev, sdf_region(cfg, run["reach"], T_guess))
     model = FilterModel(sdf, pack.cloud(cfg.robot.ee_points), cfg.filter, dev, env=env)
-    loop = EstimationLoop(Setup(cfg, env, None, sdf, None, model, dev, run["reach"]), T_guess, run["seed"], T_true)
+    loop = EstimationLoop(Setup.estimation_only(cfg, env, sdf, model, dev, run["reach"]), T_guess, run["seed"], T_true)
     for k, status in run["actions"]:
-        loop.update(k, -1, status, pack.data[f"run{i}/G{k}"], pack.data[f"run{i}/c{k}"])
+        loop.update(k, -1, Outcome.parse(status), pack.data[f"run{i}/G{k}"], pack.data[f"run{i}/c{k}"])
         if loop.converged:
             break
     return make_result(cfg, loop.records, T_guess, T_true, loop.converged,

@@ -1,0 +1,307 @@
+"""The MuJoCo physics driver: the Panda (the URDF the estimator's kinematics use) at the hidden
+true base pose beside the environment, as an `ArmBackend` (scene, physics, sensors) under the
+shared touch-and-slide skill (`skill.TouchSlideSkill`: the impedance law, the motions, the
+limits). It reports only what a real arm would -- the raw stream of encoders, joint torques and
+the wrist force/torque sensor, with noise -- and the contact detector turns that stream into the
+action's Z_t. The truth stays inside this module; its control frame is MuJoCo's world.
+
+Scene choices (measured with MuJoCo 4.0.1):
+- The URDF is loaded with `fusestatic` off, or the hand is fused into link 7 and cannot carry
+  the sensor; the fingers are welded closed (the estimator's hand model has them closed); the
+  mimic equality is dropped; torque motors with the URDF's effort limits are added, and joint
+  damping and armature set to realistic values (the URDF's 0.003 damping is not).
+- The robot collides with the environment only, plus the hand with the upper arm (self-
+  collision): hand/link7 contacts are not filtered by MuJoCo's parent rule and would load the
+  sensor. The environment collides through exact convex parts (or a CoACD decomposition of a
+  user mesh): MuJoCo would otherwise take a mesh's convex hull, and the table would have no
+  space under it.
+- 1 ms steps, implicitfast integration, elliptic friction cones. Sliding with the default
+  contact stiffness chatters at ~90 Hz; friction 0.3, a softer solref (`mujoco.solref_timeconst`
+  0.04 s: normal-force std 0.56 N while sliding, 6.3 N at 0.02 s) and the detector's 30 ms
+  low-pass keep the measured normal force steady.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import tempfile
+
+import numpy as np
+
+from .. import se3
+from ..config import ContactConfig, MujocoConfig, SdfConfig
+from ..environment import Environment, collision_parts
+from ..robot import RobotModel
+from ..types import RobotState
+from .skill import TouchSlideSkill
+
+__all__ = ["MujocoArm", "MujocoTouchDriver", "build_scene", "make"]
+
+log = logging.getLogger(__name__)
+
+_ENV_BIT, _ARM_BIT, _HAND_BIT = 1, 2, 4
+
+
+def _wxyz(q_xyzw):
+    """MuJoCo quaternions are w first."""
+    return np.array([q_xyzw[3], q_xyzw[0], q_xyzw[1], q_xyzw[2]], dtype=np.float64)
+
+
+def build_scene(robot: RobotModel, env: Environment, T_world_base: np.ndarray, config: MujocoConfig,
+                sdf_config: SdfConfig):
+    """(mujoco.MjModel, names) of the robot at T_world_base beside the environment."""
+    import mujoco
+
+    if not robot.urdf_path:
+        raise ValueError("the robot model has no URDF path to build the simulation from")
+    text = open(robot.urdf_path).read()
+    # package:// URIs resolved against the package dirs; the mimic (finger coupling) is dropped
+    def resolve(m):
+        rel = m.group(1)
+        for d in robot.package_dirs:
+            if os.path.isfile(os.path.join(d, rel)):
+                return f'filename="{os.path.join(d, rel)}"'
+        return f'filename="{rel}"'
+
+    text = re.sub(r'filename="package://([^"]+)"', resolve, text)
+    text = re.sub(r"<mimic[^>]*/>", "", text)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "robot.urdf")
+        with open(path, "w") as f:
+            f.write(text)
+        try:
+            spec = mujoco.MjSpec.from_file(path)
+        except Exception as exc:
+            raise ValueError(f"robot.urdf {robot.urdf_path!r}: MuJoCo cannot load it: {exc}") from None
+    spec.compiler.fusestatic = False
+    spec.compiler.discardvisual = True
+    spec.option.timestep = config.timestep
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    spec.option.impratio = config.impratio
+
+    arm_joints = [robot.model.names[i] for i in range(1, robot.model.njoints)]
+    ee_links = set(robot.config.ee_links)
+    root = None
+    for body in spec.bodies:
+        if body.name == "world":
+            continue
+        if root is None and body.parent.name == "world":
+            root = body
+        for j in list(body.joints):
+            if j.name not in arm_joints:
+                spec.delete(j)  # the fingers (locked in the estimator's model) are welded
+        for j in body.joints:
+            j.damping = [config.joint_damping] * 3  # per DOF of the joint (one for a hinge)
+            j.armature = config.joint_armature
+        hand = body.name in ee_links
+        for g in body.geoms:
+            g.contype = _HAND_BIT if hand else _ARM_BIT
+            g.conaffinity = _ENV_BIT | (_ARM_BIT if hand else 0)
+            g.friction = [config.friction, 0.005, 0.0001]
+            g.solref = [config.solref_timeconst, 1.0]
+            if body.name in ("panda_link0", "panda_link1", "panda_link5", "panda_link6", "panda_link7") or (
+                    not hand and body.parent.name in ee_links):
+                # the base and the links next to the wrist touch the hand only through the
+                # kinematic chain; their hulls overlap it at some postures
+                g.contype, g.conaffinity = 0, _ENV_BIT
+    if root is None:
+        raise ValueError(f"{robot.urdf_path}: no root link attached to the world")
+    root.pos = np.asarray(T_world_base[:3], dtype=np.float64)
+    root.quat = _wxyz(T_world_base[3:])
+    ee = spec.body(robot.config.ee_frame)
+    if ee is None:
+        raise ValueError(f"robot.ee_frame {robot.config.ee_frame!r} is not a body of {robot.urdf_path}")
+    ee.add_site(name="ft", pos=[0, 0, 0])
+    ee.add_site(name="tip", pos=list(robot.tip_ee))
+    spec.add_sensor(name="ft_force", type=mujoco.mjtSensor.mjSENS_FORCE, objtype=mujoco.mjtObj.mjOBJ_SITE,
+                    objname="ft")
+    spec.add_sensor(name="ft_torque", type=mujoco.mjtSensor.mjSENS_TORQUE, objtype=mujoco.mjtObj.mjOBJ_SITE,
+                    objname="ft")
+    for name in arm_joints:
+        j = spec.joint(name)
+        if j is None:
+            raise ValueError(f"joint {name!r} of the kinematic model is missing in MuJoCo's model of {robot.urdf_path}")
+        effort = float(robot.model.effortLimit[robot.model.joints[robot.model.getJointId(name)].idx_v])
+        spec.add_actuator(name=name, target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT, ctrllimited=True,
+                          ctrlrange=[-effort, effort], gainprm=[1.0] + [0.0] * 9, biasprm=[0.0] * 10)
+    world = spec.worldbody
+    objects = world.add_body(name="environment")
+    for i, part in enumerate(collision_parts(env, sdf_config)):
+        spec.add_mesh(name=f"env_part{i}", uservert=np.asarray(part.vertices, dtype=np.float32).ravel().tolist(),
+                      userface=np.asarray(part.faces, dtype=np.int32).ravel().tolist())
+        objects.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"env_part{i}", contype=_ENV_BIT, conaffinity=0,
+                         friction=[config.friction, 0.005, 0.0001], solref=[config.solref_timeconst, 1.0],
+                         rgba=[0.6, 0.45, 0.3, 1.0])
+    world.add_light(pos=[0, 0, 3], dir=[0, 0, -1], diffuse=[0.8, 0.8, 0.8])
+    try:
+        model = spec.compile()
+    except Exception as exc:
+        raise ValueError(f"the MuJoCo scene did not compile: {exc}") from None
+    return model, arm_joints
+
+
+class MujocoArm:
+    """The simulated Panda as an `ArmBackend`: joint torques in, one 1 ms MuJoCo step, the noisy
+    raw sample out. Its collision reflex fires on force on the arm's links other than the hand
+    (`mujoco.arm_collision_force`); it keeps the true peak contact force of each action and of
+    the run (ground truth, for the statistics only)."""
+
+    def __init__(self, robot: RobotModel, env: Environment, T_world_base_true: np.ndarray, config: MujocoConfig,
+                 sdf_config: SdfConfig, seed: int = 0, render_dir: str | None = None):
+        import mujoco
+
+        self.robot, self.config = robot, config
+        self.timestep = config.timestep
+        self.T_world_base = np.asarray(T_world_base_true, dtype=np.float64)
+        self._R_world_base = se3.as_matrix(self.T_world_base)[:3, :3]
+        self.model, self.joints = build_scene(robot, env, self.T_world_base, config, sdf_config)
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self._qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in self.joints])
+        self._dadr = np.array([m.jnt_dofadr[m.joint(n).id] for n in self.joints])
+        self._act = np.array([m.actuator(n).id for n in self.joints])
+        self._ctrl_lo, self._ctrl_hi = m.actuator_ctrlrange[self._act].T
+        self._site = m.site("tip").id
+        self._sens_f = m.sensor_adr[m.sensor("ft_force").id]
+        self._sens_t = m.sensor_adr[m.sensor("ft_torque").id]
+        env_body = m.body("environment").id
+        self._env_geoms = set(np.nonzero(m.geom_bodyid == env_body)[0].tolist())
+        hand_bodies = [m.body(b).id for b in robot.config.ee_links]
+        self._hand_geoms = set(np.nonzero(np.isin(m.geom_bodyid, hand_bodies))[0].tolist())
+        self.rng = np.random.default_rng(seed)
+        # a constant sensor offset, as real F/T sensors have: the tare must remove it
+        self._sensor_offset = np.concatenate([self.rng.normal(scale=1.0, size=3), self.rng.normal(scale=0.05, size=3)])
+        self.render_dir = render_dir
+        self._renderer = None
+        self.max_true_force_n = 0.0  # over the run
+        self.action_true_force_n = 0.0  # over the action under way
+        self._arm_force_n = 0.0  # on the arm's other links at the last step
+        self._jacp = np.zeros((3, m.nv))
+        self._jacr = np.zeros((3, m.nv))
+        self._contact_force = np.zeros(6)
+        self.data.qpos[self._qadr] = robot.q_neutral
+        mujoco.mj_forward(m, self.data)
+
+    def q(self) -> np.ndarray:
+        return self.data.qpos[self._qadr]
+
+    def dq(self) -> np.ndarray:
+        return self.data.qvel[self._dadr]
+
+    def tip(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.data.site_xpos[self._site], self.data.site_xmat[self._site].reshape(3, 3)
+
+    def jacobian(self) -> np.ndarray:
+        import mujoco
+
+        mujoco.mj_jacSite(self.model, self.data, self._jacp, self._jacr, self._site)
+        return np.concatenate([self._jacp[:, self._dadr], self._jacr[:, self._dadr]])
+
+    def bias(self) -> np.ndarray:
+        return self.data.qfrc_bias[self._dadr]
+
+    def to_control(self, T_base_ee: np.ndarray, lead_ee: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        T_world_ee = se3.compose(self.T_world_base, T_base_ee)
+        R = se3.as_matrix(T_world_ee)[:3, :3]
+        return T_world_ee[:3] + R @ lead_ee, R
+
+    def rotate(self, v_base: np.ndarray) -> np.ndarray:
+        return self._R_world_base @ v_base
+
+    def begin_action(self) -> None:
+        self.action_true_force_n = 0.0
+
+    def step(self, tau: np.ndarray) -> RobotState:
+        import mujoco
+
+        d = self.data
+        d.ctrl[self._act] = np.clip(tau, self._ctrl_lo, self._ctrl_hi)
+        mujoco.mj_step(self.model, d)
+        hand_f, self._arm_force_n = self._true_contact_forces()
+        self.action_true_force_n = max(self.action_true_force_n, hand_f + self._arm_force_n)
+        self.max_true_force_n = max(self.max_true_force_n, self.action_true_force_n)
+        return self._sample()
+
+    def collision(self) -> str | None:
+        if self._arm_force_n > self.config.arm_collision_force:
+            return f"arm collision ({self._arm_force_n:.1f} N on the arm's links)"
+        return None
+
+    def _true_contact_forces(self) -> tuple[float, float]:
+        """Summed contact force magnitudes between the environment and (the hand, the arm's
+        other links), N: ground truth, for the reflex and the statistics only."""
+        import mujoco
+
+        hand = arm = 0.0
+        for i in range(self.data.ncon):
+            c = self.data.contact[i]
+            g1, g2 = c.geom1 in self._env_geoms, c.geom2 in self._env_geoms
+            if g1 == g2:
+                continue
+            mujoco.mj_contactForce(self.model, self.data, i, self._contact_force)
+            f = float(np.linalg.norm(self._contact_force[:3]))
+            if (c.geom2 if g1 else c.geom1) in self._hand_geoms:
+                hand += f
+            else:
+                arm += f
+        return hand, arm
+
+    def _sample(self) -> RobotState:
+        d, cfg = self.data, self.config
+        # MuJoCo's force sensor gives what the child (hand) body exerts on its parent, negated:
+        # flipped, it is the load on the sensor in our convention (free space: the hand's weight)
+        f = -d.sensordata[self._sens_f:self._sens_f + 3]
+        t = -d.sensordata[self._sens_t:self._sens_t + 3]
+        wrench = np.concatenate([f, t]) + self._sensor_offset
+        wrench += np.concatenate([self.rng.normal(scale=cfg.wrench_noise_force, size=3),
+                                  self.rng.normal(scale=cfg.wrench_noise_torque, size=3)])
+        q = d.qpos[self._qadr] + self.rng.normal(scale=cfg.encoder_noise, size=len(self._qadr))
+        tau = d.actuator_force[self._act] + self.rng.normal(scale=cfg.torque_noise, size=len(self._act))
+        return RobotState(float(d.time), q, d.qvel[self._dadr].copy(), tau, wrench)
+
+    def render(self, name: str) -> None:
+        if not self.render_dir:
+            return
+        try:
+            import mujoco
+            import PIL.Image
+
+            if self._renderer is None:
+                self._renderer = mujoco.Renderer(self.model, self.config.render_height, self.config.render_width)
+            self._renderer.update_scene(self.data)
+            os.makedirs(self.render_dir, exist_ok=True)
+            PIL.Image.fromarray(self._renderer.render()).save(os.path.join(self.render_dir, f"{name}.png"))
+        except Exception as exc:  # no EGL/OSMesa here: rendering is optional
+            log.warning("rendering disabled: %s", exc)
+            self.render_dir = None
+
+
+class MujocoTouchDriver(TouchSlideSkill):
+    """The touch-and-slide skill on the simulated arm at the true base pose."""
+
+    def __init__(self, robot: RobotModel, env: Environment, T_world_base_true: np.ndarray, config: MujocoConfig,
+                 contact: ContactConfig, sdf_config: SdfConfig, seed: int = 0, on_sample=None,
+                 render_dir: str | None = None, should_stop=None):
+        arm = MujocoArm(robot, env, T_world_base_true, config, sdf_config, seed, render_dir)
+        super().__init__(arm, robot, config, contact, on_sample, should_stop)
+
+    def execute(self, cmd):
+        events = super().execute(cmd)
+        log.info("action %d: true peak contact force %.1f N", cmd.action, self.arm.action_true_force_n)
+        return events
+
+    def stats(self) -> dict:
+        """The skill's statistics and the true peak contact force of the run (N)."""
+        s = super().stats()
+        return {"max_contact_force_n": s["max_contact_force_n"], "max_true_contact_force_n": self.arm.max_true_force_n,
+                "sim_time_s": s["sim_time_s"]}
+
+
+def make(ctx) -> MujocoTouchDriver:
+    """The registry's factory (`drivers.DRIVERS`)."""
+    c = ctx.config
+    return MujocoTouchDriver(ctx.robot, ctx.env, ctx.T_world_base_true, c.mujoco, c.contact, c.sdf, ctx.seed,
+                             on_sample=ctx.on_sample, render_dir=ctx.render_dir, should_stop=ctx.should_stop)

@@ -1,0 +1,350 @@
+"""The touch-and-slide skill of Section V-A, for any arm behind an `ArmBackend`: from home, the
+transit to the start along the planner's waypoints (joint impedance), the approach along -n
+(Cartesian impedance) until the contact detector sees a touch, the slide pressing with a constant
+force, the retract and the way home; the force, collision and time limits abort an action, and
+the retract always brings the arm home. The contact detector runs on every raw sample, so the
+skill returns the action's ContactEvents as a contact service would make them from the stream.
+
+The backend is the arm: its state, one control period of joint torques, its own collision
+reflex. Poses reach it in its control frame (`to_control`): a simulator's world frame, a real
+arm's base frame; the skill only moves along lines and normals in that frame."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Callable, Protocol
+
+import numpy as np
+
+from ..actions import ee_pose_for_tip, transit_joint_path, transit_waypoints
+from ..config import ContactConfig, MujocoConfig
+from ..contact import ContactDetector
+from ..robot import RobotModel
+from ..types import TRANSIT_BACKOFF, ContactEvents, Outcome, RobotState, SlideCommand
+
+__all__ = ["ActionLog", "ArmBackend", "TouchSlideSkill"]
+
+log = logging.getLogger(__name__)
+
+_SETTLE_MAX = 1.0  # s a joint move may take to settle at its end
+_PRESS_HOLD = 0.2  # s of pressing after the touch, before the slide starts
+_MAX_DROP = 0.01  # m the hand may sink below the touch height while sliding before it stops
+_STOP_HOLD = 0.1  # s the arm holds still after a collision before it backs out
+
+
+class ArmBackend(Protocol):
+    """One arm under torque control at a fixed period. Positions and rotations are of the tip in
+    the backend's control frame; joint quantities (nq,) in rad, rad/s, N m."""
+
+    timestep: float  # s, one control period
+
+    def q(self) -> np.ndarray: ...
+
+    def dq(self) -> np.ndarray: ...
+
+    def tip(self) -> tuple[np.ndarray, np.ndarray]:
+        """(position (3,) m, rotation matrix (3, 3)) of the tip."""
+
+    def jacobian(self) -> np.ndarray:
+        """(6, nq) of the tip: linear rows, then angular."""
+
+    def bias(self) -> np.ndarray:
+        """(nq,) gravity, Coriolis and centrifugal torques to add to a command."""
+
+    def step(self, tau: np.ndarray) -> RobotState:
+        """Apply joint torques for one period; the measured sample after it."""
+
+    def collision(self) -> str | None:
+        """Why the arm's own collision reflex fires after the last step, or None."""
+
+    def to_control(self, T_base_ee: np.ndarray, lead_ee: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(position of the hand point lead_ee, rotation) in the control frame for a hand pose
+        (7,) in the base frame."""
+
+    def rotate(self, v_base: np.ndarray) -> np.ndarray:
+        """A base-frame direction (3,) in the control frame."""
+
+    def begin_action(self) -> None:
+        """Reset the per-action bookkeeping (a simulator's ground truth)."""
+
+    def render(self, name: str) -> None:
+        """Keep a picture of the arm now, where the backend can."""
+
+
+@dataclass
+class ActionLog:
+    """Robot time of one action (s)."""
+
+    robot_time_s: float = 0.0
+
+
+class _Abort(Exception):
+    pass
+
+
+class TouchSlideSkill:
+    """Executes SlideCommands (base frame) on an arm; `execute(cmd)` returns the action's
+    ContactEvents as the contact detector made them from the raw stream. `on_sample(state,
+    phase)`, when given, sees every raw sample (the driver service publishes it);
+    `should_stop()`, when given and true, aborts the action under way (shutdown): the arm stops
+    and goes home. The impedance gains, speeds and limits are `config`'s."""
+
+    def __init__(self, arm: ArmBackend, robot: RobotModel, config: MujocoConfig, contact: ContactConfig,
+                 on_sample: Callable[[RobotState, str], None] | None = None,
+                 should_stop: Callable[[], bool] | None = None):
+        self.arm, self.robot, self.config = arm, robot, config
+        self.detector = ContactDetector(robot, contact)
+        self.on_sample, self.should_stop = on_sample, should_stop
+        self.robot_time_s = 0.0
+        self.last = ActionLog()
+        self._passed = 0  # the last point of the joint path being tracked that the arm has passed
+        Kt, Kr, z = config.stiffness_trans, config.stiffness_rot, config.damping_ratio
+        self._K = np.array([Kt] * 3 + [Kr] * 3)
+        # critical damping for ~2 kg at the hand and ~0.05 kg m^2 about it
+        self._D = 2.0 * z * np.sqrt(self._K * np.array([2.0] * 3 + [0.05] * 3))
+        nq = robot.nq
+        self._eps6, self._eye_q = 1e-4 * np.eye(6), np.eye(nq)
+        kq = np.array(config.joint_stiffness, dtype=np.float64)
+        if len(kq) != nq:
+            raise ValueError(f"mujoco.joint_stiffness has {len(kq)} values, the arm has {nq} joints")
+        self._Kq, self._Dq = kq, 2.0 * np.sqrt(kq * 0.3)  # ~0.3 kg m^2 reflected inertia per joint
+        self._hold(0.3, "tare")  # settle under the controller; the sensor's offset is tared
+        self._hold(0.01, "idle")
+
+    # --- the controller -------------------------------------------------------------------
+    def _step(self, p_tip: np.ndarray, R_tip: np.ndarray, q_posture: np.ndarray, phase: str,
+              force: np.ndarray | None = None) -> bool:
+        """One control period: impedance towards (p_tip, R_tip), optional feed-forward force at
+        the tip (control frame, N), posture in the nullspace; then the raw sample goes to the
+        detector. Returns the detected contact state."""
+        arm, cfg = self.arm, self.config
+        J = arm.jacobian()
+        dq = arm.dq()
+        q = arm.q()
+        p, R = arm.tip()
+        # orientation error 0.5 sum_i r_i x rd_i = 0.5 vee(Rd R^T - R Rd^T) (np.cross is slow here)
+        S = R_tip @ R.T
+        e_rot = 0.5 * np.array([S[2, 1] - S[1, 2], S[0, 2] - S[2, 0], S[1, 0] - S[0, 1]])
+        e = np.concatenate([p_tip - p, e_rot])
+        F = self._K * e - self._D * (J @ dq)
+        if force is not None:
+            F[:3] += force
+        # nullspace projector I - J^T (J J^T + eps)^-1 J (damped pseudo-inverse)
+        null = self._eye_q - J.T @ np.linalg.solve(J @ J.T + self._eps6, J)
+        tau = J.T @ F + null @ (cfg.nullspace_stiffness * (q_posture - q) - 2.0 * np.sqrt(cfg.nullspace_stiffness) * dq)
+        return self._advance(tau + arm.bias(), phase)
+
+    def _advance(self, tau: np.ndarray, phase: str) -> bool:
+        """Apply joint torques for one period; the sample goes to the detector, whose contact
+        state is returned; the force and time limits abort the action."""
+        cfg = self.config
+        state = self.arm.step(tau)
+        self.last.robot_time_s += self.arm.timestep
+        if self.on_sample is not None:
+            self.on_sample(state, phase)
+        contact = self.detector.update(state)
+        # nothing stops the retract: moving away from a contact never makes it worse, and the way
+        # back is finite and must end at home, where the next action starts from
+        if phase != "retract":
+            if self.detector.overload:
+                raise _Abort(f"force limit ({self.detector.peak_force:.1f} N > {self.detector.config.force_limit:g} N)")
+            reflex = self.arm.collision()
+            if reflex is not None:
+                raise _Abort(reflex)
+            if self.last.robot_time_s > cfg.max_action_time:
+                raise _Abort(f"took longer than {cfg.max_action_time:g} s")
+            if self.should_stop is not None and self.should_stop():
+                raise _Abort("stopped: the driver is shutting down")
+        return contact
+
+    def _step_joints(self, q_target: np.ndarray, phase: str) -> bool:
+        """One control period of joint impedance (free-space moves)."""
+        arm = self.arm
+        tau = self._Kq * (q_target - arm.q()) - self._Dq * arm.dq() + arm.bias()
+        return self._advance(tau, phase)
+
+    def stats(self) -> dict:
+        """Run statistics for result.json: the largest external force the detector measured
+        (what the force limit acts on), the robot time of all actions."""
+        return {"max_contact_force_n": self.detector.max_force, "sim_time_s": self.robot_time_s}
+
+    def close(self) -> None:
+        """Nothing to release here; a backend that holds a connection overrides it."""
+
+    # --- motions ----------------------------------------------------------------------------
+    def _tip(self) -> np.ndarray:
+        return self.arm.tip()[0].copy()
+
+    def _hold(self, duration: float, phase: str) -> None:
+        """Stay where the hand is (joint impedance at the current angles)."""
+        self.detector.set_phase(phase)
+        q = self.arm.q().copy()
+        for _ in range(int(round(duration / self.arm.timestep))):
+            self._step_joints(q, phase)
+
+    def _split(self, path: np.ndarray, slow_distance: float) -> tuple[np.ndarray, np.ndarray]:
+        """(fast part, slow part) of a joint path, the slow part the last `slow_distance` (m) of the
+        hand's travel (its frame's origin)."""
+        p = np.stack([self.robot.fk_rotation_translation(q)[1] for q in path])
+        to_go = np.concatenate([np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1)[::-1])[::-1], [0.0]])
+        k = min(int(np.argmax(to_go <= slow_distance)), len(path) - 2)  # the slow part at least one step
+        return path[:k + 1], path[k:]
+
+    def _move_joints(self, path: np.ndarray, speed: float, phase: str, stop_on_contact: bool) -> int | None:
+        """Track a joint path (joint impedance), timed so that the tip moves at about `speed`;
+        then settle. Returns None, or the last path point it passed when it stopped on a contact: then
+        it holds the measured pose, so that the target does not keep pushing into the object."""
+        dt = self.arm.timestep
+        if len(path) < 2:  # nothing to move along (all of a transit slow, or all fast)
+            return None
+        tips = np.stack([self.robot.fk_rotation_translation(q)[1] for q in path])
+        # segment lengths: the tip's travel, or the joints' at 0.2 m of lever where the tip barely moves
+        seg = np.maximum(np.linalg.norm(np.diff(tips, axis=0), axis=1),
+                         np.max(np.abs(np.diff(path, axis=0)), axis=1) * 0.2)
+        t_knots = np.concatenate([[0.0], np.cumsum(seg / speed)])
+        total = max(t_knots[-1], 0.05)
+        steps = int(np.ceil(total / dt))
+        self.detector.set_phase(phase)
+        for k in range(1, steps + 1):
+            s = 0.5 - 0.5 * np.cos(np.pi * k / steps)  # smooth start and stop
+            t = s * t_knots[-1]
+            i = min(int(np.searchsorted(t_knots, t, side="right")) - 1, len(path) - 2)
+            f = 0.0 if t_knots[i + 1] == t_knots[i] else (t - t_knots[i]) / (t_knots[i + 1] - t_knots[i])
+            self._passed = i
+            if self._step_joints((1 - f) * path[i] + f * path[i + 1], phase) and stop_on_contact:
+                self._stop(phase)
+                return i
+        for _ in range(int(_SETTLE_MAX / dt)):
+            if np.max(np.abs(self.arm.q() - path[-1])) < 1e-3 and np.max(np.abs(self.arm.dq())) < 0.01:
+                break
+            if self._step_joints(path[-1], phase) and stop_on_contact:
+                self._stop(phase)
+                return len(path) - 1
+        return None
+
+    def _stop(self, phase: str) -> None:
+        """After a collision: hold where the arm is now, not where its target was."""
+        q = self.arm.q().copy()
+        for _ in range(int(_STOP_HOLD / self.arm.timestep)):
+            self._step_joints(q, phase)
+
+    def _move_cartesian(self, T_from: np.ndarray, T_to: np.ndarray, q_posture: np.ndarray, speed: float,
+                        phase: str, stop_on_contact: bool) -> bool:
+        """Tip target along the straight line between two base-frame hand poses of the same
+        orientation (Cartesian impedance). Returns True if it stopped on a contact."""
+        tip = self.robot.tip_ee
+        (p0, R), (p1, _) = self.arm.to_control(T_from, tip), self.arm.to_control(T_to, tip)
+        steps = int(np.ceil(max(float(np.linalg.norm(p1 - p0)) / speed, 0.05) / self.arm.timestep))
+        self.detector.set_phase(phase)
+        for k in range(1, steps + 1):
+            s = k / steps
+            if self._step((1 - s) * p0 + s * p1, R, q_posture, phase) and stop_on_contact:
+                return True
+        return False
+
+    def _render(self, tag: str) -> None:
+        self.arm.render(f"action{self.detector.action:03d}-{tag}")
+
+    # --- one action --------------------------------------------------------------------------
+    def execute(self, cmd: SlideCommand) -> ContactEvents:
+        """From home: transit to the start (joint space, along the planner's waypoints), tare,
+        approach along -n under Cartesian impedance until the detector sees contact, slide,
+        retract and go home. Commands the arm cannot follow are refused before it moves."""
+        cfg, robot, det = self.config, self.robot, self.detector
+        self.last = ActionLog()
+        self.arm.begin_action()
+        n, d = np.asarray(cmd.n_base, dtype=np.float64), np.asarray(cmd.slide_base, dtype=np.float64)
+        lead = robot.tip_ee if cmd.lead_ee is None else cmd.lead_ee
+        pose = lambda p: ee_pose_for_tip(p, cmd.quat_base_ee, lead)  # noqa: E731
+        det.begin(cmd.action, cmd.event_spacing)
+        r = np.asarray(cmd.r_base, dtype=np.float64)
+        T_start, T_far = pose(r + cmd.standoff * n), pose(r - cmd.overshoot * n)
+        way = transit_waypoints(robot.T_base_home, T_start, n, cmd.via_base)
+        transit = transit_joint_path(robot, way, cmd.q_start)
+        if transit is None:
+            return det.finish(Outcome.refused("start pose unreachable"))
+        q_contact = robot.ik(pose(r), transit[-1])
+        if q_contact is None:
+            return det.finish(Outcome.refused("contact pose unreachable"))
+        far, near = self._split(transit, cmd.slow_distance)
+        outcome, way_back = Outcome.touched(), None
+        try:
+            self._hold(det.config.tare_time + 0.05, "tare")
+            for leg, speed in ((far, cfg.transit_speed), (near, cfg.near_speed)):
+                reason = "contact on the way to the start"
+                try:
+                    stopped = self._move_joints(leg, speed, "transit", True)
+                except _Abort as exc:  # the force limit or the arm's collision reflex
+                    stopped, reason = self._passed, f"{exc} on the way to the start"
+                if stopped is not None:
+                    # back out the way it came, which was free, from the path point nearest to where
+                    # the arm is: it lags its target, and the points it has not reached are in the object
+                    passed = np.concatenate([far, near[: stopped + 1]]) if leg is near else far[: stopped + 1]
+                    q_now = self.arm.q().copy()
+                    j = int(np.argmin(np.linalg.norm(passed - q_now, axis=1)))
+                    way_back = np.concatenate([q_now[None], passed[:max(j, 1)][::-1]])
+                    raise _Abort(reason)
+            self._hold(det.config.tare_time + 0.05, "tare")
+            touched = self._move_cartesian(T_start, T_far, q_contact, cfg.approach_speed, "approach", True)
+            self._render("touch" if touched else "miss")
+            if touched:
+                self._slide(cmd, n, d, q_contact)
+                self._render("slide")
+            else:
+                outcome = Outcome.missed()
+        except _Abort as exc:
+            outcome = Outcome.aborted(str(exc))
+        events = det.finish(outcome)
+        self._retract(n, T_start, transit, way_back)
+        self.robot_time_s += self.last.robot_time_s
+        log.info("action %d: %s, %d events, %.1f s of robot time", cmd.action, outcome, events.count,
+                 self.last.robot_time_s)
+        return events
+
+    def _slide(self, cmd: SlideCommand, n: np.ndarray, d: np.ndarray, q_posture: np.ndarray) -> None:
+        """Press along -n with a constant force while the tangential target moves along d; stop
+        when the detector loses contact, the hand sinks past the touch height, the hand is pushed
+        against something (slide_stop_force), or at max_slide."""
+        cfg = self.config
+        n_c, d_c = self.arm.rotate(n), self.arm.rotate(d)
+        p_touch = self._tip()
+        R = self.arm.tip()[1].copy()
+        press = -cfg.press_force * n_c
+        self.detector.set_phase("slide")
+
+        def target(s):
+            # along n the target follows the tip, so that the impedance adds nothing there and
+            # the pressing force is the feed-forward alone
+            return p_touch + s * d_c + ((self._tip() - p_touch) @ n_c) * n_c
+
+        for _ in range(int(_PRESS_HOLD / self.arm.timestep)):
+            self._step(target(0.0), R, q_posture, "slide", press)
+        steps = int(np.ceil(cmd.max_slide / cfg.slide_speed / self.arm.timestep))
+        for k in range(1, steps + 1):
+            self._step(target(k / steps * cmd.max_slide), R, q_posture, "slide", press)
+            if (self.detector.lost or (self._tip() - p_touch) @ n_c < -_MAX_DROP
+                    or self.detector.force > cfg.slide_stop_force):
+                return
+
+    def _retract(self, n: np.ndarray, T_start: np.ndarray, way_in: np.ndarray, way_back: np.ndarray | None) -> None:
+        """Back the way the hand came, which was free: after a collision on the way in, along
+        `way_back` (slowly: it starts at the object); else along n to the start's distance from
+        the surface, across to the start (a slide moved it sideways), then the transit reversed.
+        Contacts, the force limits and the action's time limit do not stop it: it moves away from
+        the object, and the next action starts at home."""
+        robot, cfg = self.robot, self.config
+        # the action's events are out: the way home starts from a fresh detector state
+        self.detector.begin(self.detector.action, self.detector.spacing)
+        if way_back is not None:  # slowly off the object, then at transit speed
+            home_side, near_side = self._split(way_back[::-1], TRANSIT_BACKOFF)
+            self._move_joints(near_side[::-1], cfg.near_speed, "retract", False)
+            self._move_joints(home_side[::-1], cfg.transit_speed, "retract", False)
+            return
+        q_now = self.arm.q().copy()
+        T_now = robot.fk(q_now)
+        lift = max(0.05, float((T_start[:3] - T_now[:3]) @ n))
+        T_up = np.concatenate([T_now[:3] + lift * n, T_now[3:]])
+        self._move_cartesian(T_now, T_up, q_now, 0.05, "retract", False)
+        self._move_cartesian(T_up, T_start, way_in[-1], 0.05, "retract", False)
+        self._move_joints(np.concatenate([self.arm.q()[None], way_in[::-1]]), cfg.transit_speed, "retract", False)

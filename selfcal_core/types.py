@@ -1,0 +1,165 @@
+"""The types that cross the layers: what the planner commands (SlideCommand), what an arm
+streams (RobotState), what an action observed (ContactEvents with its Outcome), what the verifier
+concludes (Verdict) and what one iteration of Alg. 1 did (ActionRecord). Plain data, numpy only:
+the drivers, the wire codec, the services and replay all speak these."""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["TRANSIT_BACKOFF", "ActionRecord", "ContactEvents", "Outcome", "OutcomeKind", "RobotState", "SlideCommand",
+           "Verdict"]
+
+# The hand travels between actions via the home pose and a point this far behind the start
+# along n (m), so that it comes to the start from free space.
+TRANSIT_BACKOFF = 0.1
+
+
+class OutcomeKind(enum.Enum):
+    """How an action ended: TOUCHED (contact, then the slide), MISSED (no contact along the
+    approach), ABORTED (stopped while moving: a collision, a limit, a stop request), REFUSED (never
+    started: the command cannot be executed safely)."""
+
+    TOUCHED = "touched"
+    MISSED = "missed"
+    ABORTED = "aborted"
+    REFUSED = "refused"
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """An action's end and, for all but a plain touch, why. `str()` is the wire's and the
+    progress line's form, "kind" or "kind: reason"; `parse` reads it back."""
+
+    kind: OutcomeKind
+    reason: str = ""
+
+    def __str__(self) -> str:
+        return self.kind.value + (f": {self.reason}" if self.reason else "")
+
+    @classmethod
+    def parse(cls, text: str) -> "Outcome":
+        """From "kind" or "kind: reason"; ValueError names the text when the kind is unknown."""
+        head, sep, reason = text.partition(":")
+        try:
+            kind = OutcomeKind(head.strip())
+        except ValueError:
+            kinds = ", ".join(k.value for k in OutcomeKind)
+            raise ValueError(f"action outcome {text!r}: expected one of {kinds}, optionally ': reason'") from None
+        return cls(kind, reason.strip() if sep else "")
+
+    @classmethod
+    def touched(cls) -> "Outcome":
+        return cls(OutcomeKind.TOUCHED)
+
+    @classmethod
+    def missed(cls, reason: str = "") -> "Outcome":
+        return cls(OutcomeKind.MISSED, reason)
+
+    @classmethod
+    def aborted(cls, reason: str) -> "Outcome":
+        return cls(OutcomeKind.ABORTED, reason)
+
+    @classmethod
+    def refused(cls, reason: str) -> "Outcome":
+        return cls(OutcomeKind.REFUSED, reason)
+
+    @property
+    def failed(self) -> bool:
+        """Aborted or refused: the place looked free or reachable under the estimate and was not."""
+        return self.kind in (OutcomeKind.ABORTED, OutcomeKind.REFUSED)
+
+
+@dataclass(frozen=True)
+class SlideCommand:
+    """A sliding action in the base frame, as the planner sends it to the driver.
+
+    r_base: (3,) reference contact, n_base: (3,) its normal, slide_base: (3,) unit slide
+    direction perpendicular to n, quat_base_ee: (4,) hand orientation (xyzw) for the whole
+    action; standoff, overshoot, max_slide, event_spacing in metres. The hand goes from home
+    through the poses via_base (K, 7) to the start (`actions.transit_waypoints`); slow_distance
+    (m): the last stretch of that way, which comes near the estimated object and so goes at the
+    driver's near speed."""
+
+    action: int
+    r_base: np.ndarray
+    n_base: np.ndarray
+    slide_base: np.ndarray
+    quat_base_ee: np.ndarray
+    standoff: float
+    overshoot: float
+    max_slide: float
+    event_spacing: float
+    q_start: np.ndarray | None = None  # IK solution of the approach start, a hint for the driver
+    slow_distance: float = TRANSIT_BACKOFF
+    via_base: np.ndarray | None = None  # None: the point TRANSIT_BACKOFF behind the start
+    # the hand point (ee frame, m) that r, the standoff and the overshoot refer to: the one that
+    # leads along -n (a tilted hand leads with a finger's edge); None: the robot's tip
+    lead_ee: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class RobotState:
+    """One sample of the raw stream. stamp: s. q, dq: (nq,) rad, rad/s (encoders). tau: (nq,)
+    N m, measured joint torques. wrench_ee: (6,) force (N) then torque (N m) that the load below
+    the wrist sensor exerts on it, in the ee frame: in free space, the hand's weight."""
+
+    stamp: float
+    q: np.ndarray
+    dq: np.ndarray
+    tau: np.ndarray
+    wrench_ee: np.ndarray
+
+
+@dataclass(frozen=True)
+class ContactEvents:
+    """Z_t of one action: q (J, nq) float64 rad and contact (J,) int32 in {0, 1}, and how the
+    action ended."""
+
+    action: int
+    q: np.ndarray
+    contact: np.ndarray
+    outcome: Outcome
+
+    @property
+    def count(self) -> int:
+        return len(self.contact)
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """confident, stable, consistent: C, S, V at this iteration. consecutive: how many
+    iterations in a row met all three. sigma_scale: the factor on sigma_0 for the next motion
+    update. terminate: consecutive reached the configured count."""
+
+    iteration: int
+    confident: bool
+    stable: bool
+    consistent: bool
+    consecutive: int
+    sigma_scale: float
+    terminate: bool
+    std: np.ndarray  # (6,) m and rad, sqrt of the dimension-wise variance
+
+
+@dataclass
+class ActionRecord:
+    """What one iteration did and concluded (for progress, result.json and plots). estimate:
+    (7,) T_world_base after the update; wall_time_s from the command to the verdict."""
+
+    action: int
+    candidate: int
+    outcome: Outcome
+    events: int
+    contacts: int
+    sigma_scale: float
+    verdict: Verdict
+    estimate: np.ndarray
+    ess: float
+    wall_time_s: float
+    stages: int = 1
+    translation_error_m: float | None = None
+    rotation_error_rad: float | None = None

@@ -1,0 +1,46 @@
+"""The `selfcal` command line: one module per verb, each with `add_parser(sub)` and `run(args)`.
+Building the parser imports no transport, recording or robot library, so that `selfcal bench
+sweep --from PACK.npz` runs where only numpy, warp and trimesh are."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from ..wire.runspec import UsageError
+from . import bench, calibrate, config, launch, replay, report, service, view
+
+__all__ = ["build_parser", "main"]
+
+# verb -> its module's run(args)
+_VERBS = {"calibrate": calibrate.run, "launch": launch.run, "demo": launch.run, "service": service.run,
+          "router": service.run_router, "replay": replay.run, "view": view.run, "report": report.run,
+          "bench": bench.run, "config": config.run}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="selfcal", description="Touch-based robot-environment self-calibration",
+                                     epilog="`selfcal config show` lists every configuration key, its default and "
+                                            "why; any of them can be set with --set KEY=VALUE or a --config TOML file.")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for verb in (calibrate, launch, service, replay, bench, report, view, config):
+        verb.add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    # a service logs what it does (launch keeps it in logs/NAME.log); the other commands print progress
+    quiet = logging.INFO if args.command in ("service", "router") else logging.WARNING
+    logging.basicConfig(level=logging.DEBUG if args.verbose else quiet,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return _VERBS[args.command](args)
+    except (UsageError, ValueError, FileNotFoundError) as exc:
+        print(f"selfcal {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"selfcal {args.command}: interrupted", file=sys.stderr)
+        return 130

@@ -1,0 +1,101 @@
+"""`selfcal calibrate`: one simulated calibration in this process, recorded as the services would."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import numpy as np
+
+from ..wire.runspec import UsageError
+from .common import add_rerun_arg, add_run_args, make_spec, out_dir, overrides, rerun_stream
+from .progress import progress_line, sayer
+
+__all__ = ["add_parser", "run"]
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("calibrate", help="run one simulated calibration in this process",
+                       description="Touch-based self-calibration of T_world_base against a known object, "
+                                   "with a simulated robot: the exact kinematic touch simulator or MuJoCo physics.")
+    add_run_args(p, "kinematic")
+    p.add_argument("--render", metavar="DIR", help="with --driver mujoco: save a few frames per action (needs EGL or "
+                                                   "OSMesa; skipped with a warning where there is none)")
+    add_rerun_arg(p)
+
+
+def _rerun_view(stream, robot, env, T_true, T_guess):
+    """Shows each action in Rerun from the messages the recorder wrote: view(msgs by topic name)."""
+    from replay.view import RunView
+
+    from ..wire import codec
+
+    view = RunView(stream, robot, env, T_true)
+    view.prior(T_guess)
+    prev = [np.asarray(T_guess)]
+
+    def show(msgs: dict):
+        est = msgs["estimator/estimate"]
+        view.action(est.action, time.time_ns(), msgs["driver/command"], msgs["contact/events"], est,
+                    msgs["verifier/verdict"], codec.decode_point_cloud(msgs["estimator/particles"]), prev[0])
+        prev[0] = codec.decode_pose(est.T_world_base)
+
+    return show
+
+
+def run(args) -> int:
+    from selfcal_core.calibrate import pose_errors, prepare, run_calibration
+    from selfcal_core.robot import RobotModel
+
+    from ..wire.mcap import RunRecorder
+
+    if args.render and args.driver != "mujoco":
+        raise UsageError("--render needs --driver mujoco")
+    out = out_dir(args)
+    spec = make_spec(args, overrides(args), os.path.basename(out), out)
+    os.makedirs(out, exist_ok=True)
+    config, env = spec.calibration_config, spec.environment()
+    T_true, T_guess = np.array(spec.T_world_base_true), np.array(spec.T_world_base_guess)
+    robot = RobotModel.load(config.robot)
+    say = sayer(args.quiet)
+    say(f"selfcal: {env.name}, M={config.filter.particles}, L={config.robot.ee_points}, "
+        f"SDF {config.sdf.resolution * 1e3:.1f} mm, seed {args.seed}")
+    setup = prepare(config, env, robot, T_guess)
+    e0 = pose_errors(T_guess, T_true)
+    say(f"device {setup.device}; initial error {e0[0] * 100:.1f} cm, {e0[1]:.3f} rad")
+    driver = spec.make_driver(robot, env, render_dir=args.render)
+
+    stream = rerun_stream(args.rerun, os.path.basename(out))
+    show = None if stream is None else _rerun_view(stream, robot, env, T_true, T_guess)
+    recorder = RunRecorder(os.path.join(out, "run.mcap"), spec)
+
+    def observe(*action):
+        msgs = recorder(*action)
+        if show:
+            show(msgs)
+
+    result = None
+    try:
+        result = run_calibration(setup, driver, T_guess, args.seed, T_true,
+                                 lambda r: say(progress_line(r, config.convergence.consecutive)), observe)
+    finally:
+        recorder.close(result)  # a run cut short keeps its recording up to there
+        driver.close()
+    path = os.path.join(out, "result.json")
+    with open(path, "w") as f:
+        json.dump(result, f, indent=2)
+    stop = {"converged": "converged", "max_actions": "stopped at --max-actions"}.get(
+        result["stop_reason"], f"stopped ({result['stop_reason']})")
+    say(f"{stop} after {result['actions']} actions "
+        f"({result['contacts_per_action']:.1f} contacts/action, {result['wall_time_s']:.0f} s): "
+        f"error {result['translation_error_m'] * 100:.2f} cm, {result['rotation_error_rad']:.4f} rad")
+    if "sim_time_s" in result:
+        per_action = result["sim_time_s"] / max(1, result["actions"])
+        say(f"simulated {result['sim_time_s']:.0f} s ({per_action:.1f} s per action); "
+            f"largest measured contact force {result['max_contact_force_n']:.1f} N "
+            f"(limit {config.contact.force_limit:g} N)")
+    say(f"estimate T_world_base xyz {np.round(result['estimate']['xyz'], 4).tolist()} "
+        f"quat_xyzw {np.round(result['estimate']['quat_xyzw'], 4).tolist()}")
+    say(f"wrote {path} and {os.path.join(out, 'run.mcap')}")
+    return 0

@@ -1,0 +1,150 @@
+"""What several verbs share: the flags that define a run, --set, --rerun, the output folder,
+and building the run's spec from them."""
+
+from __future__ import annotations
+
+import datetime
+import os
+
+import numpy as np
+
+from selfcal_core.drivers import DRIVERS
+
+from ..wire.runspec import RunSpec, UsageError
+
+__all__ = ["add_rerun_arg", "add_run_args", "make_spec", "out_dir", "overrides", "parse_set", "rerun_stream"]
+
+
+def parse_set(items: list[str]) -> dict:
+    """--set KEY=VALUE: VALUE as a TOML value (0.004, 20000, true, "sparsity"), else a string."""
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib
+    out = {}
+    for item in items or []:
+        key, sep, raw = item.partition("=")
+        if not sep:
+            raise UsageError(f"--set {item!r}: expected KEY=VALUE")
+        try:
+            out[key] = tomllib.loads(f"v = {raw}")["v"]
+        except tomllib.TOMLDecodeError:
+            out[key] = raw  # a bare string
+    return out
+
+
+def add_rerun_arg(p) -> None:
+    p.add_argument("--rerun", metavar="save:PATH|spawn|connect:ADDR",
+                   help="show the run in Rerun: write an .rrd file, spawn a viewer, or stream to a viewer's address "
+                        "(rerun+http://HOST:9876/proxy)")
+
+
+def rerun_stream(target: str | None, name: str):
+    """The Rerun RecordingStream --rerun asks for, or None."""
+    if not target:
+        return None
+    from replay.view import open_recording_stream
+
+    kind, _, arg = target.partition(":")
+    if kind == "save" and arg:
+        return open_recording_stream(name, save=arg)
+    if kind == "spawn" and not arg:
+        return open_recording_stream(name, spawn=True)
+    if kind == "connect" and arg:
+        return open_recording_stream(name, connect=arg)
+    raise UsageError(f"--rerun {target!r}: expected save:PATH, spawn or connect:ADDR")
+
+
+def add_run_args(p, driver_default: str) -> None:
+    """The flags that define a run (shared by calibrate, launch and demo)."""
+    p.add_argument("--config", help="TOML file with [filter], [sdf], [convergence], [actions], [sim], [mujoco], "
+                                    "[contact], [robot] (`selfcal config show` lists every key)")
+    p.add_argument("--object", default="table", help="built-in object (table, shelf, nightstand, winerack, "
+                                                     "beanbag) or a mesh file (STL/OBJ/PLY/GLB) in metres")
+    p.add_argument("--true-pose", nargs=6, metavar=("X", "Y", "Z", "ROLL", "PITCH", "YAW"), type=float,
+                   help="T_world_base of the simulated robot (m, rad); default: the object's placement")
+    p.add_argument("--initial-error", nargs=2, metavar=("TRANS", "ROT"), type=float,
+                   help="half-widths of the uniform initial error per axis (default 0.15 m 0.15 rad)")
+    p.add_argument("--initial-guess", nargs=6, metavar=("X", "Y", "Z", "ROLL", "PITCH", "YAW"), type=float,
+                   help="the initial guess X_0 itself instead of a random one")
+    p.add_argument("--driver", default=driver_default, choices=list(DRIVERS),
+                   help="the robot: " + "; ".join(f"{d.name}: {d.description}" for d in DRIVERS.values())
+                        + f" (default {driver_default})")
+    p.add_argument("--particles", type=int, help="M (default 100000)")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--device", help="cpu, cuda, cuda:N or auto (default)")
+    p.add_argument("--max-actions", type=int)
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="any config key, e.g. filter.sigma_p=0.004")
+    p.add_argument("--out", help="output folder (default runs/<time>-<object>-s<seed>)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def overrides(args) -> dict:
+    out = parse_set(args.set)
+    for key, value in (("filter.particles", args.particles), ("max_actions", args.max_actions),
+                       ("device", args.device)):
+        if value is not None:
+            out[key] = value
+    return out
+
+
+def out_dir(args) -> str:
+    return args.out or os.path.join(
+        "runs", f"{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}-{os.path.basename(args.object).split('.')[0]}"
+                f"-s{args.seed}")
+
+
+def _floats(values, n: int, name: str) -> np.ndarray:
+    v = np.asarray(values, dtype=np.float64)
+    if v.shape != (n,) or not np.all(np.isfinite(v)):
+        raise UsageError(f"{name} needs {n} finite numbers, got {' '.join(map(str, values))}")
+    return v
+
+
+def make_spec(args, overrides: dict, run_id: str, out: str) -> RunSpec:
+    """From the calibrate/launch flags (--config, --object, --seed, --driver, --true-pose,
+    --initial-error, --initial-guess); refuses an object the robot cannot reach."""
+    from selfcal_core import se3
+    from selfcal_core.calibrate import reach_radius
+    from selfcal_core.config import ConfigError, load_config
+    from selfcal_core.environment import load_environment
+    from selfcal_core.objects import BUILTIN_OBJECTS
+    from selfcal_core.robot import RobotModel
+
+    overrides = dict(overrides)
+    if args.initial_error is not None:
+        e = _floats(args.initial_error, 2, "--initial-error")
+        overrides["initial_error_trans"], overrides["initial_error_rot"] = float(e[0]), float(e[1])
+    try:
+        config = load_config(args.config, overrides)
+    except ConfigError as exc:
+        raise UsageError(str(exc)) from None
+    builtin = args.object in BUILTIN_OBJECTS
+    if not builtin and not os.path.splitext(args.object)[1]:
+        raise UsageError(f"--object {args.object!r}: not a built-in object ({', '.join(BUILTIN_OBJECTS)}) "
+                         f"nor a mesh file")
+    if args.true_pose is not None:
+        T_true = se3.pose_from_xyz_rpy(_floats(args.true_pose, 6, "--true-pose"))
+    elif builtin:
+        T_true = BUILTIN_OBJECTS[args.object].default_T_world_base
+    else:
+        raise UsageError(f"--object {args.object}: a mesh file needs --true-pose (where the robot's base is)")
+    rng = np.random.default_rng(args.seed)
+    if args.initial_guess is not None:
+        T_guess = se3.pose_from_xyz_rpy(_floats(args.initial_guess, 6, "--initial-guess"))
+    else:
+        e = np.array([config.initial_error_trans] * 3 + [config.initial_error_rot] * 3)
+        T_guess = se3.compose(T_true, se3.pose_from_xyz_rpy(rng.uniform(-1.0, 1.0, 6) * e))
+
+    env = load_environment([(args.object, se3.IDENTITY)])  # ValueError names the file
+    reach = reach_radius(RobotModel.load(config.robot))
+    import trimesh
+
+    gap = float(trimesh.proximity.closest_point(env.mesh, T_true[None, :3])[1][0])
+    if gap > 0.9 * reach:
+        raise UsageError(f"the robot at {np.round(T_true[:3], 3).tolist()} cannot reach {env.name}: its nearest "
+                         f"point is {gap:.2f} m away, the hand reaches {reach:.2f} m")
+    if env.mesh.contains(T_true[None, :3])[0]:
+        raise UsageError(f"the robot base {np.round(T_true[:3], 3).tolist()} is inside {env.name}")
+    return RunSpec(run_id, args.object, int(args.seed), args.driver, tuple(map(float, T_true)),
+                   tuple(map(float, T_guess)), config.to_dict(), out)

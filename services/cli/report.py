@@ -1,0 +1,22 @@
+"""`selfcal report`: the errors-vs-actions figure and report.md of a recorded run."""
+
+from __future__ import annotations
+
+import os
+
+__all__ = ["add_parser", "run"]
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("report", help="errors-vs-actions figure (errors.png) and report.md of a recorded run")
+    p.add_argument("mcap", help="the run's run.mcap (or a replay.mcap)")
+    p.add_argument("--out", help="output folder (default: next to the recording)")
+
+
+def run(args) -> int:
+    from replay import read_recording, write_report
+
+    rec = read_recording(args.mcap)
+    png, md = write_report(rec, args.out or os.path.dirname(os.path.abspath(args.mcap)))
+    print(f"selfcal report: wrote {png} and {md}", flush=True)
+    return 0

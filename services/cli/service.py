@@ -1,0 +1,55 @@
+"""`selfcal service NAME` (one service in this process: what `launch` starts) and `selfcal router`."""
+
+from __future__ import annotations
+
+import signal
+import threading
+
+from ..wire.runspec import RunSpec, UsageError
+
+__all__ = ["add_parser", "run", "run_router"]
+
+
+def add_parser(sub) -> None:
+    from .zenoh_args import add_zenoh_args
+
+    p = sub.add_parser("service", help="run one service in this process (what launch starts)")
+    p.add_argument("name", help="recorder, driver, contact, estimator, verifier or planner")
+    p.add_argument("--spec", required=True, help="the run's spec.json (written by launch)")
+    add_zenoh_args(p)
+    p = sub.add_parser("router", help="a Zenoh router for services on several machines")
+    add_zenoh_args(p)
+
+
+def run(args) -> int:
+    from .. import contact, driver, estimator, planner, recorder, verifier
+    from ..node import Node
+    from ..wire import topics
+
+    runs = {"driver": driver.run, "contact": contact.run, "estimator": estimator.run, "planner": planner.run,
+            "verifier": verifier.run, "recorder": recorder.run}
+    if args.name not in runs:
+        raise UsageError(f"unknown service {args.name!r}: expected one of {', '.join(topics.SERVICES)}")
+    spec = RunSpec.load(args.spec)
+    node = Node(args.name, spec.run_id, args)
+    try:
+        return runs[args.name](node, spec)
+    finally:
+        node.close()
+
+
+def run_router(args) -> int:
+    """A Zenoh router (a Python session in router mode; there is no zenohd on PyPI)."""
+    import zenoh
+
+    from ..wire.session import zenoh_config
+
+    args.mode = "router"
+    session = zenoh.open(zenoh_config(args))
+    stopped = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stopped.set())
+    print(f"selfcal router: listening on {', '.join(args.listen or ['tcp/127.0.0.1 (a free port)'])}", flush=True)
+    stopped.wait()
+    session.close()
+    return 0

@@ -1,0 +1,203 @@
+"""MCAP, the recordings' format: `McapLog` writes one run's file (the exact payload bytes that
+crossed the wire, protobuf encoding with the schemas embedded, zstd chunks, full index, CRCs;
+the run's RunInfo as metadata and its config as an attachment), `RunRecorder` writes an
+in-process run as the services would have, and `read_recording` decodes a file for replay,
+report and view. Chunks are small and flushed as they fill, so a killed writer leaves a file
+readable up to its last complete chunk."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+
+import numpy as np
+from google.protobuf.descriptor_pb2 import FileDescriptorSet
+
+from . import codec, topics
+from .proto import selfcal_v1_pb2 as pb
+
+__all__ = ["CHUNK_BYTES", "McapLog", "Recording", "RunRecorder", "file_descriptor_set", "read_recording"]
+
+CHUNK_BYTES = 64 * 1024  # what a kill may lose at most (about 0.1 s of robot state)
+
+
+def file_descriptor_set(message_class) -> bytes:
+    """The message's .proto file and all it imports, dependencies first (MCAP's protobuf schema)."""
+    fds, seen = FileDescriptorSet(), set()
+
+    def add(fd):
+        if fd.name not in seen:
+            seen.add(fd.name)
+            for dep in fd.dependencies:
+                add(dep)
+            fd.CopyToProto(fds.file.add())
+
+    add(message_class.DESCRIPTOR.file)
+    return fds.SerializeToString()
+
+
+class McapLog:
+    """One run's MCAP file: `write(topic, payload, t_ns)` per message, then `close()`."""
+
+    def __init__(self, path: str, run_id: str):
+        from mcap.writer import CompressionType, Writer
+
+        self.run_id = run_id
+        self._f = open(path, "wb")
+        self._w = Writer(self._f, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD, enable_crcs=True,
+                         enable_data_crcs=True)
+        self._w.start(profile="", library="selfcal")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self.counts: dict[str, int] = {}
+
+    def _channel(self, topic: topics.Topic) -> int:
+        if topic.name not in self._channels:
+            name = topic.message.DESCRIPTOR.full_name
+            if name not in self._schemas:
+                self._schemas[name] = self._w.register_schema(name, "protobuf", file_descriptor_set(topic.message))
+            self._channels[topic.name] = self._w.register_channel(
+                topics.key(self.run_id, topic.name), "protobuf", self._schemas[name])
+        return self._channels[topic.name]
+
+    def write(self, topic: topics.Topic, payload: bytes, t_ns: int) -> None:
+        self._w.add_message(self._channel(topic), log_time=t_ns, data=payload, publish_time=t_ns,
+                            sequence=self.counts.get(topic.name, 0))
+        self.counts[topic.name] = self.counts.get(topic.name, 0) + 1
+        if topic.message is pb.RunInfo:
+            info = pb.RunInfo.FromString(payload)
+            self._w.add_metadata("run_info", {"run_id": info.run_id, "seed": str(info.seed), "object": info.object,
+                                              "git_revision": info.git_revision,
+                                              "service_versions": json.dumps(dict(info.service_versions))})
+            self._w.add_attachment(t_ns, t_ns, "config.json", "application/json", info.config_json.encode())
+
+    def close(self) -> None:
+        self._w.finish()
+        self._f.close()
+
+
+class RunRecorder:
+    """`selfcal calibrate`'s run.mcap: per action the messages the services would have sent
+    (command, events, Estimate, tf, particle cloud, Verdict), built by the services' own
+    functions, so that `selfcal replay` reproduces it as it reproduces a pipeline's recording.
+    Use as run_calibration's observer; `close(result)` ends the file with the RunResult."""
+
+    def __init__(self, path: str, spec):
+        self.spec, self.config = spec, spec.calibration_config
+        self.log = McapLog(path, spec.run_id)
+        self.log.write(topics.TOPICS["run/info"], spec.run_info().SerializeToString(), time.time_ns())
+        self.rng = np.random.default_rng(spec.seed)  # the estimator service's cloud decimation
+
+    def __call__(self, rec, cmd, events, estimator, update) -> dict:
+        """Writes the action's messages; returns them by topic name."""
+        now = time.time()
+        msgs = {
+            "driver/command": codec.encode_command(cmd, rec.candidate),
+            "contact/events": codec.encode_events(events),
+            "estimator/estimate": codec.encode_update(update, self.config),
+            "estimator/tf": codec.frame_transform(update.result.estimate, now),
+            "estimator/particles": codec.cloud_message(estimator.pf.particles_numpy(), self.rng, now),
+            "verifier/verdict": codec.encode_verdict(rec.action, rec.verdict),
+        }
+        for name, msg in msgs.items():
+            self.log.write(topics.TOPICS[name], msg.SerializeToString(), time.time_ns())
+        return msgs
+
+    def close(self, result: dict | None) -> None:
+        """result: the run's result.json, or None for a run cut short (no RunResult)."""
+        if result is not None:
+            est = np.array(result["estimate"]["xyz"] + result["estimate"]["quat_xyzw"])
+            msg = pb.RunResult(run_id=self.spec.run_id, converged=result["converged"],
+                               stop_reason=result["stop_reason"], actions=result["actions"],
+                               T_world_base=codec.encode_pose(est))
+            self.log.write(topics.TOPICS["run/result"], msg.SerializeToString(), time.time_ns())
+        self.log.close()
+
+
+@dataclasses.dataclass
+class Recording:
+    """What a run's MCAP holds, decoded. messages: (topic, log time ns, payload bytes) of every
+    message, in log-time order (for republishing)."""
+
+    path: str
+    info: pb.RunInfo
+    events: dict[int, pb.ContactEvents]
+    commands: dict[int, pb.SlideCommand]
+    estimates: dict[int, pb.Estimate]
+    verdicts: dict[int, pb.Verdict]
+    result: pb.RunResult | None
+    messages: list[tuple[str, int, bytes]]
+
+    @property
+    def config(self) -> dict:
+        return json.loads(self.info.config_json)
+
+    @property
+    def T_world_base_true(self) -> np.ndarray | None:
+        return codec.decode_pose(self.info.T_world_base_true) if self.info.HasField("T_world_base_true") else None
+
+
+def read_recording(path: str) -> Recording:
+    """Decode a selfcal MCAP (CRCs checked). Raises ValueError naming the file when it is not one."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    if not os.path.isfile(path):
+        raise ValueError(f"{path}: no such file")
+    by_topic: dict[str, dict[int, object]] = {}
+    info, result, messages = None, None, []
+    try:
+        with open(path, "rb") as f:
+            for _schema, channel, message in make_reader(f, validate_crcs=True).iter_messages(log_time_order=True):
+                parts = channel.topic.split("/", 2)
+                if len(parts) != 3 or parts[0] != topics.PREFIX or parts[2] not in topics.TOPICS:
+                    continue
+                topic = topics.TOPICS[parts[2]]
+                messages.append((topic.name, message.log_time, message.data))
+                if topic.name == "run/info":
+                    info = pb.RunInfo.FromString(message.data)
+                elif topic.name == "run/result":
+                    result = pb.RunResult.FromString(message.data)
+                elif topic.name in ("contact/events", "driver/command", "estimator/estimate", "verifier/verdict"):
+                    msg = topic.message.FromString(message.data)
+                    by_topic.setdefault(topic.name, {}).setdefault(msg.action, msg)  # the first of each action
+    except (McapError, OSError, ValueError) as exc:
+        raise ValueError(f"{path}: not a readable MCAP file ({exc})") from None
+    if info is None:
+        raise ValueError(f"{path}: no run/info message: not a selfcal run")
+    return Recording(path, info, by_topic.get("contact/events", {}), by_topic.get("driver/command", {}),
+                     by_topic.get("estimator/estimate", {}), by_topic.get("verifier/verdict", {}), result, messages)
+
+
+def read_recording(path: str) -> Recording:
+    """Decode a selfcal MCAP (CRCs checked). Raises ValueError naming the file when it is not one."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    if not os.path.isfile(path):
+        raise ValueError(f"{path}: no such file")
+    by_topic: dict[str, dict[int, object]] = {}
+    info, result, messages = None, None, []
+    try:
+        with open(path, "rb") as f:
+            for _schema, channel, message in make_reader(f, validate_crcs=True).iter_messages(log_time_order=True):
+                parts = channel.topic.split("/", 2)
+                if len(parts) != 3 or parts[0] != topics.PREFIX or parts[2] not in topics.TOPICS:
+                    continue
+                topic = topics.TOPICS[parts[2]]
+                messages.append((topic.name, message.log_time, message.data))
+                if topic.name == "run/info":
+                    info = pb.RunInfo.FromString(message.data)
+                elif topic.name == "run/result":
+                    result = pb.RunResult.FromString(message.data)
+                elif topic.name in ("contact/events", "driver/command", "estimator/estimate", "verifier/verdict"):
+                    msg = topic.message.FromString(message.data)
+                    by_topic.setdefault(topic.name, {}).setdefault(msg.action, msg)  # the first of each action
+    except (McapError, OSError, ValueError) as exc:
+        raise ValueError(f"{path}: not a readable MCAP file ({exc})") from None
+    if info is None:
+        raise ValueError(f"{path}: no run/info message: not a selfcal run")
+    return Recording(path, info, by_topic.get("contact/events", {}), by_topic.get("driver/command", {}),
+                     by_topic.get("estimator/estimate", {}), by_topic.get("verifier/verdict", {}), result, messages)

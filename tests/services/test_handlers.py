@@ -1,0 +1,129 @@
+"""One loop of Alg. 1: the events of a run recorded by the in-process loop (`run_calibration`,
+as `selfcal calibrate` runs it) through the services' handlers (planner, estimator and
+verifier handlers, the launcher's follower) joined by their protobuf messages, as the processes
+exchange them over Zenoh, give the same commands, ActionRecords and stop reason."""
+
+import numpy as np
+import pytest
+
+from selfcal_core import se3
+from selfcal_core.calibrate import prepare, run_calibration
+from selfcal_core.config import CalibrationConfig
+from selfcal_core.drivers import DriverContext, make_driver
+from selfcal_core.environment import load_environment
+from selfcal_core.objects import BUILTIN_OBJECTS
+from selfcal_core.robot import RobotModel
+from services.estimator import EstimatorHandler
+from services.follower import RunFollower
+from services.planner import PlannerHandler
+from services.verifier import VerifierHandler
+from services.wire import codec
+from services.wire.proto import selfcal_v1_pb2 as pb
+
+SEED = 2
+
+
+class Recorded:
+    """A TouchDriver that runs each command on the kinematic simulator and keeps the command and
+    the events it gave."""
+
+    def __init__(self, driver):
+        self.driver, self.commands, self.events = driver, [], {}
+
+    def execute(self, cmd):
+        self.commands.append(cmd)
+        self.events[cmd.action] = self.driver.execute(cmd)
+        return self.events[cmd.action]
+
+    def stats(self):
+        return {}
+
+    def close(self):
+        pass
+
+
+@pytest.fixture(scope="module")
+def run():
+    """A calibration in this process (the loop `selfcal calibrate` runs), recorded."""
+    # a short, loose stability window, so that the verifier changes sigma_t within a few actions:
+    # the estimator must take it from the previous action's verdict, in process as in the service
+    loose = {f"convergence.{k}": v for k, v in (("window", 2), ("eps_mean_trans", 0.05), ("eps_mean_rot", 0.1),
+                                                ("eps_std_trans", 0.05), ("eps_std_rot", 0.1))}
+    cfg = CalibrationConfig().replace(**{"filter.particles": 3000, "sdf.resolution": 0.004, "max_actions": 6,
+                                         **loose})
+    env = load_environment([("table", se3.IDENTITY)])
+    robot = RobotModel.load(cfg.robot)
+    T_true = BUILTIN_OBJECTS["table"].default_T_world_base
+    rng = np.random.default_rng(SEED)
+    T_guess = se3.compose(T_true, se3.pose_from_xyz_rpy(rng.uniform(-1, 1, 6) * np.array([0.15] * 3 + [0.15] * 3)))
+    setup = prepare(cfg, env, robot, T_guess)
+    driver = Recorded(make_driver("kinematic", DriverContext(robot, env, cfg, SEED, T_true)))
+    records = []
+    result = run_calibration(setup, driver, T_guess, SEED, T_true, progress=records.append)
+    return setup, T_guess, T_true, driver, records, result
+
+
+def through_the_services(setup, T_guess, T_true, recorded):
+    """The messages each service would publish, handed to the next one in the order the bus
+    delivers them to it."""
+    estimator = EstimatorHandler(setup, T_guess, SEED)
+    verifier = VerifierHandler(setup.config)
+    planner = PlannerHandler(setup, "test", SEED)
+    follower = RunFollower(T_true)
+    commands = []
+    cmd = planner.start(estimator.latest)
+    while cmd is not None:
+        commands.append(codec.decode_command(cmd))
+        follower.on("driver/command", cmd, 0.0)
+        ev = recorded[cmd.action]
+        events = codec.encode_events(ev)  # what the driver (kinematic) and then the contact service send
+        status = pb.ActionStatus(action=cmd.action, state=pb.ActionStatus.DONE, reason=str(ev.outcome))
+        follower.on("contact/events", events, 0.0)
+        estimator.on_events(events, now=0.0)
+        out = dict(estimator.poll(now=0.0))
+        assert set(out) == {"estimator/estimate", "estimator/tf", "estimator/particles"}
+        estimate = out["estimator/estimate"]
+        verdict = verifier.on_estimate(estimate)
+        follower.on("estimator/estimate", estimate, 0.0)
+        follower.on("verifier/verdict", verdict, 0.0)
+        estimator.on_verdict(verdict)
+        cmd = planner.on_action(status, estimate, verdict)
+    return commands, follower.records, planner.result().stop_reason
+
+
+def comparable(r):
+    """An ActionRecord without its wall time (a measurement, not a result)."""
+    v = r.verdict
+    return (r.action, r.candidate, r.outcome, r.events, r.contacts, r.sigma_scale, r.estimate.tolist(), r.ess,
+            r.stages, r.translation_error_m, r.rotation_error_rad, v.iteration, v.confident, v.stable, v.consistent,
+            v.consecutive, v.sigma_scale, v.terminate, v.std.tolist())
+
+
+def test_the_services_handlers_run_the_loop_as_calibrate_does(run):
+    setup, T_guess, T_true, driver, records_a, result = run
+    assert len(records_a) == result["actions"] >= 5 and sum(r.contacts for r in records_a) > 10
+    assert len({r.sigma_scale for r in records_a}) > 1  # sigma_t was adapted along the run
+    cmds_b, records_b, stop_b = through_the_services(setup, T_guess, T_true, driver.events)
+    assert stop_b == result["stop_reason"]
+    assert len(records_b) == len(records_a)
+    for a, b in zip(driver.commands, cmds_b):
+        assert a.action == b.action and np.array_equal(a.r_base, b.r_base) and np.array_equal(a.slide_base, b.slide_base)
+    for a, b in zip(records_a, records_b):
+        assert comparable(a) == comparable(b), a.action
+    assert records_b[-1].translation_error_m < records_b[0].translation_error_m  # it did calibrate
+
+
+def test_a_verdict_that_never_comes_is_waited_for_then_done_without(run):
+    """The estimator service holds an action's events for the verdict before it; past
+    VERDICT_WAIT it updates with the sigma_t it has."""
+    from services.estimator import VERDICT_WAIT
+
+    setup, T_guess, _, driver, _, _ = run
+    estimator = EstimatorHandler(setup, T_guess, SEED)
+    first, second = codec.encode_events(driver.events[1]), codec.encode_events(driver.events[2])
+    estimator.on_events(first, now=0.0)
+    assert [t for t, _ in estimator.poll(now=0.0)][0] == "estimator/estimate"
+    estimator.on_events(second, now=1.0)
+    assert estimator.poll(now=1.0 + VERDICT_WAIT / 2) == []  # still waiting for action 1's verdict
+    out = estimator.poll(now=1.0 + VERDICT_WAIT + 0.1)
+    assert out and out[0][1].action == 2
