@@ -331,8 +331,7 @@ class ActionSelector:
         self.tried = 0  # candidates checked for the last selection
         # the failures of each candidate's actions on the robot (see `report`); one with two is
         # checked only after the others. Not what the planner found infeasible: that holds under
-        # one estimate only, and remembered it starved a run (shelf, 47 actions of the same few
-        # touches with 1-3 mm predicted spread while reachable ones had 7-14 mm)
+        # one estimate only (benchmarks/DECISIONS.md)
         self.failures = np.zeros(len(candidates.r), dtype=np.int32)
         self._slides: np.ndarray | None = None  # (D, 3) slide_direction of every candidate, world frame
 

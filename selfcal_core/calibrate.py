@@ -199,7 +199,7 @@ class Planner:
             std = np.sqrt(np.diag(covariance))
             uncertainty = float(std[:3].max() + 0.5 * std[3:].max())
         margin = min(0.01, uncertainty)
-        # three standard deviations: at two, a first action 17 cm off hit the shelf at full speed (36 N)
+        # three standard deviations (benchmarks/DECISIONS.md: at two, a collision at full speed)
         slow_clearance = s.config.actions.slow_clearance + 3.0 * uncertainty
 
         arm_clearance = None
@@ -226,9 +226,8 @@ class Planner:
                                                      np.array([cv.theta_std_trans] * 3 + [cv.theta_std_rot] * 3))
         allowed = np.linalg.norm(r_base, axis=1) < 0.95 * s.reach
         if uncertainty > UNDERSIDE_UNCERTAINTY:
-            # the way under a surface passes close beneath it: while its place is uncertain by more
-            # than that, the hand hits it on the way (table seed 1 under MuJoCo: 92 N true peak
-            # force, reaching under the top with a 9 cm std as its first action)
+            # the way under a surface passes close beneath it: while its place is that uncertain,
+            # the hand hits it on the way (benchmarks/DECISIONS.md)
             allowed &= c.n[:, 2] > -0.5
         return self.selector.select(feasible, allowed=allowed, score=score, max_tries=max_tries)
 
@@ -243,9 +242,9 @@ def plan_with_fallback(plan_under: Callable[[np.ndarray, int], tuple[int, SlideC
                        ) -> tuple[int, SlideCommand]:
     """plan_under(T_world_base, max_tries) under the estimate, else under poses drawn from
     N(estimate, covariance) in its tangent space (x, y, z, roll, pitch, yaw). The mean of a
-    spread posterior can be a pose under which no candidate is reachable and clear (the shelf,
-    15 cm off after an aborted first action: 1000 candidates, none feasible), while poses the
-    particles hold are as plausible and leave some; the driver guards the way under any of them.
+    spread posterior can be a pose under which no candidate is reachable and clear, while poses
+    the particles hold are as plausible and leave some (benchmarks/DECISIONS.md); the driver
+    guards the way under any of them.
     Raises RuntimeError when none of them has a feasible candidate either."""
     try:
         return plan_under(T_world_base, tries)

@@ -139,9 +139,8 @@ class ConvergenceConfig:
     eps_std_rot: float = 0.003
     # how S reads ran_V. "range": the paper's, max - min of the spread over the window. "growth":
     # only how far the spread grew (latest - least), so a touch that narrows the particles does
-    # not count as instability: under "range" each informative touch after C restarted the five
-    # consecutive iterations (table, 5 MuJoCo runs: 25.8 actions, 22.6 by replay under "growth",
-    # same error); a spread that widens (alpha spreading, a set that splits) still fails S.
+    # not count as instability (under "range" each informative touch after C restarts the five
+    # consecutive iterations: benchmarks/DECISIONS.md); a spread that widens still fails S.
     spread_stability: str = "growth"
     delta_e: float = 0.005  # delta_E: one sigma_P of disagreement with an observation is tolerated
     # V checks the estimate against the events of this many latest actions (0: all so far). The
