@@ -46,6 +46,7 @@ class Replayed:
     wall_time_s: float
     device: str
     difference: str | None  # the first field that differs from the recording, with its action; None: none
+    compared: int = 0  # actions whose Estimate and Verdict the recording holds and were compared
 
 
 def _first_difference(recorded, replayed) -> str | None:
@@ -91,13 +92,16 @@ def replay(rec: Recording, overrides: dict | None = None, device: str | None = N
         out.estimates.append(est)
         out.verdicts.append(verdict)
         out.clouds.append(codec.cloud_message(loop.estimator.pf.particles_numpy(), cloud_rng, time.time()))
-        if out.difference is None:
-            for kind, recorded, mine in (("Estimate", rec.estimates.get(k), est), ("Verdict", rec.verdicts.get(k),
-                                                                                   verdict)):
-                field = "missing in the recording" if recorded is None else _first_difference(recorded, mine)
+        recorded = (rec.estimates.get(k), rec.verdicts.get(k))
+        if out.difference is None and out.compared == len(out.records) - 1 and None not in recorded:
+            # (the recording of a run cut short ends with events whose Estimate or Verdict it lacks)
+            for kind, was, mine in zip(("Estimate", "Verdict"), recorded, (est, verdict)):
+                field = _first_difference(was, mine)
                 if field is not None:
                     out.difference = f"action {k}: {kind}.{field}"
                     break
+            else:
+                out.compared += 1
         if progress:
             progress(loop.records[-1])
         if loop.converged:
@@ -107,7 +111,7 @@ def replay(rec: Recording, overrides: dict | None = None, device: str | None = N
         # it ran out where the live run stopped: for the live run's reason (max_actions, ...), or
         # where the live run converged and this one did not
         out.stop_reason = ("recording ended" if rec.result.stop_reason == "converged" else rec.result.stop_reason)
-    if out.difference is None and rec.result is not None and len(out.records) != rec.result.actions:
+    if out.difference is None and rec.result is not None and out.compared != rec.result.actions:
         out.difference = f"the recording ran {rec.result.actions} actions, the replay {len(out.records)}"
     out.wall_time_s = time.perf_counter() - t0
     return out

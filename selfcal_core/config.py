@@ -82,7 +82,9 @@ class SdfConfig:
 
     def __post_init__(self):
         _positive(self, "resolution", "margin", "truncation")
-        _check(self.resolution <= 0.05, "sdf.resolution", self.resolution, "<= 0.05 m")
+        # below half a millimetre a grid takes hours to build and gigabytes to hold (the paper
+        # sweeps 2 to 20 mm)
+        _check(0.0005 <= self.resolution <= 0.05, "sdf.resolution", self.resolution, "0.0005 to 0.05 m")
 
 
 @dataclass(frozen=True)
@@ -330,9 +332,11 @@ class CalibrationConfig:
     def __post_init__(self):
         _check(isinstance(self.max_actions, int) and self.max_actions >= 1, "max_actions", self.max_actions,
                "an integer >= 1")
-        for n in ("initial_error_trans", "initial_error_rot"):
+        # a prior wider than a metre or half a turn is not a guess of where the robot stands
+        for n, most in (("initial_error_trans", 1.0), ("initial_error_rot", math.pi)):
             v = getattr(self, n)
-            _check(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0, n, v, "a finite number >= 0")
+            _check(isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v <= most, n, v,
+                   f"a number from 0 to {most:.4g} ({'m' if n.endswith('trans') else 'rad'})")
         _check(self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda"), "device",
                self.device, "'auto', 'cpu', 'cuda' or 'cuda:N'")
         _check(self.contact.off_threshold < self.mujoco.press_force < self.contact.force_limit, "mujoco.press_force",
@@ -378,6 +382,9 @@ def _merge(base: dict, dotted: Mapping[str, Any]) -> dict:
     return out
 
 
+_KINDS = {int: "an integer", float: "a number", bool: "true or false", str: "a string", tuple: "a list"}
+
+
 def _build(cls, values: Mapping[str, Any], where: str):
     defaults = cls()
     known = {f.name for f in dataclasses.fields(cls)}
@@ -399,7 +406,7 @@ def _build(cls, values: Mapping[str, Any], where: str):
             if isinstance(default, float) and isinstance(v, int) and not isinstance(v, bool):
                 v = float(v)
             if type(v) is not type(default):
-                raise ConfigError(f"{where}{k} = {v!r}: expected a {type(default).__name__}")
+                raise ConfigError(f"{where}{k} = {v!r}: expected {_KINDS.get(type(default), type(default).__name__)}")
         kwargs[k] = v
     return cls(**kwargs)
 
@@ -423,6 +430,12 @@ def load_config(path: str | None = None, overrides: Mapping[str, Any] | None = N
                 values = tomllib.load(f)
         except FileNotFoundError:
             raise ConfigError(f"config file {path!r} does not exist") from None
+        except IsADirectoryError:
+            raise ConfigError(f"config file {path!r} is a directory: expected a TOML file") from None
+        except OSError as exc:
+            raise ConfigError(f"config file {path!r} cannot be read: {exc.strerror}") from None
+        except UnicodeDecodeError:
+            raise ConfigError(f"config file {path!r} is not text: expected a TOML file") from None
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"config file {path!r} is not valid TOML: {exc}") from None
     try:

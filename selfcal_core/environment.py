@@ -43,19 +43,38 @@ class Environment:
         return h.hexdigest()[:16]
 
 
+MESH_FORMATS = ("stl", "obj", "ply", "glb", "gltf", "off")
+MAX_FACES = 500_000  # CoACD needed more than this machine's memory on a 2.6M-face mesh
+MAX_EXTENT = 10.0  # m: a workcell object larger than this is a unit mistake
+
+
 def load_mesh_file(path: str) -> trimesh.Trimesh:
     """Load STL/OBJ/PLY/GLB/... as one triangle mesh; refuse empty, non-finite or open meshes
     (after trying to repair small holes), naming the file."""
     if not os.path.isfile(path):
         raise ValueError(f"mesh file {path!r} does not exist")
+    ext = os.path.splitext(path)[1].lstrip(".").lower()
+    if ext not in MESH_FORMATS:
+        raise ValueError(f"mesh file {path!r}: .{ext} is not a mesh format selfcal reads "
+                         f"({', '.join('.' + e for e in MESH_FORMATS)})")
     try:
         mesh = trimesh.load(path, force="mesh")
+    except ImportError:  # trimesh guessed a text encoding and reached for an optional decoder
+        raise ValueError(f"mesh file {path!r} is not a valid .{ext} file (neither its binary nor its text form)") \
+            from None
     except Exception as exc:
-        raise ValueError(f"mesh file {path!r} could not be read: {exc}") from None
+        raise ValueError(f"mesh file {path!r} could not be read as .{ext}: {exc}") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise ValueError(f"mesh file {path!r} holds no triangles")
     if not np.all(np.isfinite(mesh.vertices)):
         raise ValueError(f"mesh file {path!r} has non-finite vertex coordinates")
+    if len(mesh.faces) > MAX_FACES:
+        raise ValueError(f"mesh file {path!r} has {len(mesh.faces)} faces: at most {MAX_FACES} (the convex "
+                         f"decomposition runs out of memory on more); simplify it first")
+    extent = float(np.max(mesh.extents))
+    if extent > MAX_EXTENT:
+        raise ValueError(f"mesh file {path!r} is {extent:.4g} m across: selfcal reads metres (a mesh in "
+                         f"millimetres is 1000 times too large); scale it to at most {MAX_EXTENT:g} m")
     if not mesh.is_watertight:
         mesh.merge_vertices()
         trimesh.repair.fill_holes(mesh)

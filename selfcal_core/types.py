@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["TRANSIT_BACKOFF", "ActionRecord", "ContactEvents", "Outcome", "OutcomeKind", "RobotState", "SlideCommand",
+__all__ = ["COMMAND_LIMITS", "TRANSIT_BACKOFF", "ActionRecord", "ContactEvents", "Outcome", "OutcomeKind", "RobotState", "SlideCommand",
            "Verdict"]
 
 # The hand travels between actions via the home pose and a point this far behind the start
@@ -99,6 +99,49 @@ class SlideCommand:
     # the hand point (ee frame, m) that r, the standoff and the overshoot refer to: the one that
     # leads along -n (a tilted hand leads with a finger's edge); None: the robot's tip
     lead_ee: np.ndarray | None = None
+
+    def check(self, nq: int | None = None) -> None:
+        """Refuse, before any motion, what no arm should execute: a value that is not finite,
+        a direction or quaternion that is not of unit length, a slide not across the normal, a
+        distance out of COMMAND_LIMITS (m). ValueError names the field and its value."""
+        vectors = {"r_base": (self.r_base, 3), "n_base": (self.n_base, 3), "slide_base": (self.slide_base, 3),
+                   "quat_base_ee": (self.quat_base_ee, 4)}
+        if self.lead_ee is not None:
+            vectors["lead_ee"] = (self.lead_ee, 3)
+        if self.q_start is not None:
+            vectors["q_start"] = (self.q_start, nq or len(np.ravel(self.q_start)))
+        if self.via_base is not None:
+            vectors["via_base"] = (np.ravel(self.via_base), 7 * (len(np.ravel(self.via_base)) // 7 or 1))
+        for name, (v, n) in vectors.items():
+            a = np.asarray(v, dtype=np.float64).ravel()
+            if a.shape != (n,) or not np.all(np.isfinite(a)):
+                raise ValueError(f"SlideCommand.{name} = {a.tolist()}: expected {n} finite numbers")
+        for name in ("n_base", "slide_base", "quat_base_ee"):
+            norm = float(np.linalg.norm(getattr(self, name)))
+            if abs(norm - 1.0) > 1e-3:
+                raise ValueError(f"SlideCommand.{name} has length {norm:.6g}: expected a unit vector")
+        if self.via_base is not None:
+            q = np.asarray(self.via_base, dtype=np.float64).reshape(-1, 7)[:, 3:]
+            if np.any(np.abs(np.linalg.norm(q, axis=1) - 1.0) > 1e-3):
+                raise ValueError("SlideCommand.via_base: expected unit quaternions (x, y, z, qx, qy, qz, qw) poses")
+        if abs(float(np.dot(self.n_base, self.slide_base))) > 1e-3:
+            raise ValueError("SlideCommand.slide_base is not perpendicular to n_base")
+        for name, (lo, hi) in COMMAND_LIMITS.items():
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float, np.floating)) and np.isfinite(v) and lo <= v <= hi):
+                raise ValueError(f"SlideCommand.{name} = {v!r}: expected {lo:g} to {hi:g} m")
+        for name, v, limit in (("r_base", self.r_base, 3.0), ("lead_ee", self.lead_ee, 0.5)):
+            if v is not None and float(np.linalg.norm(v)) > limit:
+                raise ValueError(f"SlideCommand.{name} is {float(np.linalg.norm(v)):.3g} m from its origin: "
+                                 f"expected under {limit:g} m")
+        if not (isinstance(self.action, (int, np.integer)) and self.action >= 1):
+            raise ValueError(f"SlideCommand.action = {self.action!r}: expected an integer >= 1")
+
+
+# what a SlideCommand's distances may be (m): wider than any plan, narrow enough that a forged or
+# corrupted command cannot ask for a runaway motion (event_spacing: the events of a slide)
+COMMAND_LIMITS = {"standoff": (1e-3, 0.5), "overshoot": (1e-3, 0.5), "max_slide": (1e-3, 1.0),
+                  "event_spacing": (1e-3, 0.5), "slow_distance": (1e-3, 2.0)}
 
 
 @dataclass(frozen=True)

@@ -38,6 +38,10 @@ def run(node, spec) -> int:
     driver = spec.make_driver(on_sample=on_sample if streams else None, should_stop=node.stopped.is_set)
 
     def on_command(msg):
+        if msg.action <= current["action"]:  # sent again: the planner missed the acceptance
+            log.warning("driver: action %d was already accepted; not executed again", msg.action)
+            node.publish("driver/status", pb.ActionStatus(action=msg.action, state=pb.ActionStatus.ACCEPTED))
+            return
         try:
             cmd = codec.decode_command(msg)
         except ValueError as exc:

@@ -20,6 +20,7 @@ __all__ = ["VERDICT_WAIT", "EstimatorHandler", "run"]
 log = logging.getLogger(__name__)
 
 VERDICT_WAIT = 30.0  # s to wait for the previous action's verdict before updating without it
+JOINT_LIMIT_SLACK = 0.05  # rad past a joint limit that an encoder may read (noise, calibration)
 
 
 class EstimatorHandler:
@@ -37,12 +38,26 @@ class EstimatorHandler:
                                   variance=np.diag(e.covariance), covariance=e.covariance.ravel(),
                                   particles=setup.config.filter.particles)
         self._pending: list[tuple[float, object]] = []  # (arrival time, ContactEvents)
+        self._last_action = 0  # the newest action taken in
 
     def on_verdict(self, msg: pb.Verdict) -> None:
         self.estimator.take_verdict(msg.action, msg.sigma_scale)
 
     def on_events(self, msg: pb.ContactEvents, now: float) -> None:
-        self._pending.append((now, codec.decode_events(msg, self.setup.robot.nq)))
+        """Queue an action's events. ValueError (the message is dropped) for events that are not
+        the next action's, or whose joint angles lie past the arm's limits: one such event would
+        collapse the particles onto a pose no real arm reached."""
+        robot = self.setup.robot
+        ev = codec.decode_events(msg, robot.nq)
+        if ev.action <= self._last_action:
+            raise ValueError(f"ContactEvents of action {ev.action}: action {self._last_action} was already taken in")
+        outside = (ev.q < robot.q_lower - JOINT_LIMIT_SLACK) | (ev.q > robot.q_upper + JOINT_LIMIT_SLACK)
+        if np.any(outside):
+            j, i = np.argwhere(outside)[0]
+            raise ValueError(f"ContactEvents of action {ev.action}: event {j} has joint {i} at {ev.q[j, i]:.3f} rad, "
+                             f"outside its limits [{robot.q_lower[i]:.3f}, {robot.q_upper[i]:.3f}]")
+        self._last_action = ev.action
+        self._pending.append((now, ev))
 
     def poll(self, now: float) -> list[tuple[str, object]]:
         out = []

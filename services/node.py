@@ -23,6 +23,8 @@ __all__ = ["Node"]
 
 log = logging.getLogger(__name__)
 
+DROP_LOG_PERIOD = 5.0  # s: a message dropped for the same cause is logged at most this often
+
 
 class Node:
     """One service's Zenoh presence for one run. `publish(topic, msg)` serializes the message;
@@ -40,6 +42,9 @@ class Node:
         self._keep: list[object] = []  # subscribers and tokens live as long as the node
         self._inbox: queue.Queue = queue.Queue()  # (handler, message, what) for spin()
         self._token = None
+        self.dropped: dict[str, int] = {}  # cause -> messages dropped for it
+        self._drop_logged: dict[str, tuple[float, int]] = {}  # cause -> (last logged, count then)
+        self._drop_lock = threading.Lock()  # zenoh's threads drop undecodable payloads too
         if install_signals:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: self.stopped.set())
@@ -84,8 +89,24 @@ class Node:
     def _handle(self, fn, msg, what: str) -> None:
         try:
             fn(msg)
+        except ValueError as exc:  # a message whose values a handler refuses: one line, rate-limited
+            self.drop(what, str(exc))
         except Exception:
             log.exception("%s: handling %s failed; message dropped", self.name, what)
+            self.drop(what, "handler failed")
+
+    def drop(self, what: str, why: str) -> None:
+        """Count a dropped message; log one line per cause at most every DROP_LOG_PERIOD s."""
+        cause = what.split(" on ")[0] + ": " + why.split(":")[0]
+        with self._drop_lock:
+            n = self.dropped[cause] = self.dropped.get(cause, 0) + 1
+            last, n_then = self._drop_logged.get(cause, (float("-inf"), 0))
+            now = time.monotonic()
+            if now - last < DROP_LOG_PERIOD:
+                return
+            self._drop_logged[cause] = (now, n)
+        more = f" ({n - n_then - 1} more since)" if n - n_then > 1 else ""
+        log.error("%s: dropped %s: %s%s", self.name, what, why, more)
 
     def _publisher(self, topic: str):
         import zenoh
@@ -112,7 +133,7 @@ class Node:
             try:
                 msg = message.FromString(sample.payload.to_bytes())
             except Exception as exc:  # a malformed payload: say what arrived, keep running
-                log.error("%s: dropped a malformed %s on %s: %s", self.name, message.__name__, sample.key_expr, exc)
+                self.drop(f"{message.__name__} on {sample.key_expr}", f"malformed: {exc}")
                 return
             self._inbox.put((fn, msg, f"{message.__name__} on {sample.key_expr}"))
 
@@ -185,4 +206,5 @@ class Node:
                 p.undeclare()
         finally:
             self.session.close()
-        log.info("%s: closed", self.name)
+        dropped = ", ".join(f"{n} x {cause}" for cause, n in sorted(self.dropped.items()))
+        log.info("%s: closed%s", self.name, f"; dropped {dropped}" if dropped else "")

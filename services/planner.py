@@ -23,6 +23,8 @@ log = logging.getLogger(__name__)
 
 START_TIMEOUT = 120.0  # s for the other services to come up (the estimator builds its SDF)
 ACTION_TIMEOUT = 900.0  # s of wall time for one action's outcome, estimate and verdict
+ACK_TIMEOUT = 5.0  # s for the driver to accept a command before it is sent again
+ACK_TRIES = 6  # sends of one command before the run ends for want of a driver
 
 
 class PlannerHandler:
@@ -45,7 +47,8 @@ class PlannerHandler:
         return self._next(estimate)
 
     def _next(self, estimate: pb.Estimate) -> pb.SlideCommand | None:
-        self.T, self.covariance = codec.decode_pose(estimate.T_world_base), np.asarray(estimate.covariance).reshape(6, 6)
+        self.T = codec.checked_pose(estimate.T_world_base, "Estimate.T_world_base")
+        self.covariance = np.asarray(estimate.covariance).reshape(6, 6)
         planned = self.control.next(self.T, self.covariance)
         if planned is None:
             return None
@@ -70,14 +73,25 @@ def run(node, spec) -> int:
     got: dict[tuple[str, int], object] = {}
     dead: list[str] = []
 
+    config = spec.calibration_config
+    # what each kept message must decode to: a message that does not is dropped (and logged) here,
+    # inside the node's guard, never in the loop below
+    checks = {"status": lambda m: Outcome.parse(m.reason), "estimate": lambda m: codec.decode_update(m, config),
+              "verdict": codec.decode_verdict}
+
     def keep(kind):
         def fn(msg):
+            checks[kind](msg)
             got[(kind, msg.action)] = msg
         return fn
+
+    accepted = set()
 
     def on_status(msg):
         if msg.state in (pb.ActionStatus.DONE, pb.ActionStatus.REFUSED):
             keep("status")(msg)
+        if msg.state != pb.ActionStatus.TOUCHING and msg.state != pb.ActionStatus.SLIDING:
+            accepted.add(msg.action)  # accepted, refused or done: the driver has it
 
     def on_alive(service, alive):
         if not alive and service in topics.SERVICES:
@@ -110,8 +124,15 @@ def run(node, spec) -> int:
         if node.stopped.is_set():
             handler.stop("stopped")
             break
-        node.publish("driver/command", cmd)
         k, t_end = cmd.action, time.monotonic() + ACTION_TIMEOUT
+        for _ in range(ACK_TRIES):  # a command sent before the driver's subscription reached us is lost
+            node.publish("driver/command", cmd)
+            if node.spin(until=lambda: k in accepted or dead, timeout=ACK_TIMEOUT):
+                break
+            log.warning("planner: the driver did not accept action %d within %g s; sending it again", k, ACK_TIMEOUT)
+        if k not in accepted and not dead and not node.stopped.is_set():
+            handler.stop(f"the driver did not accept action {k} in {ACK_TRIES} tries of {ACK_TIMEOUT:g} s")
+            break
         complete = node.spin(until=lambda: dead or all((kind, k) in got for kind in ("status", "estimate", "verdict")),
                              timeout=ACTION_TIMEOUT)
         if dead:

@@ -9,6 +9,8 @@ from __future__ import annotations
 import logging
 import os
 
+from google.protobuf.message import DecodeError
+
 from .wire import topics
 from .wire.mcap import McapLog
 
@@ -25,8 +27,13 @@ def run(node, spec) -> int:
     def on_sample(sample):
         key, payload, t_ns = sample
         topic = topics.topic_of_key(spec.run_id, key)
-        if topic is not None:  # liveliness tokens and queries are not messages
-            mlog.write(topic, payload, t_ns)
+        if topic is None:  # liveliness tokens and queries are not messages
+            return
+        try:  # only what decodes as its topic's type is recorded: replay must not meet garbage
+            topic.message.FromString(payload)
+        except DecodeError as exc:
+            raise ValueError(f"not a {topic.message.DESCRIPTOR.name}: {exc}") from None
+        mlog.write(topic, payload, t_ns)
 
     node.subscribe_raw(topics.run_prefix(spec.run_id) + "/**", on_sample)
     node.ready()

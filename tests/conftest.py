@@ -34,5 +34,5 @@ def launched_run(tmp_path_factory):
                           "--particles", "3000", "--set", "sdf.resolution=0.004", "--max-actions", "4", "--out",
                           str(out)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     log, _ = p.communicate(timeout=600)
-    assert p.returncode == 0, log
+    assert p.returncode == 3, log  # ran its 4 actions without converging
     return out, log, p.pid

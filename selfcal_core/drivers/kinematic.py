@@ -92,6 +92,11 @@ class KinematicTouchSimulator:
         return q.copy()
 
     def execute(self, cmd: SlideCommand) -> ContactEvents:
+        try:
+            cmd.check(self.robot.nq)
+        except ValueError as exc:
+            return ContactEvents(cmd.action, np.zeros((0, self.robot.nq)), np.zeros(0, dtype=np.int32),
+                                 Outcome.refused(f"bad command: {exc}"))
         tol = self.config.contact_tol
         n, d = np.asarray(cmd.n_base, dtype=np.float64), np.asarray(cmd.slide_base, dtype=np.float64)
         lead = self.robot.tip_ee if cmd.lead_ee is None else cmd.lead_ee

@@ -254,6 +254,11 @@ class TouchSlideSkill:
         cfg, robot, det = self.config, self.robot, self.detector
         self.last = ActionLog()
         self.arm.begin_action()
+        try:
+            cmd.check(robot.nq)
+        except ValueError as exc:
+            det.begin(cmd.action, 0.01)
+            return det.finish(Outcome.refused(f"bad command: {exc}"))
         n, d = np.asarray(cmd.n_base, dtype=np.float64), np.asarray(cmd.slide_base, dtype=np.float64)
         lead = robot.tip_ee if cmd.lead_ee is None else cmd.lead_ee
         pose = lambda p: ee_pose_for_tip(p, cmd.quat_base_ee, lead)  # noqa: E731

@@ -19,8 +19,15 @@ _VERBS = {"calibrate": calibrate.run, "launch": launch.run, "demo": launch.run, 
           "bench": bench.run, "config": config.run}
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, with a bad argument said in one line (as every other error is) and exit 2."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="selfcal", description="Touch-based robot-environment self-calibration",
+    parser = _Parser(prog="selfcal", description="Touch-based robot-environment self-calibration",
                                      epilog="`selfcal config show` lists every configuration key, its default and "
                                             "why; any of them can be set with --set KEY=VALUE or a --config TOML file.")
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
@@ -38,8 +45,11 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(levelname)s %(name)s: %(message)s")
     try:
         return _VERBS[args.command](args)
-    except (UsageError, ValueError, FileNotFoundError) as exc:
+    except (UsageError, ValueError) as exc:
         print(f"selfcal {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a file or folder the command was pointed at
+        print(f"selfcal {args.command}: error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"selfcal {args.command}: interrupted", file=sys.stderr)

@@ -50,7 +50,7 @@ def _cli(args: list[str], out: str) -> dict:
     p = subprocess.run([sys.executable, "-m", "services.cli", *args, "--out", out, "--quiet"], capture_output=True,
                        text=True)
     path = os.path.join(out, "result.json")
-    if p.returncode == 0 and os.path.isfile(path):
+    if p.returncode in (0, 3) and os.path.isfile(path):  # converged, or ran to its end without
         with open(path) as f:
             return json.load(f)
     with open(os.path.join(out, "failed.log"), "w") as f:  # kept for a look; the bench goes on

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import time
 
 import numpy as np
 
 from ..wire.runspec import UsageError
-from .common import add_rerun_arg, add_run_args, make_spec, out_dir, overrides, rerun_stream
+from .common import add_rerun_arg, add_run_args, exit_code, make_spec, out_dir, overrides, rerun_stream
 from .progress import progress_line, sayer
 
 __all__ = ["add_parser", "run"]
@@ -45,7 +46,7 @@ def _rerun_view(stream, robot, env, T_true, T_guess):
 
 
 def run(args) -> int:
-    from selfcal_core.calibrate import pose_errors, prepare, run_calibration
+    from selfcal_core.calibrate import make_result, pose_errors, prepare, run_calibration
     from selfcal_core.robot import RobotModel
 
     from ..wire.mcap import RunRecorder
@@ -75,17 +76,28 @@ def run(args) -> int:
         if show:
             show(msgs)
 
+    records, t0 = [], time.perf_counter()
+
+    def progress(r):
+        records.append(r)
+        say(progress_line(r, config.convergence.consecutive))
+
     result = None
+    previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
-        result = run_calibration(setup, driver, T_guess, args.seed, T_true,
-                                 lambda r: say(progress_line(r, config.convergence.consecutive)), observe)
+        result = run_calibration(setup, driver, T_guess, args.seed, T_true, progress, observe)
+    except KeyboardInterrupt:
+        result = make_result(config, records, T_guess, T_true, False, "interrupted", time.perf_counter() - t0,
+                             setup.device, args.seed)
+        result.update(driver.stats())
     finally:
+        signal.signal(signal.SIGTERM, previous)
         recorder.close(result)  # a run cut short keeps its recording up to there
         driver.close()
     path = os.path.join(out, "result.json")
     with open(path, "w") as f:
         json.dump(result, f, indent=2)
-    stop = {"converged": "converged", "max_actions": "stopped at --max-actions"}.get(
+    stop = {"converged": "converged", "max_actions": "stopped at --max-actions without converging"}.get(
         result["stop_reason"], f"stopped ({result['stop_reason']})")
     say(f"{stop} after {result['actions']} actions "
         f"({result['contacts_per_action']:.1f} contacts/action, {result['wall_time_s']:.0f} s): "
@@ -98,4 +110,8 @@ def run(args) -> int:
     say(f"estimate T_world_base xyz {np.round(result['estimate']['xyz'], 4).tolist()} "
         f"quat_xyzw {np.round(result['estimate']['quat_xyzw'], 4).tolist()}")
     say(f"wrote {path} and {os.path.join(out, 'run.mcap')}")
-    return 0
+    return exit_code(result["converged"], result["stop_reason"])
+
+
+def _interrupt(*_):
+    raise KeyboardInterrupt

@@ -12,7 +12,27 @@ from selfcal_core.drivers import DRIVERS
 
 from ..wire.runspec import RunSpec, UsageError
 
-__all__ = ["add_rerun_arg", "add_run_args", "make_spec", "out_dir", "overrides", "parse_set", "rerun_stream"]
+__all__ = ["EXIT_CONVERGED", "EXIT_FAILED", "EXIT_INTERRUPTED", "EXIT_NOT_CONVERGED", "EXIT_USAGE", "add_rerun_arg",
+           "exit_code", "add_run_args", "make_spec", "out_dir", "overrides", "parse_set", "rerun_stream"]
+
+
+# exit codes of the verbs that run a calibration (calibrate, launch, demo)
+EXIT_CONVERGED = 0  # stopped by the convergence criteria
+EXIT_FAILED = 1  # a service died, a run could not be completed
+EXIT_USAGE = 2  # a bad argument, file or config: one line on stderr
+EXIT_NOT_CONVERGED = 3  # ran to its end (--max-actions, nothing left to try) without converging
+EXIT_INTERRUPTED = 130  # SIGINT or SIGTERM
+
+
+def exit_code(converged: bool, stop_reason: str) -> int:
+    """The exit status that says how a run ended (its result.json's `converged`, `stop_reason`)."""
+    if converged:
+        return EXIT_CONVERGED
+    if stop_reason in ("interrupted", "stopped"):
+        return EXIT_INTERRUPTED
+    if stop_reason == "max_actions" or stop_reason.startswith("planner:"):
+        return EXIT_NOT_CONVERGED
+    return EXIT_FAILED
 
 
 def parse_set(items: list[str]) -> dict:
@@ -112,6 +132,8 @@ def make_spec(args, overrides: dict, run_id: str, out: str) -> RunSpec:
     from selfcal_core.robot import RobotModel
 
     overrides = dict(overrides)
+    if args.seed < 0:
+        raise UsageError(f"--seed {args.seed}: expected an integer >= 0")
     if args.initial_error is not None:
         e = _floats(args.initial_error, 2, "--initial-error")
         overrides["initial_error_trans"], overrides["initial_error_rot"] = float(e[0]), float(e[1])
@@ -136,6 +158,10 @@ def make_spec(args, overrides: dict, run_id: str, out: str) -> RunSpec:
         e = np.array([config.initial_error_trans] * 3 + [config.initial_error_rot] * 3)
         T_guess = se3.compose(T_true, se3.pose_from_xyz_rpy(rng.uniform(-1.0, 1.0, 6) * e))
 
+    from selfcal_core.calibrate import check_memory
+    from selfcal_core.particle_filter import resolve_device
+
+    check_memory(config, resolve_device(config.device))  # here, before any service starts
     env = load_environment([(args.object, se3.IDENTITY)])  # ValueError names the file
     reach = reach_radius(RobotModel.load(config.robot))
     import trimesh

@@ -23,7 +23,7 @@ import numpy as np
 from selfcal_core.drivers import driver_info
 
 from ..wire.runspec import RunSpec, UsageError
-from .common import add_rerun_arg, add_run_args, make_spec, out_dir, overrides, rerun_stream
+from .common import add_rerun_arg, add_run_args, exit_code, make_spec, out_dir, overrides, rerun_stream
 from .progress import progress_line, sayer
 
 __all__ = ["add_parser", "free_port", "launch", "run"]
@@ -71,11 +71,13 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
     cfg = spec.calibration_config
     T_true, T_guess = np.array(spec.T_world_base_true), np.array(spec.T_world_base_guess)
     follower = RunFollower(T_true)
-    state = {"result": None, "status": {}, "cloud": None, "plan_from": T_guess}
+    state = {"result": None, "status": {}, "cloud": None, "plan_from": T_guess, "commanded": 0}
     view = _rerun_view(args, spec, T_true, T_guess)
 
     def follow(topic):
         def fn(msg):
+            if topic == "driver/command":
+                state["commanded"] = max(state["commanded"], msg.action)
             done = follower.on(topic, msg, time.monotonic())
             if done is None:
                 return
@@ -113,24 +115,28 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
 
         def child_died():
             for name, p in procs.items():
-                if p.poll() is not None:
-                    state["died"] = (name, p.returncode)
+                if p.poll() is not None and "died" not in state:
+                    state["died"] = (name, p.returncode, state["commanded"])
 
         node.spin(until=lambda: state["result"] is not None or "died" in state, idle=child_died, idle_period=0.5)
-        if "died" in state:
-            name, rc = state["died"]
-            say(f"selfcal launch: service {name} died (exit {rc}); aborting the run, see {spec.out}/logs/{name}.log")
-            return 1
-        if state["result"] is None:
-            say("selfcal launch: interrupted; stopping the services")
-            return 130
+        if state["result"] is None and "died" in state:  # its result may still be on the way
+            node.spin(until=lambda: state["result"] is not None, timeout=2.0)
         res = state["result"]
-        # the last action's messages come from other processes than the result
-        node.spin(until=lambda: len(follower.records) >= res.actions, timeout=10.0)
-        say(f"run ended: {res.stop_reason} after {res.actions} actions")
+        if res is not None:
+            # the last action's messages come from other processes than the result
+            node.spin(until=lambda: len(follower.records) >= res.actions, timeout=10.0)
+            converged, cause = res.converged, res.stop_reason
+        elif "died" in state:
+            name, rc, k = state["died"]
+            converged, cause = False, f"service {name} died " + (f"during action {k}" if k else "before the first action")
+            say(f"selfcal launch: {cause} (exit {rc}); aborting the run, see {spec.out}/logs/{name}.log")
+        else:
+            converged, cause = False, "interrupted"
+            say("selfcal launch: interrupted; stopping the services")
+        say(f"run ended: {cause} after {len(follower.records)} actions")
         if "planner" in roles:
-            result = make_result(cfg, follower.records, T_guess, T_true, res.converged, res.stop_reason,
-                                 time.monotonic() - t0, cfg.device, spec.seed)
+            result = make_result(cfg, follower.records, T_guess, T_true, converged, cause, time.monotonic() - t0,
+                                 cfg.device, spec.seed)
             last = max(state["status"].values(), key=lambda m: m.action, default=None)
             if last is not None and driver_info(spec.driver).streams_samples:
                 result.update(max_contact_force_n=last.max_contact_force_n,
@@ -139,9 +145,10 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
             path = os.path.join(spec.out, "result.json")
             with open(path, "w") as f:
                 json.dump(result, f, indent=2)
-            say(f"error {result['translation_error_m'] * 100:.2f} cm, {result['rotation_error_rad']:.4f} rad; "
-                f"wrote {path}")
-        return 0 if res.converged or res.stop_reason == "max_actions" else 1
+            error = "" if result["translation_error_m"] is None else (
+                f"error {result['translation_error_m'] * 100:.2f} cm, {result['rotation_error_rad']:.4f} rad; ")
+            say(f"{error}wrote {path}")
+        return exit_code(converged, cause)
     finally:
         _stop(procs)
         for f in logs:

@@ -38,6 +38,8 @@ def run(args) -> int:
 
     rec = read_recording(args.mcap)
     say = sayer(args.quiet)
+    for note in rec.notes:
+        say(f"note: {args.mcap}: {note}")
     if args.republish:
         sent = republish(rec, args, args.run_id, args.rate)
         say(f"republished {sent} messages of run {rec.info.run_id} as {args.run_id or rec.info.run_id}")
@@ -69,7 +71,10 @@ def run(args) -> int:
         f"{r.stop_reason}" + (f", error {result['translation_error_m'] * 100:.2f} cm "
                                f"{result['rotation_error_rad']:.4f} rad" if result["translation_error_m"] is not None
                                else ""))
-    if r.difference is None:
+    if r.difference is None and r.compared < len(r.records):
+        say(f"identical to the recording over the {r.compared} actions it holds whole (it ends before the "
+            f"Estimate or Verdict of action {r.compared + 1})")
+    elif r.difference is None:
         say("identical to the recording: every Estimate and Verdict bit for bit")
     else:
         say(f"differs from the recording, first at {r.difference}")

@@ -17,6 +17,8 @@ def run(args) -> int:
     from replay import read_recording, write_report
 
     rec = read_recording(args.mcap)
+    for note in rec.notes:
+        print(f"note: {args.mcap}: {note}", flush=True)
     png, md = write_report(rec, args.out or os.path.dirname(os.path.abspath(args.mcap)))
     print(f"selfcal report: wrote {png} and {md}", flush=True)
     return 0

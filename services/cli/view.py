@@ -19,6 +19,8 @@ def run(args) -> int:
     from replay.view import open_recording_stream, view_recording
 
     rec = read_recording(args.mcap)
+    for note in rec.notes:
+        print(f"note: {args.mcap}: {note}", flush=True)
     stream = open_recording_stream(rec.info.run_id, save=args.save, spawn=args.spawn, connect=args.connect)
     shown = view_recording(rec, stream)
     stream.flush()

@@ -17,7 +17,7 @@ from selfcal_core.types import ContactEvents, Outcome, RobotState, SlideCommand,
 from .proto import selfcal_v1_pb2 as pb
 
 __all__ = [
-    "CLOUD_POINTS", "cloud_message", "decode_command", "decode_events", "decode_point_cloud", "decode_pose",
+    "CLOUD_POINTS", "checked_pose", "cloud_message", "decode_command", "decode_events", "decode_point_cloud", "decode_pose",
     "decode_state", "decode_update", "decode_verdict", "encode_command", "encode_events", "encode_pose",
     "encode_state", "encode_update", "encode_verdict", "frame_transform", "particle_cloud", "stamp",
 ]
@@ -40,10 +40,20 @@ def decode_pose(p: pb.Pose) -> np.ndarray:
     return np.array([p.x, p.y, p.z, p.qx, p.qy, p.qz, p.qw])
 
 
+def checked_pose(p: pb.Pose, what: str) -> np.ndarray:
+    """decode_pose of a pose that must be one: finite, its quaternion of unit length."""
+    T = decode_pose(p)
+    if not np.all(np.isfinite(T)) or abs(float(np.linalg.norm(T[3:])) - 1.0) > 1e-6:
+        raise ValueError(f"{what} {T.tolist()}: expected a finite pose with a unit quaternion")
+    return T
+
+
 def _vec(values, n: int, what: str) -> np.ndarray:
     a = np.asarray(values, dtype=np.float64)
     if len(a) != n:
         raise ValueError(f"{what}: expected {n} values, got {len(a)}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{what}: expected finite values, got {a.tolist()}")
     return a
 
 
@@ -70,23 +80,21 @@ def encode_command(c: SlideCommand, candidate: int = 0) -> pb.SlideCommand:
 
 
 def decode_command(m: pb.SlideCommand) -> SlideCommand:
+    """The command, checked (`SlideCommand.check`): a driver executes what this returns."""
     n = _vec(m.n_base, 3, "SlideCommand.n_base")
-    if abs(np.linalg.norm(n) - 1.0) > 1e-3:
-        raise ValueError(f"SlideCommand.n_base {n.tolist()}: expected a unit vector")
     q_start = np.asarray(m.q_start, dtype=np.float64) if len(m.q_start) else None
     via = None
     if len(m.via_base):
         if len(m.via_base) % 7:
             raise ValueError(f"SlideCommand.via_base has {len(m.via_base)} numbers: expected poses of 7")
         via = np.asarray(m.via_base, dtype=np.float64).reshape(-1, 7)
-    for name in ("standoff", "overshoot", "max_slide", "event_spacing", "slow_distance"):
-        if not getattr(m, name) > 0:
-            raise ValueError(f"SlideCommand.{name} = {getattr(m, name)!r}: expected > 0 m")
-    return SlideCommand(m.action, _vec(m.r_base, 3, "SlideCommand.r_base"), n,
-                        _vec(m.slide_base, 3, "SlideCommand.slide_base"),
-                        _vec(m.quat_base_ee, 4, "SlideCommand.quat_base_ee"), m.standoff, m.overshoot, m.max_slide,
-                        m.event_spacing, q_start, m.slow_distance, via,
-                        _vec(m.lead_ee, 3, "SlideCommand.lead_ee") if len(m.lead_ee) else None)
+    cmd = SlideCommand(m.action, _vec(m.r_base, 3, "SlideCommand.r_base"), n,
+                       _vec(m.slide_base, 3, "SlideCommand.slide_base"),
+                       _vec(m.quat_base_ee, 4, "SlideCommand.quat_base_ee"), m.standoff, m.overshoot, m.max_slide,
+                       m.event_spacing, q_start, m.slow_distance, via,
+                       _vec(m.lead_ee, 3, "SlideCommand.lead_ee") if len(m.lead_ee) else None)
+    cmd.check()
+    return cmd
 
 
 def encode_events(e: ContactEvents) -> pb.ContactEvents:
@@ -115,11 +123,13 @@ def encode_update(u: Update, config: CalibrationConfig) -> pb.Estimate:
 def decode_update(m: pb.Estimate, config: CalibrationConfig) -> Update:
     """The filter update an Estimate reports, as the verifier judges it."""
     cov = _vec(m.covariance, 36, "Estimate.covariance")
-    d = np.asarray(m.consistency_distance, dtype=np.float64)
+    d = _vec(m.consistency_distance, len(m.consistency_distance), "Estimate.consistency_distance")
     c = np.asarray(m.consistency_contact, dtype=np.int32)
     if len(d) != len(c):
         raise ValueError(f"Estimate.consistency_distance has {len(d)} values, consistency_contact {len(c)}")
-    res = StepResult(decode_pose(m.T_world_base), cov.reshape(6, 6), m.ess, 0.0, m.stages)
+    if not (np.isfinite(m.ess) and m.ess >= 0 and m.stages >= 1):
+        raise ValueError(f"Estimate.ess = {m.ess!r}, stages = {m.stages}: expected ess >= 0 and stages >= 1")
+    res = StepResult(checked_pose(m.T_world_base, "Estimate.T_world_base"), cov.reshape(6, 6), m.ess, 0.0, m.stages)
     return Update(m.action, res, d, c, m.sigma_trans / config.filter.sigma_trans0, m.update_time_s)
 
 

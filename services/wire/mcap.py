@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import struct
 import time
 
 import numpy as np
@@ -18,8 +19,9 @@ from google.protobuf.descriptor_pb2 import FileDescriptorSet
 from . import codec, topics
 from .proto import selfcal_v1_pb2 as pb
 
-__all__ = ["CHUNK_BYTES", "McapLog", "Recording", "RunRecorder", "file_descriptor_set", "read_recording"]
+__all__ = ["CHUNK_BYTES", "FLUSH_PERIOD", "McapLog", "Recording", "RunRecorder", "file_descriptor_set", "read_recording"]
 
+FLUSH_PERIOD = 1.0  # s: the longest a message waits in memory before it is in the file
 CHUNK_BYTES = 64 * 1024  # what a kill may lose at most (about 0.1 s of robot state)
 
 
@@ -52,6 +54,7 @@ class McapLog:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self.counts: dict[str, int] = {}
+        self._flushed = time.monotonic()
 
     def _channel(self, topic: topics.Topic) -> int:
         if topic.name not in self._channels:
@@ -63,6 +66,8 @@ class McapLog:
         return self._channels[topic.name]
 
     def write(self, topic: topics.Topic, payload: bytes, t_ns: int) -> None:
+        """Append one message; the chunk under way is closed and written out once FLUSH_PERIOD
+        has passed since the last, so that a killed writer loses at most that much."""
         self._w.add_message(self._channel(topic), log_time=t_ns, data=payload, publish_time=t_ns,
                             sequence=self.counts.get(topic.name, 0))
         self.counts[topic.name] = self.counts.get(topic.name, 0) + 1
@@ -72,6 +77,10 @@ class McapLog:
                                               "git_revision": info.git_revision,
                                               "service_versions": json.dumps(dict(info.service_versions))})
             self._w.add_attachment(t_ns, t_ns, "config.json", "application/json", info.config_json.encode())
+        now = time.monotonic()
+        if now - self._flushed > FLUSH_PERIOD:
+            self._w.flush()
+            self._flushed = now
 
     def close(self) -> None:
         self._w.finish()
@@ -129,6 +138,7 @@ class Recording:
     verdicts: dict[int, pb.Verdict]
     result: pb.RunResult | None
     messages: list[tuple[str, int, bytes]]
+    notes: list[str] = dataclasses.field(default_factory=list)  # what could not be read, if anything
 
     @property
     def config(self) -> dict:
@@ -139,65 +149,63 @@ class Recording:
         return codec.decode_pose(self.info.T_world_base_true) if self.info.HasField("T_world_base_true") else None
 
 
-def read_recording(path: str) -> Recording:
-    """Decode a selfcal MCAP (CRCs checked). Raises ValueError naming the file when it is not one."""
-    from mcap.exceptions import McapError
-    from mcap.reader import make_reader
-
-    if not os.path.isfile(path):
-        raise ValueError(f"{path}: no such file")
-    by_topic: dict[str, dict[int, object]] = {}
-    info, result, messages = None, None, []
-    try:
-        with open(path, "rb") as f:
-            for _schema, channel, message in make_reader(f, validate_crcs=True).iter_messages(log_time_order=True):
-                parts = channel.topic.split("/", 2)
-                if len(parts) != 3 or parts[0] != topics.PREFIX or parts[2] not in topics.TOPICS:
-                    continue
-                topic = topics.TOPICS[parts[2]]
-                messages.append((topic.name, message.log_time, message.data))
-                if topic.name == "run/info":
-                    info = pb.RunInfo.FromString(message.data)
-                elif topic.name == "run/result":
-                    result = pb.RunResult.FromString(message.data)
-                elif topic.name in ("contact/events", "driver/command", "estimator/estimate", "verifier/verdict"):
-                    msg = topic.message.FromString(message.data)
-                    by_topic.setdefault(topic.name, {}).setdefault(msg.action, msg)  # the first of each action
-    except (McapError, OSError, ValueError) as exc:
-        raise ValueError(f"{path}: not a readable MCAP file ({exc})") from None
-    if info is None:
-        raise ValueError(f"{path}: no run/info message: not a selfcal run")
-    return Recording(path, info, by_topic.get("contact/events", {}), by_topic.get("driver/command", {}),
-                     by_topic.get("estimator/estimate", {}), by_topic.get("verifier/verdict", {}), result, messages)
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+RECORD_SIZE_LIMIT = 256 * 2**20  # bytes: a longer record is a corrupt length field, not data
 
 
 def read_recording(path: str) -> Recording:
-    """Decode a selfcal MCAP (CRCs checked). Raises ValueError naming the file when it is not one."""
+    """Decode a selfcal MCAP, CRCs checked, record after record: a file cut short (its writer
+    killed) is read up to its last complete chunk, and a message that does not decode as its
+    topic's type is skipped; `notes` says what was lost. Raises ValueError naming the file when
+    nothing of a selfcal run can be read from it."""
     from mcap.exceptions import McapError
-    from mcap.reader import make_reader
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
+    from google.protobuf.message import DecodeError
 
+    if os.path.isdir(path):
+        raise ValueError(f"{path}: a directory, not a recording (run.mcap)")
     if not os.path.isfile(path):
         raise ValueError(f"{path}: no such file")
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            raise ValueError(f"{path}: not a readable MCAP file (it does not begin with MCAP's magic bytes)")
+    channels: dict[int, str] = {}
     by_topic: dict[str, dict[int, object]] = {}
-    info, result, messages = None, None, []
-    try:
-        with open(path, "rb") as f:
-            for _schema, channel, message in make_reader(f, validate_crcs=True).iter_messages(log_time_order=True):
-                parts = channel.topic.split("/", 2)
-                if len(parts) != 3 or parts[0] != topics.PREFIX or parts[2] not in topics.TOPICS:
-                    continue
-                topic = topics.TOPICS[parts[2]]
-                messages.append((topic.name, message.log_time, message.data))
-                if topic.name == "run/info":
-                    info = pb.RunInfo.FromString(message.data)
-                elif topic.name == "run/result":
-                    result = pb.RunResult.FromString(message.data)
-                elif topic.name in ("contact/events", "driver/command", "estimator/estimate", "verifier/verdict"):
-                    msg = topic.message.FromString(message.data)
-                    by_topic.setdefault(topic.name, {}).setdefault(msg.action, msg)  # the first of each action
-    except (McapError, OSError, ValueError) as exc:
-        raise ValueError(f"{path}: not a readable MCAP file ({exc})") from None
+    info, result, messages, notes, skipped = None, None, [], [], {}
+    with open(path, "rb") as f:
+        try:
+            for record in StreamReader(f, validate_crcs=True, record_size_limit=RECORD_SIZE_LIMIT).records:
+                if isinstance(record, Channel):
+                    channels[record.id] = record.topic
+                elif isinstance(record, Message):
+                    parts = channels.get(record.channel_id, "").split("/", 2)
+                    if len(parts) == 3 and parts[0] == topics.PREFIX and parts[2] in topics.TOPICS:
+                        messages.append((topics.TOPICS[parts[2]], record.log_time, record.data))
+        except (McapError, EOFError, OSError, ValueError, struct.error) as exc:
+            if not messages:
+                raise ValueError(f"{path}: not a readable MCAP file ({type(exc).__name__}: {exc})") from None
+            notes.append(f"the file ({size} bytes) breaks off inside a record ({type(exc).__name__}): "
+                         f"{len(messages)} messages recovered up to there, the rest is lost")
+    messages.sort(key=lambda m: m[1])  # log-time order (chunks are written as they fill)
+    kept = []
+    for topic, t_ns, data in messages:
+        try:
+            msg = topic.message.FromString(data)
+        except DecodeError:
+            skipped[topic.name] = skipped.get(topic.name, 0) + 1
+            continue
+        kept.append((topic.name, t_ns, data))
+        if topic.name == "run/info":
+            info = info or msg
+        elif topic.name == "run/result":
+            result = msg
+        elif topic.name in ("contact/events", "driver/command", "estimator/estimate", "verifier/verdict"):
+            by_topic.setdefault(topic.name, {}).setdefault(msg.action, msg)  # the first of each action
+    if skipped:
+        notes.append("skipped messages that do not decode: " + ", ".join(f"{n} on {t}" for t, n in skipped.items()))
     if info is None:
         raise ValueError(f"{path}: no run/info message: not a selfcal run")
     return Recording(path, info, by_topic.get("contact/events", {}), by_topic.get("driver/command", {}),
-                     by_topic.get("estimator/estimate", {}), by_topic.get("verifier/verdict", {}), result, messages)
+                     by_topic.get("estimator/estimate", {}), by_topic.get("verifier/verdict", {}), result, kept, notes)

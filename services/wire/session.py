@@ -42,7 +42,8 @@ def zenoh_config(args, user: str | None = None) -> "zenoh.Config":  # noqa: F821
         try:
             conf = zenoh.Config.from_file(args.zenoh_config)
         except Exception as exc:  # zenoh raises its own ZError with the parser's message
-            raise ValueError(f"--zenoh-config {args.zenoh_config}: {exc}") from None
+            # (zenoh's message ends with the place in its Rust source: not the user's concern)
+            raise ValueError(f"--zenoh-config {args.zenoh_config}: {str(exc).split(' at /')[0]}") from None
         folder = os.path.dirname(os.path.abspath(args.zenoh_config))
         for k in _PATH_KEYS:
             value = json.loads(conf.get_json(k))

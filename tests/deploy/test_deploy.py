@@ -205,8 +205,8 @@ def test_two_machines_meet_only_through_the_secured_router(tmp_path, secure):
         gpu = selfcal("launch", *common, "--role", "estimator,verifier,planner", "--out", str(tmp_path / "gpu"))
         log_gpu, _ = gpu.communicate(timeout=600)
         log_robot, _ = robot.communicate(timeout=120)
-        assert gpu.returncode == 0, log_gpu
-        assert robot.returncode == 0, log_robot
+        assert gpu.returncode == 3, log_gpu  # two actions: not converged, and both launchers say so
+        assert robot.returncode == 3, log_robot
         result = json.loads((tmp_path / "gpu" / "result.json").read_text())
         assert result["actions"] == 2
         counts, _ = read_mcap(tmp_path / "robot" / "run.mcap")  # recorded on the robot host

@@ -78,7 +78,7 @@ def test_calibrate_streams_the_same_entities_with_rerun_save(tmp_path):
     p = subprocess.run([sys.executable, "-m", "services.cli", "calibrate", "--object", "table", "--seed", "3",
                         "--particles", "3000", "--set", "sdf.resolution=0.004", "--max-actions", "3", "--rerun",
                         f"save:{rrd}", "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=600)
-    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+    assert p.returncode == 3, p.stdout[-2000:] + p.stderr[-2000:]  # 3 actions: not converged
     result = json.loads((tmp_path / "run" / "result.json").read_text())
     c = columns(rrd)
     est = [np.ravel(x) for x in c["/world/estimate"]["Transform3D:translation"]]

@@ -1,4 +1,5 @@
-"""`selfcal calibrate` as a user runs it: a real subprocess, its exit status, output and files."""
+"""`selfcal calibrate` as a user runs it: a real subprocess, its exit status, output and files. (Bad
+input: tests/services/test_bad_input.py.)"""
 
 import json
 import os
@@ -13,32 +14,6 @@ import trimesh
 def selfcal(*args, cwd=None, timeout=1200):
     return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True,
                           cwd=cwd, timeout=timeout, env=os.environ | {"PYTHONPATH": os.getcwd()})
-
-
-@pytest.mark.parametrize(
-    "args, message",
-    [
-        (["--object", "sofa"], "not a built-in object"),
-        (["--object", "missing.stl", "--true-pose", "0", "0", "0", "0", "0", "0"], "does not exist"),
-        (["--object", "table", "--true-pose", "nan", "0", "0.7", "0", "0", "0"], "--true-pose needs 6 finite"),
-        (["--object", "table", "--true-pose", "-4", "0", "0.7", "0", "0", "0"], "cannot reach"),
-        (["--object", "table", "--set", "filter.sigma_p=-1"], "filter.sigma_p = -1"),
-        (["--object", "table", "--set", "filter.nope=1"], "unknown configuration key 'filter.nope'"),
-    ],
-)
-def test_bad_arguments_give_one_line_and_exit_2(args, message, tmp_path):
-    out = selfcal("calibrate", *args, "--out", str(tmp_path / "run"))
-    assert out.returncode == 2, out.stderr
-    lines = out.stderr.strip().splitlines()
-    assert len(lines) == 1 and message in lines[0], out.stderr
-    assert "Traceback" not in out.stderr
-
-
-def test_unreadable_mesh_is_refused_by_name(tmp_path):
-    bad = tmp_path / "broken.obj"
-    bad.write_text("v 0 0 0\nv 1 0 0\nf 1 2 9\n")
-    out = selfcal("calibrate", "--object", str(bad), "--true-pose", "0", "0", "0", "0", "0", "0")
-    assert out.returncode == 2 and "broken.obj" in out.stderr and "Traceback" not in out.stderr
 
 
 @pytest.mark.slow
@@ -89,8 +64,3 @@ def test_calibrate_user_mesh_with_true_pose(tmp_path):
     result = json.loads((tmp_path / "run" / "result.json").read_text())
     assert result["converged"] is True
     assert result["translation_error_m"] < 0.01 and result["rotation_error_rad"] < 0.02
-
-
-def test_render_needs_the_mujoco_driver(tmp_path):
-    out = selfcal("calibrate", "--object", "table", "--render", str(tmp_path / "frames"))
-    assert out.returncode == 2 and "--render needs --driver mujoco" in out.stderr

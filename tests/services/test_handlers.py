@@ -127,3 +127,24 @@ def test_a_verdict_that_never_comes_is_waited_for_then_done_without(run):
     assert estimator.poll(now=1.0 + VERDICT_WAIT / 2) == []  # still waiting for action 1's verdict
     out = estimator.poll(now=1.0 + VERDICT_WAIT + 0.1)
     assert out and out[0][1].action == 2
+
+
+def test_events_past_the_joint_limits_or_out_of_turn_are_dropped_and_change_nothing(run):
+    """One forged event with q[0] = 3.5 rad (the Panda stops at 2.90) once collapsed the particles
+    (ESS 1) and left the estimate 22 cm off for good."""
+    setup, T_guess, _, driver, _, _ = run
+    estimator = EstimatorHandler(setup, T_guess, SEED)
+    before = estimator.estimator.pf.particles_numpy().copy()
+    forged = codec.encode_events(driver.events[1])
+    forged.events[0].q[0] = 3.5
+    with pytest.raises(ValueError, match="joint 0 at 3.500 rad, outside its limits"):
+        estimator.on_events(forged, now=0.0)
+    assert estimator.poll(now=100.0) == [] and np.array_equal(estimator.estimator.pf.particles_numpy(), before)
+    estimator.on_events(codec.encode_events(driver.events[1]), now=0.0)
+    assert estimator.poll(now=0.0)[0][1].action == 1
+    with pytest.raises(ValueError, match="action 1 was already taken in"):
+        estimator.on_events(codec.encode_events(driver.events[1]), now=0.0)
+    nan = codec.encode_events(driver.events[2])
+    nan.events[0].q[3] = float("nan")
+    with pytest.raises(ValueError, match="finite"):
+        estimator.on_events(nan, now=0.0)

@@ -85,3 +85,12 @@ def test_hitting_the_object_on_the_way_to_the_start_is_reported_as_a_contact(set
     assert str(ev.outcome) == "aborted: contact on the way to the start"
     assert list(ev.contact) == [1]
     assert -1.5e-3 <= sim.gap(robot.fk(ev.q[0])) <= SimConfig().contact_tol + 1e-4  # touching the true table
+
+
+def test_a_non_finite_command_is_refused_with_no_events(setup):
+    import dataclasses
+
+    robot, env, T_true, sim = setup
+    cmd = command(T_true, [-0.3, 0.0, TABLE_TOP], [0, 0, 1], [1, 0, 0], robot=robot)
+    ev = sim.execute(dataclasses.replace(cmd, r_base=np.array([np.nan, 0.0, 0.0])))
+    assert ev.count == 0 and str(ev.outcome).startswith("refused: bad command: SlideCommand.r_base")

@@ -9,7 +9,7 @@ import pytest
 
 from selfcal_core import se3
 from selfcal_core.actions import hand_quat
-from selfcal_core.types import SlideCommand
+from selfcal_core.types import OutcomeKind, SlideCommand
 from selfcal_core.config import CalibrationConfig
 from selfcal_core.environment import load_environment
 from selfcal_core.drivers.mujoco import MujocoTouchDriver
@@ -123,3 +123,14 @@ def test_a_stop_request_cuts_the_action_short_and_the_arm_goes_home(robot, env):
     assert ev.count == 0  # it was still on its way to the start
     assert np.max(np.abs(drv.arm.q() - robot.q_neutral)) < 0.01  # back home
     assert drv.last.robot_time_s < 10.0
+
+
+def test_a_non_finite_command_is_refused_before_the_arm_moves(driver, robot):
+    """NaN in the slide direction once made MuJoCo unstable with an 89 N true peak."""
+    t0, q0 = driver.robot_time_s, driver.arm.q().copy()
+    bad = dataclasses.replace(command(robot, [-0.45, 0.0, 0.75], [0, 0, 1], [-1, 0, 0], action=9),
+                              slide_base=np.array([np.nan, 0.0, 0.0]))
+    ev = driver.execute(bad)
+    assert ev.outcome.kind is OutcomeKind.REFUSED and "slide_base" in ev.outcome.reason and ev.count == 0
+    assert driver.robot_time_s == t0 and np.array_equal(driver.arm.q(), q0)
+    assert driver.arm.action_true_force_n == 0.0

@@ -11,6 +11,8 @@ import time
 import numpy as np
 import pytest
 
+from selfcal_core import se3
+
 from selfcal_core.config import ContactConfig
 from selfcal_core.contact import ContactDetector, ContactStream
 from selfcal_core.types import ContactEvents, Outcome, RobotState, SlideCommand, Verdict
@@ -45,7 +47,8 @@ def test_codec_round_trips():
     rng = np.random.default_rng(0)
     cmd = SlideCommand(3, rng.normal(size=3), np.array([0, 0, 1.0]), np.array([1.0, 0, 0]),
                        np.array([0, 0, 0, 1.0]), 0.12, 0.2, 0.08, 0.01, rng.normal(size=7), 0.37,
-                       rng.normal(size=(2, 7)), rng.normal(size=3))
+                       np.stack([se3.pose_from_xyz_rpy(rng.normal(size=6)) for _ in range(2)]),
+                       0.05 * rng.normal(size=3))
     back = codec.decode_command(pb.SlideCommand.FromString(codec.encode_command(cmd, 17).SerializeToString()))
     for f in ("r_base", "n_base", "slide_base", "quat_base_ee", "q_start", "via_base", "lead_ee"):
         assert np.array_equal(getattr(back, f), getattr(cmd, f))
@@ -215,7 +218,11 @@ def test_a_service_drops_a_malformed_message_and_keeps_serving(tmp_path):
         while not list(session.liveliness().get(alive, timeout=1.0)) and time.monotonic() < t_end:
             time.sleep(0.2)
         key = topics.key("bad-input", "estimator/estimate")
-        session.put(key, b"\xff\xff\xff not protobuf")
+        for _ in range(50):  # a flood of garbage is logged once, not fifty times
+            session.put(key, b"\xff\xff\xff not protobuf")
+        nan_pose = pb.Estimate(action=1, T_world_base=codec.encode_pose([float("nan")] * 7),
+                               covariance=np.eye(6).ravel(), ess=1.0, stages=1)
+        session.put(key, nan_pose.SerializeToString())  # well formed, but no pose: dropped too
         good = pb.Estimate(action=1, T_world_base=codec.encode_pose(se3.IDENTITY), covariance=np.eye(6).ravel() * 1e-6,
                            ess=100.0, stages=1, consistency_distance=[0.0], consistency_contact=[True])
         session.put(key, good.SerializeToString())
@@ -226,9 +233,38 @@ def test_a_service_drops_a_malformed_message_and_keeps_serving(tmp_path):
         assert p.poll() is None  # still running
         log.seek(0)
         text = log.read()
-        assert "dropped a malformed Estimate" in text, text
+        assert text.count("dropped Estimate on") == 2 and "malformed" in text, text
+        assert "expected a finite pose" in text and "Traceback" not in text, text
     finally:
         p.send_signal(signal.SIGTERM)
         assert p.wait(timeout=20) == 0
         log.close()
         session.close()
+
+
+def test_a_recording_with_garbage_or_cut_short_is_read_up_to_what_is_whole(tmp_path):
+    """Bytes that crossed the bus but are no message are skipped and counted; a file whose writer
+    died mid-chunk is read up to its last complete chunk, and the reader says so."""
+    from services.wire.mcap import FLUSH_PERIOD, read_recording
+
+    path = tmp_path / "run.mcap"
+    log = McapLog(str(path), "r1")
+    info = pb.RunInfo(run_id="r1", config_json="{}", seed=3, object="table")
+    log.write(topics.TOPICS["run/info"], info.SerializeToString(), 1)
+    events = topics.TOPICS["contact/events"]
+    for k in range(1, 41):
+        log.write(events, pb.ContactEvents(action=k, status="touched").SerializeToString(), 10 + k)
+        if k == 20:
+            log.write(events, b"\xff\xfe garbage", 31)
+            log._flushed -= 2 * FLUSH_PERIOD  # the next write closes the chunk, as a second later would
+        if k == 21:
+            first_chunk_end = os.path.getsize(path)  # on disk: what a kill from here on leaves
+    log.close()
+    rec = read_recording(str(path))
+    assert sorted(rec.events) == list(range(1, 41)) and rec.info.seed == 3
+    assert rec.notes == ["skipped messages that do not decode: 1 on contact/events"]
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: first_chunk_end + 10])  # killed while writing the second chunk
+    rec = read_recording(str(cut))
+    assert sorted(rec.events) == list(range(1, 22)) and rec.info.seed == 3
+    assert any("breaks off inside a record" in n for n in rec.notes), rec.notes
