@@ -9,6 +9,7 @@ queue, so handlers need no locks."""
 
 from __future__ import annotations
 
+import hmac
 import logging
 import queue
 import signal
@@ -17,7 +18,7 @@ import time
 from typing import Callable
 
 from .wire import topics
-from .wire.session import zenoh_config
+from .wire.session import mac, zenoh_config
 
 __all__ = ["Node"]
 
@@ -32,10 +33,10 @@ class Node:
     not decode is logged and dropped, and so is a message whose handler raises: one bad message
     never stops the service."""
 
-    def __init__(self, name: str, run_id: str, args, install_signals: bool = True):
+    def __init__(self, name: str, run_id: str, args, install_signals: bool = True, run_key: bytes | None = None):
         import zenoh
 
-        self.name, self.run_id = name, run_id
+        self.name, self.run_id, self.run_key = name, run_id, run_key
         self.session = zenoh.open(zenoh_config(args, name))
         self.stopped = threading.Event()
         self._publishers: dict[str, object] = {}
@@ -124,16 +125,33 @@ class Node:
         expected = topics.TOPICS[topic].message
         if not isinstance(msg, expected):
             raise TypeError(f"{topic}: expected a {expected.__name__}, got {type(msg).__name__}")
-        self._publisher(topic).put(msg.SerializeToString())
+        payload = msg.SerializeToString()
+        self._publisher(topic).put(payload, attachment=self._sign(topics.key(self.run_id, topic), payload))
+
+    def _sign(self, key_expr: str, payload: bytes) -> bytes | None:
+        return None if self.run_key is None else mac(self.run_key, self.run_id, key_expr, payload)
+
+    def _authentic(self, key_expr: str, payload: bytes, attachment) -> bool:
+        """With a run key: the message carries its MAC over these bytes, this key and this run."""
+        if self.run_key is None:
+            return True
+        return attachment is not None and hmac.compare_digest(attachment.to_bytes(), self._sign(key_expr, payload))
 
     def subscribe(self, topic: str, fn: Callable[[object], None]) -> None:
-        message = topics.TOPICS[topic].message
+        message, k = topics.TOPICS[topic].message, topics.key(self.run_id, topic)
 
         def on_sample(sample):
+            what, payload = f"{message.__name__} on {sample.key_expr}", sample.payload.to_bytes()
+            if str(sample.key_expr) != k:  # put on a wildcard (selfcal/**) that matches the topic
+                self.drop(what, f"not on the topic's own key {k}")
+                return
+            if not self._authentic(k, payload, sample.attachment):
+                self.drop(what, "unauthenticated: no valid MAC of this run's key")
+                return
             try:
-                msg = message.FromString(sample.payload.to_bytes())
+                msg = message.FromString(payload)
             except Exception as exc:  # a malformed payload: say what arrived, keep running
-                self.drop(f"{message.__name__} on {sample.key_expr}", f"malformed: {exc}")
+                self.drop(what, f"malformed: {exc}")
                 return
             self._inbox.put((fn, msg, f"{message.__name__} on {sample.key_expr}"))
 
@@ -147,7 +165,8 @@ class Node:
         def on_query(query):
             msg = latest()
             if msg is not None:
-                query.reply(k, msg.SerializeToString())
+                payload = msg.SerializeToString()
+                query.reply(k, payload, attachment=self._sign(k, payload))
 
         self._keep.append(self.session.declare_queryable(k, on_query))
 
@@ -155,16 +174,25 @@ class Node:
         """The newest message a `serve` of the topic answers with, or None within timeout (s)."""
         message, t_end = topics.TOPICS[topic].message, time.monotonic() + timeout
         while not self.stopped.is_set() and time.monotonic() < t_end:
-            for reply in self.session.get(topics.key(self.run_id, topic), timeout=1.0):
+            k = topics.key(self.run_id, topic)
+            for reply in self.session.get(k, timeout=1.0):
                 if reply.ok is not None:
-                    return message.FromString(reply.ok.payload.to_bytes())
+                    payload = reply.ok.payload.to_bytes()
+                    if str(reply.ok.key_expr) == k and self._authentic(k, payload, reply.ok.attachment):
+                        return message.FromString(payload)
+                    self.drop(f"a reply on {reply.ok.key_expr}", "not authentic or not on the topic's key")
             time.sleep(0.1)
         return None
 
     def subscribe_raw(self, key_expr: str, fn: Callable[[tuple[str, bytes, int]], None]) -> None:
-        """fn((key, payload bytes, arrival time ns)) for every sample on key_expr (the recorder)."""
+        """fn((key, payload bytes, arrival time ns)) for every authentic sample on key_expr (the
+        recorder)."""
         def on_sample(sample):
-            self._inbox.put((fn, (str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()), key_expr))
+            k, payload = str(sample.key_expr), sample.payload.to_bytes()
+            if not self._authentic(k, payload, sample.attachment):
+                self.drop(f"a message on {k}", "unauthenticated: no valid MAC of this run's key")
+                return
+            self._inbox.put((fn, (k, payload, time.time_ns()), key_expr))
 
         self._keep.append(self.session.declare_subscriber(key_expr, on_sample))
 

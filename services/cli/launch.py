@@ -52,6 +52,7 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
     from ..node import Node
     from ..wire import codec, topics
     from ..wire.proto import selfcal_v1_pb2 as pb
+    from ..wire.session import load_run_key, make_run_key
 
     os.makedirs(os.path.join(spec.out, "logs"), exist_ok=True)
     spec_path = os.path.join(spec.out, "spec.json")
@@ -67,7 +68,14 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
         zargs += ["--zenoh-config", args.zenoh_config]
     if args.zenoh_credentials:
         zargs += ["--zenoh-credentials", args.zenoh_credentials]
-    node = Node("launch", spec.run_id, args)
+    key_path = args.run_key or (os.path.join(spec.out, "run.key") if set(roles) == set(topics.SERVICES) else None)
+    run_key = None
+    if key_path:
+        run_key = load_run_key(key_path) if os.path.exists(key_path) else make_run_key(key_path)
+        zargs += ["--run-key", key_path]
+    else:
+        say("note: no --run-key: this run's messages are not authenticated (give both launches one key file)")
+    node = Node("launch", spec.run_id, args, run_key=run_key)
     cfg = spec.calibration_config
     T_true, T_guess = np.array(spec.T_world_base_true), np.array(spec.T_world_base_guess)
     follower = RunFollower(T_true)
@@ -206,6 +214,10 @@ def add_parser(sub) -> None:
                                           "recorder,driver,contact,estimator,verifier,planner)")
             p.add_argument("--run-id", help="the run's name on the bus (two launches of one run must agree; "
                                             "default: the output folder's name)")
+            p.add_argument("--run-key", metavar="FILE", help="the run's key, made here if FILE does not exist (mode "
+                                                            "0600): every message carries its MAC and services drop "
+                                                            "those without; give two launches of one run the same "
+                                                            "file (default with all roles here: OUT/run.key)")
             add_zenoh_args(p)
 
 
@@ -213,7 +225,7 @@ def run(args) -> int:
     from ..wire import topics
 
     if args.command == "demo":
-        args.role, args.run_id, args.connect, args.listen = None, None, None, None
+        args.role, args.run_id, args.connect, args.listen, args.run_key = None, None, None, None, None
         args.zenoh_config = args.zenoh_credentials = None
         args.mode, args.multicast_scouting = "peer", False
     roles = topics.SERVICES if not args.role else [r.strip() for r in args.role.split(",")]

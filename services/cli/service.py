@@ -16,6 +16,8 @@ def add_parser(sub) -> None:
     p = sub.add_parser("service", help="run one service in this process (what launch starts)")
     p.add_argument("name", help="recorder, driver, contact, estimator, verifier or planner")
     p.add_argument("--spec", required=True, help="the run's spec.json (written by launch)")
+    p.add_argument("--run-key", metavar="FILE", help="the run's key (launch makes it): messages without its MAC "
+                                                    "are dropped, and this service's carry it")
     add_zenoh_args(p)
     p = sub.add_parser("router", help="a Zenoh router for services on several machines")
     add_zenoh_args(p)
@@ -30,8 +32,11 @@ def run(args) -> int:
             "verifier": verifier.run, "recorder": recorder.run}
     if args.name not in runs:
         raise UsageError(f"unknown service {args.name!r}: expected one of {', '.join(topics.SERVICES)}")
+    from ..wire.session import load_run_key
+
     spec = RunSpec.load(args.spec)
-    node = Node(args.name, spec.run_id, args)
+    run_key = load_run_key(args.run_key) if args.run_key else None
+    node = Node(args.name, spec.run_id, args, run_key=run_key)
     try:
         return runs[args.name](node, spec)
     finally:

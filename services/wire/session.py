@@ -1,12 +1,51 @@
 """The Zenoh session of any selfcal process: a zenoh.Config from the command line's flags (the
-zenoh-python examples' style: --mode, --connect, --listen, --zenoh-config, --zenoh-credentials)."""
+zenoh-python examples' style: --mode, --connect, --listen, --zenoh-config, --zenoh-credentials),
+and the run key that authenticates every message of a run (`mac`, in the sample's attachment:
+the payload stays the plain protobuf that MCAP, Foxglove and Rerun read)."""
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import json
 import os
+import secrets
+import stat
 
-__all__ = ["credentials", "zenoh_config"]
+__all__ = ["credentials", "load_run_key", "mac", "make_run_key", "private", "zenoh_config"]
+
+RUN_KEY_BYTES = 32
+
+
+def make_run_key(path: str) -> bytes:
+    """A new random run key in `path`, readable by its owner only (mode 0600)."""
+    key = secrets.token_bytes(RUN_KEY_BYTES)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(key.hex() + "\n")
+    return key
+
+
+def load_run_key(path: str) -> bytes:
+    """The run key in `path` (hex); refused if others may read it or it is not one."""
+    private(path, "--run-key")
+    try:
+        with open(path) as f:
+            text = f.read().strip()
+    except OSError as exc:
+        raise ValueError(f"--run-key {path}: {exc.strerror}") from None
+    try:
+        key = bytes.fromhex(text)
+    except ValueError:
+        key = b""
+    if len(key) != RUN_KEY_BYTES:
+        raise ValueError(f"--run-key {path}: expected {RUN_KEY_BYTES} bytes in hex (as `selfcal launch` writes it)")
+    return key
+
+
+def mac(key: bytes, run_id: str, key_expr: str, payload: bytes) -> bytes:
+    """HMAC-SHA256 of a message: its bytes, the key it is put on and the run it belongs to."""
+    return hmac.new(key, b"\0".join((run_id.encode(), key_expr.encode(), payload)), hashlib.sha256).digest()
 
 
 # the config's file paths, resolved against the config file's folder when relative (zenoh would
@@ -16,8 +55,19 @@ _PATH_KEYS = ("transport/link/tls/root_ca_certificate", "transport/link/tls/list
               "transport/link/tls/connect_certificate", "transport/auth/usrpwd/dictionary_file")
 
 
+def private(path: str, what: str) -> None:
+    """Refuse a secret file (passwords, a key) that others than its owner may read."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError as exc:
+        raise ValueError(f"{what} {path}: {exc.strerror}") from None
+    if mode & (stat.S_IRWXG | stat.S_IRWXO):
+        raise ValueError(f"{what} {path}: readable by others (mode {stat.S_IMODE(mode):o}): chmod 600 it")
+
+
 def credentials(path: str, user: str) -> str:
-    """The password of `user` in a `user:password` file."""
+    """The password of `user` in a `user:password` file (mode 0600)."""
+    private(path, "--zenoh-credentials")
     try:
         with open(path) as f:
             lines = [ln.strip() for ln in f if ln.strip() and not ln.lstrip().startswith("#")]
@@ -52,6 +102,8 @@ def zenoh_config(args, user: str | None = None) -> "zenoh.Config":  # noqa: F821
                 if not os.path.isfile(value):
                     raise ValueError(f"--zenoh-config {args.zenoh_config}: {k} {value} does not exist")
                 conf.insert_json5(k, json.dumps(value))
+            if isinstance(value, str) and value and k.endswith(("dictionary_file", "private_key")):
+                private(value, f"--zenoh-config {args.zenoh_config}: {k}")
     else:
         conf = zenoh.Config()
         conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))

@@ -22,7 +22,8 @@ from selfcal_core.types import SlideCommand
 from services.cli import build_parser
 from services.cli.launch import free_port
 from services.node import Node
-from services.wire import codec
+from services.wire import acl, codec
+from services.wire.proto import selfcal_v1_pb2 as pb
 from services.wire.session import zenoh_config
 
 zenoh = pytest.importorskip("zenoh")
@@ -56,6 +57,7 @@ def secure(tmp_path):
                          capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     (d / "credentials.txt").write_text("".join(f"{u}:pw-{u}-{i}\n" for i, u in enumerate(SERVICES)))
+    (d / "credentials.txt").chmod(0o600)
     return d
 
 
@@ -98,6 +100,7 @@ def test_secured_router_authenticates_and_only_the_planner_commands(secure):
         got = []
         driver.subscribe("driver/command", lambda m: got.append(m.candidate))
         driver.subscribe("estimator/estimate", lambda m: got.append(("estimate", m.action)))
+        driver.subscribe("verifier/verdict", lambda m: got.append(("verdict", m.action)))
         driver.ready()
         time.sleep(0.5)
         planner = Node("planner", "acl", zargs(**client), install_signals=False)
@@ -109,15 +112,21 @@ def test_secured_router_authenticates_and_only_the_planner_commands(secure):
                            0.12, 0.2, 0.08, 0.01)
         assert wait_until(lambda: {"driver", "planner", "estimator"} <= driver.alive())
         estimator.publish("driver/command", codec.encode_command(cmd, candidate=666))
+        forged = codec.encode_command(cmd, candidate=667).SerializeToString()
+        for key in ("selfcal/acl/driver/*", "selfcal/**", "selfcal/*/driver/command", "**"):  # wildcards
+            estimator.session.put(key, forged)
+        estimator.session.put("selfcal/acl/verifier/verdict", pb.Verdict(action=9, terminate=True).SerializeToString())
         planner.publish("driver/command", codec.encode_command(cmd, candidate=7))
-        from services.wire.proto import selfcal_v1_pb2 as pb
-
         estimator.publish("estimator/estimate", pb.Estimate(action=3))
         assert driver.spin(until=lambda: len(got) == 2, timeout=10.0)
         driver.spin(timeout=0.5)
-        assert sorted(got, key=str) == sorted([7, ("estimate", 3)], key=str)  # the estimator's command never arrived
+        # the estimator's commands and its forged verdict never arrived; its own Estimate did
+        assert sorted(got, key=str) == sorted([7, ("estimate", 3)], key=str)
         # a wrong password, or a plain TCP connection, gets no session
         (secure / "wrong.txt").write_text("planner:not-the-password\n")
+        with pytest.raises(ValueError, match="readable by others .* chmod 600"):
+            zenoh_config(zargs(zenoh_credentials=str(secure / "wrong.txt")), "planner")
+        (secure / "wrong.txt").chmod(0o600)
         with pytest.raises(Exception):
             Node("planner", "acl", zargs(**{**client, "zenoh_credentials": str(secure / "wrong.txt")}),
                  install_signals=False)
@@ -127,6 +136,17 @@ def test_secured_router_authenticates_and_only_the_planner_commands(secure):
         for n in nodes:
             n.close()
         router.close()
+
+
+def test_the_routers_access_list_is_the_topic_tables():
+    """Each key has one publisher: the committed list is what `python -m services.wire.acl` makes."""
+    text = open(os.path.join(DEPLOY, "secure", "router.json5")).read()
+    assert acl.block_of(text) == acl.access_control()
+    rules = {r["id"]: r for r in acl.access_control()["rules"]}
+    assert rules["planner publishes"]["key_exprs"] == ["selfcal/*/run/info", "selfcal/*/run/result",
+                                                       "selfcal/*/driver/command"]
+    assert not [r for r in rules.values() if "put" in r["messages"] and "ingress" in r["flows"]
+                and any("**" in k for k in r["key_exprs"])]
 
 
 def test_config_paths_resolve_against_the_config_file(tmp_path, secure):
@@ -154,17 +174,18 @@ def _env(path):
     return out
 
 
-@pytest.mark.parametrize("unit,env", [("selfcal-router.service", None), ("selfcal-launch@.service", "robot.env"),
+@pytest.mark.parametrize("unit,env", [("selfcal-router.service", "router.env"), ("selfcal-launch@.service", "robot.env"),
                                       ("selfcal-launch@.service", "gpu.env")])
 def test_systemd_units_start_commands_selfcal_accepts(unit, env):
     u = _unit(os.path.join(DEPLOY, "systemd", unit))
     exec_start = u["Service"]["ExecStart"]
     if env:
-        assert u["Service"]["EnvironmentFile"] == "/etc/selfcal/%i.env"
+        assert u["Service"]["EnvironmentFile"] == ("/etc/selfcal/%N.env" if "router" in unit else "/etc/selfcal/%i.env")
         values = _env(os.path.join(DEPLOY, "systemd", env))
         # systemd: ${VAR} is one word, $VAR splits on white space
         exec_start = re.sub(r"\$\{(\w+)\}", lambda m: shlex.quote(values[m.group(1)]), exec_start)
         exec_start = re.sub(r"\$(\w+)", lambda m: values[m.group(1)], exec_start)
+    if unit.startswith("selfcal-launch"):
         assert u["Service"]["KillMode"] == "mixed"
     argv = shlex.split(exec_start)
     assert argv[0].endswith("/selfcal")
@@ -172,6 +193,8 @@ def test_systemd_units_start_commands_selfcal_accepts(unit, env):
     # every file the unit names under /etc/selfcal is one of deploy/'s
     for path in (a for a in argv if a.startswith("/etc/selfcal/")):
         name = os.path.basename(path)
+        if name == "run.key":  # made by the first launch of a run (README: copy it to the other host)
+            continue
         assert os.path.isfile(os.path.join(DEPLOY, "secure", name)) or os.path.isfile(
             os.path.join(DEPLOY, "secure", name + ".example")), path
     if env == "robot.env":
@@ -199,8 +222,12 @@ def test_two_machines_meet_only_through_the_secured_router(tmp_path, secure):
     router = selfcal("router", "--zenoh-config", str(secure / "router.json5"), "--listen", endpoint)
     try:
         time.sleep(1.0)
+        from services.wire.session import make_run_key
+
+        make_run_key(str(tmp_path / "run.key"))  # made once, copied to both hosts
         common = [*RUN, "--max-actions", "2", "--run-id", "two", "--connect", endpoint, "--zenoh-config",
-                  str(secure / "client.json5"), "--zenoh-credentials", str(secure / "credentials.txt")]
+                  str(secure / "client.json5"), "--zenoh-credentials", str(secure / "credentials.txt"),
+                  "--run-key", str(tmp_path / "run.key")]
         robot = selfcal("launch", *common, "--role", "driver,contact,recorder", "--out", str(tmp_path / "robot"))
         gpu = selfcal("launch", *common, "--role", "estimator,verifier,planner", "--out", str(tmp_path / "gpu"))
         log_gpu, _ = gpu.communicate(timeout=600)
