@@ -101,7 +101,6 @@ def run(node, spec) -> int:
     node.subscribe("estimator/estimate", keep("estimate"))
     node.subscribe("verifier/verdict", keep("verdict"))
     node.ready()
-    node.publish("run/info", spec.run_info())
 
     def finish():
         res = handler.result()
@@ -111,6 +110,8 @@ def run(node, spec) -> int:
 
     others = [s for s in topics.SERVICES if s != "planner"]
     missing = node.wait_for(others, START_TIMEOUT)
+    # once every service is up, so that a recorder on a host started after this one records it too
+    node.publish("run/info", spec.run_info())
     prior = node.query("estimator/estimate", START_TIMEOUT) if not missing else None
     if missing or prior is None:
         reason = f"services not up after {START_TIMEOUT:g} s: {', '.join(sorted(missing)) or 'estimator'}"

@@ -61,8 +61,8 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
     if args.connect:  # through a router: clients, so that everything goes where the router's ACL applies
         args.mode = args.mode or "client"
         zargs = [f for e in args.connect for f in ("--connect", e)] + ["--mode", args.mode]
-    else:  # this launcher is the children's meeting point; they find each other through it
-        args.listen = [f"tcp/127.0.0.1:{free_port()}"]
+    else:  # this launcher is the children's meeting point (--listen, or a free loopback port)
+        args.listen = args.listen or [f"tcp/127.0.0.1:{free_port()}"]
         zargs = ["--connect", args.listen[0]]
     if args.zenoh_config:
         zargs += ["--zenoh-config", args.zenoh_config]
@@ -136,7 +136,9 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
             converged, cause = res.converged, res.stop_reason
         elif "died" in state:
             name, rc, k = state["died"]
-            converged, cause = False, f"service {name} died " + (f"during action {k}" if k else "before the first action")
+            done = {r.action for r in follower.records}
+            when = "before the first action" if not k else (f"after action {k}" if k in done else f"during action {k}")
+            converged, cause = False, f"service {name} died {when}"
             say(f"selfcal launch: {cause} (exit {rc}); aborting the run, see {spec.out}/logs/{name}.log")
         else:
             converged, cause = False, "interrupted"

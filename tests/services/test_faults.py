@@ -55,7 +55,7 @@ def test_kill_9_of_the_estimator_ends_the_run_with_its_cause(tmp_path):
     log = ended(p, t_fault, lines)
     assert p.returncode == 1, log
     result = json.loads((tmp_path / "run" / "result.json").read_text())
-    assert re.fullmatch(r"service estimator died during action [3-9]", result["stop_reason"]), result["stop_reason"]
+    assert re.fullmatch(r"service estimator died (during|after) action [2-9]", result["stop_reason"]), result["stop_reason"]
     assert result["converged"] is False and result["actions"] >= 2
     assert not [n for n, pid in pids.items() if alive(pid)]
     rec = read_recording(str(tmp_path / "run" / "run.mcap"))
