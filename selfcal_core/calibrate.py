@@ -21,6 +21,7 @@ from .config import CalibrationConfig
 from .convergence import ConvergenceMonitor
 from .environment import Environment, SdfGrid, build_sdf
 from .particle_filter import FilterModel, ParticleFilter, StepResult, resolve_device
+from .resources import check_memory
 from .robot import RobotModel
 from .types import ActionRecord, ContactEvents, Outcome, SlideCommand, Verdict
 
@@ -83,34 +84,6 @@ def sdf_region(config: CalibrationConfig, reach: float, T_world_base_guess: np.n
     r = reach + np.sqrt(3) * config.initial_error_trans + 0.05
     c = np.asarray(T_world_base_guess)[:3]
     return c - r, c + r
-
-
-# the particle pair (2 x 7 float32), weights, cdf and partial sums, and a row of float32
-# log-likelihoods for up to ~64 events of one action
-BYTES_PER_PARTICLE = 400
-
-
-def available_memory(device: str) -> int | None:
-    """Bytes that a new allocation can take on the device now, where it can be told."""
-    if device == "cpu":
-        try:
-            with open("/proc/meminfo") as f:
-                info = dict(line.split(":", 1) for line in f)
-            return int(info["MemAvailable"].split()[0]) * 1024
-        except (OSError, KeyError, ValueError):
-            return None
-    import warp as wp
-
-    return getattr(wp.get_device(device), "free_memory", None)
-
-
-def check_memory(config: CalibrationConfig, device: str) -> None:
-    """Refuse, before any allocation, a particle count the device cannot hold (ValueError with
-    the numbers and the key to change)."""
-    need, have = config.filter.particles * BYTES_PER_PARTICLE, available_memory(device)
-    if have is not None and need > 0.8 * have:
-        raise ValueError(f"filter.particles = {config.filter.particles} needs about {need / 2**30:.1f} GiB on {device}, "
-                         f"{have / 2**30:.1f} GiB are free: lower filter.particles (--particles)")
 
 
 def prepare(config: CalibrationConfig, env: Environment, robot: RobotModel | None = None,

@@ -182,20 +182,29 @@ def save_cache(path: str, compressed: bool = False, **arrays) -> None:
     os.replace(tmp, path)
 
 
-def build_sdf(env: Environment, config: SdfConfig, device: str = "cpu",
-              region: tuple[np.ndarray, np.ndarray] | None = None) -> SdfGrid:
-    """Phi_O on a grid covering the object's bounds plus `config.margin`, cut to `region`
-    (lower, upper corners in the world frame, e.g. what the robot can reach) when given.
-    Cached under the cache dir keyed by mesh content, resolution, truncation and extent."""
+def sdf_lattice(env: Environment, config: SdfConfig,
+                region: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, tuple[int, int, int]]:
+    """(origin (3,) m, shape in nodes) of the grid `build_sdf` makes for these arguments."""
     lo = env.mesh.bounds[0] - config.margin
     hi = env.mesh.bounds[1] + config.margin
     if region is not None:
         lo, hi = np.maximum(lo, region[0]), np.minimum(hi, region[1])
         if np.any(hi - lo < 2 * config.resolution):
-            raise ValueError(f"the SDF region {region} does not overlap the object {env.name} ({env.mesh.bounds})")
+            raise ValueError(f"the SDF region {np.round(region, 3).tolist()} does not overlap the object {env.name} "
+                             f"({np.round(env.mesh.bounds, 3).tolist()})")
     res = config.resolution
     shape = tuple(int(n) for n in np.ceil((hi - lo) / res).astype(int) + 1)
     origin = np.round(lo / res) * res  # on a lattice, so overlapping regions share nodes
+    return origin, shape
+
+
+def build_sdf(env: Environment, config: SdfConfig, device: str = "cpu",
+              region: tuple[np.ndarray, np.ndarray] | None = None) -> SdfGrid:
+    """Phi_O on a grid covering the object's bounds plus `config.margin`, cut to `region`
+    (lower, upper corners in the world frame, e.g. what the robot can reach) when given.
+    Cached under the cache dir keyed by mesh content, resolution, truncation and extent."""
+    origin, shape = sdf_lattice(env, config, region)
+    res = config.resolution
     key = hashlib.sha256(
         f"{_SDF_FORMAT}|{env.content_hash()}|{res:.9g}|{config.truncation:.9g}|{origin.round(9).tolist()}|{shape}".encode()
     ).hexdigest()[:20]
@@ -210,7 +219,9 @@ def build_sdf(env: Environment, config: SdfConfig, device: str = "cpu",
         except (OSError, ValueError, KeyError) as exc:
             log.warning("ignoring unreadable SDF cache %s: %s", path, exc)
     from .kernels import compute_sdf_grid
+    from .resources import check_sdf_memory
 
+    check_sdf_memory(shape, res, env.name)
     log.info("building SDF of %s: %s nodes at %.1f mm", env.name, "x".join(map(str, shape)), res * 1e3)
     grid = SdfGrid.from_values(compute_sdf_grid(env.mesh, origin, res, shape, config.truncation, device), origin, res,
                                config.truncation)

@@ -32,6 +32,7 @@ likelihood of its bound, an upper bound of a weight that is already below e^-32.
 from __future__ import annotations
 
 import math
+import threading
 
 import numpy as np
 import warp as wp
@@ -654,9 +655,11 @@ def make_mesh(vertices: np.ndarray, faces: np.ndarray, device: str) -> wp.Mesh:
 
 
 def compute_sdf_grid(mesh, origin, resolution: float, shape, truncation: float, device: str,
-                     threads: int = 0) -> np.ndarray:
+                     threads: int = 0, progress=None) -> np.ndarray:
     """Phi at every node of the grid, (nx, ny, nz) float32, clamped to +-truncation. On the CPU
-    the node slabs are split over `threads` threads (0: all cores)."""
+    the node slabs are split over `threads` threads (0: all cores). progress(planes done, planes),
+    when given, is called (from those threads) after each slab; SIGINT stops the build after the
+    slabs under way."""
     # the largest step whose nearest coarse node is closer than the truncation
     coarse = min(_COARSE_MAX, math.ceil(2.0 * truncation / (_SQRT3 * resolution)) - 1)
     if coarse < 1:
@@ -668,14 +671,42 @@ def compute_sdf_grid(mesh, origin, resolution: float, shape, truncation: float, 
     csign = wp.empty(cshape, dtype=wp.float32, device=device)
     wp.launch(_sdf_coarse_sign, dim=cshape, inputs=[wmesh.id, o, float(resolution * coarse), csign], device=device)
     out = wp.empty(tuple(shape), dtype=wp.float32, device=device)
+    cancelled, lock, done = threading.Event(), threading.Lock(), [0]
+    slab = max(1, SDF_SLAB_NODES // (shape[1] * shape[2]))  # node planes per launch
 
     def launch(i0: int, i1: int):
-        wp.launch(_sdf_nodes, dim=(i1 - i0, shape[1], shape[2]),
-                  inputs=[wmesh.id, o, float(resolution), float(truncation), csign, coarse, i0, out],
-                  device=device)
+        # slab by slab, so that an interrupt stops the build within one slab's time
+        for a in range(i0, i1, slab):
+            if cancelled.is_set():
+                return
+            b = min(a + slab, i1)
+            wp.launch(_sdf_nodes, dim=(b - a, shape[1], shape[2]),
+                      inputs=[wmesh.id, o, float(resolution), float(truncation), csign, coarse, a, out],
+                      device=device)
+            if progress is not None:
+                with lock:
+                    done[0] += b - a
+                    progress(done[0], shape[0])
 
-    run_split(launch, shape[0], device, threads)
+    from concurrent.futures import ThreadPoolExecutor, TimeoutError
+
+    with ThreadPoolExecutor(len(split_ranges(shape[0], device, threads))) as pool:
+        futures = [pool.submit(launch, a, b) for a, b in split_ranges(shape[0], device, threads)]
+        try:
+            for f in futures:
+                while True:  # waiting with a timeout lets SIGINT through to this thread
+                    try:
+                        f.result(timeout=0.2)
+                        break
+                    except TimeoutError:
+                        continue
+        except KeyboardInterrupt:
+            cancelled.set()
+            raise
     return out.numpy()
+
+
+SDF_SLAB_NODES = 2_000_000  # nodes per launch of the SDF build (a fraction of a second on one core)
 
 
 def cpu_threads(threads: int = 0) -> int:
@@ -703,8 +734,3 @@ def run_parallel(calls) -> None:
     with ThreadPoolExecutor(len(calls)) as pool:
         for f in [pool.submit(c) for c in calls]:
             f.result()
-
-
-def run_split(launch, n: int, device: str, threads: int = 0) -> None:
-    """Call launch(i0, i1) over the split_ranges of [0, n)."""
-    run_parallel([lambda a=a, b=b: launch(a, b) for a, b in split_ranges(n, device, threads)])

@@ -158,8 +158,8 @@ def make_spec(args, overrides: dict, run_id: str, out: str) -> RunSpec:
         e = np.array([config.initial_error_trans] * 3 + [config.initial_error_rot] * 3)
         T_guess = se3.compose(T_true, se3.pose_from_xyz_rpy(rng.uniform(-1.0, 1.0, 6) * e))
 
-    from selfcal_core.calibrate import check_memory
     from selfcal_core.particle_filter import resolve_device
+    from selfcal_core.resources import check_memory
 
     check_memory(config, resolve_device(config.device))  # here, before any service starts
     env = load_environment([(args.object, se3.IDENTITY)])  # ValueError names the file
@@ -172,5 +172,12 @@ def make_spec(args, overrides: dict, run_id: str, out: str) -> RunSpec:
                          f"point is {gap:.2f} m away, the hand reaches {reach:.2f} m")
     if env.mesh.contains(T_true[None, :3])[0]:
         raise UsageError(f"the robot base {np.round(T_true[:3], 3).tolist()} is inside {env.name}")
+    if not config.sdf.exact:
+        from selfcal_core.calibrate import sdf_region
+        from selfcal_core.environment import sdf_lattice
+        from selfcal_core.resources import check_sdf_memory
+
+        check_sdf_memory(sdf_lattice(env, config.sdf, sdf_region(config, reach, T_guess))[1], config.sdf.resolution,
+                         env.name)
     return RunSpec(run_id, args.object, int(args.seed), args.driver, tuple(map(float, T_true)),
                    tuple(map(float, T_guess)), config.to_dict(), out)

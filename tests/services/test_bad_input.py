@@ -16,6 +16,7 @@ CASES = [
     (["calibrate", "--particles", "0"], "filter.particles = 0"),
     (["calibrate", "--particles", "1000000000"], "lower filter.particles"),
     (["calibrate", "--set", "sdf.resolution=0.0001"], "sdf.resolution = 0.0001: expected 0.0005 to 0.05 m"),
+    (["calibrate", "--set", "sdf.resolution=0.0005"], "raise sdf.resolution"),
     (["calibrate", "--config", "{dir}"], "is a directory: expected a TOML file"),
     (["calibrate", "--config", "{dir}/missing.toml"], "does not exist"),
     (["calibrate", "--config", "{dir}/bad.toml"], "is not valid TOML"),
