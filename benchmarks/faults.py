@@ -51,8 +51,8 @@ def alive(pid: int) -> bool:
         return False
 
 
-def launch(out: str, seed: int, listen: str | None = None) -> subprocess.Popen:
-    extra = ["--listen", listen] if listen else []
+def launch(out: str, seed: int, listen: str | None = None, extra: tuple = ()) -> subprocess.Popen:
+    extra = (["--listen", listen] if listen else []) + list(extra)
     return subprocess.Popen([sys.executable, "-m", "services.cli", "launch", *RUN, "--seed", str(seed), "--out", out,
                              *extra], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
@@ -128,21 +128,56 @@ def forged_payloads(n: int, run_id: str, rng: random.Random):
             yield key, rng.choice(lies).SerializeToString()
 
 
-def flood_run(n: int, seed: int, root: str) -> dict:
+def secured(root: str) -> tuple[str, list[str], subprocess.Popen]:
+    """deploy/secure with fresh certificates and credentials in root, and its router on a free
+    loopback port: (endpoint, the launch flags of a client of it, the router's process)."""
+    import shutil
+
+    d = os.path.join(root, "secure")
+    shutil.copytree(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "deploy", "secure"), d)
+    subprocess.run(["bash", os.path.join(d, "make-certs.sh"), os.path.join(d, "certs"), "localhost", "127.0.0.1"],
+                   check=True, capture_output=True)
+    creds = os.path.join(d, "credentials.txt")
+    with open(os.open(creds, os.O_WRONLY | os.O_CREAT, 0o600), "w") as f:
+        f.writelines(f"{u}:pw-{u}-{i}\n" for i, u in enumerate(("launch", *SERVICES)))
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    router = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--zenoh-config",
+                               os.path.join(d, "router.json5"), "--listen", endpoint], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.STDOUT)
+    time.sleep(1.0)
+    return endpoint, ["--connect", endpoint, "--zenoh-config", os.path.join(d, "client.json5"),
+                      "--zenoh-credentials", creds], router
+
+
+def flood_run(n: int, seed: int, root: str, secure: bool = False) -> dict:
+    """secure: through the secured router, the flood from an authenticated insider (the
+    estimator's identity) that lacks only the run key."""
     import zenoh
 
-    clean_out, flood_out = os.path.join(root, "clean"), os.path.join(root, "flood")
-    p = launch(clean_out, seed)
+    from services.wire.session import zenoh_config
+
+    tag = "-secured" if secure else ""
+    clean_out, flood_out = os.path.join(root, "clean" + tag), os.path.join(root, "flood" + tag)
+    router = None
+    if secure:
+        endpoint, flags, router = secured(root)
+        p = launch(clean_out, seed, extra=(*flags, "--run-id", "clean" + tag))
+        conf_args = argparse.Namespace(mode="client", connect=[endpoint], listen=None, multicast_scouting=False,
+                                       zenoh_config=flags[3], zenoh_credentials=flags[5])
+    else:
+        p = launch(clean_out, seed)
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        conf_args = argparse.Namespace(mode=None, connect=[endpoint], listen=None, multicast_scouting=False,
+                                       zenoh_config=None, zenoh_credentials=None)
     p.communicate(timeout=900)
     clean = json.load(open(os.path.join(clean_out, "result.json")))
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    p = launch(flood_out, seed, listen=endpoint)
+    if secure:
+        p = launch(flood_out, seed, extra=(*flags, "--run-id", "flood" + tag, "--run-key",
+                                           os.path.join(root, "flood.key")))
+    else:
+        p = launch(flood_out, seed, listen=endpoint)
     lines, pids = follow(p, 1)
-    conf = zenoh.Config()
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    session = zenoh.open(conf)
+    session = zenoh.open(zenoh_config(conf_args, "estimator" if secure else None))
     run_id = os.path.basename(flood_out)
     sent, t0 = 0, time.monotonic()
     try:
@@ -156,13 +191,16 @@ def flood_run(n: int, seed: int, root: str) -> dict:
     finally:
         session.close()
     p.communicate(timeout=900)
+    if router is not None:
+        router.send_signal(signal.SIGTERM)
+        router.wait(timeout=30)
     flooded = json.load(open(os.path.join(flood_out, "result.json")))
     same = [h["translation_error_m"] for h in clean["history"]] == [h["translation_error_m"] for h in flooded["history"]]
     rec = read_recording(os.path.join(flood_out, "run.mcap"))
     done = [m for t, _, m in rec.messages if t == "driver/status" and pb.ActionStatus.FromString(m).state in (
         pb.ActionStatus.DONE, pb.ActionStatus.REFUSED)]
     logs = "".join(open(os.path.join(flood_out, "logs", f"{s}.log")).read() for s in SERVICES)
-    return {"sent": sent, "seconds": round(time.monotonic() - t0, 1), "exit": p.returncode,
+    return {"via": "secured router, as the estimator" if secure else "peers", "sent": sent, "seconds": round(time.monotonic() - t0, 1), "exit": p.returncode,
             "stop_reason": flooded["stop_reason"], "actions": flooded["actions"],
             "clean_actions": clean["actions"], "same_estimates": same and flooded["estimate"] == clean["estimate"],
             "driver_actions": len(done), "commands_recorded": len(rec.commands),
@@ -184,17 +222,18 @@ def main() -> int:
     for r in rows:
         print(f"| {r['service']} | {r['killed_at_action']} | {r['ended_s']} | {r['exit']} | {r['stop_reason']} | "
               f"{r['actions']} | {r['replays']} | {', '.join(r['left']) or 'none'} |")
-    f = flood_run(args.flood, args.seed, root)
+    floods = [flood_run(args.flood, args.seed, root), flood_run(args.flood, args.seed, root, secure=True)]
     print()
-    print("| forged payloads | over (s) | exit | stop_reason | actions (clean run) | estimates as the clean run's | "
-          "actions the driver ran / commands | tracebacks | processes left |")
-    print("|--:|--:|--:|---|---|---|---|--:|---|")
-    print(f"| {f['sent']} | {f['seconds']} | {f['exit']} | {f['stop_reason']} | {f['actions']} ({f['clean_actions']}) | "
-          f"{'yes' if f['same_estimates'] else 'NO'} | {f['driver_actions']} / {f['commands_recorded']} | "
-          f"{f['tracebacks']} | {', '.join(f['left']) or 'none'} |")
+    print("| flood through | forged payloads | over (s) | exit | stop_reason | actions (clean run) | "
+          "estimates as the clean run's | actions the driver ran / commands | tracebacks | processes left |")
+    print("|---|--:|--:|--:|---|---|---|---|--:|---|")
+    for f in floods:
+        print(f"| {f['via']} | {f['sent']} | {f['seconds']} | {f['exit']} | {f['stop_reason']} | {f['actions']} "
+              f"({f['clean_actions']}) | {'yes' if f['same_estimates'] else 'NO'} | {f['driver_actions']} / "
+              f"{f['commands_recorded']} | {f['tracebacks']} | {', '.join(f['left']) or 'none'} |")
     print(f"\nruns in {root}")
     ok = all(r["ended_s"] < 30 and r["stop_reason"] != "no result.json" and not r["left"] for r in rows)
-    return 0 if ok and f["same_estimates"] and not f["left"] and f["tracebacks"] == 0 else 1
+    return 0 if ok and all(f["same_estimates"] and not f["left"] and f["tracebacks"] == 0 for f in floods) else 1
 
 
 if __name__ == "__main__":
