@@ -1,9 +1,10 @@
 """Every Zenoh key of the pipeline, its payload type and how it is sent.
 
 Keys are `selfcal/<run id>/<topic>`; liveliness tokens `selfcal/<run id>/alive/<service>`.
-Commands and observations go reliable with blocking congestion control (never lost); the
-high-rate robot state and the visualization topics may be dropped under load (zenoh's DROP
-drops the newest sample when its queue is full)."""
+Commands, observations and the 1 kHz robot state (the observation is made of its samples) go
+reliable with blocking congestion control (never lost: a slow subscriber slows the simulated
+arm instead); the visualization topics may be dropped under load (zenoh's DROP drops the newest
+sample when its queue is full)."""
 
 from __future__ import annotations
 
@@ -35,7 +36,7 @@ TOPICS = {
     for t in [
         Topic("run/info", pb.RunInfo, True, "planner"),
         Topic("run/result", pb.RunResult, True, "planner"),
-        Topic("robot/state", pb.RobotState, False, "driver"),
+        Topic("robot/state", pb.RobotState, True, "driver"),  # every sample: the observation is made of them
         Topic("driver/command", pb.SlideCommand, True, "planner"),
         Topic("driver/status", pb.ActionStatus, True, "driver"),
         Topic("driver/events", pb.ContactEvents, True, "driver"),  # drivers that detect contact themselves
