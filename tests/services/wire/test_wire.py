@@ -90,7 +90,8 @@ def test_topic_keys_carry_the_run_id():
     assert topics.topic_of_key("r2", "selfcal/r1/robot/state") is None
     with pytest.raises(ValueError, match="run id"):
         topics.key("a/b", "driver/command")
-    assert not topics.TOPICS["robot/state"].reliable and topics.TOPICS["driver/command"].reliable
+    # what an observation is made of is never dropped; only what viewers draw may be
+    assert {n for n, t in topics.TOPICS.items() if not t.reliable} == {"estimator/tf", "estimator/particles"}
 
 
 def test_contact_stream_over_the_wire_equals_the_detector_in_process(robot):
