@@ -15,7 +15,10 @@ __all__ = [
     "ActionConfig",
     "CalibrationConfig",
     "ConfigError",
+    "CONTACT_SOURCES",
     "ContactConfig",
+    "FrankaConfig",
+    "ROBOT_PRESETS",
     "ConvergenceConfig",
     "FilterConfig",
     "MujocoConfig",
@@ -45,7 +48,7 @@ def _positive(obj, *names: str) -> None:
 @dataclass(frozen=True)
 class RobotConfig:
     section = "robot"
-    urdf: str = ""  # empty: the Franka Panda of example-robot-data
+    urdf: str = ""  # a path; empty: the Franka Panda of example-robot-data; "fr3": the built-in FR3
     package_dirs: tuple[str, ...] = ()
     ee_frame: str = "panda_hand"
     ee_links: tuple[str, ...] = ("panda_hand", "panda_leftfinger", "panda_rightfinger")
@@ -217,9 +220,14 @@ class SimConfig:
 
 @dataclass(frozen=True)
 class ContactConfig:
-    """The contact detector: raw wrist wrench -> contact state -> Z_t (Section V-A)."""
+    """The contact detector: raw wrist wrench or joint torques -> contact state -> Z_t (Section
+    V-A)."""
 
     section = "contact"
+    # where the external force comes from: "wrench", a wrist force/torque sensor; "joint_torque",
+    # the measured joint torques minus the arm's model (gravity, Coriolis) mapped to the hand
+    # through the Jacobian, as on a Franka, which has no wrist sensor
+    source: str = "wrench"
     # external force magnitude that starts a contact, and the lower one that ends it (hysteresis)
     on_threshold: float = 3.0  # N
     off_threshold: float = 1.5  # N
@@ -240,19 +248,37 @@ class ContactConfig:
     payload_mass: float = -1.0  # kg, < 0: from the URDF
     payload_com_ee: tuple[float, ...] = ()  # m, in the ee frame
     gravity_base: tuple[float, float, float] = (0.0, 0.0, -9.81)  # m/s^2, the base mounted upright
+    # the joint-torque source's thresholds, in place of the three above: its estimate carries the
+    # model's errors, the torque sensors' offsets and, while moving, the arm's own inertia
+    torque_on_threshold: float = 4.0  # N
+    torque_off_threshold: float = 2.0  # N
+    torque_transit_threshold: float = 15.0  # N
 
     def __post_init__(self):
+        _check(self.source in CONTACT_SOURCES, "contact.source", self.source, f"one of {', '.join(CONTACT_SOURCES)}")
         _positive(self, "on_threshold", "off_threshold", "transit_threshold", "lowpass_tau", "tare_time",
-                  "miss_window", "force_limit")
-        _check(self.force_limit > max(self.on_threshold, self.transit_threshold), "contact.force_limit",
-               self.force_limit, "> contact.on_threshold and contact.transit_threshold")
-        _check(self.off_threshold < self.on_threshold, "contact.off_threshold", self.off_threshold,
-               f"< contact.on_threshold ({self.on_threshold})")
+                  "miss_window", "force_limit", "torque_on_threshold", "torque_off_threshold",
+                  "torque_transit_threshold")
+        for prefix in ("", "torque_"):
+            on, transit = getattr(self, prefix + "on_threshold"), getattr(self, prefix + "transit_threshold")
+            _check(self.force_limit > max(on, transit), "contact.force_limit", self.force_limit,
+                   f"> contact.{prefix}on_threshold and contact.{prefix}transit_threshold")
+            off = getattr(self, prefix + "off_threshold")
+            _check(off < on, f"contact.{prefix}off_threshold", off, f"< contact.{prefix}on_threshold ({on})")
         for n in ("debounce_on", "debounce_off"):
             _check(getattr(self, n) >= 0, f"contact.{n}", getattr(self, n), ">= 0 s")
         _check(len(self.payload_com_ee) in (0, 3), "contact.payload_com_ee", self.payload_com_ee,
                "empty or 3 numbers (m)")
         _check(len(self.gravity_base) == 3, "contact.gravity_base", self.gravity_base, "3 numbers (m/s^2)")
+
+    def thresholds(self) -> tuple[float, float, float]:
+        """(on, off, transit) in N for the configured source."""
+        if self.source == "joint_torque":
+            return self.torque_on_threshold, self.torque_off_threshold, self.torque_transit_threshold
+        return self.on_threshold, self.off_threshold, self.transit_threshold
+
+
+CONTACT_SOURCES = ("wrench", "joint_torque")
 
 
 @dataclass(frozen=True)
@@ -293,6 +319,9 @@ class MujocoConfig:
     wrench_noise_torque: float = 0.02  # N m
     encoder_noise: float = 1e-5  # rad, std on reported joint angles
     torque_noise: float = 0.05  # N m, std on reported joint torques
+    # std of a constant offset per joint torque sensor, drawn once per run (N m): the tare of the
+    # joint-torque contact source must remove it, at the posture where it tares
+    torque_bias: float = 0.3
     # s of simulated time per action (to the end of the slide) before it is aborted: an early,
     # uncertain action goes slowly most of the way (~40 s)
     max_action_time: float = 120.0
@@ -308,10 +337,55 @@ class MujocoConfig:
         _check(self.solref_timeconst >= 2 * self.timestep, "mujoco.solref_timeconst", self.solref_timeconst,
                f">= 2 x mujoco.timestep ({2 * self.timestep})")
         for n in ("friction", "joint_damping", "joint_armature", "nullspace_stiffness", "wrench_noise_force",
-                  "wrench_noise_torque", "encoder_noise", "torque_noise"):
+                  "wrench_noise_torque", "encoder_noise", "torque_noise", "torque_bias"):
             _check(getattr(self, n) >= 0, f"mujoco.{n}", getattr(self, n), ">= 0")
         _check(len(self.joint_stiffness) >= 1 and all(k > 0 for k in self.joint_stiffness), "mujoco.joint_stiffness",
                self.joint_stiffness, "positive numbers, one per arm joint (N m/rad)")
+
+
+@dataclass(frozen=True)
+class FrankaConfig:
+    """The Franka driver (franky over libfranka): the touch-and-slide skill's motions and gains
+    are [mujoco]'s (one skill); these are the real arm's own settings."""
+
+    section = "franka"
+    period: float = 0.005  # s between two targets streamed to the robot's impedance controllers
+    # libfranka's realtime check: "enforce" (a PREEMPT_RT kernel, as Franka requires), "ignore",
+    # or "auto": enforce unless the robot address is a loopback one (a simulator on this machine)
+    realtime: str = "auto"
+    # the robot's own collision reflex (set_collision_behavior): joint torques (N m) and the
+    # Cartesian wrench (N, N m) above which it stops by itself; above the driver's force limit,
+    # which acts first
+    collision_torques: tuple[float, ...] = (25.0, 25.0, 22.0, 20.0, 15.0, 12.5, 10.0)
+    collision_forces: tuple[float, ...] = (40.0, 40.0, 40.0, 30.0, 30.0, 30.0)
+    # franky's relative dynamics factor of the joint moves to and from the start pose
+    dynamics_factor: float = 0.1
+    # no motion of the skill may be faster than this (m/s of the hand): checked at start-up
+    max_speed: float = 0.25
+    # the robot's kinematics must agree with robot.urdf's this well (m), or the wrong model is in use
+    model_tolerance: float = 0.002
+
+    def __post_init__(self):
+        _positive(self, "period", "dynamics_factor", "max_speed", "model_tolerance")
+        _check(self.period <= 0.05, "franka.period", self.period, "<= 0.05 s")
+        _check(self.realtime in ("auto", "enforce", "ignore"), "franka.realtime", self.realtime,
+               "'auto', 'enforce' or 'ignore'")
+        _check(self.dynamics_factor <= 1.0, "franka.dynamics_factor", self.dynamics_factor, "<= 1")
+        _check(len(self.collision_torques) == 7 and all(v > 0 for v in self.collision_torques),
+               "franka.collision_torques", self.collision_torques, "7 positive numbers (N m)")
+        _check(len(self.collision_forces) == 6 and all(v > 0 for v in self.collision_forces),
+               "franka.collision_forces", self.collision_forces, "6 positive numbers (N, N m)")
+
+
+# --robot NAME: the robot.* keys of a built-in arm (the URDF's name is resolved by RobotModel.load)
+ROBOT_PRESETS = {
+    "panda": {"robot.urdf": "", "robot.ee_frame": "panda_hand",
+              "robot.ee_links": ["panda_hand", "panda_leftfinger", "panda_rightfinger"],
+              "robot.locked_joints": {"panda_finger_joint1": 0.0, "panda_finger_joint2": 0.0}},
+    "fr3": {"robot.urdf": "fr3", "robot.ee_frame": "fr3_hand",
+            "robot.ee_links": ["fr3_hand", "fr3_leftfinger", "fr3_rightfinger"],
+            "robot.locked_joints": {"fr3_finger_joint1": 0.0, "fr3_finger_joint2": 0.0}},
+}
 
 
 @dataclass(frozen=True)
@@ -324,6 +398,7 @@ class CalibrationConfig:
     sim: SimConfig = field(default_factory=SimConfig)
     contact: ContactConfig = field(default_factory=ContactConfig)
     mujoco: MujocoConfig = field(default_factory=MujocoConfig)
+    franka: FrankaConfig = field(default_factory=FrankaConfig)
     max_actions: int = 60
     initial_error_trans: float = 0.15  # half-width of U(+-e) per axis (paper: 15 cm)
     initial_error_rot: float = 0.15  # (paper: 0.15 rad)
@@ -339,9 +414,10 @@ class CalibrationConfig:
                    f"a number from 0 to {most:.4g} ({'m' if n.endswith('trans') else 'rad'})")
         _check(self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda"), "device",
                self.device, "'auto', 'cpu', 'cuda' or 'cuda:N'")
-        _check(self.contact.off_threshold < self.mujoco.press_force < self.contact.force_limit, "mujoco.press_force",
+        off = self.contact.thresholds()[1]
+        _check(off < self.mujoco.press_force < self.contact.force_limit, "mujoco.press_force",
                self.mujoco.press_force,
-               f"between contact.off_threshold ({self.contact.off_threshold}) and contact.force_limit "
+               f"between the {self.contact.source} source's off threshold ({off}) and contact.force_limit "
                f"({self.contact.force_limit}) N, or sliding would lose contact or abort")
         _check(self.mujoco.press_force < self.mujoco.slide_stop_force < self.contact.force_limit,
                "mujoco.slide_stop_force", self.mujoco.slide_stop_force,

@@ -3,11 +3,21 @@ force/torque sensor at a fixed rate -- decide when the hand touches, and turn on
 observation Z_t = {(q_j, c_j)}: the touch, then samples at fixed distances of the hand's travel
 along the slide, in contact or not.
 
-The sensor reads the hand's weight plus what the world does to it, plus a bias that drifts. The
-weight is removed with the known payload and the hand's orientation from forward kinematics,
-the bias by averaging free-space samples at the start of each action ("tare"). What remains is
-low-pass filtered (sliding contact chatters), compared with a threshold with hysteresis, and the
-state only changes once the new one has persisted (debouncing)."""
+Two sources of the external force (`contact.source`):
+- "wrench", a wrist force/torque sensor: it reads the hand's weight plus what the world does to
+  it, plus a bias that drifts. The weight is removed with the known payload and the hand's
+  orientation from forward kinematics.
+- "joint_torque", the measured joint torques (a Franka has no wrist sensor): a generalized-
+  momentum observer (De Luca's, as the Franka's own estimate) turns tau_J and the arm's model
+  (pinocchio, the URDF with the hand's inertia) into the external joint torques without
+  differentiating dq: r = K_O (M(q) dq - int(tau_J + C^T dq - g + r) dt - p_0), a first-order
+  filter of tau_ext with time constant 1/K_O, inertia and Coriolis accounted for. r is J^T of
+  the wrench the world exerts on the hand; the damped least squares through the ee frame's
+  Jacobian gives it.
+Either way, the bias is removed by averaging free-space samples at the start of each action
+("tare"). What remains is low-pass filtered (sliding contact chatters), compared with a
+threshold with hysteresis (per source: `ContactConfig.thresholds`), and the state only changes
+once the new one has persisted (debouncing)."""
 
 from __future__ import annotations
 
@@ -23,6 +33,11 @@ __all__ = ["PHASES", "ContactDetector", "ContactStream"]
 # collision), "approach" (the touch, or a miss) and "slide".
 PHASES = ("idle", "tare", "transit", "approach", "slide", "retract")
 
+# the momentum observer of the joint-torque source: K_O (1/s), and the longest gap between two
+# samples (s) it integrates over; after a longer one it starts again from rest
+_OBSERVER_GAIN = 100.0
+_OBSERVER_GAP = 0.05
+
 
 class ContactDetector:
     """One instance per driver (or contact service). Per action: `begin`, then `set_phase` and
@@ -33,6 +48,13 @@ class ContactDetector:
         self.mass = robot.payload_mass if config.payload_mass < 0 else config.payload_mass
         self.com_ee = np.asarray(config.payload_com_ee if config.payload_com_ee else robot.payload_com_ee, dtype=float)
         self.g_base = np.asarray(config.gravity_base, dtype=np.float64)
+        self.on, self.off, self.transit = config.thresholds()
+        self._dynamics = None
+        if config.source == "joint_torque":
+            robot.model.gravity.linear = self.g_base
+            self._dynamics = robot.model.createData()
+            self._observer: tuple[float, np.ndarray, np.ndarray] | None = None  # (stamp, p_0 + integral, r)
+            self.mass = 0.0  # the model's gravity torques hold the hand's weight
         self.bias = np.zeros(6)  # kept across actions until the next tare
         self.force = 0.0  # filtered external force magnitude (N)
         self.max_force = 0.0  # over this detector's life, tares excluded
@@ -70,10 +92,34 @@ class ContactDetector:
         self._last_tip, self._travel_base = None, 0.0
         self._next_event = self.spacing
 
+    def _torque_reading(self, s: RobotState) -> np.ndarray:
+        """(6,) the wrench (ee frame, at its origin) the hand exerts on the world, from the joint
+        torques: -(J J^T + eps)^-1 J r, r the momentum observer's external joint torques."""
+        import pinocchio as pin
+
+        model, data = self.robot.model, self._dynamics
+        q, dq = np.asarray(s.q, dtype=np.float64), np.asarray(s.dq, dtype=np.float64)
+        pin.crba(model, data, q)
+        M = np.triu(data.M) + np.triu(data.M, 1).T
+        C = pin.computeCoriolisMatrix(model, data, q, dq)
+        g = pin.computeGeneralizedGravity(model, data, q)
+        p = M @ dq
+        if self._observer is None or not 0.0 < s.stamp - self._observer[0] <= _OBSERVER_GAP:
+            acc, r = p.copy(), np.zeros_like(p)  # (re)start from rest: the stream had a gap
+        else:
+            stamp, acc, r = self._observer
+            acc = acc + (np.asarray(s.tau, dtype=np.float64) + C.T @ dq - g + r) * (s.stamp - stamp)
+            r = _OBSERVER_GAIN * (p - acc)
+        self._observer = (s.stamp, acc, r)
+        J = pin.computeFrameJacobian(model, data, q, self.robot.ee_frame_id, pin.ReferenceFrame.LOCAL)
+        return -np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), J @ r)
+
     def external_wrench(self, s: RobotState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """((6,) unfiltered external wrench on the hand in the ee frame, R_base_ee, p_base_ee):
         the reading minus the payload's weight at the current orientation minus the bias."""
         R, p = self.robot.fk_rotation_translation(s.q)
+        if self._dynamics is not None:
+            return self._torque_reading(s) - self.bias, R, p
         f = self.mass * (R.T @ self.g_base)
         c = self.com_ee
         weight = np.array([f[0], f[1], f[2], c[1] * f[2] - c[2] * f[1], c[2] * f[0] - c[0] * f[2],
@@ -92,12 +138,12 @@ class ContactDetector:
         self.force = float(np.linalg.norm(self._filtered[:3]))
         if self.phase != "tare":
             self.max_force = max(self.max_force, self.force)
-        on, off = cfg.on_threshold, cfg.off_threshold
+        on, off = self.on, self.off
         decide = self.force
         if self.phase == "transit":
             # a collision on the way: the unfiltered force decides (with the debouncing), or the
             # low-pass lets a pushing contact grow for 30 ms before it is seen
-            on, off = cfg.transit_threshold, cfg.transit_threshold * off / on
+            on, off = self.transit, self.transit * off / on
             decide = float(np.linalg.norm(w[:3]))
         active = self.phase not in ("tare", "idle")  # no contacts while standing still to tare
         raw = active and decide > (off if self.in_contact else on)

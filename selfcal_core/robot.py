@@ -15,7 +15,7 @@ import trimesh
 from .cloud import EndEffectorCloud
 from .config import RobotConfig
 
-__all__ = ["EndEffectorCloud", "RobotModel", "default_panda_urdf", "sample_even_points", "tip_point"]
+__all__ = ["EndEffectorCloud", "RobotModel", "default_panda_urdf", "fr3_urdf", "sample_even_points", "tip_point"]
 
 
 def _example_robot_data_share() -> str:
@@ -34,6 +34,12 @@ def default_panda_urdf() -> tuple[str, str]:
     """(urdf path, package dir) of the Franka Panda shipped by example-robot-data."""
     share = _example_robot_data_share()
     return os.path.join(share, "example-robot-data", "robots", "panda_description", "urdf", "panda.urdf"), share
+
+
+def fr3_urdf() -> str:
+    """The built-in Franka FR3 (selfcal_core/assets/fr3: franka_description's, via franky-sim;
+    its meshes resolve as package://fr3/)."""
+    return os.path.join(os.path.dirname(__file__), "assets", "fr3", "fr3.urdf")
 
 
 def sample_even_points(mesh: trimesh.Trimesh, count: int, seed: int = 0, oversample: int = 40) -> np.ndarray:
@@ -82,7 +88,9 @@ class RobotModel:
     def load(config: RobotConfig) -> "RobotModel":
         import pinocchio as pin
 
-        if config.urdf:
+        if config.urdf == "fr3":
+            urdf, package_dirs = fr3_urdf(), [os.path.dirname(os.path.dirname(fr3_urdf())), *config.package_dirs]
+        elif config.urdf:
             urdf, package_dirs = config.urdf, list(config.package_dirs)
             if not os.path.isfile(urdf):
                 raise FileNotFoundError(f"robot.urdf: no such file {urdf!r}")

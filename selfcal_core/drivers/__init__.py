@@ -43,7 +43,8 @@ class TouchDriver(Protocol):
 class DriverContext:
     """What a driver is built from. T_world_base_true: (7,) where a simulated arm's base is (a
     real arm has none). on_sample(state, phase): every raw sample, for a driver that streams
-    them. should_stop(): true once the action under way must be cut short (shutdown)."""
+    them. should_stop(): true once the action under way must be cut short (shutdown). robot_ip:
+    a real arm's address."""
 
     robot: RobotModel
     env: Environment
@@ -53,6 +54,7 @@ class DriverContext:
     on_sample: Callable[[RobotState, str], None] | None = None
     should_stop: Callable[[], bool] | None = None
     render_dir: str | None = None
+    robot_ip: str | None = None
 
 
 @dataclass(frozen=True)
@@ -77,6 +79,8 @@ DRIVERS = {d.name: d for d in (
                "the exact kinematic touch simulator (no physics)"),
     DriverInfo("mujoco", "selfcal_core.drivers.mujoco:make", True, True,
                "MuJoCo physics: impedance control, wrist force/torque sensor, contact detector"),
+    DriverInfo("franka", "selfcal_core.drivers.franka:make", True, False,
+               "a Franka FR3 or Panda through franky (--robot-ip; contact from its joint torques)"),
 )}
 
 

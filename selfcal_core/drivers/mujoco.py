@@ -35,7 +35,7 @@ from ..config import ContactConfig, MujocoConfig, SdfConfig
 from ..environment import Environment, collision_parts
 from ..robot import RobotModel
 from ..types import RobotState
-from .skill import TouchSlideSkill
+from .skill import TorqueImpedance, TouchSlideSkill
 
 __all__ = ["MujocoArm", "MujocoTouchDriver", "build_scene", "make"]
 
@@ -144,8 +144,8 @@ def build_scene(robot: RobotModel, env: Environment, T_world_base: np.ndarray, c
 
 
 class MujocoArm:
-    """The simulated Panda as an `ArmBackend`: joint torques in, one 1 ms MuJoCo step, the noisy
-    raw sample out. Its collision reflex fires on force on the arm's links other than the hand
+    """The simulated arm as an `ArmBackend`: the impedance law's joint torques (`TorqueImpedance`),
+    one 1 ms MuJoCo step, the noisy raw sample out. Its collision reflex fires on force on the arm's links other than the hand
     (`mujoco.arm_collision_force`); it keeps the true peak contact force of each action and of
     the run (ground truth, for the statistics only)."""
 
@@ -174,6 +174,8 @@ class MujocoArm:
         self.rng = np.random.default_rng(seed)
         # a constant sensor offset, as real F/T sensors have: the tare must remove it
         self._sensor_offset = np.concatenate([self.rng.normal(scale=1.0, size=3), self.rng.normal(scale=0.05, size=3)])
+        # and on the joint torque sensors, from a stream of its own: the other noise stays as it was
+        self._torque_offset = np.random.default_rng((seed, 1)).normal(scale=config.torque_bias, size=len(self._act))
         self.render_dir = render_dir
         self._renderer = None
         self.max_true_force_n = 0.0  # over the run
@@ -182,6 +184,7 @@ class MujocoArm:
         self._jacp = np.zeros((3, m.nv))
         self._jacr = np.zeros((3, m.nv))
         self._contact_force = np.zeros(6)
+        self.law = TorqueImpedance(config, robot.nq)
         self.data.qpos[self._qadr] = robot.q_neutral
         mujoco.mj_forward(m, self.data)
 
@@ -194,14 +197,23 @@ class MujocoArm:
     def tip(self) -> tuple[np.ndarray, np.ndarray]:
         return self.data.site_xpos[self._site], self.data.site_xmat[self._site].reshape(3, 3)
 
-    def jacobian(self) -> np.ndarray:
+    def _jacobian(self) -> np.ndarray:
         import mujoco
 
         mujoco.mj_jacSite(self.model, self.data, self._jacp, self._jacr, self._site)
         return np.concatenate([self._jacp[:, self._dadr], self._jacr[:, self._dadr]])
 
-    def bias(self) -> np.ndarray:
+    def _bias(self) -> np.ndarray:
         return self.data.qfrc_bias[self._dadr]
+
+    def track_joints(self, q_target: np.ndarray) -> RobotState:
+        return self._step(self.law.joints(self.q(), self.dq(), q_target, self._bias()))
+
+    def track_cartesian(self, p_tip, R_tip, q_posture, force) -> RobotState:
+        p, R = self.tip()
+        tau = self.law.cartesian(self._jacobian(), self.q(), self.dq(), p, R, p_tip, R_tip, q_posture, force,
+                                 self._bias())
+        return self._step(tau)
 
     def to_control(self, T_base_ee: np.ndarray, lead_ee: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         T_world_ee = se3.compose(self.T_world_base, T_base_ee)
@@ -214,7 +226,7 @@ class MujocoArm:
     def begin_action(self) -> None:
         self.action_true_force_n = 0.0
 
-    def step(self, tau: np.ndarray) -> RobotState:
+    def _step(self, tau: np.ndarray) -> RobotState:
         import mujoco
 
         d = self.data
@@ -259,8 +271,14 @@ class MujocoArm:
         wrench += np.concatenate([self.rng.normal(scale=cfg.wrench_noise_force, size=3),
                                   self.rng.normal(scale=cfg.wrench_noise_torque, size=3)])
         q = d.qpos[self._qadr] + self.rng.normal(scale=cfg.encoder_noise, size=len(self._qadr))
-        tau = d.actuator_force[self._act] + self.rng.normal(scale=cfg.torque_noise, size=len(self._act))
+        # link-side torque sensors, as a Franka's: behind the gear, so the rotor's inertia and the
+        # joint's damping (MuJoCo's armature and damping) are not in what they measure
+        link = d.actuator_force[self._act] - cfg.joint_armature * d.qacc[self._dadr] - cfg.joint_damping * d.qvel[self._dadr]
+        tau = link + self._torque_offset + self.rng.normal(scale=cfg.torque_noise, size=len(self._act))
         return RobotState(float(d.time), q, d.qvel[self._dadr].copy(), tau, wrench)
+
+    def close(self) -> None:
+        """Nothing to release: the model lives in this process."""
 
     def render(self, name: str) -> None:
         if not self.render_dir:

@@ -5,9 +5,12 @@ force, the retract and the way home; the force, collision and time limits abort 
 the retract always brings the arm home. The contact detector runs on every raw sample, so the
 skill returns the action's ContactEvents as a contact service would make them from the stream.
 
-The backend is the arm: its state, one control period of joint torques, its own collision
-reflex. Poses reach it in its control frame (`to_control`): a simulator's world frame, a real
-arm's base frame; the skill only moves along lines and normals in that frame."""
+The backend is the arm: its state, one control period of tracking a joint or a Cartesian target,
+its own collision reflex. A torque-controlled simulator closes the impedance law here in Python
+(`TorqueImpedance`, one MuJoCo step a period); a real arm streams the targets to the impedance
+controllers of its own realtime loop (franky's trackers on a Franka). Poses reach it in its
+control frame (`to_control`): a simulator's world frame, a real arm's base frame; the skill only
+moves along lines and normals in that frame."""
 
 from __future__ import annotations
 
@@ -23,7 +26,7 @@ from ..contact import ContactDetector
 from ..robot import RobotModel
 from ..types import TRANSIT_BACKOFF, ContactEvents, Outcome, RobotState, SlideCommand
 
-__all__ = ["ActionLog", "ArmBackend", "TouchSlideSkill"]
+__all__ = ["ActionLog", "ArmBackend", "TorqueImpedance", "TouchSlideSkill"]
 
 log = logging.getLogger(__name__)
 
@@ -34,8 +37,8 @@ _STOP_HOLD = 0.1  # s the arm holds still after a collision before it backs out
 
 
 class ArmBackend(Protocol):
-    """One arm under torque control at a fixed period. Positions and rotations are of the tip in
-    the backend's control frame; joint quantities (nq,) in rad, rad/s, N m."""
+    """One arm under impedance control at a fixed period. Positions and rotations are of the tip
+    in the backend's control frame; joint quantities (nq,) in rad, rad/s, N m."""
 
     timestep: float  # s, one control period
 
@@ -46,17 +49,17 @@ class ArmBackend(Protocol):
     def tip(self) -> tuple[np.ndarray, np.ndarray]:
         """(position (3,) m, rotation matrix (3, 3)) of the tip."""
 
-    def jacobian(self) -> np.ndarray:
-        """(6, nq) of the tip: linear rows, then angular."""
+    def track_joints(self, q_target: np.ndarray) -> RobotState:
+        """One period of joint impedance towards q_target (gains: `mujoco.joint_stiffness`); the
+        measured sample after it."""
 
-    def bias(self) -> np.ndarray:
-        """(nq,) gravity, Coriolis and centrifugal torques to add to a command."""
-
-    def step(self, tau: np.ndarray) -> RobotState:
-        """Apply joint torques for one period; the measured sample after it."""
+    def track_cartesian(self, p_tip: np.ndarray, R_tip: np.ndarray, q_posture: np.ndarray,
+                        force: np.ndarray | None) -> RobotState:
+        """One period of Cartesian impedance of the tip towards (p_tip, R_tip) with q_posture in
+        the nullspace, plus a feed-forward force (3,) N at the tip; the sample after it."""
 
     def collision(self) -> str | None:
-        """Why the arm's own collision reflex fires after the last step, or None."""
+        """Why the arm's own collision reflex fires after the last period, or None."""
 
     def to_control(self, T_base_ee: np.ndarray, lead_ee: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(position of the hand point lead_ee, rotation) in the control frame for a hand pose
@@ -70,6 +73,46 @@ class ArmBackend(Protocol):
 
     def render(self, name: str) -> None:
         """Keep a picture of the arm now, where the backend can."""
+
+    def close(self) -> None:
+        """Release the arm (a connection, a controller)."""
+
+
+class TorqueImpedance:
+    """The impedance laws as joint torques, for a backend that is torque-controlled at the
+    skill's period: Cartesian impedance of the tip with a nullspace posture, and joint
+    impedance; `bias` (gravity, Coriolis) is the backend's, added to both. Gains from `config`."""
+
+    def __init__(self, config: MujocoConfig, nq: int):
+        Kt, Kr, z = config.stiffness_trans, config.stiffness_rot, config.damping_ratio
+        self._K = np.array([Kt] * 3 + [Kr] * 3)
+        # critical damping for ~2 kg at the hand and ~0.05 kg m^2 about it
+        self._D = 2.0 * z * np.sqrt(self._K * np.array([2.0] * 3 + [0.05] * 3))
+        self._kn = config.nullspace_stiffness
+        self._eps6, self._eye_q = 1e-4 * np.eye(6), np.eye(nq)
+        kq = np.array(config.joint_stiffness, dtype=np.float64)
+        if len(kq) != nq:
+            raise ValueError(f"mujoco.joint_stiffness has {len(kq)} values, the arm has {nq} joints")
+        self._Kq, self._Dq = kq, 2.0 * np.sqrt(kq * 0.3)  # ~0.3 kg m^2 reflected inertia per joint
+
+    def cartesian(self, J: np.ndarray, q: np.ndarray, dq: np.ndarray, p: np.ndarray, R: np.ndarray,
+                  p_tip: np.ndarray, R_tip: np.ndarray, q_posture: np.ndarray, force: np.ndarray | None,
+                  bias: np.ndarray) -> np.ndarray:
+        """Joint torques (nq,) for the tip at (p, R) with Jacobian J (6, nq), linear rows first."""
+        # orientation error 0.5 sum_i r_i x rd_i = 0.5 vee(Rd R^T - R Rd^T) (np.cross is slow here)
+        S = R_tip @ R.T
+        e_rot = 0.5 * np.array([S[2, 1] - S[1, 2], S[0, 2] - S[2, 0], S[1, 0] - S[0, 1]])
+        e = np.concatenate([p_tip - p, e_rot])
+        F = self._K * e - self._D * (J @ dq)
+        if force is not None:
+            F[:3] += force
+        # nullspace projector I - J^T (J J^T + eps)^-1 J (damped pseudo-inverse)
+        null = self._eye_q - J.T @ np.linalg.solve(J @ J.T + self._eps6, J)
+        tau = J.T @ F + null @ (self._kn * (q_posture - q) - 2.0 * np.sqrt(self._kn) * dq)
+        return tau + bias
+
+    def joints(self, q: np.ndarray, dq: np.ndarray, q_target: np.ndarray, bias: np.ndarray) -> np.ndarray:
+        return self._Kq * (q_target - q) - self._Dq * dq + bias
 
 
 @dataclass
@@ -99,47 +142,21 @@ class TouchSlideSkill:
         self.robot_time_s = 0.0
         self.last = ActionLog()
         self._passed = 0  # the last point of the joint path being tracked that the arm has passed
-        Kt, Kr, z = config.stiffness_trans, config.stiffness_rot, config.damping_ratio
-        self._K = np.array([Kt] * 3 + [Kr] * 3)
-        # critical damping for ~2 kg at the hand and ~0.05 kg m^2 about it
-        self._D = 2.0 * z * np.sqrt(self._K * np.array([2.0] * 3 + [0.05] * 3))
-        nq = robot.nq
-        self._eps6, self._eye_q = 1e-4 * np.eye(6), np.eye(nq)
-        kq = np.array(config.joint_stiffness, dtype=np.float64)
-        if len(kq) != nq:
-            raise ValueError(f"mujoco.joint_stiffness has {len(kq)} values, the arm has {nq} joints")
-        self._Kq, self._Dq = kq, 2.0 * np.sqrt(kq * 0.3)  # ~0.3 kg m^2 reflected inertia per joint
         self._hold(0.3, "tare")  # settle under the controller; the sensor's offset is tared
         self._hold(0.01, "idle")
 
     # --- the controller -------------------------------------------------------------------
     def _step(self, p_tip: np.ndarray, R_tip: np.ndarray, q_posture: np.ndarray, phase: str,
               force: np.ndarray | None = None) -> bool:
-        """One control period: impedance towards (p_tip, R_tip), optional feed-forward force at
-        the tip (control frame, N), posture in the nullspace; then the raw sample goes to the
-        detector. Returns the detected contact state."""
-        arm, cfg = self.arm, self.config
-        J = arm.jacobian()
-        dq = arm.dq()
-        q = arm.q()
-        p, R = arm.tip()
-        # orientation error 0.5 sum_i r_i x rd_i = 0.5 vee(Rd R^T - R Rd^T) (np.cross is slow here)
-        S = R_tip @ R.T
-        e_rot = 0.5 * np.array([S[2, 1] - S[1, 2], S[0, 2] - S[2, 0], S[1, 0] - S[0, 1]])
-        e = np.concatenate([p_tip - p, e_rot])
-        F = self._K * e - self._D * (J @ dq)
-        if force is not None:
-            F[:3] += force
-        # nullspace projector I - J^T (J J^T + eps)^-1 J (damped pseudo-inverse)
-        null = self._eye_q - J.T @ np.linalg.solve(J @ J.T + self._eps6, J)
-        tau = J.T @ F + null @ (cfg.nullspace_stiffness * (q_posture - q) - 2.0 * np.sqrt(cfg.nullspace_stiffness) * dq)
-        return self._advance(tau + arm.bias(), phase)
+        """One control period of Cartesian impedance towards (p_tip, R_tip), optional
+        feed-forward force at the tip (control frame, N), posture in the nullspace; then the raw
+        sample goes to the detector. Returns the detected contact state."""
+        return self._advance(self.arm.track_cartesian(p_tip, R_tip, q_posture, force), phase)
 
-    def _advance(self, tau: np.ndarray, phase: str) -> bool:
-        """Apply joint torques for one period; the sample goes to the detector, whose contact
-        state is returned; the force and time limits abort the action."""
+    def _advance(self, state: RobotState, phase: str) -> bool:
+        """The sample of one control period goes to the detector, whose contact state is
+        returned; the force and time limits abort the action."""
         cfg = self.config
-        state = self.arm.step(tau)
         self.last.robot_time_s += self.arm.timestep
         if self.on_sample is not None:
             self.on_sample(state, phase)
@@ -160,9 +177,7 @@ class TouchSlideSkill:
 
     def _step_joints(self, q_target: np.ndarray, phase: str) -> bool:
         """One control period of joint impedance (free-space moves)."""
-        arm = self.arm
-        tau = self._Kq * (q_target - arm.q()) - self._Dq * arm.dq() + arm.bias()
-        return self._advance(tau, phase)
+        return self._advance(self.arm.track_joints(q_target), phase)
 
     def stats(self) -> dict:
         """Run statistics for result.json: the largest external force the detector measured
@@ -170,7 +185,7 @@ class TouchSlideSkill:
         return {"max_contact_force_n": self.detector.max_force, "sim_time_s": self.robot_time_s}
 
     def close(self) -> None:
-        """Nothing to release here; a backend that holds a connection overrides it."""
+        self.arm.close()
 
     # --- motions ----------------------------------------------------------------------------
     def _tip(self) -> np.ndarray:

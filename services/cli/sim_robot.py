@@ -1,0 +1,54 @@
+"""`selfcal sim-robot`: a simulated Franka FR3 on 127.0.0.1 for `--driver franka --robot-ip
+127.0.0.1` (franky-sim with the object in its scene; services/sim_robot.py)."""
+
+from __future__ import annotations
+
+import signal
+import threading
+
+from ..wire.runspec import UsageError
+
+__all__ = ["add_parser", "run"]
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("sim-robot", help="a simulated Franka FR3 (franky-sim) on 127.0.0.1 with the object in its "
+                                         "scene, for --driver franka --robot-ip 127.0.0.1")
+    p.add_argument("--object", default="table", help="built-in object or a mesh file (m)")
+    p.add_argument("--true-pose", nargs=6, metavar=("X", "Y", "Z", "ROLL", "PITCH", "YAW"), type=float,
+                   help="T_world_base of the simulated robot (m, rad); default: the object's placement")
+    p.add_argument("--truth", metavar="FILE", help="keep the true peak contact force (JSON) in FILE")
+    p.add_argument("--fault", choices=["reflex"], help="start in a reflex with an error (to test the driver's refusal)")
+
+
+def run(args) -> int:
+    import numpy as np
+
+    from selfcal_core import se3
+    from selfcal_core.config import SdfConfig
+    from selfcal_core.environment import load_environment
+    from selfcal_core.objects import BUILTIN_OBJECTS
+
+    from ..sim_robot import SimRobot
+
+    if args.true_pose is not None:
+        if not np.all(np.isfinite(args.true_pose)):
+            raise UsageError(f"--true-pose {args.true_pose}: expected 6 finite numbers")
+        T_true = se3.pose_from_xyz_rpy(np.asarray(args.true_pose, dtype=np.float64))
+    elif args.object in BUILTIN_OBJECTS:
+        T_true = BUILTIN_OBJECTS[args.object].default_T_world_base
+    else:
+        raise UsageError(f"--object {args.object}: a mesh file needs --true-pose (where the robot's base is)")
+    env = load_environment([(args.object, se3.IDENTITY)])
+    try:
+        sim = SimRobot(env, T_true, SdfConfig(), truth_path=args.truth, fault=args.fault)
+    except OSError as exc:  # the protocol's ports taken: another simulator or robot server runs here
+        raise UsageError(f"cannot serve the simulated robot on 127.0.0.1: {exc}") from None
+    stopped = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stopped.set())
+    print(f"selfcal sim-robot: an FR3 at T_world_base {np.round(se3.xyz_rpy_from_pose(T_true), 4).tolist()} beside "
+          f"{env.name}; connect with --driver franka --robot fr3 --robot-ip 127.0.0.1", flush=True)
+    sim.serve(stopped.is_set)
+    print(f"selfcal sim-robot: stopped; true peak contact force {sim.max_true_force_n:.1f} N", flush=True)
+    return 0

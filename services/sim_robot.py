@@ -1,0 +1,147 @@
+"""`selfcal sim-robot`: franky-sim (a Franka FR3 that speaks the libfranka network protocol, with
+MuJoCo behind it) on 127.0.0.1, with the environment's convex parts in its scene, so that the
+real Franka driver runs end to end without hardware.
+
+franky-sim's robot stands at its world origin and takes a position only, so the environment is
+placed at T_base_world, the inverse of the true base pose, and its floor with it. The fingers
+start closed, as the estimator's hand model has them. The simulator keeps the ground truth the
+driver must not see: the true peak contact force between the robot and the environment, written
+to `truth_path` (JSON) whenever it grows, for tests and benchmarks to hold the driver to the
+force limit. `fault="reflex"` makes the robot report a reflex with an error from the start, as
+a real robot does after a collision, to exercise the driver's refusal."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import xml.etree.ElementTree as ET
+
+import numpy as np
+
+from selfcal_core import se3
+from selfcal_core.config import SdfConfig
+from selfcal_core.environment import Environment, collision_parts
+
+__all__ = ["FAULTS", "SimRobot"]
+
+log = logging.getLogger(__name__)
+
+FAULTS = ("reflex",)
+
+
+def _fmt(values) -> str:
+    return " ".join(f"{v:.9g}" for v in np.ravel(values))
+
+
+class SimRobot:
+    """The simulator and its protocol server; `serve(stop)` runs it at real time until stop()."""
+
+    def __init__(self, env: Environment, T_world_base: np.ndarray, sdf_config: SdfConfig, hostname: str = "127.0.0.1",
+                 truth_path: str | None = None, fault: str | None = None):
+        try:
+            import franky_sim
+            from franky_sim.mujoco_simulator import MujocoSimulator
+        except ImportError:
+            raise RuntimeError("selfcal sim-robot needs franky-sim: pip install 'selfcal[sim-robot]'") from None
+        if fault is not None and fault not in FAULTS:
+            raise ValueError(f"fault {fault!r}: expected one of {', '.join(FAULTS)}")
+        self._franky_sim, self.hostname, self.truth_path, self.fault = franky_sim, hostname, truth_path, fault
+        self.sim = MujocoSimulator()
+        self.sim.init()
+        T_base_world = se3.inverse(np.asarray(T_world_base, dtype=np.float64))
+        scene, world = self.sim.scene, self.sim.worldbody
+        asset = scene.find("asset")
+        body = ET.SubElement(world, "body", name="environment", pos=_fmt(T_base_world[:3]),
+                             quat=_fmt([T_base_world[6], *T_base_world[3:6]]))
+        for i, part in enumerate(collision_parts(env, sdf_config)):
+            ET.SubElement(asset, "mesh", name=f"env_part{i}", vertex=_fmt(part.vertices), face=_fmt(part.faces))
+            ET.SubElement(body, "geom", name=f"env_part{i}", type="mesh", mesh=f"env_part{i}", rgba="0.6 0.45 0.3 1",
+                          friction="0.3 0.005 0.0001")
+        for geom in world.findall("geom"):
+            if geom.get("name") == "ground":  # the floor is the world's z = 0, not the base's
+                geom.set("pos", _fmt(T_base_world[:3]))
+                geom.set("quat", _fmt([T_base_world[6], *T_base_world[3:6]]))
+        self.robot = self.sim.add_robot(initial_hand_width=0.0)
+        self._link_side_torques()
+        self.max_true_force_n = 0.0
+        self._written = -1.0
+        self.sim.register_post_step_callback(self._truth)
+        if fault == "reflex":
+            self._fault_state()
+        self.server = franky_sim.SimulationServer(self.sim, hostname_candidates=[hostname])
+        self.server.init()
+        m = self.sim.model
+        self._env_geoms = {m.geom(f"env_part{i}").id for i in range(len(body.findall("geom")))}
+        self._write_truth()
+
+    def _link_side_torques(self) -> None:
+        """tau_J as a Franka's link-side torque sensors measure it: franky-sim reports the applied
+        motor torques, with the joints' friction, damping and rotor inertia (MuJoCo's frictionloss,
+        damping, armature) in them, which a real arm's sensors, behind the gears, do not see."""
+        import mujoco
+        from franky_sim.base_simulator import InnerRobotState
+
+        robot, plain = self.robot, self.robot._get_state
+
+        def measured():
+            s = plain()
+            m, d = self.sim.model, self.sim.data
+            if d is None:
+                return s
+            dofs = robot._dof_addrs
+            friction = np.zeros(m.nv)
+            rows = np.nonzero(d.efc_type[:d.nefc] == mujoco.mjtConstraint.mjCNSTR_FRICTION_DOF)[0]
+            np.add.at(friction, d.efc_id[rows], d.efc_force[rows])
+            tau = (np.asarray(s.tau_j) + d.qfrc_passive[dofs] + friction[dofs]
+                   - m.dof_armature[dofs] * d.qacc[dofs])
+            return InnerRobotState(s.q, s.dq, tuple(float(t) for t in tau))
+
+        robot._get_state = measured
+
+    def _fault_state(self) -> None:
+        """The robot's state reports a reflex and a collision error, as after a real collision."""
+        from franky_sim.franka_robot_protocol import RobotMode
+        from franky_sim.franka_robot_server import FrankaRobotServer
+
+        plain = FrankaRobotServer.robot_state.fget
+        errors = (True,) + (False,) * 40  # the first error flag: a joint position limit violation
+
+        def faulted(server):
+            return plain(server).replace(robot_mode=RobotMode.kReflex, current_errors=errors, last_motion_errors=errors)
+
+        FrankaRobotServer.robot_state = property(faulted)
+
+    def _truth(self, sim) -> None:
+        import mujoco
+
+        m, d = sim.model, sim.data
+        total, f6 = 0.0, np.zeros(6)
+        for i in range(d.ncon):
+            c = d.contact[i]
+            if (c.geom1 in self._env_geoms) != (c.geom2 in self._env_geoms):
+                mujoco.mj_contactForce(m, d, i, f6)
+                total += float(np.linalg.norm(f6[:3]))
+        if total > self.max_true_force_n:
+            self.max_true_force_n = total
+            if total > self._written + 0.5:
+                self._write_truth()
+
+    def _write_truth(self) -> None:
+        self._written = self.max_true_force_n
+        if not self.truth_path:
+            return
+        tmp = self.truth_path + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump({"max_true_contact_force_n": self.max_true_force_n}, f)
+        os.replace(tmp, self.truth_path)
+
+    def serve(self, stop=lambda: False) -> None:
+        """Run the 1 kHz loop at real time until stop() is true."""
+        try:
+            while not stop():
+                self.server.run_once(True)
+        finally:
+            self._write_truth()
+            self.server.cleanup()
+            self.sim.cleanup()
