@@ -251,7 +251,7 @@ class ContactConfig:
     # the joint-torque source's thresholds, in place of the three above: its estimate carries the
     # model's errors, the torque sensors' offsets and, while moving, the arm's own inertia
     torque_on_threshold: float = 4.0  # N
-    torque_off_threshold: float = 2.0  # N
+    torque_off_threshold: float = 1.0  # N
     torque_transit_threshold: float = 15.0  # N
 
     def __post_init__(self):

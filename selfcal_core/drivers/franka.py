@@ -29,15 +29,16 @@ from ..robot import RobotModel
 from ..types import RobotState
 from .skill import TouchSlideSkill
 
-__all__ = ["FrankaArm", "FrankaError", "FrankaTouchDriver", "make"]
+__all__ = ["FrankaArm", "FrankaError", "FrankaTouchDriver", "check_config", "make"]
 
 log = logging.getLogger(__name__)
 
 _BAD_MODES = ("Reflex", "UserStopped", "AutomaticErrorRecovery", "Guiding", "Other")
 
 
-class FrankaError(RuntimeError):
-    """The Franka cannot be used now; the message says why and what to do."""
+class FrankaError(ValueError):
+    """The Franka cannot or must not be used now; the message says why and what to do (a
+    ValueError: the command line prints it as one line and exits 2, as for any refused input)."""
 
 
 def _errors(robot) -> str:
@@ -233,18 +234,22 @@ class FrankaTouchDriver(TouchSlideSkill):
     home) and the check of the kinematic model there."""
 
     def __init__(self, arm: FrankaArm, robot: RobotModel, config: CalibrationConfig, on_sample=None, should_stop=None):
-        m, fc = config.mujoco, config.franka
-        fast = {n: getattr(m, n) for n in ("transit_speed", "near_speed", "approach_speed", "slide_speed")
-                if getattr(m, n) > fc.max_speed}
-        if fast:
-            raise FrankaError(f"skill speeds over franka.max_speed ({fc.max_speed} m/s): "
-                              + ", ".join(f"mujoco.{k} = {v}" for k, v in fast.items()))
-        if config.contact.source != "joint_torque":
-            raise FrankaError(f"contact.source = {config.contact.source!r}: a Franka has no wrist sensor; use "
-                              f"joint_torque")
         arm.move_to(robot.q_neutral)
         arm.check_model()
-        super().__init__(arm, robot, m, config.contact, on_sample, should_stop)
+        super().__init__(arm, robot, config.mujoco, config.contact, on_sample, should_stop)
+
+
+def check_config(config: CalibrationConfig) -> None:
+    """What must hold before the driver connects: FrankaError says what does not."""
+    m, fc = config.mujoco, config.franka
+    fast = {n: getattr(m, n) for n in ("transit_speed", "near_speed", "approach_speed", "slide_speed")
+            if getattr(m, n) > fc.max_speed}
+    if fast:
+        raise FrankaError(f"skill speeds over franka.max_speed ({fc.max_speed} m/s): "
+                          + ", ".join(f"mujoco.{k} = {v}" for k, v in fast.items()))
+    if config.contact.source != "joint_torque":
+        raise FrankaError(f"contact.source = {config.contact.source!r}: a Franka has no wrist sensor; use "
+                          f"joint_torque")
 
 
 def make(ctx) -> FrankaTouchDriver:
@@ -252,6 +257,7 @@ def make(ctx) -> FrankaTouchDriver:
     c = ctx.config
     if not ctx.robot_ip:
         raise FrankaError("the Franka driver needs the robot's address: --robot-ip IP")
+    check_config(c)
     arm = FrankaArm(ctx.robot_ip, ctx.robot, c.franka, c.mujoco.joint_stiffness, c.mujoco.stiffness_trans,
                     c.mujoco.stiffness_rot, c.mujoco.nullspace_stiffness)
     try:

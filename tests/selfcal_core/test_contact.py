@@ -196,3 +196,32 @@ def test_a_collision_on_the_way_is_seen_from_the_unfiltered_force(robot):
     assert cfg.debounce_on * RATE - 2 <= onsets["transit"] <= cfg.debounce_on * RATE + 2
     # approach: the low-pass reaches the 3 N threshold after ~10 ms, plus the debounce
     assert onsets["approach"] > onsets["transit"] + 5
+
+
+def test_joint_torque_source_sees_the_external_force_and_not_the_arms_inertia(robot):
+    """The momentum observer against the rigid-body dynamics (pinocchio's RNEA, float64): an arm
+    swinging through a joint trajectory with a constant 10 N push on the hand measures the push,
+    where tau_J minus gravity alone is off by the inertial torques."""
+    import pinocchio as pin
+
+    cfg = ContactConfig(source="joint_torque")
+    det = ContactDetector(robot, cfg)
+    model, data = robot.model, robot.model.createData()
+    f_env = np.array([0.0, 6.0, 8.0])  # N, the world on the hand, ee frame
+    amp, w = 0.3, 2.0  # rad, rad/s
+    naive, readings = [], []
+    for k in range(1500):
+        t = k / RATE
+        q = robot.q_neutral + amp * np.sin(w * t) * np.ones(robot.nq)
+        dq = amp * w * np.cos(w * t) * np.ones(robot.nq)
+        ddq = -amp * w * w * np.sin(w * t) * np.ones(robot.nq)
+        J = pin.computeFrameJacobian(model, data, q, robot.ee_frame_id, pin.ReferenceFrame.LOCAL)
+        tau = pin.rnea(model, data, q, dq, ddq) - J[:3].T @ f_env  # M ddq + C dq + g = tau + J^T f
+        s = RobotState(t, q, dq, tau, np.zeros(6))
+        readings.append(det.external_wrench(s)[0][:3])
+        g = pin.computeGeneralizedGravity(model, data, q)
+        naive.append(np.linalg.lstsq(J.T, tau - g, rcond=None)[0][:3])
+    err = np.abs(np.array(readings[200:]) + f_env).max()  # the reading is what the hand exerts: -f
+    naive_err = np.abs(np.array(naive[200:]) + f_env).max()
+    assert err < 0.2, err
+    assert naive_err > 5 * err  # the inertia the observer accounts for is there to account for

@@ -1,0 +1,109 @@
+"""The Franka driver against `selfcal sim-robot` (franky-sim, the libfranka protocol on
+127.0.0.1 only, MuJoCo behind it, the table in its scene): the real driver's code path, from
+franky's network connection to the joint-torque contact source. The simulator runs at the
+robot's real time."""
+
+import contextlib
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("franky")
+pytest.importorskip("franky_sim")
+
+from selfcal_core import se3  # noqa: E402
+from selfcal_core.config import ROBOT_PRESETS, load_config  # noqa: E402
+from selfcal_core.drivers import DriverContext, make_driver  # noqa: E402
+from selfcal_core.drivers.franka import FrankaError  # noqa: E402
+from selfcal_core.environment import load_environment  # noqa: E402
+from selfcal_core.robot import RobotModel  # noqa: E402
+from selfcal_core.types import OutcomeKind, SlideCommand  # noqa: E402
+
+# the table's default placement puts the robot's base at the height of its top: z = 0 in the base
+# frame; in x it spans 0.15 to 1.35 m, in y -0.1 to 0.7 m
+TOP_Z, EDGE_Y = 0.0, -0.1
+
+
+@contextlib.contextmanager
+def sim_robot(tmp_path, *extra):
+    truth = tmp_path / "truth.json"
+    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "sim-robot", "--object", "table", "--truth",
+                             str(truth), *extra], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        line = proc.stdout.readline()
+        assert "connect with --driver franka" in line, line + proc.stdout.read()
+        yield truth
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=30)
+
+
+@pytest.fixture(scope="module")
+def fr3():
+    config = load_config(None, {**ROBOT_PRESETS["fr3"], "contact.source": "joint_torque"})
+    return config, RobotModel.load(config.robot), load_environment([("table", se3.IDENTITY)])
+
+
+def tip_of(robot, q):
+    R, p = robot.fk_rotation_translation(q)
+    return p + R @ robot.tip_ee
+
+
+def test_a_touch_on_the_table_and_a_slide_towards_its_edge(fr3, tmp_path):
+    config, robot, env = fr3
+    with sim_robot(tmp_path) as truth:
+        driver = make_driver("franka", DriverContext(robot, env, config, robot_ip="127.0.0.1"))
+        try:
+            r = np.array([0.5, EDGE_Y + 0.04, TOP_Z])
+            cmd = SlideCommand(1, r, np.array([0.0, 0.0, 1.0]), np.array([0.0, -1.0, 0.0]), robot.T_base_home[3:],
+                               0.08, 0.1, 0.08, 0.01)
+            events = driver.execute(cmd)
+            q_end = driver.arm.q().copy()
+        finally:
+            driver.close()
+        true_peak = json.loads(truth.read_text())["max_true_contact_force_n"]
+    assert events.outcome.kind == OutcomeKind.TOUCHED, events.outcome
+    tips = np.stack([tip_of(robot, q) for q in events.q])
+    assert events.contact[0] == 1 and abs(tips[0, 2] - TOP_Z) < 0.003, tips[0]
+    touching = tips[events.contact == 1]
+    assert np.all(np.abs(touching[:, 2] - TOP_Z) < 0.003), touching
+    # the slide keeps contact on the top, then reports a loss towards the edge (in franky-sim it
+    # comes 2-3 cm early: the pressing force measured there is about half the commanded one)
+    assert events.contact[-1] == 0 and events.contact[:-1].sum() >= 2, events.contact
+    assert tips[-1, 1] < tips[0, 1] - 0.01, tips
+    assert np.max(np.abs(q_end - robot.q_neutral)) < 0.02  # back home after the action
+    assert true_peak < config.contact.force_limit, true_peak
+
+
+def test_a_robot_in_a_reflex_is_refused(fr3, tmp_path):
+    config, robot, env = fr3
+    with sim_robot(tmp_path, "--fault", "reflex"):
+        with pytest.raises(FrankaError, match="in mode Reflex.*does not move a robot in an error state"):
+            make_driver("franka", DriverContext(robot, env, config, robot_ip="127.0.0.1"))
+
+
+def test_no_robot_at_the_address_is_refused(fr3):
+    config, robot, env = fr3
+    t0 = time.monotonic()
+    with pytest.raises(FrankaError, match="cannot reach the Franka's FCI at 127.0.0.1"):
+        make_driver("franka", DriverContext(robot, env, config, robot_ip="127.0.0.1"))
+    assert time.monotonic() - t0 < 30
+
+
+def test_a_wrist_sensor_source_and_fast_motions_are_refused_before_connecting(fr3):
+    config, robot, env = fr3
+    for key, value, message in (("contact.source", "wrench", "no wrist sensor"),
+                                ("mujoco.transit_speed", 0.5, "mujoco.transit_speed = 0.5")):
+        with pytest.raises(FrankaError, match=message):
+            make_driver("franka", DriverContext(robot, env, config.replace(**{key: value}), robot_ip="127.0.0.1"))
+
+
+def test_the_driver_needs_an_address(fr3):
+    config, robot, env = fr3
+    with pytest.raises(FrankaError, match="--robot-ip"):
+        make_driver("franka", DriverContext(robot, env, config))
