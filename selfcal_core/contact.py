@@ -34,9 +34,10 @@ __all__ = ["PHASES", "ContactDetector", "ContactStream"]
 PHASES = ("idle", "tare", "transit", "approach", "slide", "retract")
 
 # the momentum observer of the joint-torque source: K_O (1/s), and the longest gap between two
-# samples (s) it integrates over; after a longer one it starts again from rest
+# samples (s) it integrates over (four of the Franka driver's 5 ms periods); after a longer one it
+# starts again from rest, since the torques between are unknown
 _OBSERVER_GAIN = 100.0
-_OBSERVER_GAP = 0.05
+_OBSERVER_GAP = 0.02
 
 
 class ContactDetector:
@@ -58,6 +59,7 @@ class ContactDetector:
         self.bias = np.zeros(6)  # kept across actions until the next tare
         self.force = 0.0  # filtered external force magnitude (N)
         self.max_force = 0.0  # over this detector's life, tares excluded
+        self.last_peak = 0.0  # N, the larger of the filtered and unfiltered force of the last sample
         self.begin(0, 0.01)
 
     def begin(self, action: int, event_spacing: float) -> None:
@@ -149,7 +151,7 @@ class ContactDetector:
         raw = active and decide > (off if self.in_contact else on)
         was = self.in_contact
         # the limit acts on the unfiltered force: the low-pass would let an impact grow for ~30 ms
-        peak = max(self.force, float(np.linalg.norm(w[:3])))
+        peak = self.last_peak = max(self.force, float(np.linalg.norm(w[:3])))
         if active and peak > cfg.force_limit:
             self.peak_force = max(self.peak_force, peak)
             self.overload = True

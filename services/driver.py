@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 
 from selfcal_core.drivers import driver_info
+from selfcal_core.drivers.skill import ArmFault
 from selfcal_core.types import OutcomeKind
 
 from .wire import codec
@@ -51,7 +52,13 @@ def run(node, spec) -> int:
             return
         current.update(action=cmd.action, phase="idle", samples=0)
         node.publish("driver/status", pb.ActionStatus(action=cmd.action, state=pb.ActionStatus.ACCEPTED))
-        events = driver.execute(cmd)
+        try:
+            events = driver.execute(cmd)
+        except (ArmFault, ValueError) as exc:  # the arm stopped itself or must not go on: the run ends
+            log.error("driver: action %d: %s", cmd.action, exc)
+            fault["error"] = str(exc)
+            node.stopped.set()
+            return
         if not streams:
             node.publish("driver/events", codec.encode_events(events))
         stats = driver.stats()
@@ -63,6 +70,7 @@ def run(node, spec) -> int:
         log.info("driver: action %d %s (%d samples, %d events)", cmd.action, events.outcome, current["samples"],
                  events.count)
 
+    fault = {"error": None}
     node.subscribe("driver/command", on_command)
     node.ready()
     log.info("driver: %s robot ready", spec.driver)
@@ -70,4 +78,4 @@ def run(node, spec) -> int:
         node.spin()
     finally:
         driver.close()
-    return 0
+    return 1 if fault["error"] else 0

@@ -38,7 +38,8 @@ class SimRobot:
     """The simulator and its protocol server; `serve(stop)` runs it at real time until stop()."""
 
     def __init__(self, env: Environment, T_world_base: np.ndarray, sdf_config: SdfConfig, hostname: str = "127.0.0.1",
-                 truth_path: str | None = None, fault: str | None = None):
+                 truth_path: str | None = None, fault: str | None = None, friction: float = 0.3,
+                 solref_timeconst: float = 0.04):
         try:
             import franky_sim
             from franky_sim.mujoco_simulator import MujocoSimulator
@@ -56,8 +57,11 @@ class SimRobot:
                              quat=_fmt([T_base_world[6], *T_base_world[3:6]]))
         for i, part in enumerate(collision_parts(env, sdf_config)):
             ET.SubElement(asset, "mesh", name=f"env_part{i}", vertex=_fmt(part.vertices), face=_fmt(part.faces))
+            # the contact of the MuJoCo driver's scene (mujoco.friction, mujoco.solref_timeconst): as
+            # compliant as rubber finger pads on a table, where MuJoCo's default bounces the hand off
+            # on the touch; the priority makes these values the pair's
             ET.SubElement(body, "geom", name=f"env_part{i}", type="mesh", mesh=f"env_part{i}", rgba="0.6 0.45 0.3 1",
-                          friction="0.3 0.005 0.0001")
+                          friction=f"{friction:g} 0.005 0.0001", solref=f"{solref_timeconst:g} 1", priority="1")
         for geom in world.findall("geom"):
             if geom.get("name") == "ground":  # the floor is the world's z = 0, not the base's
                 geom.set("pos", _fmt(T_base_world[:3]))

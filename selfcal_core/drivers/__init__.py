@@ -44,7 +44,7 @@ class DriverContext:
     """What a driver is built from. T_world_base_true: (7,) where a simulated arm's base is (a
     real arm has none). on_sample(state, phase): every raw sample, for a driver that streams
     them. should_stop(): true once the action under way must be cut short (shutdown). robot_ip:
-    a real arm's address."""
+    a real arm's address; dry_run: it connects and checks the arm but refuses every action."""
 
     robot: RobotModel
     env: Environment
@@ -55,6 +55,7 @@ class DriverContext:
     should_stop: Callable[[], bool] | None = None
     render_dir: str | None = None
     robot_ip: str | None = None
+    dry_run: bool = False  # a real arm: connect and check it, plan, never move
 
 
 @dataclass(frozen=True)
@@ -68,6 +69,7 @@ class DriverInfo:
     streams_samples: bool
     simulated: bool
     description: str
+    contact_source: str = "wrench"  # contact.source unless the user sets it: what the arm senses with
 
     def factory(self) -> Callable[[DriverContext], TouchDriver]:
         module, _, name = self.target.partition(":")
@@ -80,7 +82,7 @@ DRIVERS = {d.name: d for d in (
     DriverInfo("mujoco", "selfcal_core.drivers.mujoco:make", True, True,
                "MuJoCo physics: impedance control, wrist force/torque sensor, contact detector"),
     DriverInfo("franka", "selfcal_core.drivers.franka:make", True, False,
-               "a Franka FR3 or Panda through franky (--robot-ip; contact from its joint torques)"),
+               "a Franka FR3 or Panda through franky (--robot-ip; contact from its joint torques)", "joint_torque"),
 )}
 
 

@@ -26,10 +26,10 @@ import numpy as np
 from .. import se3
 from ..config import CalibrationConfig, FrankaConfig
 from ..robot import RobotModel
-from ..types import RobotState
+from ..types import ContactEvents, Outcome, RobotState, SlideCommand
 from .skill import TouchSlideSkill
 
-__all__ = ["FrankaArm", "FrankaError", "FrankaTouchDriver", "check_config", "make"]
+__all__ = ["FrankaArm", "FrankaDryRun", "FrankaError", "FrankaTouchDriver", "check_config", "make"]
 
 log = logging.getLogger(__name__)
 
@@ -102,6 +102,7 @@ class FrankaArm:
         self._posture = None
         self._state = state
         self._reflex: str | None = None
+        self._halted = False
 
     # --- kinematics ---------------------------------------------------------------------
     def _model_offset(self, state) -> np.ndarray:
@@ -220,9 +221,17 @@ class FrankaArm:
             self.arm.move(self._franky.JointMotion(np.asarray(q, dtype=np.float64).tolist()))
         self._state = self.arm.state
 
-    def close(self) -> None:
-        """Stop, then back to the pose the driver started in."""
+    def halt(self) -> None:
+        """Stop and stay: close() will not move the arm either."""
+        self._halted = True
         self.stop()
+
+    def close(self) -> None:
+        """Stop, then back to the pose the driver started in (unless halted by a fault)."""
+        self.stop()
+        if self._halted:
+            log.error("the Franka was halted by a fault: it stays where it is")
+            return
         try:
             self.move_to(self.q_start)
         except Exception as exc:
@@ -252,7 +261,28 @@ def check_config(config: CalibrationConfig) -> None:
                           f"joint_torque")
 
 
-def make(ctx) -> FrankaTouchDriver:
+class FrankaDryRun:
+    """--dry-run: the arm is connected and checked, every action refused before it moves, so that
+    the plan can be looked at (the progress line, Rerun) with the robot standing still."""
+
+    def __init__(self, arm: FrankaArm):
+        self.arm = arm
+
+    def execute(self, cmd: SlideCommand) -> ContactEvents:
+        where = (f"touch at {np.round(cmd.r_base, 3).tolist()} m along {np.round(cmd.n_base, 2).tolist()}, slide "
+                 f"{np.round(cmd.slide_base, 2).tolist()} (base frame)")
+        log.info("dry run: action %d: %s", cmd.action, where)
+        return ContactEvents(cmd.action, np.zeros((0, self.arm.robot.nq)), np.zeros(0, dtype=np.int32),
+                             Outcome.refused(f"dry run, not executed: {where}"))
+
+    def stats(self) -> dict:
+        return {}
+
+    def close(self) -> None:
+        """Nothing moved: nothing to bring back."""
+
+
+def make(ctx) -> FrankaTouchDriver | FrankaDryRun:
     """The registry's factory (`drivers.DRIVERS`): ctx.robot_ip is the robot's FCI address."""
     c = ctx.config
     if not ctx.robot_ip:
@@ -260,6 +290,8 @@ def make(ctx) -> FrankaTouchDriver:
     check_config(c)
     arm = FrankaArm(ctx.robot_ip, ctx.robot, c.franka, c.mujoco.joint_stiffness, c.mujoco.stiffness_trans,
                     c.mujoco.stiffness_rot, c.mujoco.nullspace_stiffness)
+    if ctx.dry_run:
+        return FrankaDryRun(arm)
     try:
         return FrankaTouchDriver(arm, ctx.robot, c, on_sample=ctx.on_sample, should_stop=ctx.should_stop)
     except BaseException:

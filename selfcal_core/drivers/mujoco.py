@@ -280,6 +280,9 @@ class MujocoArm:
     def close(self) -> None:
         """Nothing to release: the model lives in this process."""
 
+    def halt(self) -> None:
+        """A simulation has nothing to stop: the skill's fault ends the run."""
+
     def render(self, name: str) -> None:
         if not self.render_dir:
             return

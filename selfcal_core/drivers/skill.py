@@ -26,7 +26,7 @@ from ..contact import ContactDetector
 from ..robot import RobotModel
 from ..types import TRANSIT_BACKOFF, ContactEvents, Outcome, RobotState, SlideCommand
 
-__all__ = ["ActionLog", "ArmBackend", "TorqueImpedance", "TouchSlideSkill"]
+__all__ = ["ActionLog", "ArmBackend", "ArmFault", "TorqueImpedance", "TouchSlideSkill"]
 
 log = logging.getLogger(__name__)
 
@@ -34,6 +34,7 @@ _SETTLE_MAX = 1.0  # s a joint move may take to settle at its end
 _PRESS_HOLD = 0.2  # s of pressing after the touch, before the slide starts
 _MAX_DROP = 0.01  # m the hand may sink below the touch height while sliding before it stops
 _STOP_HOLD = 0.1  # s the arm holds still after a collision before it backs out
+_CRUSH = 2.0  # x contact.force_limit: a force this large on the way back halts the arm
 
 
 class ArmBackend(Protocol):
@@ -76,6 +77,14 @@ class ArmBackend(Protocol):
 
     def close(self) -> None:
         """Release the arm (a connection, a controller)."""
+
+    def halt(self) -> None:
+        """Stop now and move no more, not even on close (a fault: something is being crushed)."""
+
+
+class ArmFault(RuntimeError):
+    """The skill stopped the arm where it is: a force far over the limit where nothing should
+    push (the way back). Nothing moves it again automatically."""
 
 
 class TorqueImpedance:
@@ -161,9 +170,15 @@ class TouchSlideSkill:
         if self.on_sample is not None:
             self.on_sample(state, phase)
         contact = self.detector.update(state)
-        # nothing stops the retract: moving away from a contact never makes it worse, and the way
-        # back is finite and must end at home, where the next action starts from
-        if phase != "retract":
+        # nothing but a crush stops the retract: moving away from a contact never makes it worse,
+        # and the way back is finite and must end at home, where the next action starts from
+        if phase == "retract":
+            peak = self.detector.last_peak
+            if peak > _CRUSH * self.detector.config.force_limit:
+                self.arm.halt()
+                raise ArmFault(f"{peak:.0f} N on the way back (over {_CRUSH:g} x contact.force_limit): the arm is "
+                               f"stopped where it is; check the cell before moving it")
+        else:
             if self.detector.overload:
                 raise _Abort(f"force limit ({self.detector.peak_force:.1f} N > {self.detector.config.force_limit:g} N)")
             reflex = self.arm.collision()
@@ -288,7 +303,7 @@ class TouchSlideSkill:
         if q_contact is None:
             return det.finish(Outcome.refused("contact pose unreachable"))
         far, near = self._split(transit, cmd.slow_distance)
-        outcome, way_back = Outcome.touched(), None
+        outcome, way_back, interrupted = Outcome.touched(), None, False
         try:
             self._hold(det.config.tare_time + 0.05, "tare")
             for leg, speed in ((far, cfg.transit_speed), (near, cfg.near_speed)):
@@ -297,6 +312,8 @@ class TouchSlideSkill:
                     stopped = self._move_joints(leg, speed, "transit", True)
                 except _Abort as exc:  # the force limit or the arm's collision reflex
                     stopped, reason = self._passed, f"{exc} on the way to the start"
+                except KeyboardInterrupt:  # SIGINT/SIGTERM in a process that drives the arm itself
+                    stopped, reason, interrupted = self._passed, "interrupted on the way to the start", True
                 if stopped is not None:
                     # back out the way it came, which was free, from the path point nearest to where
                     # the arm is: it lags its target, and the points it has not reached are in the object
@@ -315,11 +332,16 @@ class TouchSlideSkill:
                 outcome = Outcome.missed()
         except _Abort as exc:
             outcome = Outcome.aborted(str(exc))
+        except KeyboardInterrupt:
+            outcome, interrupted = Outcome.aborted("interrupted"), True
         events = det.finish(outcome)
+        # an interrupted action still ends with the arm off the object and home: then the interrupt goes on
         self._retract(n, T_start, transit, way_back)
         self.robot_time_s += self.last.robot_time_s
         log.info("action %d: %s, %d events, %.1f s of robot time", cmd.action, outcome, events.count,
                  self.last.robot_time_s)
+        if interrupted:
+            raise KeyboardInterrupt
         return events
 
     def _slide(self, cmd: SlideCommand, n: np.ndarray, d: np.ndarray, q_posture: np.ndarray) -> None:

@@ -1,4 +1,4 @@
-"""`selfcal calibrate`: one simulated calibration in this process, recorded as the services would."""
+"""`selfcal calibrate`: one calibration in this process, recorded as the services would."""
 
 from __future__ import annotations
 
@@ -10,16 +10,18 @@ import time
 import numpy as np
 
 from ..wire.runspec import UsageError
-from .common import add_rerun_arg, add_run_args, exit_code, make_spec, out_dir, overrides, rerun_stream
+from .common import (add_rerun_arg, add_run_args, confirm_motion, exit_code, make_spec, out_dir, overrides,
+                     rerun_stream)
 from .progress import progress_line, sayer
 
 __all__ = ["add_parser", "run"]
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("calibrate", help="run one simulated calibration in this process",
+    p = sub.add_parser("calibrate", help="run one calibration in this process",
                        description="Touch-based self-calibration of T_world_base against a known object, "
-                                   "with a simulated robot: the exact kinematic touch simulator or MuJoCo physics.")
+                                   "with a simulated robot (the exact kinematic touch simulator, MuJoCo physics) "
+                                   "or a real Franka (--driver franka --robot-ip IP --initial-guess ...).")
     add_run_args(p, "kinematic")
     p.add_argument("--render", metavar="DIR", help="with --driver mujoco: save a few frames per action (needs EGL or "
                                                    "OSMesa; skipped with a warning where there is none)")
@@ -57,14 +59,19 @@ def run(args) -> int:
     spec = make_spec(args, overrides(args), os.path.basename(out), out)
     os.makedirs(out, exist_ok=True)
     config, env = spec.calibration_config, spec.environment()
-    T_true, T_guess = np.array(spec.T_world_base_true), np.array(spec.T_world_base_guess)
+    T_true, T_guess = spec.truth, np.array(spec.T_world_base_guess)
     robot = RobotModel.load(config.robot)
     say = sayer(args.quiet)
     say(f"selfcal: {env.name}, M={config.filter.particles}, L={config.robot.ee_points}, "
         f"SDF {config.sdf.resolution * 1e3:.1f} mm, seed {args.seed}")
     setup = prepare(config, env, robot, T_guess)
-    e0 = pose_errors(T_guess, T_true)
-    say(f"device {setup.device}; initial error {e0[0] * 100:.1f} cm, {e0[1]:.3f} rad")
+    if T_true is None:
+        say(f"device {setup.device}; prior centred on --initial-guess, +-{config.initial_error_trans * 100:.0f} cm, "
+            f"+-{config.initial_error_rot:.2f} rad")
+    else:
+        e0 = pose_errors(T_guess, T_true)
+        say(f"device {setup.device}; initial error {e0[0] * 100:.1f} cm, {e0[1]:.3f} rad")
+    confirm_motion(spec, args, say)
     driver = spec.make_driver(robot, env, render_dir=args.render)
 
     stream = rerun_stream(args.rerun, os.path.basename(out))
@@ -99,9 +106,10 @@ def run(args) -> int:
         json.dump(result, f, indent=2)
     stop = {"converged": "converged", "max_actions": "stopped at --max-actions without converging"}.get(
         result["stop_reason"], f"stopped ({result['stop_reason']})")
+    error = ("" if T_true is None else
+             f": error {result['translation_error_m'] * 100:.2f} cm, {result['rotation_error_rad']:.4f} rad")
     say(f"{stop} after {result['actions']} actions "
-        f"({result['contacts_per_action']:.1f} contacts/action, {result['wall_time_s']:.0f} s): "
-        f"error {result['translation_error_m'] * 100:.2f} cm, {result['rotation_error_rad']:.4f} rad")
+        f"({result['contacts_per_action']:.1f} contacts/action, {result['wall_time_s']:.0f} s){error}")
     if "sim_time_s" in result:
         per_action = result["sim_time_s"] / max(1, result["actions"])
         say(f"simulated {result['sim_time_s']:.0f} s ({per_action:.1f} s per action); "

@@ -13,7 +13,7 @@ from selfcal_core.drivers import DRIVERS
 from ..wire.runspec import RunSpec, UsageError
 
 __all__ = ["EXIT_CONVERGED", "EXIT_FAILED", "EXIT_INTERRUPTED", "EXIT_NOT_CONVERGED", "EXIT_USAGE", "add_rerun_arg",
-           "exit_code", "add_run_args", "make_spec", "out_dir", "overrides", "parse_set", "rerun_stream"]
+           "confirm_motion", "exit_code", "add_run_args", "make_spec", "out_dir", "overrides", "parse_set", "rerun_stream"]
 
 
 # exit codes of the verbs that run a calibration (calibrate, launch, demo)
@@ -90,6 +90,12 @@ def add_run_args(p, driver_default: str) -> None:
     p.add_argument("--driver", default=driver_default, choices=list(DRIVERS),
                    help="the robot: " + "; ".join(f"{d.name}: {d.description}" for d in DRIVERS.values())
                         + f" (default {driver_default})")
+    p.add_argument("--robot", choices=["panda", "fr3"], help="the arm's built-in model (its robot.* keys; default "
+                                                            "the config's, or fr3 with --driver franka)")
+    p.add_argument("--robot-ip", metavar="IP", help="a real arm's address (the Franka's FCI)")
+    p.add_argument("--dry-run", action="store_true", help="a real arm: connect and check it, plan and show each "
+                                                          "action, never move")
+    p.add_argument("--yes", action="store_true", help="a real arm: no confirmation before its first motion")
     p.add_argument("--particles", type=int, help="M (default 100000)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--device", help="cpu, cuda, cuda:N or auto (default)")
@@ -131,7 +137,27 @@ def make_spec(args, overrides: dict, run_id: str, out: str) -> RunSpec:
     from selfcal_core.objects import BUILTIN_OBJECTS
     from selfcal_core.robot import RobotModel
 
-    overrides = dict(overrides)
+    from selfcal_core.config import ROBOT_PRESETS
+    from selfcal_core.drivers import driver_info
+
+    info = driver_info(args.driver)
+    # --robot's keys, then --set's; a --config file's robot stays unless --robot is given (a
+    # Franka without either is taken for an FR3)
+    name = args.robot or ("fr3" if args.driver == "franka" and not args.config else None)
+    preset = dict(ROBOT_PRESETS[name]) if name else {}
+    if info.contact_source != "wrench":  # the arm has no wrist sensor
+        preset["contact.source"] = info.contact_source
+    overrides = {**preset, **overrides}
+    if info.simulated and (args.robot_ip or args.dry_run):
+        raise UsageError(f"--robot-ip and --dry-run are for a real arm, not --driver {args.driver}")
+    if not info.simulated:
+        if not args.robot_ip:
+            raise UsageError(f"--driver {args.driver} needs --robot-ip IP (the robot's address)")
+        if args.initial_guess is None:
+            raise UsageError(f"--driver {args.driver}: a real arm has no ground truth; give --initial-guess X Y Z "
+                             f"ROLL PITCH YAW, where its base is in the object's frame to a tape measure's worth")
+        if args.true_pose is not None:
+            raise UsageError(f"--true-pose is a simulated robot's; --driver {args.driver} has none")
     if args.seed < 0:
         raise UsageError(f"--seed {args.seed}: expected an integer >= 0")
     if args.initial_error is not None:
@@ -145,7 +171,9 @@ def make_spec(args, overrides: dict, run_id: str, out: str) -> RunSpec:
     if not builtin and not os.path.splitext(args.object)[1]:
         raise UsageError(f"--object {args.object!r}: not a built-in object ({', '.join(BUILTIN_OBJECTS)}) "
                          f"nor a mesh file")
-    if args.true_pose is not None:
+    if not info.simulated:
+        T_true = None
+    elif args.true_pose is not None:
         T_true = se3.pose_from_xyz_rpy(_floats(args.true_pose, 6, "--true-pose"))
     elif builtin:
         T_true = BUILTIN_OBJECTS[args.object].default_T_world_base
@@ -157,6 +185,7 @@ def make_spec(args, overrides: dict, run_id: str, out: str) -> RunSpec:
     else:
         e = np.array([config.initial_error_trans] * 3 + [config.initial_error_rot] * 3)
         T_guess = se3.compose(T_true, se3.pose_from_xyz_rpy(rng.uniform(-1.0, 1.0, 6) * e))
+    T_base = T_guess if T_true is None else T_true  # where the robot stands, or is believed to
 
     from selfcal_core.particle_filter import resolve_device
     from selfcal_core.resources import check_memory
@@ -166,12 +195,12 @@ def make_spec(args, overrides: dict, run_id: str, out: str) -> RunSpec:
     reach = reach_radius(RobotModel.load(config.robot))
     import trimesh
 
-    gap = float(trimesh.proximity.closest_point(env.mesh, T_true[None, :3])[1][0])
+    gap = float(trimesh.proximity.closest_point(env.mesh, T_base[None, :3])[1][0])
     if gap > 0.9 * reach:
-        raise UsageError(f"the robot at {np.round(T_true[:3], 3).tolist()} cannot reach {env.name}: its nearest "
+        raise UsageError(f"the robot at {np.round(T_base[:3], 3).tolist()} cannot reach {env.name}: its nearest "
                          f"point is {gap:.2f} m away, the hand reaches {reach:.2f} m")
-    if env.mesh.contains(T_true[None, :3])[0]:
-        raise UsageError(f"the robot base {np.round(T_true[:3], 3).tolist()} is inside {env.name}")
+    if env.mesh.contains(T_base[None, :3])[0]:
+        raise UsageError(f"the robot base {np.round(T_base[:3], 3).tolist()} is inside {env.name}")
     if not config.sdf.exact:
         from selfcal_core.calibrate import sdf_region
         from selfcal_core.environment import sdf_lattice
@@ -179,5 +208,21 @@ def make_spec(args, overrides: dict, run_id: str, out: str) -> RunSpec:
 
         check_sdf_memory(sdf_lattice(env, config.sdf, sdf_region(config, reach, T_guess))[1], config.sdf.resolution,
                          env.name)
-    return RunSpec(run_id, args.object, int(args.seed), args.driver, tuple(map(float, T_true)),
-                   tuple(map(float, T_guess)), config.to_dict(), out)
+    return RunSpec(run_id, args.object, int(args.seed), args.driver, None if T_true is None else tuple(map(float, T_true)),
+                   tuple(map(float, T_guess)), config.to_dict(), out, args.robot_ip, bool(args.dry_run))
+
+
+def confirm_motion(spec: RunSpec, args, say=print) -> None:
+    """Before a real arm's first motion: the user types yes (or passed --yes); UsageError else."""
+    from selfcal_core.drivers import driver_info
+
+    if driver_info(spec.driver).simulated or spec.dry_run or args.yes:
+        return
+    import sys
+
+    if not sys.stdin.isatty():
+        raise UsageError("a real arm is about to move and there is no terminal to confirm on: pass --yes")
+    say(f"The {spec.driver} arm at {spec.robot_ip} will move to its home pose, then touch and slide on {spec.object} "
+        f"(force limit {spec.calibration_config.contact.force_limit:g} N). Keep the user stop in reach.")
+    if input("Type yes to go on: ").strip().lower() != "yes":
+        raise UsageError("not confirmed: the arm did not move")

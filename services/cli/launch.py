@@ -23,7 +23,8 @@ import numpy as np
 from selfcal_core.drivers import driver_info
 
 from ..wire.runspec import RunSpec, UsageError
-from .common import add_rerun_arg, add_run_args, exit_code, make_spec, out_dir, overrides, rerun_stream
+from .common import (add_rerun_arg, add_run_args, confirm_motion, exit_code, make_spec, out_dir, overrides,
+                     rerun_stream)
 from .progress import progress_line, sayer
 
 __all__ = ["add_parser", "free_port", "launch", "run"]
@@ -77,7 +78,7 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
         say("note: no --run-key: this run's messages are not authenticated (give both launches one key file)")
     node = Node("launch", spec.run_id, args, run_key=run_key)
     cfg = spec.calibration_config
-    T_true, T_guess = np.array(spec.T_world_base_true), np.array(spec.T_world_base_guess)
+    T_true, T_guess = spec.truth, np.array(spec.T_world_base_guess)
     follower = RunFollower(T_true)
     state = {"result": None, "status": {}, "cloud": None, "plan_from": T_guess, "commanded": 0}
     view = _rerun_view(args, spec, T_true, T_guess)
@@ -239,4 +240,6 @@ def run(args) -> int:
     say = sayer(args.quiet)
     say(f"selfcal {args.command}: run {spec.run_id}, {spec.object}, {spec.driver} driver, "
         f"M={spec.calibration_config.filter.particles}, services here: {', '.join(roles)}")
+    if "driver" in roles:
+        confirm_motion(spec, args, say)
     return launch(spec, list(roles), args, say)

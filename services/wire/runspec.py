@@ -36,10 +36,12 @@ class RunSpec:
     object: str  # built-in name or mesh path
     seed: int
     driver: str  # a name of selfcal_core.drivers.DRIVERS
-    T_world_base_true: tuple[float, ...]  # (7,) the simulated robot's base (only the driver uses it)
+    T_world_base_true: tuple[float, ...] | None  # (7,) a simulated robot's base (only the driver uses it); a real one: None
     T_world_base_guess: tuple[float, ...]  # (7,) X_0
     config: dict  # CalibrationConfig.to_dict()
     out: str  # where result.json and run.mcap go
+    robot_ip: str | None = None  # a real arm's address (--robot-ip)
+    dry_run: bool = False  # plan and show each action; the arm does not move
 
     @property
     def calibration_config(self) -> CalibrationConfig:
@@ -66,8 +68,13 @@ class RunSpec:
 
         config = self.calibration_config
         ctx = DriverContext(robot or RobotModel.load(config.robot), env or self.environment(), config, self.seed,
-                            np.array(self.T_world_base_true), on_sample, should_stop, render_dir)
+                            self.truth, on_sample, should_stop, render_dir, self.robot_ip, self.dry_run)
         return make_driver(self.driver, ctx)
+
+    @property
+    def truth(self) -> np.ndarray | None:
+        """(7,) T_world_base_true, or None for a real arm."""
+        return None if self.T_world_base_true is None else np.array(self.T_world_base_true, dtype=np.float64)
 
     def run_info(self):
         """The run's RunInfo message (what the planner publishes first and every MCAP starts with)."""
@@ -75,10 +82,12 @@ class RunSpec:
         from . import codec, topics
         from .proto import selfcal_v1_pb2 as pb
 
-        return pb.RunInfo(run_id=self.run_id, config_json=json.dumps(self.config), seed=self.seed,
+        info = pb.RunInfo(run_id=self.run_id, config_json=json.dumps(self.config), seed=self.seed,
                           git_revision=git_revision(), service_versions={s: __version__ for s in topics.SERVICES},
-                          object=self.object, T_world_base_guess=codec.encode_pose(self.T_world_base_guess),
-                          T_world_base_true=codec.encode_pose(self.T_world_base_true))
+                          object=self.object, T_world_base_guess=codec.encode_pose(self.T_world_base_guess))
+        if self.T_world_base_true is not None:
+            info.T_world_base_true.CopyFrom(codec.encode_pose(self.T_world_base_true))
+        return info
 
     def save(self, path: str) -> None:
         with open(path, "w") as f:
@@ -89,6 +98,6 @@ class RunSpec:
         try:
             with open(path) as f:
                 d = json.load(f)
-            return cls(**{k: tuple(v) if k.startswith("T_world") else v for k, v in d.items()})
+            return cls(**{k: tuple(v) if k.startswith("T_world") and v is not None else v for k, v in d.items()})
         except (OSError, json.JSONDecodeError, TypeError) as exc:
             raise UsageError(f"--spec {path}: not a run spec ({exc})") from None

@@ -12,6 +12,14 @@ PAIRS = "0 0 0 0 0 0".split()
 
 # (arguments, a part of the one line)
 CASES = [
+    (["calibrate", "--driver", "franka", "--object", "table"], "needs --robot-ip IP"),
+    (["calibrate", "--driver", "franka", "--robot-ip", "127.0.0.1"], "a real arm has no ground truth; give --initial-guess"),
+    (["calibrate", "--driver", "franka", "--robot-ip", "127.0.0.1", "--initial-guess", "0", "0", "0", "0", "0", "0",
+      "--true-pose", "0", "0", "0", "0", "0", "0"], "--true-pose is a simulated robot's"),
+    (["calibrate", "--driver", "mujoco", "--robot-ip", "127.0.0.1"], "--robot-ip and --dry-run are for a real arm"),
+    (["calibrate", "--set", "contact.source=camera"], "contact.source = 'camera': expected one of wrench, joint_torque"),
+    (["calibrate", "--set", "franka.realtime=maybe"], "franka.realtime = 'maybe'"),
+    (["sim-robot", "--object", "table", "--true-pose", "0", "0", "nan", "0", "0", "0"], "--true-pose"),
     (["calibrate", "--particles", "abc"], "argument --particles: invalid int value"),
     (["calibrate", "--particles", "0"], "filter.particles = 0"),
     (["calibrate", "--particles", "1000000000"], "lower filter.particles"),

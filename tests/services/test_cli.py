@@ -37,8 +37,10 @@ def test_calibrate_table_end_to_end_converges_within_bounds(tmp_path):
 
 @pytest.mark.slow
 def test_calibrate_table_under_mujoco_converges_under_the_force_limit(tmp_path):
-    """The MuJoCo driver's acceptance run: physics, noisy sensors, the contact detector."""
-    out = selfcal("calibrate", "--object", "table", "--driver", "mujoco", "--seed", "1", "--out", str(tmp_path / "run"))
+    """The MuJoCo driver's acceptance run: physics, noisy sensors, the contact detector; with a
+    third of the particles, as the user-mesh run (the suite's time)."""
+    out = selfcal("calibrate", "--object", "table", "--driver", "mujoco", "--seed", "1", "--set",
+                  "filter.particles=30000", "--out", str(tmp_path / "run"))
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     result = json.loads((tmp_path / "run" / "result.json").read_text())
     assert result["converged"] is True

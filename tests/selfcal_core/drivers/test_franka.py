@@ -29,11 +29,16 @@ from selfcal_core.types import OutcomeKind, SlideCommand  # noqa: E402
 TOP_Z, EDGE_Y = 0.0, -0.1
 
 
+def selfcal(*args, **kwargs):
+    return subprocess.Popen([sys.executable, "-m", "services.cli", *args], **kwargs)
+
+
 @contextlib.contextmanager
 def sim_robot(tmp_path, *extra):
+    """`selfcal sim-robot` (the table at its default placement); yields its truth file."""
     truth = tmp_path / "truth.json"
-    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "sim-robot", "--object", "table", "--truth",
-                             str(truth), *extra], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = selfcal("sim-robot", "--object", "table", "--truth", str(truth), *extra, stdout=subprocess.PIPE,
+                   stderr=subprocess.STDOUT, text=True)
     try:
         line = proc.stdout.readline()
         assert "connect with --driver franka" in line, line + proc.stdout.read()
@@ -107,3 +112,46 @@ def test_the_driver_needs_an_address(fr3):
     config, robot, env = fr3
     with pytest.raises(FrankaError, match="--robot-ip"):
         make_driver("franka", DriverContext(robot, env, config))
+
+
+def test_sigterm_mid_slide_leaves_the_arm_stopped_where_it_started(fr3, tmp_path):
+    """`selfcal calibrate --driver franka` as a user runs it, SIGTERM while the hand slides on the
+    table: the action is cut short, the arm backs off the table, goes home and then back to the
+    pose it started in, at rest; result.json says interrupted."""
+    import franky
+    from franky_sim import DEFAULT_INITIAL_JOINT_POS
+
+    config, robot, env = fr3
+    out = tmp_path / "run"
+    with sim_robot(tmp_path) as truth:
+        q_start = np.array(DEFAULT_INITIAL_JOINT_POS)  # where franky-sim starts its arm
+        proc = selfcal("calibrate", "--driver", "franka", "--robot-ip", "127.0.0.1", "--object", "table",
+                       "--initial-guess", "-0.74", "-0.31", "0.75", "0", "0", "0.02", "--particles", "2000", "--set",
+                       "sdf.resolution=0.004", "--set", "franka.dynamics_factor=0.3", "--max-actions", "3", "--yes", "--quiet", "--out", str(out),
+                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        try:
+            deadline = time.monotonic() + 240
+            while time.monotonic() < deadline and proc.poll() is None:
+                if json.loads(truth.read_text())["max_true_contact_force_n"] > 1.0:
+                    break  # the first touch: the slide follows after the 0.2 s press
+                time.sleep(0.05)
+            assert proc.poll() is None, proc.stdout.read()
+            time.sleep(1.0)
+            proc.send_signal(signal.SIGTERM)
+            rc = proc.wait(timeout=120)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        printed = proc.stdout.read()
+        probe = franky.Robot("127.0.0.1", realtime_config=franky.RealtimeConfig.Ignore)
+        state = probe.state
+        q_end, dq_end = np.array(state.q), np.array(state.dq)
+        true_peak = json.loads(truth.read_text())["max_true_contact_force_n"]
+    assert rc == 130, printed
+    result = json.loads((out / "result.json").read_text())
+    assert result["stop_reason"] == "interrupted" and result["truth"] is None and result["translation_error_m"] is None
+    # franky-sim's arm lags a joint motion's trajectory, and where the motion ends it is held: up to
+    # 0.03 rad short of the target on joints 2 and 4 at franka.dynamics_factor 0.3
+    assert np.max(np.abs(q_end - q_start)) < 0.03, (q_end, q_start)
+    assert np.max(np.abs(dq_end)) < 0.01, dq_end
+    assert true_peak < config.contact.force_limit, true_peak
