@@ -150,6 +150,7 @@ class TouchSlideSkill:
         self.on_sample, self.should_stop = on_sample, should_stop
         self.robot_time_s = 0.0
         self.last = ActionLog()
+        self._retract_from = 0.0  # N, the force when the way back began
         self._passed = 0  # the last point of the joint path being tracked that the arm has passed
         self._hold(0.3, "tare")  # settle under the controller; the sensor's offset is tared
         self._hold(0.01, "idle")
@@ -173,8 +174,9 @@ class TouchSlideSkill:
         # nothing but a crush stops the retract: moving away from a contact never makes it worse,
         # and the way back is finite and must end at home, where the next action starts from
         if phase == "retract":
+            # over the force at which the way back began: a hit that ended the action decays there
             peak = self.detector.last_peak
-            if peak > _CRUSH * self.detector.config.force_limit:
+            if peak > max(_CRUSH * self.detector.config.force_limit, self._retract_from):
                 self.arm.halt()
                 raise ArmFault(f"{peak:.0f} N on the way back (over {_CRUSH:g} x contact.force_limit): the arm is "
                                f"stopped where it is; check the cell before moving it")
@@ -376,6 +378,7 @@ class TouchSlideSkill:
         Contacts, the force limits and the action's time limit do not stop it: it moves away from
         the object, and the next action starts at home."""
         robot, cfg = self.robot, self.config
+        self._retract_from = max(self.detector.last_peak, self.detector.peak_force)
         # the action's events are out: the way home starts from a fresh detector state
         self.detector.begin(self.detector.action, self.detector.spacing)
         if way_back is not None:  # slowly off the object, then at transit speed
