@@ -51,6 +51,31 @@ def _segment(env: Environment, config: ActionConfig) -> list[trimesh.Trimesh]:
     return [trimesh.Trimesh(v, f) for v, f in parts]
 
 
+# Hull samples farther than this from the mesh are dropped before the exact closest points: only
+# those within 1 mm are kept, and trimesh's query slows down badly for far ones (a hull that
+# bulges from the mesh: CoACD's parts vary from run to run)
+_POOL_REACH = 0.01  # m
+
+
+def _closest_within(mesh: trimesh.Trimesh, points: np.ndarray, reach: float):
+    """trimesh's (closest (P, 3), distance (P,), face (P,)) for the points within `reach` (m) of the
+    mesh (warp's BVH decides, float32); the others get distance inf, closest 0 and face 0."""
+    import warp as wp
+
+    from . import kernels
+
+    wmesh = kernels.make_mesh(mesh.vertices, mesh.faces, "cpu")
+    pts = wp.array(points.astype(np.float32), dtype=wp.vec3, device="cpu")
+    d = wp.zeros(len(points), dtype=wp.float32, device="cpu")
+    wp.launch(kernels.points_signed_distance, dim=len(points), inputs=[wmesh.id, wp.transform_identity(), pts,
+                                                                       2.0 * reach, d], device="cpu")
+    near = np.abs(d.numpy()) < reach
+    closest, dist, face = np.zeros_like(points), np.full(len(points), np.inf), np.zeros(len(points), dtype=np.int64)
+    if np.any(near):
+        closest[near], dist[near], face[near] = trimesh.proximity.closest_point(mesh, points[near])
+    return closest, dist, face
+
+
 def make_candidates(env: Environment, config: ActionConfig, sdf_config: SdfConfig, seed: int = 0) -> Candidates:
     """Sample D candidates on the parts of the surface that each convex segment covers; cached
     with the SDF (keyed by mesh content and the segmentation parameters)."""
@@ -70,7 +95,7 @@ def make_candidates(env: Environment, config: ActionConfig, sdf_config: SdfConfi
         pool_r.append(pts)
         pool_label.append(np.full(len(pts), k))
     pool_r, pool_label = np.concatenate(pool_r), np.concatenate(pool_label)
-    closest, dist, face = trimesh.proximity.closest_point(env.mesh, pool_r)
+    closest, dist, face = _closest_within(env.mesh, pool_r, _POOL_REACH)
     # Keep the hull samples that lie on the real surface (not on faces where parts meet) and are
     # not on the floor the object stands on.
     normals = env.mesh.face_normals[face]
