@@ -15,7 +15,8 @@ from typing import Callable
 
 import numpy as np
 
-from selfcal_core.calibrate import EstimationLoop, event_poses, make_result, prepare
+from selfcal_core.calibrate import EstimationLoop, assess_run, event_poses, make_result, prepare
+from selfcal_core.quality import Assessment
 from selfcal_core.config import CalibrationConfig, ConfigError, from_dict
 from selfcal_core.types import ActionRecord
 from services.wire import codec, topics
@@ -47,6 +48,7 @@ class Replayed:
     device: str
     difference: str | None  # the first field that differs from the recording, with its action; None: none
     compared: int = 0  # actions whose Estimate and Verdict the recording holds and were compared
+    quality: Assessment | None = None  # of the replayed estimate (assess_run)
 
 
 def _first_difference(recorded, replayed) -> str | None:
@@ -113,13 +115,14 @@ def replay(rec: Recording, overrides: dict | None = None, device: str | None = N
         out.stop_reason = ("recording ended" if rec.result.stop_reason == "converged" else rec.result.stop_reason)
     if out.difference is None and rec.result is not None and out.compared != rec.result.actions:
         out.difference = f"the recording ran {rec.result.actions} actions, the replay {len(out.records)}"
+    out.quality = assess_run(config, env, setup.model.cloud, loop.records)
     out.wall_time_s = time.perf_counter() - t0
     return out
 
 
 def result_json(rec: Recording, r: Replayed) -> dict:
     res = make_result(r.config, r.records, codec.decode_pose(rec.info.T_world_base_guess), rec.T_world_base_true,
-                      r.converged, r.stop_reason, r.wall_time_s, r.device, int(rec.info.seed))
+                      r.converged, r.stop_reason, r.wall_time_s, r.device, int(rec.info.seed), r.quality)
     res.update(replay_of=os.path.abspath(rec.path), run_id=rec.info.run_id, identical_to_recording=r.difference is None,
                first_difference=r.difference)
     return res

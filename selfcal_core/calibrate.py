@@ -21,6 +21,7 @@ from .config import CalibrationConfig
 from .convergence import ConvergenceMonitor
 from .environment import Environment, SdfGrid, build_sdf
 from .particle_filter import FilterModel, ParticleFilter, StepResult, resolve_device
+from .quality import Assessment, assess
 from .resources import check_memory
 from .robot import RobotModel
 from .types import ActionRecord, ContactEvents, Outcome, SlideCommand, Verdict
@@ -35,6 +36,7 @@ __all__ = [
     "Setup",
     "Update",
     "Verifier",
+    "assess_run",
     "event_poses",
     "make_record",
     "make_result",
@@ -280,12 +282,17 @@ class Update:
 
 def make_record(action: int, candidate: int, outcome: Outcome, contact: np.ndarray, estimate: np.ndarray, ess: float,
                 stages: int, verdict: Verdict, wall_time_s: float,
-                T_world_base_true: np.ndarray | None = None) -> ActionRecord:
+                T_world_base_true: np.ndarray | None = None, T_base_ee: np.ndarray | None = None,
+                covariance: np.ndarray | None = None) -> ActionRecord:
     """The ActionRecord of one iteration, from its parts wherever they were computed (in this
-    process, or in three services whose messages the launcher follows). contact: c_j (J,)."""
+    process, or in three services whose messages the launcher follows). contact: c_j (J,);
+    T_base_ee: Gamma(q_j) (J, 7); covariance: (6, 6) after the update."""
     contact = np.asarray(contact)
     r = ActionRecord(action, candidate, outcome, len(contact), int(np.sum(contact)), verdict.sigma_scale, verdict,
-                     np.asarray(estimate), ess, wall_time_s, stages=stages)
+                     np.asarray(estimate), ess, wall_time_s, stages=stages,
+                     T_base_ee=None if T_base_ee is None else np.asarray(T_base_ee, dtype=np.float64).reshape(-1, 7),
+                     contact=contact.astype(bool),
+                     covariance=None if covariance is None else np.asarray(covariance, dtype=np.float64).reshape(6, 6))
     if T_world_base_true is not None:
         r.translation_error_m, r.rotation_error_rad = pose_errors(estimate, T_world_base_true)
     return r
@@ -315,7 +322,7 @@ class EstimationLoop:
         self.estimator.take_verdict(action, v.sigma_scale)
         res = update.result
         self.records.append(make_record(action, candidate, outcome, contact, res.estimate, res.ess, res.stages, v,
-                                        time.perf_counter() - ta, self.T_world_base_true))
+                                        time.perf_counter() - ta, self.T_world_base_true, T_base_ee, res.covariance))
         self.converged = v.terminate
         return update, v
 
@@ -388,16 +395,27 @@ def run_calibration(
         if observer:
             observer(loop.records[-1], cmd, events, estimator, update)
     result = make_result(cfg, loop.records, T_world_base_guess, T_world_base_true, control.converged,
-                         control.stop_reason, time.perf_counter() - t0, setup.device, seed)
+                         control.stop_reason, time.perf_counter() - t0, setup.device, seed,
+                         assess_run(cfg, setup.env, setup.model.cloud, loop.records))
     result.update(driver.stats())
     return result
 
 
+def assess_run(cfg: CalibrationConfig, env: Environment, cloud, history: list[ActionRecord]) -> Assessment | None:
+    """The quality of the run's last estimate (quality.assess, on the exact mesh), from its
+    action records; None before the first update. cloud: the hand's EndEffectorCloud, the one
+    the filter used."""
+    if not history or history[-1].covariance is None:
+        return None
+    exact = FilterModel(None, cloud, cfg.filter, "cpu", env=env)
+    return assess(exact, history[-1].estimate, history[-1].covariance, history, cfg.filter.sigma_p, cfg.quality)
+
+
 def make_result(cfg: CalibrationConfig, history: list[ActionRecord], T_world_base_guess: np.ndarray,
                 T_world_base_true: np.ndarray | None, converged: bool, stop_reason: str, wall_time_s: float,
-                device: str, seed: int) -> dict:
+                device: str, seed: int, quality: Assessment | None = None) -> dict:
     """result.json of a run, from its action records (in one process or from the pipeline's
-    messages)."""
+    messages) and the assessment of its estimate (assess_run), when made."""
     est = history[-1].estimate if history else np.asarray(T_world_base_guess)
     pose_json = lambda T: {"xyz": [float(x) for x in T[:3]], "quat_xyzw": [float(x) for x in T[3:]]}  # noqa: E731
     result = {
@@ -430,4 +448,7 @@ def make_result(cfg: CalibrationConfig, history: list[ActionRecord], T_world_bas
     }
     if T_world_base_true is not None:
         result["translation_error_m"], result["rotation_error_rad"] = pose_errors(est, T_world_base_true)
+    if quality is not None:
+        result["std"], result["covariance"] = quality.std.tolist(), quality.covariance.tolist()
+        result["quality"] = quality.to_json()
     return result

@@ -18,6 +18,7 @@ __all__ = [
     "CONTACT_SOURCES",
     "ContactConfig",
     "FrankaConfig",
+    "QualityConfig",
     "ROBOT_PRESETS",
     "ConvergenceConfig",
     "FilterConfig",
@@ -377,6 +378,23 @@ class FrankaConfig:
                "franka.collision_forces", self.collision_forces, "6 positive numbers (N, N m)")
 
 
+@dataclass(frozen=True)
+class QualityConfig:
+    """When a result is flagged as not to be trusted (selfcal_core.quality)."""
+
+    section = "quality"
+    # the contacts' signed distances to the exact mesh at the estimate: an RMS above this (m)
+    # says the estimate does not explain the touches
+    residual_rms_max: float = 0.004
+    # a direction of the pose constrained this many times more weakly (in standard deviation)
+    # than the best one is "insufficient excitation"
+    max_weakness: float = 20.0
+
+    def __post_init__(self):
+        _positive(self, "residual_rms_max")
+        _check(self.max_weakness > 1.0, "quality.max_weakness", self.max_weakness, "> 1")
+
+
 # --robot NAME: the robot.* keys of a built-in arm (the URDF's name is resolved by RobotModel.load)
 ROBOT_PRESETS = {
     "panda": {"robot.urdf": "", "robot.ee_frame": "panda_hand",
@@ -399,6 +417,7 @@ class CalibrationConfig:
     contact: ContactConfig = field(default_factory=ContactConfig)
     mujoco: MujocoConfig = field(default_factory=MujocoConfig)
     franka: FrankaConfig = field(default_factory=FrankaConfig)
+    quality: QualityConfig = field(default_factory=QualityConfig)
     max_actions: int = 60
     initial_error_trans: float = 0.15  # half-width of U(+-e) per axis (paper: 15 cm)
     initial_error_rot: float = 0.15  # (paper: 0.15 rad)

@@ -15,7 +15,8 @@ import trimesh
 from .cloud import EndEffectorCloud
 from .config import RobotConfig
 
-__all__ = ["EndEffectorCloud", "RobotModel", "default_panda_urdf", "fr3_urdf", "sample_even_points", "tip_point"]
+__all__ = ["EndEffectorCloud", "RobotModel", "default_panda_urdf", "fr3_urdf", "resolve_urdf", "sample_even_points", "tip_point",
+           "urdf_root_link"]
 
 
 def _example_robot_data_share() -> str:
@@ -40,6 +41,31 @@ def fr3_urdf() -> str:
     """The built-in Franka FR3 (selfcal_core/assets/fr3: franka_description's, via franky-sim;
     its meshes resolve as package://fr3/)."""
     return os.path.join(os.path.dirname(__file__), "assets", "fr3", "fr3.urdf")
+
+
+def resolve_urdf(config: RobotConfig) -> tuple[str, list[str]]:
+    """(URDF path, package dirs) of robot.urdf: "fr3", a file, or empty for the Panda."""
+    if config.urdf == "fr3":
+        return fr3_urdf(), [os.path.dirname(os.path.dirname(fr3_urdf())), *config.package_dirs]
+    if config.urdf:
+        if not os.path.isfile(config.urdf):
+            raise FileNotFoundError(f"robot.urdf: no such file {config.urdf!r}")
+        return config.urdf, list(config.package_dirs)
+    urdf, share = default_panda_urdf()
+    return urdf, [share, *config.package_dirs]
+
+
+def urdf_root_link(config: RobotConfig) -> str:
+    """The name of the robot's root link (the base frame the calibration's T_world_base ends in)."""
+    import xml.etree.ElementTree as ET
+
+    path = resolve_urdf(config)[0]
+    robot = ET.parse(path).getroot()
+    children = {j.find("child").get("link") for j in robot.iter("joint") if j.find("child") is not None}
+    roots = [link.get("name") for link in robot.iter("link") if link.get("name") not in children]
+    if len(roots) != 1:
+        raise ValueError(f"robot.urdf {path!r} has {len(roots)} root links ({roots}), expected one")
+    return roots[0]
 
 
 def sample_even_points(mesh: trimesh.Trimesh, count: int, seed: int = 0, oversample: int = 40) -> np.ndarray:
@@ -88,15 +114,7 @@ class RobotModel:
     def load(config: RobotConfig) -> "RobotModel":
         import pinocchio as pin
 
-        if config.urdf == "fr3":
-            urdf, package_dirs = fr3_urdf(), [os.path.dirname(os.path.dirname(fr3_urdf())), *config.package_dirs]
-        elif config.urdf:
-            urdf, package_dirs = config.urdf, list(config.package_dirs)
-            if not os.path.isfile(urdf):
-                raise FileNotFoundError(f"robot.urdf: no such file {urdf!r}")
-        else:
-            urdf, share = default_panda_urdf()
-            package_dirs = [share, *config.package_dirs]
+        urdf, package_dirs = resolve_urdf(config)
         try:
             full, collision, _ = pin.buildModelsFromUrdf(urdf, package_dirs=package_dirs)
         except Exception as exc:  # pinocchio raises plain exceptions with long messages

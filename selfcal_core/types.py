@@ -191,7 +191,9 @@ class Verdict:
 @dataclass
 class ActionRecord:
     """What one iteration did and concluded (for progress, result.json and plots). estimate:
-    (7,) T_world_base after the update; wall_time_s from the command to the verdict."""
+    (7,) T_world_base after the update; wall_time_s from the command to the verdict. T_base_ee
+    (J, 7) and contact (J,) bool: the events' Gamma(q_j) and c_j; covariance (6, 6): the
+    particles' after the update (m, rad) -- what the result's quality is assessed from."""
 
     action: int
     candidate: int
@@ -206,3 +208,6 @@ class ActionRecord:
     stages: int = 1
     translation_error_m: float | None = None
     rotation_error_rad: float | None = None
+    T_base_ee: np.ndarray | None = None
+    contact: np.ndarray | None = None
+    covariance: np.ndarray | None = None

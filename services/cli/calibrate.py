@@ -12,7 +12,7 @@ import numpy as np
 from ..wire.runspec import UsageError
 from .common import (add_rerun_arg, add_run_args, confirm_motion, exit_code, make_spec, out_dir, overrides,
                      rerun_stream)
-from .progress import progress_line, sayer
+from .progress import progress_line, quality_lines, sayer
 
 __all__ = ["add_parser", "run"]
 
@@ -48,7 +48,7 @@ def _rerun_view(stream, robot, env, T_true, T_guess):
 
 
 def run(args) -> int:
-    from selfcal_core.calibrate import make_result, pose_errors, prepare, run_calibration
+    from selfcal_core.calibrate import assess_run, make_result, pose_errors, prepare, run_calibration
     from selfcal_core.robot import RobotModel
 
     from ..wire.mcap import RunRecorder
@@ -95,7 +95,7 @@ def run(args) -> int:
         result = run_calibration(setup, driver, T_guess, args.seed, T_true, progress, observe)
     except KeyboardInterrupt:
         result = make_result(config, records, T_guess, T_true, False, "interrupted", time.perf_counter() - t0,
-                             setup.device, args.seed)
+                             setup.device, args.seed, assess_run(config, env, setup.model.cloud, records))
         result.update(driver.stats())
     finally:
         signal.signal(signal.SIGTERM, previous)
@@ -117,6 +117,8 @@ def run(args) -> int:
             f"(limit {config.contact.force_limit:g} N)")
     say(f"estimate T_world_base xyz {np.round(result['estimate']['xyz'], 4).tolist()} "
         f"quat_xyzw {np.round(result['estimate']['quat_xyzw'], 4).tolist()}")
+    for line in quality_lines(result):
+        say(line)
     say(f"wrote {path} and {os.path.join(out, 'run.mcap')}")
     return exit_code(result["converged"], result["stop_reason"])
 

@@ -25,7 +25,7 @@ from selfcal_core.drivers import driver_info
 from ..wire.runspec import RunSpec, UsageError
 from .common import (add_rerun_arg, add_run_args, confirm_motion, exit_code, make_spec, out_dir, overrides,
                      rerun_stream)
-from .progress import progress_line, sayer
+from .progress import progress_line, quality_lines, sayer
 
 __all__ = ["add_parser", "free_port", "launch", "run"]
 
@@ -47,7 +47,8 @@ def _die_with_parent() -> None:
 
 def launch(spec: RunSpec, roles: list[str], args, say) -> int:
     """Run `roles` of `spec` as child processes until the run ends. args: zenoh flags."""
-    from selfcal_core.calibrate import make_result
+    from selfcal_core.calibrate import assess_run, make_result
+    from selfcal_core.robot import RobotModel
 
     from ..follower import RunFollower
     from ..node import Node
@@ -79,7 +80,9 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
     node = Node("launch", spec.run_id, args, run_key=run_key)
     cfg = spec.calibration_config
     T_true, T_guess = spec.truth, np.array(spec.T_world_base_guess)
-    follower = RunFollower(T_true)
+    # the launcher that writes result.json assesses it: it needs the hand's poses of the events
+    robot = RobotModel.load(cfg.robot) if "planner" in roles else None
+    follower = RunFollower(T_true, robot)
     state = {"result": None, "status": {}, "cloud": None, "plan_from": T_guess, "commanded": 0}
     view = _rerun_view(args, spec, T_true, T_guess)
 
@@ -146,8 +149,9 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
             say("selfcal launch: interrupted; stopping the services")
         say(f"run ended: {cause} after {len(follower.records)} actions")
         if "planner" in roles:
+            quality = assess_run(cfg, spec.environment(), robot.cloud, follower.records)
             result = make_result(cfg, follower.records, T_guess, T_true, converged, cause, time.monotonic() - t0,
-                                 cfg.device, spec.seed)
+                                 cfg.device, spec.seed, quality)
             last = max(state["status"].values(), key=lambda m: m.action, default=None)
             if last is not None and driver_info(spec.driver).streams_samples:
                 result.update(max_contact_force_n=last.max_contact_force_n,
@@ -158,6 +162,8 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
                 json.dump(result, f, indent=2)
             error = "" if result["translation_error_m"] is None else (
                 f"error {result['translation_error_m'] * 100:.2f} cm, {result['rotation_error_rad']:.4f} rad; ")
+            for line in quality_lines(result):
+                say(line)
             say(f"{error}wrote {path}")
         return exit_code(converged, cause)
     finally:

@@ -8,7 +8,7 @@ import json
 import os
 
 from .common import add_rerun_arg, parse_set, rerun_stream
-from .progress import progress_line, sayer
+from .progress import progress_line, quality_lines, sayer
 
 __all__ = ["add_parser", "run"]
 
@@ -71,6 +71,8 @@ def run(args) -> int:
         f"{r.stop_reason}" + (f", error {result['translation_error_m'] * 100:.2f} cm "
                                f"{result['rotation_error_rad']:.4f} rad" if result["translation_error_m"] is not None
                                else ""))
+    for line in quality_lines(result):
+        say(line)
     if r.difference is None and r.compared < len(r.records):
         say(f"identical to the recording over the {r.compared} actions it holds whole (it ends before the "
             f"Estimate or Verdict of action {r.compared + 1})")

@@ -44,6 +44,10 @@ def test_replay_reproduces_the_recorded_estimates_and_verdicts(launched_run, tmp
     assert again["identical_to_recording"] is True and again["actions"] == live["actions"] == 4
     assert again["estimate"] == live["estimate"] and again["translation_error_m"] == live["translation_error_m"]
     assert again["stop_reason"] == "max_actions"
+    # the launcher assessed the run from the services' messages, the replay from the recording
+    assert again["quality"]["residuals"]["distance_m"] == live["quality"]["residuals"]["distance_m"]
+    assert again["covariance"] == live["covariance"] and again["quality"]["observability"]["information"] == \
+        live["quality"]["observability"]["information"]
 
 
 def test_replay_with_overrides_re_estimates_and_writes_a_valid_run(launched_run, tmp_path):

@@ -5,6 +5,7 @@ tests/deploy/test_deploy.py, with the secured deployment.)"""
 import json
 import os
 
+import numpy as np
 import pytest
 
 pytestmark = pytest.mark.slow
@@ -45,3 +46,7 @@ def test_launch_runs_six_processes_records_everything_and_leaves_none(launched_r
     assert counts["driver/status"] == 8  # accepted + done per action
     assert n == sum(counts.values())
     assert sum(h["events"] for h in result["history"]) > 0
+    # assessed from the messages: every contact of the run has its residual
+    q = result["quality"]
+    assert q["residuals"]["contacts"] == sum(h["contacts"] for h in result["history"]) > 0
+    assert len(result["covariance"]) == 6 and np.allclose(np.sqrt(np.diag(result["covariance"])), result["std"])
