@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import ipaddress
 import logging
+import time
 
 import numpy as np
 
@@ -33,6 +34,8 @@ __all__ = ["FrankaArm", "FrankaDryRun", "FrankaError", "FrankaTouchDriver", "che
 
 log = logging.getLogger(__name__)
 
+# s of wall time without the robot's clock moving on: the connection (or the simulator) is gone
+_CLOCK_TIMEOUT = 2.0
 _BAD_MODES = ("Reflex", "UserStopped", "AutomaticErrorRecovery", "Guiding", "Other")
 
 
@@ -157,6 +160,19 @@ class FrankaArm:
         return RobotState(float(s.time.to_sec()), np.asarray(s.q, dtype=np.float64),
                           np.asarray(s.dq, dtype=np.float64), np.asarray(s.tau_J, dtype=np.float64), np.zeros(6))
 
+    def _period(self, tracker) -> RobotState:
+        """Tick until the robot's own clock has moved on by one period, then sample. The skill's
+        targets advance one period a step: paced by the host's clock alone, a host that falls
+        behind, or a simulator slower than real time, would see its targets run ahead of the arm."""
+        t_last = float(self._state.time.to_sec())
+        deadline = time.monotonic() + _CLOCK_TIMEOUT
+        while tracker.tick() is not None:  # None: no longer in control (_sample finds out why)
+            if float(self.arm.state.time.to_sec()) - t_last >= 0.9 * self.timestep:
+                break
+            if time.monotonic() > deadline:
+                raise FrankaError(f"the robot's clock stood still for {_CLOCK_TIMEOUT:g} s: the connection is lost")
+        return self._sample()
+
     def _use(self, kind: str, q_posture: np.ndarray | None = None):
         franky = self._franky
         if self._reflex is not None:
@@ -179,8 +195,7 @@ class FrankaArm:
     def track_joints(self, q_target: np.ndarray) -> RobotState:
         tracker = self._use("joint")
         tracker.set_target(np.asarray(q_target, dtype=np.float64))
-        tracker.tick()
-        return self._sample()
+        return self._period(tracker)
 
     def track_cartesian(self, p_tip, R_tip, q_posture, force) -> RobotState:
         tracker = self._use("cartesian", q_posture)
@@ -191,8 +206,7 @@ class FrankaArm:
         T_base_ee = se3.from_matrix(M)
         T_base_EE = se3.compose(T_base_ee, self._T_ee_flange)
         tracker.set_target(self._franky.Affine(T_base_EE[:3], T_base_EE[3:]))
-        tracker.tick()
-        return self._sample()
+        return self._period(tracker)
 
     def collision(self) -> str | None:
         if self._reflex is not None:
