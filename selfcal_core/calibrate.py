@@ -22,6 +22,7 @@ from .convergence import ConvergenceMonitor
 from .environment import Environment, SdfGrid, build_sdf
 from .particle_filter import FilterModel, ParticleFilter, StepResult, resolve_device
 from .quality import Assessment, assess
+from .refine import refine_pose
 from .resources import check_memory
 from .robot import RobotModel
 from .types import ActionRecord, ContactEvents, Outcome, SlideCommand, Verdict
@@ -402,13 +403,17 @@ def run_calibration(
 
 
 def assess_run(cfg: CalibrationConfig, env: Environment, cloud, history: list[ActionRecord]) -> Assessment | None:
-    """The quality of the run's last estimate (quality.assess, on the exact mesh), from its
-    action records; None before the first update. cloud: the hand's EndEffectorCloud, the one
-    the filter used."""
+    """The run's final estimate -- the filter's last, refined on the exact mesh when
+    refine.enabled -- and its quality (quality.assess), from its action records; None before
+    the first update. cloud: the hand's EndEffectorCloud, the one the filter used."""
     if not history or history[-1].covariance is None:
         return None
     exact = FilterModel(None, cloud, cfg.filter, "cpu", env=env)
-    return assess(exact, history[-1].estimate, history[-1].covariance, history, cfg.filter.sigma_p, cfg.quality)
+    T, refinement = history[-1].estimate, None
+    if cfg.refine.enabled:
+        refinement = refine_pose(exact, T, history, cfg.refine)
+        T = refinement.T_world_base
+    return assess(exact, T, history[-1].covariance, history, cfg.filter.sigma_p, cfg.quality, refinement)
 
 
 def make_result(cfg: CalibrationConfig, history: list[ActionRecord], T_world_base_guess: np.ndarray,
@@ -416,7 +421,8 @@ def make_result(cfg: CalibrationConfig, history: list[ActionRecord], T_world_bas
                 device: str, seed: int, quality: Assessment | None = None) -> dict:
     """result.json of a run, from its action records (in one process or from the pipeline's
     messages) and the assessment of its estimate (assess_run), when made."""
-    est = history[-1].estimate if history else np.asarray(T_world_base_guess)
+    est = quality.T_world_base if quality is not None else (
+        history[-1].estimate if history else np.asarray(T_world_base_guess))
     pose_json = lambda T: {"xyz": [float(x) for x in T[:3]], "quat_xyzw": [float(x) for x in T[3:]]}  # noqa: E731
     result = {
         "estimate": pose_json(est),
@@ -451,4 +457,6 @@ def make_result(cfg: CalibrationConfig, history: list[ActionRecord], T_world_bas
     if quality is not None:
         result["std"], result["covariance"] = quality.std.tolist(), quality.covariance.tolist()
         result["quality"] = quality.to_json()
+        if quality.refinement is not None:
+            result["refinement"] = quality.refinement.to_json()
     return result

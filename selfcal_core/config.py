@@ -19,6 +19,7 @@ __all__ = [
     "ContactConfig",
     "FrankaConfig",
     "QualityConfig",
+    "RefineConfig",
     "ROBOT_PRESETS",
     "ConvergenceConfig",
     "FilterConfig",
@@ -395,6 +396,28 @@ class QualityConfig:
         _check(self.max_weakness > 1.0, "quality.max_weakness", self.max_weakness, "> 1")
 
 
+@dataclass(frozen=True)
+class RefineConfig:
+    """The least-squares refinement of the filter's estimate on the exact mesh (selfcal_core.refine)."""
+
+    section = "refine"
+    enabled: bool = False
+    # m: the Cauchy loss's scale; a residual far beyond it hardly pulls (a contact the detector got wrong)
+    loss_scale: float = 0.002
+    # a no-contact event may sit this deep in the mesh before it counts (the filter's delta_p)
+    free_penetration: float = 0.003
+    max_shift_trans: float = 0.02  # m, per axis: a refinement, not a new search
+    max_shift_rot: float = 0.04  # rad
+    max_iterations: int = 50
+
+    def __post_init__(self):
+        _check(isinstance(self.enabled, bool), "refine.enabled", self.enabled, "true or false")
+        _positive(self, "loss_scale", "max_shift_trans", "max_shift_rot")
+        _check(self.free_penetration >= 0, "refine.free_penetration", self.free_penetration, ">= 0 m")
+        _check(isinstance(self.max_iterations, int) and self.max_iterations >= 1, "refine.max_iterations",
+               self.max_iterations, "an integer >= 1")
+
+
 # --robot NAME: the robot.* keys of a built-in arm (the URDF's name is resolved by RobotModel.load)
 ROBOT_PRESETS = {
     "panda": {"robot.urdf": "", "robot.ee_frame": "panda_hand",
@@ -418,6 +441,7 @@ class CalibrationConfig:
     mujoco: MujocoConfig = field(default_factory=MujocoConfig)
     franka: FrankaConfig = field(default_factory=FrankaConfig)
     quality: QualityConfig = field(default_factory=QualityConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
     max_actions: int = 60
     initial_error_trans: float = 0.15  # half-width of U(+-e) per axis (paper: 15 cm)
     initial_error_rot: float = 0.15  # (paper: 0.15 rad)

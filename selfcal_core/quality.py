@@ -173,11 +173,14 @@ def observability(distance_model, T_world_base: np.ndarray, records, sigma_p: fl
 @dataclass(frozen=True)
 class Assessment:
     """What result.json's "quality" holds: the particles' covariance and 1-sigma, the residuals,
-    the observability, and the verdict they add up to."""
+    the observability, and the verdict they add up to, all at T_world_base (the filter's
+    estimate, or its refinement when one was made)."""
 
+    T_world_base: np.ndarray  # (7,)
     covariance: np.ndarray  # (6, 6), m and rad, the particles' tangent covariance at the end
     residuals: Residuals
     observability: Observability
+    refinement: object = None  # refine.Refinement, when the estimate was refined
 
     @property
     def std(self) -> np.ndarray:
@@ -199,15 +202,16 @@ class Assessment:
 
     def to_json(self) -> dict:
         return {"axes": list(AXES), "std": self.std.tolist(), "covariance": self.covariance.tolist(),
+                "refined": self.refinement is not None,
                 "residuals": self.residuals.to_json(), "observability": self.observability.to_json(),
                 "trusted": self.trusted, "warnings": self.warnings}
 
 
 def assess(distance_model, T_world_base: np.ndarray, covariance: np.ndarray, records, sigma_p: float,
-           config: QualityConfig) -> Assessment:
+           config: QualityConfig, refinement=None) -> Assessment:
     """The Assessment of the estimate T_world_base (7,) with its covariance (6, 6), from the
     run's ActionRecords (those with T_base_ee and contact). distance_model: a FilterModel in
     exact mode."""
-    return Assessment(np.asarray(covariance, dtype=np.float64),
+    return Assessment(np.asarray(T_world_base, dtype=np.float64), np.asarray(covariance, dtype=np.float64),
                       residuals(distance_model, T_world_base, records, config),
-                      observability(distance_model, T_world_base, records, sigma_p, config))
+                      observability(distance_model, T_world_base, records, sigma_p, config), refinement)
