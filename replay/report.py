@@ -1,6 +1,9 @@
 """`selfcal report RUN.mcap`: a figure like Fig. 6a of the paper -- the estimate's translation and
-rotation error against the number of actions, with the actions the verifier judged confident,
-stable and consistent marked -- and a short markdown summary, next to the run."""
+rotation error against the number of actions (the initial guess's at action 0), with the actions
+the verifier judged confident, stable and consistent marked -- a figure of how far the result can
+be trusted without a truth (the 1-sigma per axis over the actions against the convergence
+thresholds, the histogram of the contacts' residuals), and a markdown summary with the verdict on
+top, next to the run. Centimetres and degrees throughout."""
 
 from __future__ import annotations
 
@@ -13,22 +16,97 @@ from services.wire import codec
 
 from services.wire.mcap import Recording
 
-__all__ = ["write_report"]
+__all__ = ["assess_recording", "write_report"]
 
 
 def _series(rec: Recording):
-    """(actions (K,), translation errors m, rotation errors rad, contacts per action, verdicts)."""
+    """(actions (K+1,) from 0, translation errors m, rotation errors rad (the guess's at 0),
+    contacts per action (K,), verdicts (K,))."""
     T_true = rec.T_world_base_true
     ks = sorted(k for k in rec.estimates if k > 0)
-    T = np.stack([codec.decode_pose(rec.estimates[k].T_world_base) for k in ks]) if ks else np.zeros((0, 7))
+    T = np.stack([codec.decode_pose(rec.info.T_world_base_guess)]
+                 + [codec.decode_pose(rec.estimates[k].T_world_base) for k in ks])
     e_t = np.linalg.norm(T[:, :3] - T_true[:3], axis=1) if T_true is not None and len(ks) else None
     e_r = np.array([se3.geodesic_angle(t[3:], T_true[3:]) for t in T]) if e_t is not None else None
     contacts = [sum(e.contact for e in rec.events[k].events) if k in rec.events else 0 for k in ks]
-    return np.array(ks), e_t, e_r, contacts, [rec.verdicts.get(k) for k in ks]
+    return np.array([0, *ks]), e_t, e_r, contacts, [rec.verdicts.get(k) for k in ks]
+
+
+def assess_recording(rec: Recording):
+    """The run's result quality (selfcal_core.calibrate.assess_run) from its recorded messages,
+    as the launcher assessed it live; None before the first estimate."""
+    from selfcal_core.calibrate import assess_run
+    from selfcal_core.config import from_dict
+    from selfcal_core.environment import load_environment
+    from selfcal_core.robot import RobotModel
+    from services.follower import RunFollower
+
+    cfg = from_dict(rec.config)
+    robot = RobotModel.load(cfg.robot)
+    follower = RunFollower(rec.T_world_base_true, robot)
+    for k in sorted(rec.events):
+        if k in rec.estimates and k in rec.verdicts:
+            if k in rec.commands:
+                follower.on("driver/command", rec.commands[k], 0.0)
+            for topic, msgs in (("contact/events", rec.events), ("estimator/estimate", rec.estimates),
+                                ("verifier/verdict", rec.verdicts)):
+                follower.on(topic, msgs[k], 0.0)
+    return assess_run(cfg, load_environment([(rec.info.object, se3.IDENTITY)]), robot.cloud, follower.records)
+
+
+def _quality_figure(rec: Recording, quality, path: str, plt) -> None:
+    """1-sigma per axis over the actions with the thresholds of C; the residuals' histogram."""
+    conv = rec.config["convergence"]
+    ks = sorted(k for k in rec.estimates if k > 0)
+    std = np.sqrt(np.maximum(np.array([list(rec.estimates[k].variance) for k in ks]), 0.0)) if ks else np.zeros((0, 6))
+    fig, (ax_t, ax_r, ax_h) = plt.subplots(3, 1, figsize=(7, 8))
+    for i, (name, c) in enumerate(zip("xyz", ("tab:blue", "tab:orange", "tab:green"))):
+        ax_t.plot(ks, 100 * std[:, i], "o-", ms=3, color=c, label=name)
+        ax_r.plot(ks, np.degrees(std[:, 3 + i]), "o-", ms=3, color=c, label=("roll", "pitch", "yaw")[i])
+    ax_t.axhline(100 * conv["theta_std_trans"], color="black", ls="--", lw=1, label="threshold")
+    ax_r.axhline(np.degrees(conv["theta_std_rot"]), color="black", ls="--", lw=1, label="threshold")
+    for ax, unit in ((ax_t, "1-sigma (cm)"), (ax_r, "1-sigma (deg)")):
+        ax.set_yscale("log")
+        ax.set_ylabel(unit)
+        ax.set_xlabel("actions")
+        ax.xaxis.set_major_locator(plt.MaxNLocator(integer=True))
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(loc="upper right", fontsize=7, ncol=4)
+    if quality is not None and quality.residuals.count:
+        ax_h.hist(100 * quality.residuals.distance, bins=30, color="tab:purple")
+        ax_h.axvline(0.0, color="black", lw=1)
+    ax_h.set_xlabel("contact residual at the estimate (cm; > 0 a gap, < 0 in the surface)")
+    ax_h.set_ylabel("contacts")
+    fig.suptitle(f"run {rec.info.run_id}: how far to trust it")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _verdict_lines(rec: Recording, quality) -> list[str]:
+    res = rec.result
+    if quality is None:
+        return ["**Verdict: no estimate** (the run ended before its first update)"]
+    problems = ([] if res is not None and res.converged else
+                [f"the run did not converge ({res.stop_reason if res is not None else 'no RunResult recorded'})"])
+    problems += quality.warnings
+    s, r = quality.std, quality.residuals
+    lines = ["**Verdict: trusted**" if not problems else "**Verdict: not trusted**", ""]
+    lines += [f"- {p}" for p in problems]
+    lines += [f"- 1-sigma: x {100 * s[0]:.2f}, y {100 * s[1]:.2f}, z {100 * s[2]:.2f} cm; roll "
+              f"{np.degrees(s[3]):.2f}, pitch {np.degrees(s[4]):.2f}, yaw {np.degrees(s[5]):.2f} deg",
+              f"- residuals of {r.count} contacts on the mesh: RMS {100 * r.rms:.2f} cm, max {100 * r.max_abs:.2f} cm "
+              f"(threshold RMS {100 * r.threshold:.2f} cm); worst actions "
+              + ", ".join(f"{a} ({100 * d:.2f} cm)" for a, d in r.worst_actions())]
+    if quality.observability.excited:  # (else a warning above says which direction is weak)
+        lines.append(f"- observability: every direction constrained, the weakest "
+                     f"{quality.observability.ratios[0]:.0f}x more weakly than the best")
+    return lines
 
 
 def write_report(rec: Recording, out_dir: str) -> tuple[str, str]:
-    """Writes errors.png and report.md into out_dir; returns their paths."""
+    """Writes errors.png, quality.png and report.md into out_dir; returns the paths of the
+    first and the last."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -37,12 +115,16 @@ def write_report(rec: Recording, out_dir: str) -> tuple[str, str]:
     os.makedirs(out_dir, exist_ok=True)
     ks, e_t, e_r, contacts, verdicts = _series(rec)
     png, md = os.path.join(out_dir, "errors.png"), os.path.join(out_dir, "report.md")
+    quality_png = os.path.join(out_dir, "quality.png")
+    quality = assess_recording(rec)
+    _quality_figure(rec, quality, quality_png, plt)
     fig, (ax_t, ax_r) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
     if e_t is not None:
         ax_t.plot(ks, 100 * e_t, "o-", color="tab:blue", ms=3)
         ax_r.plot(ks, np.degrees(e_r), "o-", color="tab:red", ms=3)
-        ok = np.array([v is not None and v.confident and v.stable and v.consistent for v in verdicts], dtype=bool)
+        ok = np.array([False] + [v is not None and v.confident and v.stable and v.consistent for v in verdicts])
         ax_t.plot(ks[ok], 100 * e_t[ok], "s", mfc="none", color="black", ms=7, label="C, S and V hold")
+        ax_t.plot(ks[:1], 100 * e_t[:1], "D", color="gray", ms=6, label="initial guess")
         ax_t.legend(loc="upper right", fontsize=8)
         for ax in (ax_t, ax_r):
             ax.set_yscale("log")
@@ -59,19 +141,23 @@ def write_report(rec: Recording, out_dir: str) -> tuple[str, str]:
     plt.close(fig)
 
     res = rec.result
-    lines = [f"# Run {rec.info.run_id}", "",
+    actions = len(ks) - 1
+    lines = [f"# Run {rec.info.run_id}", "", *_verdict_lines(rec, quality), "",
              f"- object: {rec.info.object}, seed {rec.info.seed}, revision {rec.info.git_revision or 'unknown'}",
-             f"- actions: {len(ks)}; stopped: {res.stop_reason if res is not None else 'no RunResult recorded'}",
-             f"- contacts per action: {np.mean(contacts):.1f}" if len(ks) else "- no actions"]
-    if e_t is not None and len(ks):
-        lines += [f"- final error: {100 * e_t[-1]:.2f} cm, {e_r[-1]:.4f} rad ({np.degrees(e_r[-1]):.2f} deg)",
-                  f"- first action under 1 cm and 0.02 rad: "
-                  f"{next((int(k) for k, a, b in zip(ks, e_t, e_r) if a < 0.01 and b < 0.02), 'none')}"]
-    est = codec.decode_pose(rec.estimates[ks[-1]].T_world_base) if len(ks) else None
+             f"- actions: {actions}; stopped: {res.stop_reason if res is not None else 'no RunResult recorded'}",
+             f"- contacts per action: {np.mean(contacts):.1f}" if actions else "- no actions"]
+    if e_t is not None:
+        lines += [f"- initial error (the guess, action 0): {100 * e_t[0]:.2f} cm, {np.degrees(e_r[0]):.2f} deg"]
+    if e_t is not None and actions:
+        lines += [f"- final error: {100 * e_t[-1]:.2f} cm, {np.degrees(e_r[-1]):.2f} deg",
+                  f"- first action under 1 cm and 1 deg: "
+                  f"{next((int(k) for k, a, b in zip(ks[1:], e_t[1:], e_r[1:]) if a < 0.01 and b < np.radians(1)), 'none')}"]
+    est = quality.T_world_base if quality is not None else None
     if est is not None:
-        lines += [f"- estimate T_world_base: xyz {np.round(est[:3], 4).tolist()}, "
-                  f"quat_xyzw {np.round(est[3:], 4).tolist()}"]
-    lines += ["", "![errors](errors.png)", ""]
+        lines += [f"- estimate T_world_base: xyz {np.round(est[:3], 4).tolist()} m, rpy "
+                  f"{np.round(np.degrees(se3.rpy_from_quat(est[3:])), 2).tolist()} deg"
+                  + (" (refined)" if quality.refinement is not None else "")]
+    lines += ["", "![errors](errors.png)", "", "![quality](quality.png)", ""]
     with open(md, "w") as f:
         f.write("\n".join(lines))
     return png, md

@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 from PIL import Image
 
@@ -24,5 +25,13 @@ def test_report_draws_the_errors_and_summarizes_the_run(launched_run, tmp_path):
     result = json.loads((out / "result.json").read_text())
     md = (tmp_path / "report.md").read_text()
     assert f"actions: {result['actions']}" in md and "stopped: max_actions" in md
-    assert f"final error: {result['translation_error_m'] * 100:.2f} cm, {result['rotation_error_rad']:.4f} rad" in md
-    assert "![errors](errors.png)" in md
+    assert f"final error: {result['translation_error_m'] * 100:.2f} cm, {np.degrees(result['rotation_error_rad']):.2f} deg" \
+        in md
+    assert "![errors](errors.png)" in md and "![quality](quality.png)" in md
+    # the verdict on top: 4 actions without converging is not a result to use; the report's
+    # assessment from the recording is the launcher's from the live messages
+    assert md.splitlines()[2] == "**Verdict: not trusted**" and "- the run did not converge (max_actions)" in md
+    q = result["quality"]
+    assert f"residuals of {q['residuals']['contacts']} contacts on the mesh: RMS {100 * q['residuals']['rms_m']:.2f} cm" in md
+    with Image.open(tmp_path / "quality.png") as im:
+        assert im.size[1] > 800 and len(im.convert("RGB").getcolors(1 << 20)) > 50  # drawn, not blank
