@@ -43,6 +43,7 @@ __all__ = [
     "make_result",
     "pose_errors",
     "prepare",
+    "prior_from_result",
     "reach_radius",
     "run_calibration",
     "sdf_region",
@@ -124,7 +125,10 @@ class Estimator:
         cfg = setup.config
         self.setup = setup
         self.pf = ParticleFilter(setup.model, seed)
-        self.pf.initialize(T_world_base_guess, cfg.initial_error_trans, cfg.initial_error_rot)
+        if cfg.prior_covariance:
+            self.pf.initialize_gaussian(T_world_base_guess, np.reshape(cfg.prior_covariance, (6, 6)))
+        else:
+            self.pf.initialize(T_world_base_guess, cfg.initial_error_trans, cfg.initial_error_rot)
         self.estimate = np.asarray(T_world_base_guess, dtype=np.float64)
         self.covariance = se3.tangent_covariance(self.pf.particles_numpy())
         self.sigma_scale = 1.0
@@ -414,6 +418,20 @@ def assess_run(cfg: CalibrationConfig, env: Environment, cloud, history: list[Ac
         refinement = refine_pose(exact, T, history, cfg.refine)
         T = refinement.T_world_base
     return assess(exact, T, history[-1].covariance, history, cfg.filter.sigma_p, cfg.quality, refinement)
+
+
+def prior_from_result(result: dict, cfg: CalibrationConfig) -> tuple[np.ndarray, tuple[float, ...]]:
+    """(X_0 (7,), the prior_covariance key's 36 numbers) from a stored result.json: its estimate,
+    and its covariance inflated by prior_inflation with the prior_min_std_* floors added.
+    ValueError naming what is missing."""
+    try:
+        T = se3.pose(result["estimate"]["xyz"], result["estimate"]["quat_xyzw"])
+        P = np.asarray(result["covariance"], dtype=np.float64).reshape(6, 6)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"no estimate with a 6x6 covariance in it ({exc!r}): a result.json of this version") from None
+    floor = np.array([cfg.prior_min_std_trans] * 3 + [cfg.prior_min_std_rot] * 3)
+    P = cfg.prior_inflation**2 * 0.5 * (P + P.T) + np.diag(floor**2)
+    return T, tuple(float(x) for x in P.reshape(-1))
 
 
 def make_result(cfg: CalibrationConfig, history: list[ActionRecord], T_world_base_guess: np.ndarray,

@@ -11,6 +11,8 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any, Mapping
 
+import numpy as np
+
 __all__ = [
     "ActionConfig",
     "CalibrationConfig",
@@ -445,6 +447,15 @@ class CalibrationConfig:
     max_actions: int = 60
     initial_error_trans: float = 0.15  # half-width of U(+-e) per axis (paper: 15 cm)
     initial_error_rot: float = 0.15  # (paper: 0.15 rad)
+    # `--prior result.json`: a stored calibration's covariance of the 6-vector (36 numbers,
+    # row-major; m and rad), already inflated (calibrate.prior_from_result); the particles start
+    # from N(X_0, it) instead of the initial_error box. Empty: the box.
+    prior_covariance: tuple[float, ...] = ()
+    # how a stored covariance is inflated: its 1-sigma times prior_inflation, plus a floor for an
+    # object moved since (the re-calibration after a bump is what a prior is for)
+    prior_inflation: float = 3.0
+    prior_min_std_trans: float = 0.02  # m
+    prior_min_std_rot: float = 0.03  # rad
     device: str = "auto"  # "cpu", "cuda", "cuda:N" or "auto"
 
     def __post_init__(self):
@@ -455,6 +466,17 @@ class CalibrationConfig:
             v = getattr(self, n)
             _check(isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v <= most, n, v,
                    f"a number from 0 to {most:.4g} ({'m' if n.endswith('trans') else 'rad'})")
+        if self.prior_covariance:
+            P = np.asarray(self.prior_covariance, dtype=np.float64)
+            ok = P.size == 36 and bool(np.all(np.isfinite(P)))
+            if ok:
+                P = P.reshape(6, 6)
+                ok = np.allclose(P, P.T, rtol=1e-9, atol=1e-15) and np.linalg.eigvalsh(P)[0] > 0
+            _check(ok, "prior_covariance", self.prior_covariance,
+                   "36 numbers: a symmetric positive definite 6x6 covariance (m^2, rad^2), or none")
+        for n in ("prior_inflation", "prior_min_std_trans", "prior_min_std_rot"):
+            v = getattr(self, n)
+            _check(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, n, v, "a positive number")
         _check(self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda"), "device",
                self.device, "'auto', 'cpu', 'cuda' or 'cuda:N'")
         off = self.contact.thresholds()[1]

@@ -426,6 +426,14 @@ class ParticleFilter:
         self.estimate = np.asarray(T_world_base_guess, dtype=np.float64)
         self.iteration = 0
 
+    def initialize_gaussian(self, T_world_base_guess: np.ndarray, covariance: np.ndarray) -> None:
+        """Particles from N(X_0, covariance) in the 6-vector about X_0 (a stored calibration's prior)."""
+        m = self.model.config.particles
+        u = self.rng.multivariate_normal(np.zeros(6), np.asarray(covariance, dtype=np.float64), size=m)
+        self.set_particles(se3.compose(np.asarray(T_world_base_guess), se3.pose_from_xyz_rpy(u)))
+        self.estimate = np.asarray(T_world_base_guess, dtype=np.float64)
+        self.iteration = 0
+
     def set_particles(self, T_world_base: np.ndarray) -> None:
         self.particles = _transforms(T_world_base, self.device)
 

@@ -4,6 +4,7 @@ and building the run's spec from them."""
 from __future__ import annotations
 
 import datetime
+import json
 import os
 
 import numpy as np
@@ -87,6 +88,9 @@ def add_run_args(p, driver_default: str) -> None:
                    help="half-widths of the uniform initial error per axis (default 0.15 m 0.15 rad)")
     p.add_argument("--initial-guess", nargs=6, metavar=("X", "Y", "Z", "ROLL", "PITCH", "YAW"), type=float,
                    help="the initial guess X_0 itself instead of a random one")
+    p.add_argument("--prior", metavar="RESULT.json",
+                   help="start from a stored calibration (its estimate and covariance, inflated: prior_inflation, "
+                        "prior_min_std_*) instead of the initial-error box: a re-calibration")
     p.add_argument("--driver", default=driver_default, choices=list(DRIVERS),
                    help="the robot: " + "; ".join(f"{d.name}: {d.description}" for d in DRIVERS.values())
                         + f" (default {driver_default})")
@@ -153,9 +157,10 @@ def make_spec(args, overrides: dict, run_id: str, out: str) -> RunSpec:
     if not info.simulated:
         if not args.robot_ip:
             raise UsageError(f"--driver {args.driver} needs --robot-ip IP (the robot's address)")
-        if args.initial_guess is None:
+        if args.initial_guess is None and args.prior is None:
             raise UsageError(f"--driver {args.driver}: a real arm has no ground truth; give --initial-guess X Y Z "
-                             f"ROLL PITCH YAW, where its base is in the object's frame to a tape measure's worth")
+                             f"ROLL PITCH YAW, where its base is in the object's frame to a tape measure's worth, "
+                             f"or --prior RESULT.json of an earlier calibration")
         if args.true_pose is not None:
             raise UsageError(f"--true-pose is a simulated robot's; --driver {args.driver} has none")
     if args.seed < 0:
@@ -163,8 +168,20 @@ def make_spec(args, overrides: dict, run_id: str, out: str) -> RunSpec:
     if args.initial_error is not None:
         e = _floats(args.initial_error, 2, "--initial-error")
         overrides["initial_error_trans"], overrides["initial_error_rot"] = float(e[0]), float(e[1])
+    if args.prior is not None and args.initial_guess is not None:
+        raise UsageError("--prior and --initial-guess both say where to start: give one")
     try:
         config = load_config(args.config, overrides)
+        T_prior = None
+        if args.prior is not None:
+            from selfcal_core.calibrate import prior_from_result
+
+            try:
+                with open(args.prior) as f:
+                    T_prior, P = prior_from_result(json.load(f), config)
+            except (OSError, ValueError) as exc:
+                raise UsageError(f"--prior {args.prior}: {exc}") from None
+            config = config.replace(prior_covariance=list(P))
     except ConfigError as exc:
         raise UsageError(str(exc)) from None
     builtin = args.object in BUILTIN_OBJECTS
@@ -180,7 +197,9 @@ def make_spec(args, overrides: dict, run_id: str, out: str) -> RunSpec:
     else:
         raise UsageError(f"--object {args.object}: a mesh file needs --true-pose (where the robot's base is)")
     rng = np.random.default_rng(args.seed)
-    if args.initial_guess is not None:
+    if T_prior is not None:
+        T_guess = T_prior
+    elif args.initial_guess is not None:
         T_guess = se3.pose_from_xyz_rpy(_floats(args.initial_guess, 6, "--initial-guess"))
     else:
         e = np.array([config.initial_error_trans] * 3 + [config.initial_error_rot] * 3)

@@ -154,3 +154,17 @@ def test_reused_buffers_give_what_fresh_ones_do(box_model_parts, device):
         np.testing.assert_array_equal(pf.particles_numpy(), fresh.particles_numpy())
         stages.append(got.stages)
     assert max(stages) > 1  # the staged path (resampling into the pair, perturbing back) is covered too
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_a_stored_prior_starts_the_particles_from_its_gaussian(box_model_parts, device):
+    grid, cloud = box_model_parts
+    model = FilterModel(grid, cloud, FilterConfig(particles=20000), device)
+    pf = ParticleFilter(model, seed=4)
+    A = np.random.default_rng(0).normal(size=(6, 6)) * 0.01
+    P = A @ A.T + np.diag([1e-4] * 3 + [4e-4] * 3)
+    X0 = se3.pose_from_xyz_rpy([0.1, -0.2, 0.3, 0.2, -0.1, 1.0])
+    pf.initialize_gaussian(X0, P)
+    v = se3.relative_6vec(X0, pf.particles_numpy())
+    assert np.all(np.abs(v.mean(axis=0)) < 4 * np.sqrt(np.diag(P) / 20000))
+    np.testing.assert_allclose(np.cov(v.T), P, atol=0.05 * np.abs(P).max())

@@ -110,3 +110,18 @@ def test_only_contact_events_count(box_model):
 ])
 def test_describe_direction(v, words):
     assert describe_direction(np.array(v, dtype=float)) == words
+
+
+def test_prior_from_a_result_inflates_its_covariance_and_adds_the_floor():
+    from selfcal_core.calibrate import prior_from_result
+    from selfcal_core.config import CalibrationConfig
+
+    cfg = CalibrationConfig(prior_inflation=2.0, prior_min_std_trans=0.01, prior_min_std_rot=0.02)
+    P = np.diag([1e-6, 4e-6, 9e-6, 1e-6, 1e-6, 1e-6])
+    result = {"estimate": {"xyz": [1.0, 2.0, 3.0], "quat_xyzw": [0.0, 0.0, 0.0, 1.0]}, "covariance": P.tolist()}
+    T, flat = prior_from_result(result, cfg)
+    np.testing.assert_array_equal(T, [1.0, 2.0, 3.0, 0.0, 0.0, 0.0, 1.0])
+    np.testing.assert_allclose(np.diag(np.reshape(flat, (6, 6))), 4 * np.diag(P) + np.array([1e-4] * 3 + [4e-4] * 3))
+    assert cfg.replace(prior_covariance=list(flat)).prior_covariance == flat  # a valid config key
+    with pytest.raises(ValueError, match="no estimate with a 6x6 covariance"):
+        prior_from_result({"estimate": result["estimate"]}, cfg)

@@ -20,6 +20,11 @@ CASES = [
     (["calibrate", "--set", "contact.source=camera"], "contact.source = 'camera': expected one of wrench, joint_torque"),
     (["calibrate", "--set", "franka.realtime=maybe"], "franka.realtime = 'maybe'"),
     (["sim-robot", "--object", "table", "--true-pose", "0", "0", "nan", "0", "0", "0"], "--true-pose"),
+    (["calibrate", "--prior", "{dir}/missing.json"], "missing.json: [Errno 2] No such file"),
+    (["calibrate", "--prior", "{dir}/bad.toml"], "bad.toml: Expecting value"),
+    (["calibrate", "--prior", "{dir}/old_result.json"], "old_result.json: no estimate with a 6x6 covariance"),
+    (["calibrate", "--prior", "{dir}/missing.json", "--initial-guess", "0", "0", "0", "0", "0", "0"],
+     "--prior and --initial-guess both say where to start"),
     (["calibrate", "--particles", "abc"], "argument --particles: invalid int value"),
     (["calibrate", "--particles", "0"], "filter.particles = 0"),
     (["calibrate", "--particles", "1000000000"], "lower filter.particles"),
@@ -109,6 +114,7 @@ def answers(tmp_path_factory):
     d = tmp_path_factory.mktemp("bad")
     (d / "bad.toml").write_text("[filter\nparticles = 3")
     (d / "spec.json").write_text("not json")
+    (d / "old_result.json").write_text(json.dumps({"estimate": {"xyz": [0, 0, 0], "quat_xyzw": [0, 0, 0, 1]}}))
     (d / "three.mcap").write_bytes(b"\x89MC")
     (d / "text.mcap").write_text("hello\n")
     (d / "garbage.stl").write_bytes(bytes(range(256)) * 12)

@@ -1,0 +1,67 @@
+"""Re-calibration after the object was bumped: calibrate from the usual +-15 cm box, move the object
+by 2 cm and 0.02 rad (a random direction of each), then calibrate again with `--prior` the first
+result.json. Prints one row per seed: the actions and the error of both runs.
+
+    python benchmarks/recalibrate.py [--object table] [--seeds 5] [--driver kinematic] [--particles 30000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+
+import numpy as np
+
+from selfcal_core import se3
+from selfcal_core.objects import BUILTIN_OBJECTS
+
+
+def calibrate(out: str, args, *extra: str) -> dict:
+    cmd = [sys.executable, "-m", "services.cli", "calibrate", "--object", args.object, "--driver", args.driver,
+           "--particles", str(args.particles), "--out", out, "--quiet", *extra]
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    if not os.path.exists(os.path.join(out, "result.json")):
+        raise SystemExit(f"{' '.join(cmd)} failed: {p.stdout[-2000:]} {p.stderr[-2000:]}")
+    return json.load(open(os.path.join(out, "result.json")))
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--object", default="table")
+    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--driver", default="kinematic")
+    p.add_argument("--particles", type=int, default=30000)
+    p.add_argument("--shift", nargs=2, type=float, default=[0.02, 0.02], metavar=("TRANS", "ROT"))
+    p.add_argument("--out", default=None)
+    args = p.parse_args()
+    root = args.out or tempfile.mkdtemp(prefix="selfcal-recalibrate-")
+    T_true = BUILTIN_OBJECTS[args.object].default_T_world_base
+    print(f"| seed | first run: actions, error | bumped by | with --prior: actions, converged, error |")
+    print("|---|---|---|---|")
+    rows = []
+    for seed in range(1, args.seeds + 1):
+        first = calibrate(os.path.join(root, f"s{seed}-first"), args, "--seed", str(seed))
+        rng = np.random.default_rng(100 + seed)
+        u, w = rng.normal(size=3), rng.normal(size=3)
+        bump = np.concatenate([args.shift[0] * u / np.linalg.norm(u), args.shift[1] * w / np.linalg.norm(w)])
+        T_moved = se3.compose(se3.pose_from_xyz_rpy(bump), T_true)  # the object moved: its frame is the world
+        again = calibrate(os.path.join(root, f"s{seed}-again"), args, "--seed", str(seed), "--prior",
+                          os.path.join(root, f"s{seed}-first", "result.json"), "--true-pose",
+                          *map(str, se3.xyz_rpy_from_pose(T_moved)))
+        rows.append(again)
+        print(f"| {seed} | {first['actions']}, {100 * first['translation_error_m']:.2f} cm "
+              f"{first['rotation_error_rad']:.4f} rad | {100 * args.shift[0]:.0f} cm, {args.shift[1]:.2f} rad | "
+              f"{again['actions']}, {again['converged']}, {100 * again['translation_error_m']:.2f} cm "
+              f"{again['rotation_error_rad']:.4f} rad |", flush=True)
+    acts = [r["actions"] for r in rows]
+    print(f"with --prior: {np.mean(acts):.1f} actions on average (max {max(acts)}), "
+          f"{sum(r['converged'] for r in rows)}/{len(rows)} converged; runs in {root}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
