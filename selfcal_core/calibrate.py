@@ -186,14 +186,16 @@ class Planner:
         # fewer restarts than the driver: a candidate that needs many is not worth planning
         return self.setup.robot.ik(T_base_ee, q_seed, restarts=2)
 
-    def handle(self, T_world_base_estimate: np.ndarray, covariance: np.ndarray | None = None
-               ) -> tuple[int, SlideCommand]:
-        """The next action from the estimate and its particles' covariance (6, 6) (m, rad)."""
+    def handle(self, T_world_base_estimate: np.ndarray, covariance: np.ndarray | None = None,
+               away_from: np.ndarray | None = None, min_distance: float = 0.0) -> tuple[int, SlideCommand]:
+        """The next action from the estimate and its particles' covariance (6, 6) (m, rad); with
+        away_from (K, 3), only at candidates at least min_distance (m) from those world points."""
         self.action += 1
-        return plan_with_fallback(lambda T, tries: self._plan(T, covariance, tries),
+        return plan_with_fallback(lambda T, tries: self._plan(T, covariance, tries, away_from, min_distance),
                                   np.asarray(T_world_base_estimate), covariance, self.selector.rng)
 
-    def _plan(self, est: np.ndarray, covariance: np.ndarray | None, max_tries: int) -> tuple[int, SlideCommand]:
+    def _plan(self, est: np.ndarray, covariance: np.ndarray | None, max_tries: int, away_from: np.ndarray | None = None,
+              min_distance: float = 0.0) -> tuple[int, SlideCommand]:
         s, c = self.setup, self.setup.candidates
 
         def clearance(G):
@@ -234,6 +236,9 @@ class Planner:
             score = self.selector.variance_reduction(est, covariance, s.config.filter.sigma_p,
                                                      np.array([cv.theta_std_trans] * 3 + [cv.theta_std_rot] * 3))
         allowed = np.linalg.norm(r_base, axis=1) < 0.95 * s.reach
+        if away_from is not None and len(away_from):
+            near = np.linalg.norm(c.r[:, None, :] - np.asarray(away_from)[None], axis=2).min(axis=1)
+            allowed &= near >= min_distance
         if uncertainty > UNDERSIDE_UNCERTAINTY:
             # the way under a surface passes close beneath it: while its place is that uncertain,
             # the hand hits it on the way (benchmarks/DECISIONS.md)

@@ -22,6 +22,7 @@ __all__ = [
     "FrankaConfig",
     "QualityConfig",
     "RefineConfig",
+    "ValidationConfig",
     "ROBOT_PRESETS",
     "ConvergenceConfig",
     "FilterConfig",
@@ -420,6 +421,24 @@ class RefineConfig:
                self.max_iterations, "an integer >= 1")
 
 
+@dataclass(frozen=True)
+class ValidationConfig:
+    """Touches that check an estimate and never enter it (selfcal_core.validate, `selfcal verify`)."""
+
+    section = "validation"
+    touches: int = 3
+    # a touch passes when the hand meets the surface within this (m) of where the estimate puts it
+    tolerance: float = 0.004
+    # checks go at least this far (m) from the places touched before, and from each other
+    min_distance: float = 0.05
+
+    def __post_init__(self):
+        _check(isinstance(self.touches, int) and self.touches >= 0, "validation.touches", self.touches,
+               "an integer >= 0")
+        _positive(self, "tolerance")
+        _check(self.min_distance >= 0, "validation.min_distance", self.min_distance, ">= 0 m")
+
+
 # --robot NAME: the robot.* keys of a built-in arm (the URDF's name is resolved by RobotModel.load)
 ROBOT_PRESETS = {
     "panda": {"robot.urdf": "", "robot.ee_frame": "panda_hand",
@@ -444,6 +463,7 @@ class CalibrationConfig:
     franka: FrankaConfig = field(default_factory=FrankaConfig)
     quality: QualityConfig = field(default_factory=QualityConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
+    validation: ValidationConfig = field(default_factory=ValidationConfig)
     max_actions: int = 60
     initial_error_trans: float = 0.15  # half-width of U(+-e) per axis (paper: 15 cm)
     initial_error_rot: float = 0.15  # (paper: 0.15 rad)

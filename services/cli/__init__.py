@@ -9,14 +9,15 @@ import logging
 import sys
 
 from ..wire.runspec import UsageError
-from . import bench, calibrate, config, export, launch, replay, report, service, sim_robot, view
+from . import bench, calibrate, config, export, launch, replay, report, service, sim_robot, verify, view
 
 __all__ = ["build_parser", "main"]
 
 # verb -> its module's run(args)
 _VERBS = {"calibrate": calibrate.run, "launch": launch.run, "demo": launch.run, "service": service.run,
           "router": service.run_router, "replay": replay.run, "view": view.run, "report": report.run,
-          "bench": bench.run, "config": config.run, "sim-robot": sim_robot.run, "export": export.run}
+          "bench": bench.run, "config": config.run, "sim-robot": sim_robot.run, "export": export.run,
+          "verify": verify.run}
 
 
 class _Parser(argparse.ArgumentParser):
@@ -32,7 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
                                             "why; any of them can be set with --set KEY=VALUE or a --config TOML file.")
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = parser.add_subparsers(dest="command", required=True)
-    for verb in (calibrate, launch, service, sim_robot, replay, bench, report, export, view, config):
+    for verb in (calibrate, launch, service, sim_robot, verify, replay, bench, report, export, view, config):
         verb.add_parser(sub)
     return parser
 
