@@ -121,8 +121,10 @@ def replay(rec: Recording, overrides: dict | None = None, device: str | None = N
 
 
 def result_json(rec: Recording, r: Replayed) -> dict:
+    # the recorded validation touches checked the recorded estimate: they stand for an identical replay
+    validation = codec.decode_validation(rec.result) if rec.result is not None and r.difference is None else None
     res = make_result(r.config, r.records, codec.decode_pose(rec.info.T_world_base_guess), rec.T_world_base_true,
-                      r.converged, r.stop_reason, r.wall_time_s, r.device, int(rec.info.seed), r.quality)
+                      r.converged, r.stop_reason, r.wall_time_s, r.device, int(rec.info.seed), r.quality, validation)
     res.update(replay_of=os.path.abspath(rec.path), run_id=rec.info.run_id, identical_to_recording=r.difference is None,
                first_difference=r.difference)
     return res

@@ -39,7 +39,7 @@ def assess_recording(rec: Recording):
     from selfcal_core.config import from_dict
     from selfcal_core.environment import load_environment
     from selfcal_core.robot import RobotModel
-    from services.follower import RunFollower
+    from services.wire.follower import RunFollower
 
     cfg = from_dict(rec.config)
     robot = RobotModel.load(cfg.robot)
@@ -90,6 +90,10 @@ def _verdict_lines(rec: Recording, quality) -> list[str]:
     problems = ([] if res is not None and res.converged else
                 [f"the run did not converge ({res.stop_reason if res is not None else 'no RunResult recorded'})"])
     problems += quality.warnings
+    val = codec.decode_validation(res) if res is not None else None
+    if val is not None and not val.passed:
+        problems.append(f"validation: {len(val.failed())} of {len(val.checks)} touches off by more than "
+                        f"{100 * val.tolerance:.2f} cm or without contact")
     s, r = quality.std, quality.residuals
     lines = ["**Verdict: trusted**" if not problems else "**Verdict: not trusted**", ""]
     lines += [f"- {p}" for p in problems]
@@ -98,6 +102,10 @@ def _verdict_lines(rec: Recording, quality) -> list[str]:
               f"- residuals of {r.count} contacts on the mesh: RMS {100 * r.rms:.2f} cm, max {100 * r.max_abs:.2f} cm "
               f"(threshold RMS {100 * r.threshold:.2f} cm); worst actions "
               + ", ".join(f"{a} ({100 * d:.2f} cm)" for a, d in r.worst_actions())]
+    if val is not None and val.checks:
+        lines.append("- validation touches: " + ", ".join(
+            f"{c.action} {'no contact' if c.error is None else f'{100 * c.error:+.2f} cm'}" for c in val.checks)
+            + f" (tolerance {100 * val.tolerance:.2f} cm)")
     if quality.observability.excited:  # (else a warning above says which direction is weak)
         lines.append(f"- observability: every direction constrained, the weakest "
                      f"{quality.observability.ratios[0]:.0f}x more weakly than the best")

@@ -8,6 +8,7 @@ chains the estimator and the verifier. `run_calibration` (one process), the Zeno
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass
@@ -17,7 +18,7 @@ import numpy as np
 
 from . import se3
 from .actions import ActionSelector, Candidates, make_candidates, plan_slide, transit_joint_path
-from .config import CalibrationConfig
+from .config import CalibrationConfig, ValidationConfig
 from .convergence import ConvergenceMonitor
 from .environment import Environment, SdfGrid, build_sdf
 from .particle_filter import FilterModel, ParticleFilter, StepResult, resolve_device
@@ -26,6 +27,7 @@ from .refine import refine_pose
 from .resources import check_memory
 from .robot import RobotModel
 from .types import ActionRecord, ContactEvents, Outcome, SlideCommand, Verdict
+from .validate import Check, Validation, check_error
 
 __all__ = [
     "STOP_CONVERGED",
@@ -46,6 +48,7 @@ __all__ = [
     "prior_from_result",
     "reach_radius",
     "run_calibration",
+    "run_validation",
     "sdf_region",
 ]
 
@@ -187,15 +190,17 @@ class Planner:
         return self.setup.robot.ik(T_base_ee, q_seed, restarts=2)
 
     def handle(self, T_world_base_estimate: np.ndarray, covariance: np.ndarray | None = None,
-               away_from: np.ndarray | None = None, min_distance: float = 0.0) -> tuple[int, SlideCommand]:
+               away_from: np.ndarray | None = None, min_distance: float = 0.0,
+               across: np.ndarray | None = None) -> tuple[int, SlideCommand]:
         """The next action from the estimate and its particles' covariance (6, 6) (m, rad); with
-        away_from (K, 3), only at candidates at least min_distance (m) from those world points."""
+        away_from (K, 3), only at candidates at least min_distance (m) from those world points;
+        with across (N, 3), only where the normal is at least 45 deg from each of those."""
         self.action += 1
-        return plan_with_fallback(lambda T, tries: self._plan(T, covariance, tries, away_from, min_distance),
+        return plan_with_fallback(lambda T, tries: self._plan(T, covariance, tries, away_from, min_distance, across),
                                   np.asarray(T_world_base_estimate), covariance, self.selector.rng)
 
     def _plan(self, est: np.ndarray, covariance: np.ndarray | None, max_tries: int, away_from: np.ndarray | None = None,
-              min_distance: float = 0.0) -> tuple[int, SlideCommand]:
+              min_distance: float = 0.0, across: np.ndarray | None = None) -> tuple[int, SlideCommand]:
         s, c = self.setup, self.setup.candidates
 
         def clearance(G):
@@ -239,6 +244,8 @@ class Planner:
         if away_from is not None and len(away_from):
             near = np.linalg.norm(c.r[:, None, :] - np.asarray(away_from)[None], axis=2).min(axis=1)
             allowed &= near >= min_distance
+        if across is not None and len(across):
+            allowed &= np.abs(c.n @ np.asarray(across).T).max(axis=1) < np.cos(np.pi / 4)
         if uncertainty > UNDERSIDE_UNCERTAINTY:
             # the way under a surface passes close beneath it: while its place is that uncertain,
             # the hand hits it on the way (benchmarks/DECISIONS.md)
@@ -340,36 +347,103 @@ class EstimationLoop:
 class RunControl:
     """The planner's side of the loop: `next(estimate, covariance)` gives the next (candidate,
     command), or None once the run stops, with `stop_reason` saying why; `done(candidate,
-    outcome, verdict)` takes each action's end. The planner service and run_calibration share it."""
+    outcome, verdict)` takes each action's end. Once the verifier terminates, the run goes on
+    with `validation.touches` validation touches of the final estimate (commands with
+    validation=True), at least `validation.min_distance` from every place commanded before, each
+    taken in by `checked(candidate, events)`; `validation` holds them. The planner service,
+    run_calibration and `selfcal verify` share it."""
 
-    def __init__(self, planner: Planner, max_actions: int):
+    def __init__(self, planner: Planner, max_actions: int, validation: ValidationConfig | None = None):
         self.planner, self.max_actions = planner, max_actions
-        self.actions = 0  # completed
+        self.actions = 0  # completed, validation touches not counted
         self.converged = False
         self.stop_reason: str | None = None
+        self.validation_config = validation
+        self.validation: Validation | None = None  # once the checks begin
+        self._T_checked: np.ndarray | None = None
+        self._commanded: list[np.ndarray] = []  # the planned place (world, m) of every command
+        self._exact: FilterModel | None = None
 
     def next(self, T_world_base: np.ndarray, covariance: np.ndarray | None) -> tuple[int, SlideCommand] | None:
         if self.stop_reason is None and self.actions >= self.max_actions:
             self.stop_reason = STOP_MAX_ACTIONS
         if self.stop_reason is not None:
-            return None
+            return self._next_check(T_world_base, covariance)
         try:
-            return self.planner.handle(T_world_base, covariance)
+            cand, cmd = self.planner.handle(T_world_base, covariance)
         except RuntimeError as exc:
             log.warning("stopping: %s", exc)
             self.stop_reason = f"planner: {exc}"
             return None
+        self._commanded.append(self.planner.setup.candidates.r[cand])
+        return cand, cmd
+
+    def verify_only(self) -> None:
+        """No calibration: the pose given to next() is checked at once (`selfcal verify`)."""
+        self.converged, self.stop_reason = True, "verify"
+
+    def _next_check(self, T_world_base: np.ndarray, covariance: np.ndarray | None):
+        vc = self.validation_config
+        if not self.converged or vc is None or vc.touches == 0:
+            return None
+        if self.validation is None:
+            self.validation = Validation([], vc.tolerance, vc.touches)
+            self._T_checked = np.asarray(T_world_base, dtype=np.float64).copy()
+        if len(self._commanded) - self.actions >= vc.touches:
+            return None
+        away = np.array(self._commanded).reshape(-1, 3)
+        # each check across the faces the ones before touched, while there are such faces: a
+        # pose error shows along the normals touched
+        normals = self.planner.setup.candidates.n[[c.candidate for c in self.validation.checks]]
+        try:
+            try:
+                cand, cmd = self.planner.handle(self._T_checked, covariance, away, vc.min_distance, normals)
+            except RuntimeError:
+                self.planner.action -= 1
+                cand, cmd = self.planner.handle(self._T_checked, covariance, away, vc.min_distance)
+        except RuntimeError as exc:  # no place left this far from the others
+            log.warning("validation: %d of %d touches planned: %s", len(self.validation.checks), vc.touches, exc)
+            self.validation_config = dataclasses.replace(vc, touches=len(self._commanded) - self.actions)
+            return None
+        self._commanded.append(self.planner.setup.candidates.r[cand])
+        return cand, dataclasses.replace(cmd, validation=True)
+
+    def checked(self, candidate: int, events: ContactEvents) -> Check:
+        """A validation touch's events: its error under the final estimate, on the exact mesh."""
+        s = self.planner.setup
+        if self._exact is None:
+            self._exact = FilterModel(None, s.model.cloud, s.config.filter, "cpu", env=s.env)
+        self.planner.selector.report(candidate, events.outcome)
+        error = check_error(self._exact, self._T_checked, event_poses(s.robot, events), events.contact)
+        check = Check(events.action, s.candidates.r[candidate].copy(), str(events.outcome), error,
+                      int(np.sum(events.contact)), candidate)
+        self.validation.checks.append(check)
+        return check
 
     def stop(self, reason: str) -> None:
         """End the run from outside the loop (a dead service, a timeout, a stop request)."""
         if self.stop_reason is None:
             self.stop_reason = reason
+        self.validation_config = None  # and no validation touches after it
 
     def done(self, candidate: int, outcome: Outcome, verdict: Verdict) -> None:
         self.planner.selector.report(candidate, outcome)
         self.actions += 1
         if verdict.terminate:
             self.converged, self.stop_reason = True, STOP_CONVERGED
+
+
+def run_validation(setup: Setup, driver, T_world_base: np.ndarray, seed: int, covariance: np.ndarray | None = None,
+                   progress: Callable[[Check], None] | None = None) -> Validation:
+    """The validation touches of T_world_base (7,) alone, no calibration (`selfcal verify`):
+    RunControl's, as after a run's convergence. progress(check) sees each one."""
+    control = RunControl(Planner(setup, seed), 0, setup.config.validation)
+    control.verify_only()
+    while (planned := control.next(T_world_base, covariance)) is not None:
+        check = control.checked(planned[0], driver.execute(planned[1]))
+        if progress:
+            progress(check)
+    return control.validation or Validation([], setup.config.validation.tolerance, 0)
 
 
 def run_calibration(
@@ -388,7 +462,7 @@ def run_calibration(
     cfg = setup.config
     t0 = time.perf_counter()
     loop = EstimationLoop(setup, T_world_base_guess, seed, T_world_base_true)
-    control = RunControl(Planner(setup, seed), cfg.max_actions)
+    control = RunControl(Planner(setup, seed), cfg.max_actions, cfg.validation)
     estimator = loop.estimator
     while True:
         ta = time.perf_counter()
@@ -397,6 +471,11 @@ def run_calibration(
             break
         cand, cmd = planned
         events = driver.execute(cmd)
+        if cmd.validation:  # never for the filter
+            check = control.checked(cand, events)
+            log.info("validation touch %d: %s, error %s", check.action, check.outcome,
+                     "none (no contact)" if check.error is None else f"{check.error * 1e3:.2f} mm")
+            continue
         update, verdict = loop.update(cmd.action, cand, events.outcome, event_poses(setup.robot, events),
                                       events.contact, t_start=ta)
         control.done(cand, events.outcome, verdict)
@@ -406,7 +485,7 @@ def run_calibration(
             observer(loop.records[-1], cmd, events, estimator, update)
     result = make_result(cfg, loop.records, T_world_base_guess, T_world_base_true, control.converged,
                          control.stop_reason, time.perf_counter() - t0, setup.device, seed,
-                         assess_run(cfg, setup.env, setup.model.cloud, loop.records))
+                         assess_run(cfg, setup.env, setup.model.cloud, loop.records), control.validation)
     result.update(driver.stats())
     return result
 
@@ -441,9 +520,11 @@ def prior_from_result(result: dict, cfg: CalibrationConfig) -> tuple[np.ndarray,
 
 def make_result(cfg: CalibrationConfig, history: list[ActionRecord], T_world_base_guess: np.ndarray,
                 T_world_base_true: np.ndarray | None, converged: bool, stop_reason: str, wall_time_s: float,
-                device: str, seed: int, quality: Assessment | None = None) -> dict:
+                device: str, seed: int, quality: Assessment | None = None,
+                validation: Validation | None = None) -> dict:
     """result.json of a run, from its action records (in one process or from the pipeline's
-    messages) and the assessment of its estimate (assess_run), when made."""
+    messages), the assessment of its estimate (assess_run) and its validation touches, when
+    made. Failed validation touches are a warning of the quality: the result is not trusted."""
     est = quality.T_world_base if quality is not None else (
         history[-1].estimate if history else np.asarray(T_world_base_guess))
     pose_json = lambda T: {"xyz": [float(x) for x in T[:3]], "quat_xyzw": [float(x) for x in T[3:]]}  # noqa: E731
@@ -480,6 +561,15 @@ def make_result(cfg: CalibrationConfig, history: list[ActionRecord], T_world_bas
     if quality is not None:
         result["std"], result["covariance"] = quality.std.tolist(), quality.covariance.tolist()
         result["quality"] = quality.to_json()
+        if validation is not None and not validation.passed:
+            failed = validation.failed()
+            result["quality"]["warnings"].append(
+                f"validation: {len(failed)} of {len(validation.checks)} touches off by more than "
+                f"{100 * validation.tolerance:.2f} cm or without contact" if validation.checks else
+                "validation: no validation touch could be planned")
+            result["quality"]["trusted"] = False
+    if validation is not None:
+        result["validation"] = validation.to_json()
         if quality.refinement is not None:
             result["refinement"] = quality.refinement.to_json()
     return result

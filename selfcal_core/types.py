@@ -99,6 +99,8 @@ class SlideCommand:
     # the hand point (ee frame, m) that r, the standoff and the overshoot refer to: the one that
     # leads along -n (a tilted hand leads with a finger's edge); None: the robot's tip
     lead_ee: np.ndarray | None = None
+    # a validation touch of the final estimate (validate.py): its events never enter the filter
+    validation: bool = False
 
     def check(self, nq: int | None = None) -> None:
         """Refuse, before any motion, what no arm should execute: a value that is not finite,

@@ -5,7 +5,8 @@ moved, the robot not bumped) on a real arm, where there is no truth to compare w
 
 A touch's error is the signed distance (m) of the hand at its first contact to the exact mesh
 placed by the pose: 0 where the prediction holds, > 0 the surface was met before the pose says
-(a gap), < 0 after it. A touch that meets nothing where the pose puts a surface fails."""
+(a gap), < 0 after it. A touch that meets nothing where the pose puts a surface fails.
+calibrate.RunControl plans and takes them in (after convergence, and for `selfcal verify`)."""
 
 from __future__ import annotations
 
@@ -13,11 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .calibrate import Planner, Setup, event_poses
-from .config import ValidationConfig
-from .particle_filter import FilterModel
-
-__all__ = ["Check", "Validation", "validate"]
+__all__ = ["Check", "Validation", "check_error"]
 
 
 @dataclass(frozen=True)
@@ -27,10 +24,11 @@ class Check:
     outcome: str
     error: float | None  # m, at the first contact; None: no contact (a miss, an abort)
     contacts: int
+    candidate: int = -1  # the contact candidate it touched
 
     def to_json(self) -> dict:
         return {"action": self.action, "r_world": self.r_world.tolist(), "outcome": self.outcome,
-                "error_m": self.error, "contacts": self.contacts}
+                "error_m": self.error, "contacts": self.contacts, "candidate": self.candidate}
 
 
 @dataclass(frozen=True)
@@ -52,33 +50,11 @@ class Validation:
                 "max_abs_error_m": max(errs) if errs else None, "checks": [c.to_json() for c in self.checks]}
 
 
-def validate(setup: Setup, driver, T_world_base: np.ndarray, config: ValidationConfig, seed: int, first_action: int,
-             touched_world: np.ndarray | None = None, covariance: np.ndarray | None = None,
-             progress=None) -> Validation:
-    """config.touches touches under T_world_base (7,) with `driver` (a TouchDriver), numbered from
-    first_action, at least config.min_distance from touched_world (K, 3) and from each other.
-    progress(check), when given, sees each one."""
-    planner = Planner(setup, seed + 1000)
-    planner.action = first_action - 1
-    exact = FilterModel(None, setup.model.cloud, setup.config.filter, "cpu", env=setup.env)
-    T = np.asarray(T_world_base, dtype=np.float64)
-    away = [np.asarray(touched_world).reshape(-1, 3)] if touched_world is not None else []
-    checks = []
-    for _ in range(config.touches):
-        try:
-            cand, cmd = planner.handle(T, covariance, np.concatenate(away) if away else None, config.min_distance)
-        except RuntimeError:  # no feasible place left this far from the others
-            break
-        events = driver.execute(cmd)
-        planner.selector.report(cand, events.outcome)
-        r = setup.candidates.r[cand]
-        away.append(r[None])
-        hit = np.nonzero(events.contact)[0]
-        error = None
-        if len(hit):
-            error = float(exact.distances(T, event_poses(setup.robot, events)[hit[:1]])[0, 0])
-        check = Check(cmd.action, r, str(events.outcome), error, int(len(hit)))
-        checks.append(check)
-        if progress:
-            progress(check)
-    return Validation(checks, config.tolerance, config.touches)
+def check_error(distance_model, T_world_base: np.ndarray, T_base_ee: np.ndarray, contact: np.ndarray) -> float | None:
+    """The error (m) of one validation touch from its events (Gamma(q_j) (J, 7), c_j (J,)): the
+    first contact's signed distance under T_world_base (7,); None without a contact.
+    distance_model: a FilterModel in exact mode."""
+    hit = np.nonzero(np.asarray(contact))[0]
+    if not len(hit):
+        return None
+    return float(distance_model.distances(T_world_base, np.asarray(T_base_ee)[hit[:1]])[0, 0])

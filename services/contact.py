@@ -1,7 +1,8 @@
 """`selfcal service contact`: the contact detector as its own process. It turns the driver's raw
 stream (robot/state, with the action's end on driver/status) into each action's ContactEvents
 (contact/events); a driver that detects contact itself (the kinematic simulator) sends its events
-on driver/events and they are passed on as they are."""
+on driver/events and they are passed on as they are. The events of validation touches go to
+contact/checks instead, where the filter never reads them."""
 
 from __future__ import annotations
 
@@ -28,17 +29,21 @@ def run(node, spec) -> int:
     robot = RobotModel.load(config.robot)
     stream = ContactStream(robot, config.contact)
     spacing = {}  # action -> event spacing, from the commands
+    checks = set()  # the actions that are validation touches: their events go to contact/checks
     waiting_since = [None]
 
     def out(events):
         if events is not None:
             waiting_since[0] = None
-            node.publish("contact/events", codec.encode_events(events))
+            check = events.action in checks
+            node.publish("contact/checks" if check else "contact/events", codec.encode_events(events, check))
             log.info("contact: action %d %s, %d events (%d in contact)", events.action, events.outcome, events.count,
                      int(events.contact.sum()))
 
     def on_command(msg):
         spacing[msg.action] = msg.event_spacing
+        if msg.validation:
+            checks.add(msg.action)
 
     def on_state(msg):
         s = codec.decode_state(msg, robot.nq)
@@ -63,7 +68,8 @@ def run(node, spec) -> int:
         node.subscribe("robot/state", on_state)
         node.subscribe("driver/status", on_status)
     else:  # the driver detects contact itself: its events are the observation
-        node.subscribe("driver/events", lambda msg: node.publish("contact/events", msg))
+        node.subscribe("driver/events",
+                       lambda msg: node.publish("contact/checks" if msg.validation else "contact/events", msg))
     node.ready()
     node.spin(idle=flush_late)
     return 0

@@ -60,7 +60,7 @@ def run(node, spec) -> int:
             node.stopped.set()
             return
         if not streams:
-            node.publish("driver/events", codec.encode_events(events))
+            node.publish("driver/events", codec.encode_events(events, cmd.validation))
         stats = driver.stats()
         state = pb.ActionStatus.REFUSED if events.outcome.kind is OutcomeKind.REFUSED else pb.ActionStatus.DONE
         node.publish("driver/status", pb.ActionStatus(

@@ -2,7 +2,8 @@
 action: picks the next reference contact from the latest Estimate (Sec. V-B), sends the
 SlideCommand, and waits for the driver's outcome, the Estimate and the Verdict; stops when the
 verifier says so, the planner finds nothing feasible, max_actions is reached or a service
-dies. Publishes RunInfo at the start and RunResult at the end."""
+dies. After convergence come the validation touches: each waits for its outcome and its events
+on contact/checks, which the filter never sees. Publishes RunInfo at the start and RunResult at the end."""
 
 from __future__ import annotations
 
@@ -34,7 +35,7 @@ class PlannerHandler:
 
     def __init__(self, setup: Setup, run_id: str, seed: int):
         self.run_id = run_id
-        self.control = RunControl(Planner(setup, seed), setup.config.max_actions)
+        self.control = RunControl(Planner(setup, seed), setup.config.max_actions, setup.config.validation)
         self.T = None
         self.covariance = None
         self._candidate = -1
@@ -46,9 +47,19 @@ class PlannerHandler:
         self.control.done(self._candidate, Outcome.parse(status.reason), codec.decode_verdict(verdict))
         return self._next(estimate)
 
+    def on_check(self, events: pb.ContactEvents) -> pb.SlideCommand | None:
+        """A validation touch's events (contact/checks): the next touch, or None."""
+        check = self.control.checked(self._candidate, codec.decode_events(events, self.control.planner.setup.robot.nq))
+        log.info("planner: validation touch %d: %s, error %s", check.action, check.outcome,
+                 "none (no contact)" if check.error is None else f"{check.error * 1e3:.2f} mm")
+        return self._plan()
+
     def _next(self, estimate: pb.Estimate) -> pb.SlideCommand | None:
         self.T = codec.checked_pose(estimate.T_world_base, "Estimate.T_world_base")
         self.covariance = np.asarray(estimate.covariance).reshape(6, 6)
+        return self._plan()
+
+    def _plan(self) -> pb.SlideCommand | None:
         planned = self.control.next(self.T, self.covariance)
         if planned is None:
             return None
@@ -60,8 +71,12 @@ class PlannerHandler:
 
     def result(self) -> pb.RunResult:
         c = self.control
-        return pb.RunResult(run_id=self.run_id, converged=c.converged, stop_reason=c.stop_reason, actions=c.actions,
-                            T_world_base=codec.encode_pose(self.T))
+        res = pb.RunResult(run_id=self.run_id, converged=c.converged, stop_reason=c.stop_reason, actions=c.actions,
+                           T_world_base=codec.encode_pose(self.T))
+        if c.validation is not None:
+            res.validation_tolerance, res.validation_planned = c.validation.tolerance, c.validation.planned
+            res.checks.extend(codec.encode_check(ch) for ch in c.validation.checks)
+        return res
 
     @property
     def exit_code(self) -> int:
@@ -76,8 +91,9 @@ def run(node, spec) -> int:
     config = spec.calibration_config
     # what each kept message must decode to: a message that does not is dropped (and logged) here,
     # inside the node's guard, never in the loop below
+    nq = handler.control.planner.setup.robot.nq
     checks = {"status": lambda m: Outcome.parse(m.reason), "estimate": lambda m: codec.decode_update(m, config),
-              "verdict": codec.decode_verdict}
+              "verdict": codec.decode_verdict, "checks": lambda m: codec.decode_events(m, nq)}
 
     def keep(kind):
         def fn(msg):
@@ -100,6 +116,7 @@ def run(node, spec) -> int:
     node.subscribe("driver/status", on_status)
     node.subscribe("estimator/estimate", keep("estimate"))
     node.subscribe("verifier/verdict", keep("verdict"))
+    node.subscribe("contact/checks", keep("checks"))
     node.ready()
 
     def finish():
@@ -134,8 +151,8 @@ def run(node, spec) -> int:
         if k not in accepted and not dead and not node.stopped.is_set():
             handler.stop(f"the driver did not accept action {k} in {ACK_TRIES} tries of {ACK_TIMEOUT:g} s")
             break
-        complete = node.spin(until=lambda: dead or all((kind, k) in got for kind in ("status", "estimate", "verdict")),
-                             timeout=ACTION_TIMEOUT)
+        kinds = ("status", "checks") if cmd.validation else ("status", "estimate", "verdict")
+        complete = node.spin(until=lambda: dead or all((kind, k) in got for kind in kinds), timeout=ACTION_TIMEOUT)
         if dead:
             handler.stop(f"service {dead[0]} died during action {k}")
             break
@@ -143,7 +160,11 @@ def run(node, spec) -> int:
             handler.stop("stopped")
             break
         if not complete or time.monotonic() > t_end:
-            handler.stop(f"action {k} got no outcome, estimate and verdict within {ACTION_TIMEOUT:g} s")
+            handler.stop(f"action {k} got no {' and '.join(kinds)} within {ACTION_TIMEOUT:g} s")
             break
-        cmd = handler.on_action(*(got.pop((kind, k)) for kind in ("status", "estimate", "verdict")))
+        if cmd.validation:
+            got.pop(("status", k))
+            cmd = handler.on_check(got.pop(("checks", k)))
+        else:
+            cmd = handler.on_action(*(got.pop((kind, k)) for kind in kinds))
     return finish()

@@ -50,7 +50,7 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
     from selfcal_core.calibrate import assess_run, make_result
     from selfcal_core.robot import RobotModel
 
-    from ..follower import RunFollower
+    from ..wire.follower import RunFollower
     from ..node import Node
     from ..wire import codec, topics
     from ..wire.proto import selfcal_v1_pb2 as pb
@@ -151,7 +151,7 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
         if "planner" in roles:
             quality = assess_run(cfg, spec.environment(), robot.cloud, follower.records)
             result = make_result(cfg, follower.records, T_guess, T_true, converged, cause, time.monotonic() - t0,
-                                 cfg.device, spec.seed, quality)
+                                 cfg.device, spec.seed, quality, None if res is None else codec.decode_validation(res))
             last = max(state["status"].values(), key=lambda m: m.action, default=None)
             if last is not None and driver_info(spec.driver).streams_samples:
                 result.update(max_contact_force_n=last.max_contact_force_n,

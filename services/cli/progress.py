@@ -35,5 +35,10 @@ def quality_lines(result: dict) -> list[str]:
              f"pitch {math.degrees(s[4]):.2f} yaw {math.degrees(s[5]):.2f} deg",
              f"residuals of {r['contacts']} contacts on the mesh: RMS {100 * r['rms_m']:.2f} cm, "
              f"max {100 * r['max_abs_m']:.2f} cm, mean {100 * r['mean_m']:+.2f} cm"]
+    v = result.get("validation")
+    if v is not None:
+        worst = "" if v["max_abs_error_m"] is None else f", largest offset {100 * v['max_abs_error_m']:.2f} cm"
+        lines.append(f"validation: {len(v['checks'])} of {v['planned']} touches{worst} (tolerance "
+                     f"{100 * v['tolerance_m']:.2f} cm): {'PASS' if v['passed'] else 'FAIL'}")
     lines += [f"WARNING: {w}" for w in q["warnings"]]
     return lines

@@ -31,9 +31,8 @@ def _interrupt(*_):
 
 
 def run(args) -> int:
-    from selfcal_core.calibrate import prepare
+    from selfcal_core.calibrate import prepare, run_validation
     from selfcal_core.robot import RobotModel
-    from selfcal_core.validate import validate
 
     if args.prior is not None or args.initial_guess is not None:
         raise UsageError("verify starts from --calibration: no --prior or --initial-guess")
@@ -64,8 +63,7 @@ def run(args) -> int:
 
     previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
-        val = validate(setup, driver, T, config.validation, args.seed, 1, None,
-                       np.asarray(stored["covariance"]), show)
+        val = run_validation(setup, driver, T, args.seed, np.asarray(stored["covariance"]), show)
     except KeyboardInterrupt:
         say("selfcal verify: interrupted")
         return EXIT_INTERRUPTED

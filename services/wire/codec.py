@@ -18,7 +18,8 @@ from .proto import selfcal_v1_pb2 as pb
 
 __all__ = [
     "CLOUD_POINTS", "checked_pose", "cloud_message", "decode_command", "decode_events", "decode_point_cloud", "decode_pose",
-    "decode_state", "decode_update", "decode_verdict", "encode_command", "encode_events", "encode_pose",
+    "decode_state", "decode_update", "decode_validation", "decode_verdict", "encode_check", "encode_command",
+    "encode_events", "encode_pose",
     "encode_state", "encode_update", "encode_verdict", "frame_transform", "particle_cloud", "stamp",
 ]
 
@@ -76,7 +77,7 @@ def encode_command(c: SlideCommand, candidate: int = 0) -> pb.SlideCommand:
                            q_start=[] if c.q_start is None else c.q_start, candidate=candidate,
                            slow_distance=c.slow_distance,
                            via_base=[] if c.via_base is None else np.asarray(c.via_base).ravel(),
-                           lead_ee=[] if c.lead_ee is None else c.lead_ee)
+                           lead_ee=[] if c.lead_ee is None else c.lead_ee, validation=c.validation)
 
 
 def decode_command(m: pb.SlideCommand) -> SlideCommand:
@@ -92,14 +93,31 @@ def decode_command(m: pb.SlideCommand) -> SlideCommand:
                        _vec(m.slide_base, 3, "SlideCommand.slide_base"),
                        _vec(m.quat_base_ee, 4, "SlideCommand.quat_base_ee"), m.standoff, m.overshoot, m.max_slide,
                        m.event_spacing, q_start, m.slow_distance, via,
-                       _vec(m.lead_ee, 3, "SlideCommand.lead_ee") if len(m.lead_ee) else None)
+                       _vec(m.lead_ee, 3, "SlideCommand.lead_ee") if len(m.lead_ee) else None, m.validation)
     cmd.check()
     return cmd
 
 
-def encode_events(e: ContactEvents) -> pb.ContactEvents:
-    return pb.ContactEvents(action=e.action, status=str(e.outcome), events=[
+def encode_events(e: ContactEvents, validation: bool = False) -> pb.ContactEvents:
+    return pb.ContactEvents(action=e.action, status=str(e.outcome), validation=validation, events=[
         pb.ContactEvents.Event(q=q, contact=bool(c)) for q, c in zip(e.q, e.contact)])
+
+
+def encode_check(c) -> pb.ValidationCheck:
+    """A validate.Check as its message."""
+    return pb.ValidationCheck(action=c.action, r_world=c.r_world, outcome=c.outcome, touched=c.error is not None,
+                              error_m=c.error or 0.0, contacts=c.contacts, candidate=c.candidate)
+
+
+def decode_validation(res: pb.RunResult):
+    """The validate.Validation of a RunResult, or None when it had no validation touches."""
+    from selfcal_core.validate import Check, Validation
+
+    if not res.validation_planned:
+        return None
+    checks = [Check(c.action, _vec(c.r_world, 3, "ValidationCheck.r_world"), c.outcome,
+                    c.error_m if c.touched else None, c.contacts, c.candidate) for c in res.checks]
+    return Validation(checks, res.validation_tolerance, res.validation_planned)
 
 
 def decode_events(m: pb.ContactEvents, nq: int) -> ContactEvents:

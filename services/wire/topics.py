@@ -41,6 +41,7 @@ TOPICS = {
         Topic("driver/status", pb.ActionStatus, True, "driver"),
         Topic("driver/events", pb.ContactEvents, True, "driver"),  # drivers that detect contact themselves
         Topic("contact/events", pb.ContactEvents, True, "contact"),
+        Topic("contact/checks", pb.ContactEvents, True, "contact"),  # of validation touches: not for the filter
         Topic("estimator/estimate", pb.Estimate, True, "estimator"),
         Topic("estimator/tf", FrameTransform, False, "estimator"),
         Topic("estimator/particles", PointCloud, False, "estimator"),

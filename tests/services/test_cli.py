@@ -41,6 +41,11 @@ def test_calibrate_table_end_to_end_converges_within_bounds(tmp_path):
     q = result["quality"]
     assert q["trusted"] and q["residuals"]["rms_m"] < 0.002 and not q["observability"]["insufficient_excitation"]
     assert "1-sigma x" in out.stdout and "residuals of" in out.stdout
+    # then three validation touches, not counted among the actions, each within the tolerance
+    v = result["validation"]
+    assert v["passed"] and len(v["checks"]) == 3 and v["max_abs_error_m"] < 0.004
+    assert [c["action"] for c in v["checks"]] == [result["actions"] + k for k in (1, 2, 3)]
+    assert "validation: 3 of 3 touches" in out.stdout and ": PASS" in out.stdout
 
 
 @pytest.mark.slow

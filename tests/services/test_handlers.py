@@ -14,7 +14,7 @@ from selfcal_core.environment import load_environment
 from selfcal_core.objects import BUILTIN_OBJECTS
 from selfcal_core.robot import RobotModel
 from services.estimator import EstimatorHandler
-from services.follower import RunFollower
+from services.wire.follower import RunFollower
 from services.planner import PlannerHandler
 from services.verifier import VerifierHandler
 from services.wire import codec
@@ -76,8 +76,11 @@ def through_the_services(setup, T_guess, T_true, recorded):
         commands.append(codec.decode_command(cmd))
         follower.on("driver/command", cmd, 0.0)
         ev = recorded[cmd.action]
-        events = codec.encode_events(ev)  # what the driver (kinematic) and then the contact service send
+        events = codec.encode_events(ev, cmd.validation)  # what the driver (kinematic), then the contact service send
         status = pb.ActionStatus(action=cmd.action, state=pb.ActionStatus.DONE, reason=str(ev.outcome))
+        if cmd.validation:  # on contact/checks: to the planner alone
+            cmd = planner.on_check(events)
+            continue
         follower.on("contact/events", events, 0.0)
         estimator.on_events(events, now=0.0)
         out = dict(estimator.poll(now=0.0))
@@ -88,6 +91,7 @@ def through_the_services(setup, T_guess, T_true, recorded):
         follower.on("verifier/verdict", verdict, 0.0)
         estimator.on_verdict(verdict)
         cmd = planner.on_action(status, estimate, verdict)
+    through_the_services.result = planner.result()
     return commands, follower.records, planner.result().stop_reason
 
 
@@ -111,6 +115,50 @@ def test_the_services_handlers_run_the_loop_as_calibrate_does(run):
     for a, b in zip(records_a, records_b):
         assert comparable(a) == comparable(b), a.action
     assert records_b[-1].translation_error_m < records_b[0].translation_error_m  # it did calibrate
+
+
+def test_validation_touches_after_convergence_never_reach_the_filter():
+    """Loose criteria converge within a few actions; then come validation touches: the same in
+    process and through the handlers, away from the places touched, judged on the final estimate."""
+    cfg = CalibrationConfig().replace(**{
+        "filter.particles": 3000, "sdf.resolution": 0.004, "max_actions": 12, "validation.touches": 2,
+        "convergence.consecutive": 2, "convergence.theta_std_trans": 0.05, "convergence.theta_std_rot": 0.1,
+        "convergence.delta_e": 0.02, "convergence.window": 2, "convergence.eps_mean_trans": 0.05,
+        "convergence.eps_mean_rot": 0.1, "convergence.eps_std_trans": 0.05, "convergence.eps_std_rot": 0.1})
+    env = load_environment([("table", se3.IDENTITY)])
+    robot = RobotModel.load(cfg.robot)
+    T_true = BUILTIN_OBJECTS["table"].default_T_world_base
+    T_guess = se3.compose(T_true, se3.pose_from_xyz_rpy([0.03, -0.02, 0.02, 0.02, -0.02, 0.03]))
+    setup = prepare(cfg, env, robot, T_guess)
+    driver = Recorded(make_driver("kinematic", DriverContext(robot, env, cfg, SEED, T_true)))
+    result = run_calibration(setup, driver, T_guess, SEED, T_true)
+    assert result["converged"] and result["actions"] < 12
+    v = result["validation"]
+    assert [c["action"] for c in v["checks"]] == [result["actions"] + 1, result["actions"] + 2]
+    assert [c.validation for c in driver.commands] == [False] * result["actions"] + [True, True]
+    r = np.array([c["r_world"] for c in v["checks"]])
+    touched = np.array([se3.transform_points(T_true, c.r_base) for c in driver.commands[:result["actions"]]])
+    # the planned places (world, under the estimate) keep validation.min_distance from the others
+    assert np.linalg.norm(r[:, None] - se3.transform_points(result_estimate(result), touched)[None], axis=2).min() \
+        > 0.04
+    # each check's error is the first contact's distance under the final estimate; the kinematic
+    # simulator touches the true surface exactly, so it is at most what the estimate's error moves
+    # a point within the arm's reach (1.5 m)
+    bound = result["translation_error_m"] + 1.5 * result["rotation_error_rad"] + 1e-3
+    for c in v["checks"]:
+        assert c["error_m"] is not None and abs(c["error_m"]) <= bound, (c, bound)
+    cmds, records, stop = through_the_services(setup, T_guess, T_true, driver.events)
+    res = through_the_services.result
+    assert stop == "converged" and len(records) == result["actions"] and len(cmds) == len(driver.commands)
+    got = codec.decode_validation(res)
+    assert [c.action for c in got.checks] == [c["action"] for c in v["checks"]]
+    np.testing.assert_allclose([c.error for c in got.checks], [c["error_m"] for c in v["checks"]], atol=1e-9)
+    assert got.passed == v["passed"] and res.actions == result["actions"]
+
+
+def result_estimate(result):
+    """(7,) the estimate of a result.json dict."""
+    return np.array(result["estimate"]["xyz"] + result["estimate"]["quat_xyzw"])
 
 
 def test_a_verdict_that_never_comes_is_waited_for_then_done_without(run):

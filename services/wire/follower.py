@@ -12,8 +12,8 @@ import numpy as np
 from selfcal_core.calibrate import make_record
 from selfcal_core.types import ActionRecord, Outcome
 
-from .wire import codec
-from .wire.proto import selfcal_v1_pb2 as pb
+from . import codec
+from .proto import selfcal_v1_pb2 as pb
 
 __all__ = ["ActionMessages", "RunFollower"]
 
