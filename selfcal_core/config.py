@@ -231,7 +231,9 @@ class ContactConfig:
     section = "contact"
     # where the external force comes from: "wrench", a wrist force/torque sensor; "joint_torque",
     # the measured joint torques minus the arm's model (gravity, Coriolis) mapped to the hand
-    # through the Jacobian, as on a Franka, which has no wrist sensor
+    # through the Jacobian; "external_torque", the robot's own estimate of the external joint
+    # torques (a Franka's tau_ext_hat_filtered, from its identified model at 1 kHz) mapped the
+    # same way. A Franka has no wrist sensor: one of the last two
     source: str = "wrench"
     # external force magnitude that starts a contact, and the lower one that ends it (hysteresis)
     on_threshold: float = 3.0  # N
@@ -278,12 +280,13 @@ class ContactConfig:
 
     def thresholds(self) -> tuple[float, float, float]:
         """(on, off, transit) in N for the configured source."""
-        if self.source == "joint_torque":
+        if self.source in TORQUE_SOURCES:
             return self.torque_on_threshold, self.torque_off_threshold, self.torque_transit_threshold
         return self.on_threshold, self.off_threshold, self.transit_threshold
 
 
-CONTACT_SOURCES = ("wrench", "joint_torque")
+CONTACT_SOURCES = ("wrench", "joint_torque", "external_torque")
+TORQUE_SOURCES = ("joint_torque", "external_torque")  # the joint-torque thresholds (torque_*) apply
 
 
 @dataclass(frozen=True)

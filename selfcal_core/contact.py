@@ -14,6 +14,9 @@ Two sources of the external force (`contact.source`):
   filter of tau_ext with time constant 1/K_O, inertia and Coriolis accounted for. r is J^T of
   the wrench the world exerts on the hand; the damped least squares through the ee frame's
   Jacobian gives it.
+- "external_torque", the robot's own estimate of the external joint torques (a Franka's
+  tau_ext_hat_filtered, from its identified dynamics at 1 kHz in the controller): through the
+  same Jacobian, with no model of the arm's dynamics on this side.
 Either way, the bias is removed by averaging free-space samples at the start of each action
 ("tare"). What remains is low-pass filtered (sliding contact chatters), compared with a
 threshold with hysteresis (per source: `ContactConfig.thresholds`), and the state only changes
@@ -51,11 +54,11 @@ class ContactDetector:
         self.g_base = np.asarray(config.gravity_base, dtype=np.float64)
         self.on, self.off, self.transit = config.thresholds()
         self._dynamics = None
-        if config.source == "joint_torque":
+        if config.source in ("joint_torque", "external_torque"):
             robot.model.gravity.linear = self.g_base
             self._dynamics = robot.model.createData()
             self._observer: tuple[float, np.ndarray, np.ndarray] | None = None  # (stamp, p_0 + integral, r)
-            self.mass = 0.0  # the model's gravity torques hold the hand's weight
+            self.mass = 0.0  # the model's gravity torques (or the robot's estimate) hold the hand's weight
         self.bias = np.zeros(6)  # kept across actions until the next tare
         self.force = 0.0  # filtered external force magnitude (N)
         self.max_force = 0.0  # over this detector's life, tares excluded
@@ -101,6 +104,9 @@ class ContactDetector:
 
         model, data = self.robot.model, self._dynamics
         q, dq = np.asarray(s.q, dtype=np.float64), np.asarray(s.dq, dtype=np.float64)
+        if self.config.source == "external_torque":  # s.tau is the robot's own tau_ext estimate
+            J = pin.computeFrameJacobian(model, data, q, self.robot.ee_frame_id, pin.ReferenceFrame.LOCAL)
+            return -np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), J @ np.asarray(s.tau, dtype=np.float64))
         pin.crba(model, data, q)
         M = np.triu(data.M) + np.triu(data.M, 1).T
         C = pin.computeCoriolisMatrix(model, data, q, dq)

@@ -70,9 +70,11 @@ class SimRobot:
         self._link_side_torques()
         self.max_true_force_n = 0.0
         self._written = -1.0
+        self._tau_ext = np.zeros(7)  # N m, the robot's external-torque estimate (filtered)
+        self._rng = np.random.default_rng(0)
+        self._robot_bodies: set[int] | None = None
         self.sim.register_post_step_callback(self._truth)
-        if fault == "reflex":
-            self._fault_state()
+        self._external_torque_state(fault == "reflex")
         self.server = franky_sim.SimulationServer(self.sim, hostname_candidates=[hostname])
         self.server.init()
         m = self.sim.model
@@ -103,29 +105,63 @@ class SimRobot:
 
         robot._get_state = measured
 
-    def _fault_state(self) -> None:
-        """The robot's state reports a reflex and a collision error, as after a real collision."""
+    def _external_torque_state(self, reflex: bool) -> None:
+        """The robot's state with tau_ext_hat_filtered as a Franka estimates it (franky-sim reports
+        tau_J there): J^T of the contact forces on the arm, with noise, low-pass filtered. With
+        `reflex`, it also reports a reflex and a collision error, as after a real collision."""
         from franky_sim.franka_robot_protocol import RobotMode
         from franky_sim.franka_robot_server import FrankaRobotServer
 
         plain = FrankaRobotServer.robot_state.fget
         errors = (True,) + (False,) * 40  # the first error flag: a joint position limit violation
+        sim = self
 
-        def faulted(server):
-            return plain(server).replace(robot_mode=RobotMode.kReflex, current_errors=errors, last_motion_errors=errors)
+        def state(server):
+            s = plain(server).replace(tau_ext_hat_filtered=tuple(float(t) for t in sim._tau_ext))
+            return s.replace(robot_mode=RobotMode.kReflex, current_errors=errors, last_motion_errors=errors) \
+                if reflex else s
 
-        FrankaRobotServer.robot_state = property(faulted)
+        FrankaRobotServer.robot_state = property(state)
+
+    def _arm_bodies(self, m) -> set[int]:
+        """The bodies of the arm, the hand and the fingers: the first arm joint's body and below."""
+        root = int(m.dof_bodyid[self.robot._dof_addrs[0]])
+        bodies = set()
+        for b in range(m.nbody):
+            a = b
+            while a > 0 and a != root:
+                a = int(m.body_parentid[a])
+            if a == root:
+                bodies.add(b)
+        return bodies
 
     def _truth(self, sim) -> None:
         import mujoco
 
         m, d = sim.model, sim.data
+        if self._robot_bodies is None:
+            self._robot_bodies = self._arm_bodies(m)
+        dofs = self.robot._dof_addrs
         total, f6 = 0.0, np.zeros(6)
+        tau = np.zeros(len(dofs))
+        jacp = np.zeros((3, m.nv))
         for i in range(d.ncon):
             c = d.contact[i]
+            b1, b2 = int(m.geom_bodyid[c.geom1]), int(m.geom_bodyid[c.geom2])
+            on1, on2 = b1 in self._robot_bodies, b2 in self._robot_bodies
+            if on1 == on2:
+                continue
+            mujoco.mj_contactForce(m, d, i, f6)
             if (c.geom1 in self._env_geoms) != (c.geom2 in self._env_geoms):
-                mujoco.mj_contactForce(m, d, i, f6)
                 total += float(np.linalg.norm(f6[:3]))
+            # the force on geom2 along the contact frame's rows; the arm's share of it in joint space
+            f_world = np.asarray(c.frame).reshape(3, 3).T @ f6[:3] * (1.0 if on2 else -1.0)
+            mujoco.mj_jac(m, d, jacp, None, c.pos, b2 if on2 else b1)
+            tau += jacp[:, dofs].T @ f_world
+        # the robot's estimate: noisy (0.05 N m), filtered over 5 ms
+        noisy = tau + self._rng.normal(scale=0.05, size=len(tau))
+        a = m.opt.timestep / (0.005 + m.opt.timestep)
+        self._tau_ext = self._tau_ext + a * (noisy - self._tau_ext)
         if total > self.max_true_force_n:
             self.max_true_force_n = total
             if total > self._written + 0.5:

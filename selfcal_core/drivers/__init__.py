@@ -82,7 +82,8 @@ DRIVERS = {d.name: d for d in (
     DriverInfo("mujoco", "selfcal_core.drivers.mujoco:make", True, True,
                "MuJoCo physics: impedance control, wrist force/torque sensor, contact detector"),
     DriverInfo("franka", "selfcal_core.drivers.franka:make", True, False,
-               "a Franka FR3 or Panda through franky (--robot-ip; contact from its joint torques)", "joint_torque"),
+               "a Franka FR3 or Panda through franky (--robot-ip; contact from its external-torque estimate)",
+               "external_torque"),
 )}
 
 

@@ -5,7 +5,8 @@ The skill streams its targets every `franka.period` to franky's impedance tracke
 loops run in C++ on the robot's realtime connection: joint impedance for the free-space moves,
 Cartesian impedance (with the planned posture in the nullspace) for the approach, the slide and
 the retract. The arm has no wrist sensor: contact comes from the measured joint torques through
-the momentum observer of `contact.source = "joint_torque"`. The hand's kinematics are robot.urdf's
+the robot's own external-torque estimate (`contact.source = "external_torque"`, the default) or
+the momentum observer of `"joint_torque"`. The hand's kinematics are robot.urdf's
 (the estimator's); at start-up they must agree with the robot's own end-effector pose to
 `franka.model_tolerance`, or the wrong model is in use and the driver refuses to move.
 
@@ -25,7 +26,7 @@ import time
 import numpy as np
 
 from .. import se3
-from ..config import CalibrationConfig, FrankaConfig
+from ..config import TORQUE_SOURCES, CalibrationConfig, FrankaConfig
 from ..robot import RobotModel
 from ..types import ContactEvents, Outcome, RobotState, SlideCommand
 from .skill import TouchSlideSkill
@@ -65,13 +66,14 @@ class FrankaArm:
     FrankaError when it cannot or must not move."""
 
     def __init__(self, robot_ip: str, robot: RobotModel, config: FrankaConfig, joint_stiffness, stiffness_trans: float,
-                 stiffness_rot: float, nullspace_stiffness: float):
+                 stiffness_rot: float, nullspace_stiffness: float, contact_source: str = "external_torque"):
         try:
             import franky
         except ImportError:
             raise FrankaError("the Franka driver needs franky: pip install 'selfcal[franka]' (README, "
                               "\"Calibrating a real Franka\")") from None
         self._franky, self.robot, self.config = franky, robot, config
+        self._external = contact_source == "external_torque"
         self.timestep = config.period
         self._Kq = np.asarray(joint_stiffness, dtype=np.float64)
         self._Kt, self._Kr, self._kn = stiffness_trans, stiffness_rot, nullspace_stiffness
@@ -156,9 +158,11 @@ class FrankaArm:
         if self._reflex is None and (not self.arm.is_in_control or s.robot_mode.name == "Reflex"):
             errs = _errors(self.arm)
             self._reflex = "the robot's collision reflex stopped it" + (f" ({errs})" if errs else "")
-        # no wrist sensor: zeros, the contact detector uses the joint torques
+        # no wrist sensor: zeros; the contact detector uses the joint torques, measured (tau_J,
+        # contact.source joint_torque) or the robot's own external-torque estimate (external_torque)
+        tau = s.tau_ext_hat_filtered if self._external else s.tau_J
         return RobotState(float(s.time.to_sec()), np.asarray(s.q, dtype=np.float64),
-                          np.asarray(s.dq, dtype=np.float64), np.asarray(s.tau_J, dtype=np.float64), np.zeros(6))
+                          np.asarray(s.dq, dtype=np.float64), np.asarray(tau, dtype=np.float64), np.zeros(6))
 
     def _period(self, tracker) -> RobotState:
         """Tick until the robot's own clock has moved on by one period, then sample. The skill's
@@ -270,9 +274,9 @@ def check_config(config: CalibrationConfig) -> None:
     if fast:
         raise FrankaError(f"skill speeds over franka.max_speed ({fc.max_speed} m/s): "
                           + ", ".join(f"mujoco.{k} = {v}" for k, v in fast.items()))
-    if config.contact.source != "joint_torque":
+    if config.contact.source not in TORQUE_SOURCES:
         raise FrankaError(f"contact.source = {config.contact.source!r}: a Franka has no wrist sensor; use "
-                          f"joint_torque")
+                          f"{' or '.join(TORQUE_SOURCES)}")
 
 
 class FrankaDryRun:
@@ -303,7 +307,7 @@ def make(ctx) -> FrankaTouchDriver | FrankaDryRun:
         raise FrankaError("the Franka driver needs the robot's address: --robot-ip IP")
     check_config(c)
     arm = FrankaArm(ctx.robot_ip, ctx.robot, c.franka, c.mujoco.joint_stiffness, c.mujoco.stiffness_trans,
-                    c.mujoco.stiffness_rot, c.mujoco.nullspace_stiffness)
+                    c.mujoco.stiffness_rot, c.mujoco.nullspace_stiffness, c.contact.source)
     if ctx.dry_run:
         return FrankaDryRun(arm)
     try:

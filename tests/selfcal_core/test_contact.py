@@ -225,3 +225,21 @@ def test_joint_torque_source_sees_the_external_force_and_not_the_arms_inertia(ro
     naive_err = np.abs(np.array(naive[200:]) + f_env).max()
     assert err < 0.2, err
     assert naive_err > 5 * err  # the inertia the observer accounts for is there to account for
+
+
+def test_external_torque_source_maps_the_robots_estimate_to_the_hand(robot):
+    """A Franka's own external-torque estimate (tau_ext_hat_filtered) needs no model of the arm's
+    dynamics here: through the Jacobian alone, at any posture and speed, it is the push."""
+    import pinocchio as pin
+
+    cfg = ContactConfig(source="external_torque")
+    det = ContactDetector(robot, cfg)
+    assert det.on == cfg.torque_on_threshold and det.off == cfg.torque_off_threshold
+    model, data = robot.model, robot.model.createData()
+    rng = np.random.default_rng(3)
+    for k in range(20):
+        q = robot.q_neutral + rng.uniform(-0.4, 0.4, robot.nq)
+        f_env = rng.normal(size=3) * 10.0  # N, the world on the hand, ee frame
+        J = pin.computeFrameJacobian(model, data, q, robot.ee_frame_id, pin.ReferenceFrame.LOCAL)
+        s = RobotState(k / RATE, q, rng.normal(size=robot.nq), J[:3].T @ f_env, np.zeros(6))
+        np.testing.assert_allclose(det.external_wrench(s)[0][:3], -f_env, atol=2e-3)  # (the damping of the lstsq)

@@ -50,7 +50,7 @@ def sim_robot(tmp_path, *extra):
 
 @pytest.fixture(scope="module")
 def fr3():
-    config = load_config(None, {**ROBOT_PRESETS["fr3"], "contact.source": "joint_torque"})
+    config = load_config(None, {**ROBOT_PRESETS["fr3"], "contact.source": "external_torque"})
     return config, RobotModel.load(config.robot), load_environment([("table", se3.IDENTITY)])
 
 
