@@ -227,6 +227,17 @@ def interpolate_poses(T_a: np.ndarray, T_b: np.ndarray, step: float, lever: floa
     return np.concatenate([(1 - s) * T_a[:3] + s * T_b[:3], se3.quat_multiply(q_a, se3.so3_exp(w * s))], axis=1)
 
 
+def _in_base_column(T_base_ee: np.ndarray, points_ee: np.ndarray, config: ActionConfig) -> bool:
+    """Whether the hand (points_ee (P, 3) at the poses (K, 7)) enters the robot's own base and
+    shoulder: a vertical column of actions.base_keepout_radius about the base's z axis, up to
+    actions.base_keepout_height above it. Joint torques would read such a self-collision as a
+    touch of the object."""
+    pts = se3.transform_points(T_base_ee[:, None, :], np.asarray(points_ee, dtype=np.float64).reshape(1, -1, 3))
+    inside = (np.hypot(pts[..., 0], pts[..., 1]) < config.base_keepout_radius) & (
+        pts[..., 2] < config.base_keepout_height)
+    return bool(np.any(inside))
+
+
 def plan_slide(
     action: int,
     r_world: np.ndarray,
@@ -281,6 +292,9 @@ def plan_slide(
         gaps = clearance_of(np.stack(path))
         if gaps[0] < config.clearance + margin or np.any(gaps[1:] < 0.002):
             reason = "approach blocked"
+            continue
+        if _in_base_column(np.stack(path), tip_ee if hand_points_ee is None else hand_points_ee, config):
+            reason = "the hand would hit the robot's own base"
             continue
         q_start = ik(start, None)
         if q_start is None:

@@ -194,12 +194,18 @@ class ActionConfig:
     # object than this plus three times the estimate's uncertainty (an impact at full speed is ~80 N)
     slow_clearance: float = 0.05  # m
     floor_height: float = 0.0  # z of the floor in the world frame: no candidates on or under it
+    # the robot's own base and shoulder, which the hand must keep out of: a column of this radius
+    # about the base's z axis, up to this height above the base (an FR3's link0 and link1 fit in
+    # 0.12 m and 0.33 m); an approach into it would hit the robot itself
+    base_keepout_radius: float = 0.17  # m
+    base_keepout_height: float = 0.45  # m
     coacd_threshold: float = 0.08  # CoACD concavity threshold
     coacd_max_parts: int = 16
     seed_offset: int = 17
 
     def __post_init__(self):
-        _positive(self, "standoff", "overshoot", "max_slide", "event_spacing", "clearance", "coacd_threshold")
+        _positive(self, "standoff", "overshoot", "max_slide", "event_spacing", "clearance", "coacd_threshold",
+                  "base_keepout_radius", "base_keepout_height")
         _check(self.slow_clearance >= 0, "actions.slow_clearance", self.slow_clearance, ">= 0 m")
         _check(isinstance(self.candidates, int) and self.candidates >= 1, "actions.candidates", self.candidates,
                "an integer >= 1")
