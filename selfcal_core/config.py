@@ -195,9 +195,10 @@ class ActionConfig:
     slow_clearance: float = 0.05  # m
     floor_height: float = 0.0  # z of the floor in the world frame: no candidates on or under it
     # the robot's own base and shoulder, which the hand must keep out of: a column of this radius
-    # about the base's z axis, up to this height above the base (an FR3's link0 and link1 fit in
-    # 0.12 m and 0.33 m); an approach into it would hit the robot itself
-    base_keepout_radius: float = 0.17  # m
+    # about the base's z axis, up to this height above the base. On franky-sim the FR3's hand hit
+    # its own base at 0.15 m and its folded arm at 0.17 m (benchmarks/RESULTS.md); joint torques
+    # read either as a touch of the object
+    base_keepout_radius: float = 0.25  # m
     base_keepout_height: float = 0.45  # m
     coacd_threshold: float = 0.08  # CoACD concavity threshold
     coacd_max_parts: int = 16

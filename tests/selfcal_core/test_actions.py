@@ -214,11 +214,11 @@ def test_plan_slide_tilts_the_hand_away_from_the_base_when_it_cannot_face_the_su
 def test_plan_slide_keeps_the_hand_out_of_the_robots_own_base():
     """The near face of a table 15 cm in front of the base, touched horizontally: the standoff puts
     the hand into the robot's own base column (on franky-sim the hand hit link0 there and the joint
-    torques read it as a touch). The same face 40 cm out is planned."""
+    torques read it as a touch). The same face 45 cm out is planned."""
     hand = np.array([[0.0, 0.0, 0.1], [0.0, 0.05, 0.08], [0.0, -0.05, 0.08], [0.0, 0.0, -0.05]])
     tip = np.array([0.0, 0.0, 0.1])
     free = lambda T: np.full(len(np.atleast_2d(T)), 1.0)  # noqa: E731
-    for x, expected in ((0.15, "the hand would hit the robot's own base"), (0.40, "ok")):
+    for x, expected in ((0.15, "the hand would hit the robot's own base"), (0.45, "ok")):
         plan, reason = plan_slide(1, np.array([x, 0.1, 0.0]), np.array([-1.0, 0, 0]), np.array([0, 1.0, 0]),
                                   se3.IDENTITY, lambda T, seed: np.zeros(7), free, tip, np.array([0, 0, 1.0]),
                                   ActionConfig(), hand_points_ee=hand)
