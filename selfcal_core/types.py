@@ -141,9 +141,10 @@ class SlideCommand:
 
 
 # what a SlideCommand's distances may be (m): wider than any plan, narrow enough that a forged or
-# corrupted command cannot ask for a runaway motion (event_spacing: the events of a slide)
+# corrupted command cannot ask for a runaway motion (event_spacing: the events of a slide;
+# slow_distance: all of a transit that goes around the object, 2.2 m seen)
 COMMAND_LIMITS = {"standoff": (1e-3, 0.5), "overshoot": (1e-3, 0.5), "max_slide": (1e-3, 1.0),
-                  "event_spacing": (1e-3, 0.5), "slow_distance": (1e-3, 2.0)}
+                  "event_spacing": (1e-3, 0.5), "slow_distance": (1e-3, 5.0)}
 
 
 @dataclass(frozen=True)
