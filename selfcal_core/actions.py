@@ -20,7 +20,7 @@ from .config import ActionConfig, SdfConfig
 from .environment import Environment, cache_dir, save_cache
 from .types import TRANSIT_BACKOFF, Outcome, OutcomeKind, SlideCommand
 
-__all__ = ["ActionSelector", "Candidates", "make_candidates", "plan_slide"]
+__all__ = ["ActionSelector", "Candidates", "interior_candidates", "make_candidates", "plan_slide"]
 
 log = logging.getLogger(__name__)
 
@@ -74,6 +74,19 @@ def _closest_within(mesh: trimesh.Trimesh, points: np.ndarray, reach: float):
     if np.any(near):
         closest[near], dist[near], face[near] = trimesh.proximity.closest_point(mesh, points[near])
     return closest, dist, face
+
+
+def interior_candidates(env: Environment, candidates: Candidates, margin: float) -> np.ndarray:
+    """(D,) bool: the candidates whose face goes on for `margin` (m) all around, four points that
+    far along the tangent plane lying on the mesh within 1 mm. A check touched there keeps its
+    prediction when the estimate is a millimetre off; one at an edge may then miss."""
+    n = candidates.n
+    t1 = np.cross(n, np.where(np.abs(n[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]]))
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    t2 = np.cross(n, t1)
+    pts = np.concatenate([candidates.r + s * margin * t for t in (t1, t2) for s in (1.0, -1.0)])
+    _, dist, _ = _closest_within(env.mesh, pts, 0.002)
+    return np.all(dist.reshape(4, -1) < 1e-3, axis=0)
 
 
 def make_candidates(env: Environment, config: ActionConfig, sdf_config: SdfConfig, seed: int = 0) -> Candidates:

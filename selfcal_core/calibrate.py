@@ -17,7 +17,7 @@ from typing import Callable
 import numpy as np
 
 from . import se3
-from .actions import ActionSelector, Candidates, make_candidates, plan_slide, transit_joint_path
+from .actions import ActionSelector, Candidates, interior_candidates, make_candidates, plan_slide, transit_joint_path
 from .config import CalibrationConfig, ValidationConfig
 from .convergence import ConvergenceMonitor
 from .environment import Environment, SdfGrid, build_sdf
@@ -191,16 +191,19 @@ class Planner:
 
     def handle(self, T_world_base_estimate: np.ndarray, covariance: np.ndarray | None = None,
                away_from: np.ndarray | None = None, min_distance: float = 0.0,
-               across: np.ndarray | None = None) -> tuple[int, SlideCommand]:
+               across: np.ndarray | None = None, only: np.ndarray | None = None) -> tuple[int, SlideCommand]:
         """The next action from the estimate and its particles' covariance (6, 6) (m, rad); with
         away_from (K, 3), only at candidates at least min_distance (m) from those world points;
-        with across (N, 3), only where the normal is at least 45 deg from each of those."""
+        with across (N, 3), only where the normal is at least 45 deg from each of those; with
+        only (D,) bool, only at those candidates."""
         self.action += 1
-        return plan_with_fallback(lambda T, tries: self._plan(T, covariance, tries, away_from, min_distance, across),
-                                  np.asarray(T_world_base_estimate), covariance, self.selector.rng)
+        return plan_with_fallback(
+            lambda T, tries: self._plan(T, covariance, tries, away_from, min_distance, across, only),
+            np.asarray(T_world_base_estimate), covariance, self.selector.rng)
 
     def _plan(self, est: np.ndarray, covariance: np.ndarray | None, max_tries: int, away_from: np.ndarray | None = None,
-              min_distance: float = 0.0, across: np.ndarray | None = None) -> tuple[int, SlideCommand]:
+              min_distance: float = 0.0, across: np.ndarray | None = None,
+              only: np.ndarray | None = None) -> tuple[int, SlideCommand]:
         s, c = self.setup, self.setup.candidates
 
         def clearance(G):
@@ -244,6 +247,8 @@ class Planner:
         if away_from is not None and len(away_from):
             near = np.linalg.norm(c.r[:, None, :] - np.asarray(away_from)[None], axis=2).min(axis=1)
             allowed &= near >= min_distance
+        if only is not None:
+            allowed &= only
         if across is not None and len(across):
             allowed &= np.abs(c.n @ np.asarray(across).T).max(axis=1) < np.cos(np.pi / 4)
         if uncertainty > UNDERSIDE_UNCERTAINTY:
@@ -344,6 +349,10 @@ class EstimationLoop:
         return update, v
 
 
+# m of the same face all around a validation touch's place (actions.interior_candidates)
+_CHECK_MARGIN = 0.025
+
+
 class RunControl:
     """The planner's side of the loop: `next(estimate, covariance)` gives the next (candidate,
     command), or None once the run stops, with `stop_reason` saying why; `done(candidate,
@@ -389,6 +398,8 @@ class RunControl:
         if self.validation is None:
             self.validation = Validation([], vc.tolerance, vc.touches)
             self._T_checked = np.asarray(T_world_base, dtype=np.float64).copy()
+            s = self.planner.setup
+            self._interior = interior_candidates(s.env, s.candidates, _CHECK_MARGIN)
         if len(self._commanded) - self.actions >= vc.touches:
             return None
         away = np.array(self._commanded).reshape(-1, 3)
@@ -397,10 +408,12 @@ class RunControl:
         normals = self.planner.setup.candidates.n[[c.candidate for c in self.validation.checks]]
         try:
             try:
-                cand, cmd = self.planner.handle(self._T_checked, covariance, away, vc.min_distance, normals)
+                cand, cmd = self.planner.handle(self._T_checked, covariance, away, vc.min_distance, normals,
+                                                self._interior)
             except RuntimeError:
                 self.planner.action -= 1
-                cand, cmd = self.planner.handle(self._T_checked, covariance, away, vc.min_distance)
+                cand, cmd = self.planner.handle(self._T_checked, covariance, away, vc.min_distance,
+                                                only=self._interior)
         except RuntimeError as exc:  # no place left this far from the others
             log.warning("validation: %d of %d touches planned: %s", len(self.validation.checks), vc.touches, exc)
             self.validation_config = dataclasses.replace(vc, touches=len(self._commanded) - self.actions)
