@@ -49,6 +49,7 @@ def _rerun_view(stream, robot, env, T_true, T_guess):
 
 def run(args) -> int:
     from selfcal_core.calibrate import assess_run, make_result, pose_errors, prepare, run_calibration
+    from selfcal_core.drivers.skill import ArmFault
     from selfcal_core.robot import RobotModel
 
     from ..wire.mcap import RunRecorder
@@ -92,9 +93,14 @@ def run(args) -> int:
     result = None
     previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
-        result = run_calibration(setup, driver, T_guess, args.seed, T_true, progress, observe)
-    except KeyboardInterrupt:
-        result = make_result(config, records, T_guess, T_true, False, "interrupted", time.perf_counter() - t0,
+        try:
+            result = run_calibration(setup, driver, T_guess, args.seed, T_true, progress, observe)
+        except ArmFault as exc:  # the skill stopped the arm where it is: the run ends, said plainly
+            say(f"selfcal calibrate: the arm was stopped: {exc}")
+            raise _Ended(f"fault: {exc}") from None
+    except (KeyboardInterrupt, _Ended) as exc:
+        reason = exc.reason if isinstance(exc, _Ended) else "interrupted"
+        result = make_result(config, records, T_guess, T_true, False, reason, time.perf_counter() - t0,
                              setup.device, args.seed, assess_run(config, env, setup.model.cloud, records))
         result.update(driver.stats())
     finally:
@@ -125,3 +131,11 @@ def run(args) -> int:
 
 def _interrupt(*_):
     raise KeyboardInterrupt
+
+
+class _Ended(Exception):
+    """The run ended before its loop did, for `reason` (its result's stop_reason)."""
+
+    def __init__(self, reason: str):
+        super().__init__(reason)
+        self.reason = reason
