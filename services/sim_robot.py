@@ -73,6 +73,7 @@ class SimRobot:
         self._tau_ext = np.zeros(7)  # N m, the robot's external-torque estimate (filtered)
         self._rng = np.random.default_rng(0)
         self._robot_bodies: set[int] | None = None
+        self._bodies: tuple[str, str] | None = None  # the pair of the largest single contact force
         self.sim.register_post_step_callback(self._truth)
         self._external_torque_state(fault == "reflex")
         self.server = franky_sim.SimulationServer(self.sim, hostname_candidates=[hostname])
@@ -152,8 +153,10 @@ class SimRobot:
             if on1 == on2:
                 continue
             mujoco.mj_contactForce(m, d, i, f6)
-            if (c.geom1 in self._env_geoms) != (c.geom2 in self._env_geoms):
-                total += float(np.linalg.norm(f6[:3]))
+            force = float(np.linalg.norm(f6[:3]))
+            total += force  # the arm against anything not itself: the object, its own base, the floor
+            if force > self.max_true_force_n:
+                self._bodies = (m.body(b1).name, m.body(b2).name)
             # the force on geom2 along the contact frame's rows; the arm's share of it in joint space
             f_world = np.asarray(c.frame).reshape(3, 3).T @ f6[:3] * (1.0 if on2 else -1.0)
             mujoco.mj_jac(m, d, jacp, None, c.pos, b2 if on2 else b1)
@@ -173,7 +176,7 @@ class SimRobot:
             return
         tmp = self.truth_path + ".tmp"
         with open(tmp, "w") as f:
-            json.dump({"max_true_contact_force_n": self.max_true_force_n}, f)
+            json.dump({"max_true_contact_force_n": self.max_true_force_n, "max_true_contact_bodies": self._bodies}, f)
         os.replace(tmp, self.truth_path)
 
     def serve(self, stop=lambda: False) -> None:

@@ -17,7 +17,8 @@ def add_parser(sub) -> None:
     p.add_argument("--object", default="table", help="built-in object or a mesh file (m)")
     p.add_argument("--true-pose", nargs=6, metavar=("X", "Y", "Z", "ROLL", "PITCH", "YAW"), type=float,
                    help="T_world_base of the simulated robot (m, rad); default: the object's placement")
-    p.add_argument("--truth", metavar="FILE", help="keep the true peak contact force (JSON) in FILE")
+    p.add_argument("--truth", metavar="FILE", help="keep the true peak contact force of the arm against anything "
+                                                   "but itself, and the two bodies of the largest, in FILE (JSON)")
     p.add_argument("--fault", choices=["reflex"], help="start in a reflex with an error (to test the driver's refusal)")
 
 
