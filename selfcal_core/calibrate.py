@@ -574,6 +574,8 @@ def make_result(cfg: CalibrationConfig, history: list[ActionRecord], T_world_bas
     if quality is not None:
         result["std"], result["covariance"] = quality.std.tolist(), quality.covariance.tolist()
         result["quality"] = quality.to_json()
+        if quality.refinement is not None:
+            result["refinement"] = quality.refinement.to_json()
         if validation is not None and not validation.passed:
             failed = validation.failed()
             result["quality"]["warnings"].append(
@@ -583,6 +585,4 @@ def make_result(cfg: CalibrationConfig, history: list[ActionRecord], T_world_bas
             result["quality"]["trusted"] = False
     if validation is not None:
         result["validation"] = validation.to_json()
-        if quality.refinement is not None:
-            result["refinement"] = quality.refinement.to_json()
     return result

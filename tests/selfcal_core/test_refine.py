@@ -82,3 +82,19 @@ def test_refine_config_refuses_bad_values():
         RefineConfig(loss_scale=0.0)
     with pytest.raises(ConfigError, match="refine.enabled"):
         RefineConfig(enabled="yes")
+
+
+def test_a_refined_estimate_is_what_result_json_reports(box_model):
+    """make_result writes the refined pose and the refinement, with or without validation touches."""
+    from selfcal_core.calibrate import make_result
+    from selfcal_core.config import CalibrationConfig, QualityConfig
+    from selfcal_core.quality import assess
+
+    records = _records(np.random.default_rng(5))
+    start = se3.compose(T_TRUE, se3.pose_from_xyz_rpy([0.004, 0.0, -0.003, 0.0, 0.01, 0.0]))
+    r = refine_pose(box_model, start, records, RefineConfig())
+    quality = assess(box_model, r.T_world_base, np.eye(6) * 1e-6, records, 0.005, QualityConfig(), r)
+    res = make_result(CalibrationConfig(), [], start, T_TRUE, False, "max_actions", 1.0, "cpu", 1, quality)
+    assert res["refinement"]["filter_estimate"]["xyz"] == start[:3].tolist()
+    assert res["estimate"]["xyz"] == r.T_world_base[:3].tolist() and res["translation_error_m"] < 2e-4
+    assert "validation" not in res
