@@ -47,6 +47,7 @@ __all__ = [
     "prepare",
     "prior_from_result",
     "reach_radius",
+    "reach_sphere",
     "run_calibration",
     "run_validation",
     "sdf_region",
@@ -84,6 +85,19 @@ def reach_radius(robot: RobotModel, samples: int = 3000, seed: int = 0) -> float
     rng = np.random.default_rng(seed)
     T = robot.fk(rng.uniform(robot.q_lower, robot.q_upper, size=(samples, robot.nq)))
     return float(np.max(np.linalg.norm(se3.transform_points(T, robot.tip_ee), axis=1)))
+
+
+def reach_sphere(robot: RobotModel, samples: int = 3000, seed: int = 0) -> tuple[np.ndarray, float]:
+    """(centre (3,), radius m), base frame: the smallest sphere centred on the base's z axis
+    that holds the hand's tip over random joint angles -- about the shoulder, so a tighter
+    bound of what is in reach than reach_radius's sphere about the base origin."""
+    rng = np.random.default_rng(seed)
+    T = robot.fk(rng.uniform(robot.q_lower, robot.q_upper, size=(samples, robot.nq)))
+    tips = se3.transform_points(T, robot.tip_ee)
+    heights = np.linspace(tips[:, 2].min(), tips[:, 2].max(), 200)
+    radii = np.sqrt(np.sum(tips[:, :2] ** 2, axis=1)[None] + (tips[None, :, 2] - heights[:, None]) ** 2).max(axis=1)
+    k = int(np.argmin(radii))
+    return np.array([0.0, 0.0, heights[k]]), float(radii[k])
 
 
 def sdf_region(config: CalibrationConfig, reach: float, T_world_base_guess: np.ndarray) -> tuple:
@@ -184,6 +198,7 @@ class Planner:
                                        np.random.default_rng(seed + setup.config.actions.seed_offset))
         self.action = 0
         self.hand_points = setup.robot.cloud.points.astype(np.float64)  # where a tilted hand leads
+        self.reach_centre, self.reach = reach_sphere(setup.robot)
 
     def _ik(self, T_base_ee, q_seed):
         # fewer restarts than the driver: a candidate that needs many is not worth planning
@@ -191,15 +206,20 @@ class Planner:
 
     def handle(self, T_world_base_estimate: np.ndarray, covariance: np.ndarray | None = None,
                away_from: np.ndarray | None = None, min_distance: float = 0.0,
-               across: np.ndarray | None = None, only: np.ndarray | None = None) -> tuple[int, SlideCommand]:
+               across: np.ndarray | None = None, only: np.ndarray | None = None,
+               tries: int = 400, fallback: bool = True) -> tuple[int, SlideCommand]:
         """The next action from the estimate and its particles' covariance (6, 6) (m, rad); with
         away_from (K, 3), only at candidates at least min_distance (m) from those world points;
         with across (N, 3), only where the normal is at least 45 deg from each of those; with
-        only (D,) bool, only at those candidates."""
+        only (D,) bool, only at those candidates. At most `tries` candidates are planned; with
+        fallback, then under poses drawn from the covariance (plan_with_fallback)."""
         self.action += 1
-        return plan_with_fallback(
-            lambda T, tries: self._plan(T, covariance, tries, away_from, min_distance, across, only),
-            np.asarray(T_world_base_estimate), covariance, self.selector.rng)
+
+        def plan_under(T, n):
+            return self._plan(T, covariance, n, away_from, min_distance, across, only)
+        if not fallback:
+            return plan_under(np.asarray(T_world_base_estimate), tries)
+        return plan_with_fallback(plan_under, np.asarray(T_world_base_estimate), covariance, self.selector.rng, tries)
 
     def _plan(self, est: np.ndarray, covariance: np.ndarray | None, max_tries: int, away_from: np.ndarray | None = None,
               min_distance: float = 0.0, across: np.ndarray | None = None,
@@ -243,7 +263,7 @@ class Planner:
             cv = s.config.convergence
             score = self.selector.variance_reduction(est, covariance, s.config.filter.sigma_p,
                                                      np.array([cv.theta_std_trans] * 3 + [cv.theta_std_rot] * 3))
-        allowed = np.linalg.norm(r_base, axis=1) < 0.95 * s.reach
+        allowed = np.linalg.norm(r_base - self.reach_centre, axis=1) < 0.95 * self.reach
         if away_from is not None and len(away_from):
             near = np.linalg.norm(c.r[:, None, :] - np.asarray(away_from)[None], axis=2).min(axis=1)
             allowed &= near >= min_distance
@@ -351,6 +371,9 @@ class EstimationLoop:
 
 # m of the same face all around a validation touch's place (actions.interior_candidates)
 _CHECK_MARGIN = 0.025
+# candidates planned for one validation touch, under the final estimate only: a check is
+# optional, and a search as wide as an action's took minutes where none was feasible
+_CHECK_TRIES = 100
 
 
 class RunControl:
@@ -372,6 +395,7 @@ class RunControl:
         self._T_checked: np.ndarray | None = None
         self._commanded: list[np.ndarray] = []  # the planned place (world, m) of every command
         self._exact: FilterModel | None = None
+        self._interior: np.ndarray | None = None  # (D,) bool: where a check may touch
 
     def next(self, T_world_base: np.ndarray, covariance: np.ndarray | None) -> tuple[int, SlideCommand] | None:
         if self.stop_reason is None and self.actions >= self.max_actions:
@@ -409,11 +433,11 @@ class RunControl:
         try:
             try:
                 cand, cmd = self.planner.handle(self._T_checked, covariance, away, vc.min_distance, normals,
-                                                self._interior)
+                                                self._interior, _CHECK_TRIES, fallback=False)
             except RuntimeError:
                 self.planner.action -= 1
                 cand, cmd = self.planner.handle(self._T_checked, covariance, away, vc.min_distance,
-                                                only=self._interior)
+                                                only=self._interior, tries=_CHECK_TRIES, fallback=False)
         except RuntimeError as exc:  # no place left this far from the others
             log.warning("validation: %d of %d touches planned: %s", len(self.validation.checks), vc.touches, exc)
             self.validation_config = dataclasses.replace(vc, touches=len(self._commanded) - self.actions)

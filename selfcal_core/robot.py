@@ -15,6 +15,8 @@ import trimesh
 from .cloud import EndEffectorCloud
 from .config import RobotConfig
 
+IK_STALL = 10  # iterations over which an IK seed must gain 1% (RobotModel.ik)
+
 __all__ = ["EndEffectorCloud", "RobotModel", "default_panda_urdf", "fr3_urdf", "resolve_urdf", "sample_even_points", "tip_point",
            "urdf_root_link"]
 
@@ -183,22 +185,28 @@ class RobotModel:
         tol: float = 1e-5,
     ) -> np.ndarray | None:
         """Joint angles reaching T_base_ee within tol (m and rad), or None. Damped least squares
-        with joint-limit clamping, from q_seed, then from random restarts."""
+        with joint-limit clamping, from q_seed, then from random restarts. A seed whose error
+        shrank by less than 1% over the last IK_STALL iterations is given up: it is stuck at a
+        joint limit or the pose is out of reach, and the planner asks for many such poses."""
         import pinocchio as pin
 
         target = pin.XYZQUATToSE3(np.asarray(T_base_ee, dtype=np.float64))
         seeds = [self.q_neutral if q_seed is None else np.asarray(q_seed, dtype=np.float64)]
         seeds += [self._rng.uniform(self.q_lower, self.q_upper) for _ in range(restarts)]
-        lam2 = 1e-4
+        damping = 1e-4 * np.eye(6)
         for q in seeds:
             q = np.clip(q.copy(), self.q_lower, self.q_upper)
+            errors = []
             for _ in range(iters):
                 pin.framesForwardKinematics(self.model, self.data, q)
                 err = pin.log6(self.data.oMf[self.ee_frame_id].actInv(target)).vector
                 if np.linalg.norm(err[:3]) < tol and np.linalg.norm(err[3:]) < tol:
                     return q
+                errors.append(np.linalg.norm(err))
+                if len(errors) > IK_STALL and errors[-1] > 0.99 * errors[-1 - IK_STALL]:
+                    break
                 J = pin.computeFrameJacobian(self.model, self.data, q, self.ee_frame_id, pin.LOCAL)
-                dq = J.T @ np.linalg.solve(J @ J.T + lam2 * np.eye(6), err)
+                dq = J.T @ np.linalg.solve(J @ J.T + damping, err)
                 q = np.clip(pin.integrate(self.model, q, dq), self.q_lower, self.q_upper)
         return None
 

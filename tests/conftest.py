@@ -5,6 +5,9 @@ import tempfile
 
 import pytest
 
+# as every selfcal process has it (services/__init__.py), for the tests that run the core in process
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 # SDF/segmentation caches of the test session go to a temporary folder, never the user's cache.
 _CACHE = tempfile.mkdtemp(prefix="selfcal-test-cache-")
 os.environ["XDG_CACHE_HOME"] = _CACHE
