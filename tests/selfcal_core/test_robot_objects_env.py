@@ -30,6 +30,31 @@ def test_fk_ik_roundtrip_and_limits(panda):
     assert panda.ik(se3.pose_from_xyz_rpy([3.0, 0, 0, 0, 0, 0])) is None  # 3 m away: unreachable
 
 
+def test_ik_gives_up_a_seed_that_stalls(panda, monkeypatch):
+    """Out of reach the error stops shrinking at once: each seed ends after about IK_STALL
+    iterations, not after all of `iters` (the planner asks for many such poses)."""
+    import pinocchio as pin
+
+    from selfcal_core.robot import IK_STALL
+
+    calls = []
+    fk = pin.framesForwardKinematics
+    monkeypatch.setattr(pin, "framesForwardKinematics", lambda *a: calls.append(1) or fk(*a))
+    assert panda.ik(se3.pose_from_xyz_rpy([3.0, 0, 0, 0, 0, 0]), restarts=6, iters=80) is None
+    assert len(calls) <= 7 * (3 * IK_STALL)  # 7 seeds; 7 * 80 without giving up
+
+
+def test_reach_sphere_holds_every_tip_and_is_tighter_than_about_the_base(panda):
+    from selfcal_core.calibrate import reach_radius, reach_sphere
+
+    centre, radius = reach_sphere(panda)
+    assert centre[0] == centre[1] == 0.0 and 0.2 < centre[2] < 0.5  # about the Panda's shoulder (0.333 m)
+    q = np.random.default_rng(5).uniform(panda.q_lower, panda.q_upper, size=(2000, panda.nq))
+    tips = se3.transform_points(panda.fk(q), panda.tip_ee)
+    assert np.linalg.norm(tips - centre, axis=1).max() <= radius * 1.02
+    assert radius < 0.85 * reach_radius(panda)
+
+
 def test_fk_batched_matches_single(panda):
     q = np.random.default_rng(1).uniform(panda.q_lower, panda.q_upper, size=(5, panda.nq))
     np.testing.assert_allclose(panda.fk(q), np.stack([panda.fk(x) for x in q]))
