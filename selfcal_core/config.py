@@ -414,6 +414,7 @@ class RefineConfig:
     """The least-squares refinement of the filter's estimate on the exact mesh (selfcal_core.refine)."""
 
     section = "refine"
+    # off: measured on exact (kinematic) touches only, not yet under MuJoCo (benchmarks/ACCURACY.md)
     enabled: bool = False
     # m: the Cauchy loss's scale; a residual far beyond it hardly pulls (a contact the detector got wrong)
     loss_scale: float = 0.002
@@ -474,7 +475,7 @@ class CalibrationConfig:
     quality: QualityConfig = field(default_factory=QualityConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
     validation: ValidationConfig = field(default_factory=ValidationConfig)
-    max_actions: int = 60
+    max_actions: int = 60  # the run stops after this many actions, converged or not (exit 3)
     initial_error_trans: float = 0.15  # half-width of U(+-e) per axis (paper: 15 cm)
     initial_error_rot: float = 0.15  # (paper: 0.15 rad)
     # `--prior result.json`: a stored calibration's covariance of the 6-vector (36 numbers,

@@ -11,7 +11,7 @@ import numpy as np
 
 from ..wire.runspec import UsageError
 from .common import (add_rerun_arg, add_run_args, confirm_motion, exit_code, make_spec, out_dir, overrides,
-                     rerun_stream)
+                     rerun_stream, rerun_target)
 from .progress import progress_line, quality_lines, sayer
 
 __all__ = ["add_parser", "run"]
@@ -56,6 +56,7 @@ def run(args) -> int:
 
     if args.render and args.driver != "mujoco":
         raise UsageError("--render needs --driver mujoco")
+    rerun_target(args.rerun)
     out = out_dir(args)
     spec = make_spec(args, overrides(args), os.path.basename(out), out)
     os.makedirs(out, exist_ok=True)

@@ -14,7 +14,7 @@ from selfcal_core.drivers import DRIVERS
 from ..wire.runspec import RunSpec, UsageError
 
 __all__ = ["EXIT_CONVERGED", "EXIT_FAILED", "EXIT_INTERRUPTED", "EXIT_NOT_CONVERGED", "EXIT_USAGE", "add_rerun_arg",
-           "confirm_motion", "exit_code", "add_run_args", "make_spec", "out_dir", "overrides", "parse_set", "rerun_stream"]
+           "confirm_motion", "exit_code", "add_run_args", "make_spec", "out_dir", "overrides", "parse_set", "rerun_stream", "rerun_target"]
 
 
 # exit codes of the verbs that run a calibration (calibrate, launch, demo)
@@ -60,20 +60,30 @@ def add_rerun_arg(p) -> None:
                         "(rerun+http://HOST:9876/proxy)")
 
 
+def rerun_target(target: str | None) -> tuple[str, str] | None:
+    """--rerun's (kind, argument), or None without it; a malformed one is refused here, before
+    any work (the verbs check it first)."""
+    if not target:
+        return None
+    kind, _, arg = target.partition(":")
+    if (kind in ("save", "connect") and arg) or (kind == "spawn" and not arg):
+        return kind, arg
+    raise UsageError(f"--rerun {target!r}: expected save:PATH, spawn or connect:ADDR")
+
+
 def rerun_stream(target: str | None, name: str):
     """The Rerun RecordingStream --rerun asks for, or None."""
-    if not target:
+    parsed = rerun_target(target)
+    if parsed is None:
         return None
     from replay.view import open_recording_stream
 
-    kind, _, arg = target.partition(":")
-    if kind == "save" and arg:
+    kind, arg = parsed
+    if kind == "save":
         return open_recording_stream(name, save=arg)
-    if kind == "spawn" and not arg:
+    if kind == "spawn":
         return open_recording_stream(name, spawn=True)
-    if kind == "connect" and arg:
-        return open_recording_stream(name, connect=arg)
-    raise UsageError(f"--rerun {target!r}: expected save:PATH, spawn or connect:ADDR")
+    return open_recording_stream(name, connect=arg)
 
 
 def add_run_args(p, driver_default: str) -> None:

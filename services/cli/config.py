@@ -34,7 +34,9 @@ def field_notes() -> dict[str, str]:
                 if t.type == tokenize.COMMENT}
     for i, line in enumerate(lines, 1):
         stripped = line.strip()
-        if stripped.startswith('section = "'):
+        if line.startswith("class "):  # the top-level config has no section line
+            section, above = "", []
+        elif stripped.startswith('section = "'):
             section, above = stripped.split('"')[1], []
         elif stripped.startswith("#"):
             above.append(comments.get(i, ""))

@@ -24,7 +24,7 @@ from selfcal_core.drivers import driver_info
 
 from ..wire.runspec import RunSpec, UsageError
 from .common import (add_rerun_arg, add_run_args, confirm_motion, exit_code, make_spec, out_dir, overrides,
-                     rerun_stream)
+                     rerun_stream, rerun_target)
 from .progress import progress_line, quality_lines, sayer
 
 __all__ = ["add_parser", "free_port", "launch", "run"]
@@ -233,6 +233,7 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     from ..wire import topics
 
+    rerun_target(getattr(args, "rerun", None))
     if args.command == "demo":
         args.role, args.run_id, args.connect, args.listen, args.run_key = None, None, None, None, None
         args.zenoh_config = args.zenoh_credentials = None

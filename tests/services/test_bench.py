@@ -11,7 +11,7 @@ import pytest
 pytestmark = pytest.mark.slow
 
 ARGS = ["bench", "accuracy", "--objects", "table,nightstand", "--seeds", "2", "--driver", "kinematic", "--set",
-        "filter.particles=3000", "--set", "sdf.resolution=0.004", "--set", "max_actions=6", "--jobs", "2"]
+        "filter.particles=2000", "--set", "sdf.resolution=0.004", "--set", "max_actions=4", "--jobs", "2"]
 
 
 def test_bench_accuracy_tabulates_every_run_and_resumes(tmp_path):
@@ -25,7 +25,7 @@ def test_bench_accuracy_tabulates_every_run_and_resumes(tmp_path):
     for obj, s in res["summary"].items():
         assert s["runs"] == 2 and s["failed"] == 0 and 0.0 <= s["convergence_rate"] <= 1.0
         assert 0.0 < s["translation_cm"][0] < 15.0 and s["translation_cm"][1] >= 0.0
-        assert 1 <= s["actions"][0] <= 6
+        assert 1 <= s["actions"][0] <= 4
     for r in res["runs"]:  # the per-run result.json and recording are kept
         assert (tmp_path / f"{r['object']}-s{r['seed']}" / "result.json").is_file()
         assert (tmp_path / f"{r['object']}-s{r['seed']}" / "run.mcap").stat().st_size > 10_000

@@ -55,14 +55,14 @@ def test_calibrate_table_end_to_end_converges_within_bounds(tmp_path):
 
 @pytest.mark.slow
 def test_calibrate_table_under_mujoco_closes_in_under_the_force_limit(tmp_path):
-    """The MuJoCo driver through the whole loop: physics, noisy sensors, the contact detector; 6
+    """The MuJoCo driver through the whole loop: physics, noisy sensors, the contact detector; 5
     actions of the ~20 it takes to converge from 5 cm (benchmarks/ACCURACY.md has converged runs):
     early actions, under a wide posterior, transit slowly and take ~50 simulated seconds."""
     out = selfcal("calibrate", "--object", "table", "--driver", "mujoco", "--seed", "1", "--initial-error", "0.05",
-                  "0.05", "--set", "filter.particles=30000", "--max-actions", "6", "--out", str(tmp_path / "run"))
+                  "0.05", "--set", "filter.particles=30000", "--max-actions", "5", "--out", str(tmp_path / "run"))
     assert out.returncode == 3, out.stdout[-3000:] + out.stderr[-3000:]  # ran its actions, not converged
     result = json.loads((tmp_path / "run" / "result.json").read_text())
-    assert result["actions"] == 6 and result["stop_reason"] == "max_actions"
+    assert result["actions"] == 5 and result["stop_reason"] == "max_actions"
     assert all(h["status"] == "touched" for h in result["history"])
     initial = np.linalg.norm(np.subtract(result["initial_guess"]["xyz"], result["truth"]["xyz"]))
     assert result["translation_error_m"] < min(0.04, 0.5 * initial)
@@ -80,10 +80,21 @@ def test_calibrate_user_mesh_with_true_pose(tmp_path):
     desk = trimesh.boolean.union([top, side], engine="manifold")
     path = tmp_path / "desk.stl"
     desk.export(path)
-    # a third of the particles: the default size is what the table's end-to-end test runs
+    # 20k particles: the suite's time
     out = selfcal("calibrate", "--object", str(path), "--true-pose", "-0.65", "0.05", "0.75", "0", "0", "0.1",
-                  "--seed", "2", "--set", "filter.particles=30000", "--out", str(tmp_path / "run"))
+                  "--seed", "2", "--set", "filter.particles=20000", "--out", str(tmp_path / "run"))
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     result = json.loads((tmp_path / "run" / "result.json").read_text())
     assert result["converged"] is True
     assert result["translation_error_m"] < 0.01 and result["rotation_error_rad"] < 0.02
+
+
+def test_config_show_gives_the_top_level_keys_their_own_reasons():
+    """The top-level keys follow the last section's class in config.py: they are not its keys."""
+    from services.cli.config import field_notes
+
+    notes = field_notes()
+    assert "exit 3" in notes["max_actions"]
+    assert notes["prior_inflation"].startswith("how a stored covariance is inflated")
+    assert not any(k.endswith(".prior_inflation") or k.endswith(".max_actions") for k in notes)
+    assert "MuJoCo" in notes["refine.enabled"]
