@@ -14,6 +14,7 @@ import numpy as np
 
 from . import se3
 from .config import QualityConfig
+from .types import record_events
 
 __all__ = ["AXES", "Assessment", "Observability", "Residuals", "assess", "describe_direction", "information_matrix",
            "observability", "residuals"]
@@ -128,16 +129,8 @@ def describe_direction(v: np.ndarray) -> str:
 
 def _contacts(records) -> tuple[np.ndarray, np.ndarray]:
     """Gamma(q_j) (C, 7) of the contact events of the records that carry them, and their actions."""
-    G, actions = [], []
-    for r in records:
-        if r.T_base_ee is None or r.contact is None:
-            continue
-        c = np.asarray(r.contact, dtype=bool)
-        G.append(np.asarray(r.T_base_ee, dtype=np.float64).reshape(-1, 7)[c])
-        actions.append(np.full(int(c.sum()), r.action))
-    if not G:
-        return np.zeros((0, 7)), np.zeros(0, dtype=int)
-    return np.concatenate(G), np.concatenate(actions)
+    G, contact, actions = record_events(records)
+    return G[contact], actions[contact]
 
 
 def residuals(distance_model, T_world_base: np.ndarray, records, config: QualityConfig) -> Residuals:

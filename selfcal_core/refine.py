@@ -13,6 +13,7 @@ import numpy as np
 
 from . import se3
 from .config import RefineConfig
+from .types import record_events
 
 __all__ = ["Refinement", "refine_pose"]
 
@@ -40,24 +41,13 @@ class Refinement:
                 "at_bound": self.at_bound}
 
 
-def _events(records) -> tuple[np.ndarray, np.ndarray]:
-    G, c = [], []
-    for r in records:
-        if r.T_base_ee is not None and r.contact is not None:
-            G.append(np.asarray(r.T_base_ee, dtype=np.float64).reshape(-1, 7))
-            c.append(np.asarray(r.contact, dtype=bool))
-    if not G:
-        return np.zeros((0, 7)), np.zeros(0, dtype=bool)
-    return np.concatenate(G), np.concatenate(c)
-
-
 def refine_pose(distance_model, T_world_base: np.ndarray, records, config: RefineConfig) -> Refinement:
     """Refine T_world_base (7,) on the events of `records` (ActionRecords with T_base_ee and
     contact). distance_model: a FilterModel in exact mode."""
     from scipy.optimize import least_squares
 
     T0 = np.asarray(T_world_base, dtype=np.float64)
-    G, contact = _events(records)
+    G, contact, _ = record_events(records)
     allowance = config.free_penetration
 
     def residual(d: np.ndarray) -> np.ndarray:

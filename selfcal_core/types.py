@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["COMMAND_LIMITS", "TRANSIT_BACKOFF", "ActionRecord", "ContactEvents", "Outcome", "OutcomeKind", "RobotState", "SlideCommand",
-           "Verdict"]
+           "Verdict", "record_events"]
 
 # The hand travels between actions via the home pose and a point this far behind the start
 # along n (m), so that it comes to the start from free space.
@@ -214,3 +214,18 @@ class ActionRecord:
     T_base_ee: np.ndarray | None = None
     contact: np.ndarray | None = None
     covariance: np.ndarray | None = None
+
+
+def record_events(records) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every event of the ActionRecords that carry them: Gamma(q_j) (N, 7), c_j (N,) bool and
+    the action of each (N,) int -- what the quality and the refinement are computed from."""
+    G, c, actions = [], [], []
+    for r in records:
+        if r.T_base_ee is None or r.contact is None:
+            continue
+        G.append(np.asarray(r.T_base_ee, dtype=np.float64).reshape(-1, 7))
+        c.append(np.asarray(r.contact, dtype=bool))
+        actions.append(np.full(len(c[-1]), r.action))
+    if not G:
+        return np.zeros((0, 7)), np.zeros(0, dtype=bool), np.zeros(0, dtype=int)
+    return np.concatenate(G), np.concatenate(c), np.concatenate(actions)
