@@ -80,20 +80,23 @@ class Setup:
         return cls(config, env, None, sdf, None, model, device, reach)
 
 
-def reach_radius(robot: RobotModel, samples: int = 3000, seed: int = 0) -> float:
-    """How far from the base origin the hand's tip gets over random joint angles (m)."""
+def _random_tips(robot: RobotModel, samples: int, seed: int) -> np.ndarray:
+    """(samples, 3) the hand's tip over uniform random joint angles, base frame (m)."""
     rng = np.random.default_rng(seed)
     T = robot.fk(rng.uniform(robot.q_lower, robot.q_upper, size=(samples, robot.nq)))
-    return float(np.max(np.linalg.norm(se3.transform_points(T, robot.tip_ee), axis=1)))
+    return se3.transform_points(T, robot.tip_ee)
+
+
+def reach_radius(robot: RobotModel, samples: int = 3000, seed: int = 0) -> float:
+    """How far from the base origin the hand's tip gets over random joint angles (m)."""
+    return float(np.max(np.linalg.norm(_random_tips(robot, samples, seed), axis=1)))
 
 
 def reach_sphere(robot: RobotModel, samples: int = 3000, seed: int = 0) -> tuple[np.ndarray, float]:
     """(centre (3,), radius m), base frame: the smallest sphere centred on the base's z axis
     that holds the hand's tip over random joint angles -- about the shoulder, so a tighter
     bound of what is in reach than reach_radius's sphere about the base origin."""
-    rng = np.random.default_rng(seed)
-    T = robot.fk(rng.uniform(robot.q_lower, robot.q_upper, size=(samples, robot.nq)))
-    tips = se3.transform_points(T, robot.tip_ee)
+    tips = _random_tips(robot, samples, seed)
     heights = np.linspace(tips[:, 2].min(), tips[:, 2].max(), 200)
     radii = np.sqrt(np.sum(tips[:, :2] ** 2, axis=1)[None] + (tips[None, :, 2] - heights[:, None]) ** 2).max(axis=1)
     k = int(np.argmin(radii))
@@ -198,7 +201,7 @@ class Planner:
                                        np.random.default_rng(seed + setup.config.actions.seed_offset))
         self.action = 0
         self.hand_points = setup.robot.cloud.points.astype(np.float64)  # where a tilted hand leads
-        self.reach_centre, self.reach = reach_sphere(setup.robot)
+        self.reach_centre, self.reach_about_centre = reach_sphere(setup.robot)
 
     def _ik(self, T_base_ee, q_seed):
         # fewer restarts than the driver: a candidate that needs many is not worth planning
@@ -263,7 +266,7 @@ class Planner:
             cv = s.config.convergence
             score = self.selector.variance_reduction(est, covariance, s.config.filter.sigma_p,
                                                      np.array([cv.theta_std_trans] * 3 + [cv.theta_std_rot] * 3))
-        allowed = np.linalg.norm(r_base - self.reach_centre, axis=1) < 0.95 * self.reach
+        allowed = np.linalg.norm(r_base - self.reach_centre, axis=1) < 0.95 * self.reach_about_centre
         if away_from is not None and len(away_from):
             near = np.linalg.norm(c.r[:, None, :] - np.asarray(away_from)[None], axis=2).min(axis=1)
             allowed &= near >= min_distance
