@@ -94,7 +94,9 @@ def build_scene(robot: RobotModel, env: Environment, T_world_base: np.ndarray, c
             if j.name not in arm_joints:
                 spec.delete(j)  # the fingers (locked in the estimator's model) are welded
         for j in body.joints:
-            j.damping = [config.joint_damping] * 3  # per DOF of the joint (one for a hinge)
+            # MuJoCo >= 4.1 reads damping as polynomial coefficients of the velocity (linear,
+            # quadratic, cubic): the link-side torques the sensors report subtract linear only
+            j.damping = [config.joint_damping] + [0.0] * (len(j.damping) - 1)
             j.armature = config.joint_armature
         hand = body.name in ee_links
         for g in body.geoms:

@@ -62,6 +62,21 @@ def test_scene_collides_with_the_exact_parts_and_the_arm_rests_free(driver, env)
     assert driver.detector.force < 1.0  # the hand's weight is compensated
 
 
+def test_joint_damping_is_linear_as_the_link_side_torques_assume(driver):
+    """The sensors' link-side torques subtract joint_damping * dq; MuJoCo >= 4.1 takes a joint's
+    damping as polynomial coefficients, and [d, d, d] made d (dq + dq^2 + dq^3): 2.7 N of phantom
+    force at the hand at 0.85 rad/s for the joint-torque contact source."""
+    import mujoco
+
+    m = driver.arm.model
+    d = mujoco.MjData(m)
+    dofs = driver.arm._dadr
+    d.qpos[driver.arm._qadr] = driver.robot.q_neutral
+    d.qvel[dofs] = np.linspace(-1.5, 1.5, len(dofs))
+    mujoco.mj_forward(m, d)
+    np.testing.assert_allclose(d.qfrc_passive[dofs], -CFG.mujoco.joint_damping * d.qvel[dofs], atol=1e-9)
+
+
 def test_single_touch_finds_the_table_top(driver, robot):
     ev = driver.execute(command(robot, [-0.45, 0.0, 0.75], [0, 0, 1], [-1, 0, 0], max_slide=0.03))
     assert str(ev.outcome) == "touched"
