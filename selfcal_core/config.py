@@ -327,6 +327,10 @@ class MujocoConfig:
     # good, and pushing on would only reach the force limit. Measured (30 ms low-pass): a free
     # slide peaks at ~7.5 N; the unfiltered force there reaches 12.5 N
     slide_stop_force: float = 12.0  # N
+    # rad: the approach or slide ends where a joint comes this close to its limit. Pressed against
+    # its stop, a joint takes a torque its sensor cannot tell from a touch (MuJoCo table, joint-
+    # torque source: 4-7 cm false touches with joint 2 at its limit); a Franka would reflex there
+    joint_limit_stop: float = 0.02
     # the simulated robot's own collision reflex (a real arm's joint-torque collision detection):
     # contact force on the arm's links, where the wrist sensor cannot see it, aborts the action
     arm_collision_force: float = 20.0  # N
@@ -346,8 +350,7 @@ class MujocoConfig:
     def __post_init__(self):
         _positive(self, "timestep", "solref_timeconst", "impratio", "stiffness_trans", "stiffness_rot",
                   "damping_ratio", "transit_speed", "near_speed", "approach_speed", "slide_speed", "press_force",
-                  "slide_stop_force",
-                  "arm_collision_force", "max_action_time")
+                  "slide_stop_force", "joint_limit_stop", "arm_collision_force", "max_action_time")
         _check(self.timestep <= 0.005, "mujoco.timestep", self.timestep, "<= 0.005 s for stable contact")
         _check(self.solref_timeconst >= 2 * self.timestep, "mujoco.solref_timeconst", self.solref_timeconst,
                f">= 2 x mujoco.timestep ({2 * self.timestep})")

@@ -16,6 +16,9 @@ from .cloud import EndEffectorCloud
 from .config import RobotConfig
 
 IK_STALL = 10  # iterations over which an IK seed must gain 1% (RobotModel.ik)
+# rad an IK solution keeps from every joint limit: a plan at the limit drives the joint against
+# its stop, which joint torques read as a touch, and more than the skill's joint_limit_stop
+IK_LIMIT_MARGIN = 0.05
 
 __all__ = ["EndEffectorCloud", "RobotModel", "default_panda_urdf", "fr3_urdf", "resolve_urdf", "sample_even_points", "tip_point",
            "urdf_root_link"]
@@ -185,17 +188,19 @@ class RobotModel:
         tol: float = 1e-5,
     ) -> np.ndarray | None:
         """Joint angles reaching T_base_ee within tol (m and rad), or None. Damped least squares
-        with joint-limit clamping, from q_seed, then from random restarts. A seed whose error
-        shrank by less than 1% over the last IK_STALL iterations is given up: it is stuck at a
-        joint limit or the pose is out of reach, and the planner asks for many such poses."""
+        clamped IK_LIMIT_MARGIN inside the joint limits, from q_seed, then from random restarts.
+        A seed whose error shrank by less than 1% over the last IK_STALL iterations is given up:
+        it is stuck at a joint limit or the pose is out of reach, and the planner asks for many
+        such poses."""
         import pinocchio as pin
 
         target = pin.XYZQUATToSE3(np.asarray(T_base_ee, dtype=np.float64))
         seeds = [self.q_neutral if q_seed is None else np.asarray(q_seed, dtype=np.float64)]
         seeds += [self._rng.uniform(self.q_lower, self.q_upper) for _ in range(restarts)]
         damping = 1e-4 * np.eye(6)
+        lower, upper = self.q_lower + IK_LIMIT_MARGIN, self.q_upper - IK_LIMIT_MARGIN
         for q in seeds:
-            q = np.clip(q.copy(), self.q_lower, self.q_upper)
+            q = np.clip(q.copy(), lower, upper)
             errors = []
             for _ in range(iters):
                 pin.framesForwardKinematics(self.model, self.data, q)
@@ -207,7 +212,7 @@ class RobotModel:
                     break
                 J = pin.computeFrameJacobian(self.model, self.data, q, self.ee_frame_id, pin.LOCAL)
                 dq = J.T @ np.linalg.solve(J @ J.T + damping, err)
-                q = np.clip(pin.integrate(self.model, q, dq), self.q_lower, self.q_upper)
+                q = np.clip(pin.integrate(self.model, q, dq), lower, upper)
         return None
 
 

@@ -186,11 +186,20 @@ class TouchSlideSkill:
             reflex = self.arm.collision()
             if reflex is not None:
                 raise _Abort(reflex)
+            j = self._at_limit(state.q) if phase == "approach" else None
+            if j is not None:
+                raise _Abort(f"joint {j + 1} at its limit ({state.q[j]:.3f} rad)")
             if self.last.robot_time_s > cfg.max_action_time:
                 raise _Abort(f"took longer than {cfg.max_action_time:g} s")
             if self.should_stop is not None and self.should_stop():
                 raise _Abort("stopped: the driver is shutting down")
         return contact
+
+    def _at_limit(self, q: np.ndarray) -> int | None:
+        """The first joint within joint_limit_stop of its limit, or None."""
+        stop = self.config.joint_limit_stop
+        near = np.nonzero((q < self.robot.q_lower + stop) | (q > self.robot.q_upper - stop))[0]
+        return int(near[0]) if len(near) else None
 
     def _step_joints(self, q_target: np.ndarray, phase: str) -> bool:
         """One control period of joint impedance (free-space moves)."""
@@ -349,7 +358,7 @@ class TouchSlideSkill:
     def _slide(self, cmd: SlideCommand, n: np.ndarray, d: np.ndarray, q_posture: np.ndarray) -> None:
         """Press along -n with a constant force while the tangential target moves along d; stop
         when the detector loses contact, the hand sinks past the touch height, the hand is pushed
-        against something (slide_stop_force), or at max_slide."""
+        against something (slide_stop_force), a joint comes near its limit, or at max_slide."""
         cfg = self.config
         n_c, d_c = self.arm.rotate(n), self.arm.rotate(d)
         p_touch = self._tip()
@@ -368,7 +377,7 @@ class TouchSlideSkill:
         for k in range(1, steps + 1):
             self._step(target(k / steps * cmd.max_slide), R, q_posture, "slide", press)
             if (self.detector.lost or (self._tip() - p_touch) @ n_c < -_MAX_DROP
-                    or self.detector.force > cfg.slide_stop_force):
+                    or self.detector.force > cfg.slide_stop_force or self._at_limit(self.arm.q()) is not None):
                 return
 
     def _retract(self, n: np.ndarray, T_start: np.ndarray, way_in: np.ndarray, way_back: np.ndarray | None) -> None:

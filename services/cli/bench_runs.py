@@ -55,7 +55,11 @@ def _cli(args: list[str], out: str) -> dict:
             return json.load(f)
     with open(os.path.join(out, "failed.log"), "w") as f:  # kept for a look; the bench goes on
         f.write(p.stdout + p.stderr)
-    return {"failed": True, "error": (p.stderr.strip().splitlines() or ["no output"])[-1],
+    reason = None  # a run that ended on a fault still wrote its result.json, saying why
+    if os.path.isfile(path):
+        with open(path) as f:
+            reason = json.load(f).get("stop_reason")
+    return {"failed": True, "error": reason or (p.stderr.strip().splitlines() or ["no output"])[-1],
             "wall_time_s": time.monotonic() - t0}
 
 

@@ -15,6 +15,8 @@ def panda():
 
 
 def test_fk_ik_roundtrip_and_limits(panda):
+    from selfcal_core.robot import IK_LIMIT_MARGIN
+
     rng = np.random.default_rng(0)
     solved = 0
     for _ in range(20):
@@ -23,7 +25,9 @@ def test_fk_ik_roundtrip_and_limits(panda):
         q_ik = panda.ik(T)
         if q_ik is not None:
             solved += 1
-            assert np.all(q_ik >= panda.q_lower - 1e-9) and np.all(q_ik <= panda.q_upper + 1e-9)
+            # inside the limits by the margin: a plan at a limit presses the joint on its stop
+            assert np.all(q_ik >= panda.q_lower + IK_LIMIT_MARGIN - 1e-9)
+            assert np.all(q_ik <= panda.q_upper - IK_LIMIT_MARGIN + 1e-9)
             np.testing.assert_allclose(panda.fk(q_ik)[:3], T[:3], atol=1e-4)
             assert se3.geodesic_angle(panda.fk(q_ik)[3:], T[3:]) < 1e-4
     assert solved >= 16

@@ -50,7 +50,9 @@ def sim_robot(tmp_path, *extra):
 
 @pytest.fixture(scope="module")
 def fr3():
-    config = load_config(None, {**ROBOT_PRESETS["fr3"], "contact.source": "external_torque"})
+    # joint moves at 0.3 of the robot's dynamics (the default 0.1 is for a first run on a real cell)
+    config = load_config(None, {**ROBOT_PRESETS["fr3"], "contact.source": "external_torque",
+                                "franka.dynamics_factor": 0.3})
     return config, RobotModel.load(config.robot), load_environment([("table", se3.IDENTITY)])
 
 
@@ -83,6 +85,29 @@ def test_a_touch_on_the_table_and_a_slide_towards_its_edge(fr3, tmp_path):
     assert tips[-1, 1] < tips[0, 1] - 0.01, tips
     assert np.max(np.abs(q_end - robot.q_neutral)) < 0.02  # back home after the action
     assert true_peak < config.contact.force_limit, true_peak
+
+
+def test_a_touch_commanded_inside_the_table_stops_on_it_under_the_force_limit(fr3, tmp_path):
+    """An estimate 10 cm off: the command's start pose lies 2 cm inside the table's top, so the
+    hand meets the top on its way there (the slow last part of the transit). The driver must stop
+    on it, the truth's peak under the force limit, observe the hit, and back out home."""
+    config, robot, env = fr3
+    r = np.array([0.5, 0.2, TOP_Z - 0.10])
+    cmd = SlideCommand(1, r, np.array([0.0, 0.0, 1.0]), np.array([-1.0, 0.0, 0.0]), robot.T_base_home[3:], 0.08,
+                       0.1, 0.03, 0.01)
+    with sim_robot(tmp_path) as truth:
+        driver = make_driver("franka", DriverContext(robot, env, config, robot_ip="127.0.0.1"))
+        try:
+            events = driver.execute(cmd)
+            q_end = driver.arm.q().copy()
+        finally:
+            driver.close()
+        true_peak = json.loads(truth.read_text())["max_true_contact_force_n"]
+    assert str(events.outcome) == "aborted: contact on the way to the start", events.outcome
+    assert events.contact[-1] == 1  # the hit itself is observed, on the top
+    assert abs(tip_of(robot, events.q[-1])[2] - TOP_Z) < 0.003, tip_of(robot, events.q[-1])
+    assert np.max(np.abs(q_end - robot.q_neutral)) < 0.02  # backed out and home
+    assert 1.0 < true_peak < config.contact.force_limit, true_peak
 
 
 def test_a_robot_in_a_reflex_is_refused(fr3, tmp_path):
@@ -125,8 +150,10 @@ def test_sigterm_mid_slide_leaves_the_arm_stopped_where_it_started(fr3, tmp_path
     out = tmp_path / "run"
     with sim_robot(tmp_path) as truth:
         q_start = np.array(DEFAULT_INITIAL_JOINT_POS)  # where franky-sim starts its arm
+        # a tape measure's guess of the base, +-3 cm: the first transit is not slowed by a 15 cm spread
         proc = selfcal("calibrate", "--driver", "franka", "--robot-ip", "127.0.0.1", "--object", "table",
-                       "--initial-guess", "-0.74", "-0.31", "0.75", "0", "0", "0.02", "--particles", "2000", "--set",
+                       "--initial-guess", "-0.74", "-0.31", "0.75", "0", "0", "0.02", "--initial-error", "0.03", "0.05",
+                       "--particles", "2000", "--set",
                        "sdf.resolution=0.004", "--set", "franka.dynamics_factor=0.3", "--max-actions", "3", "--yes", "--quiet", "--out", str(out),
                        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         try:

@@ -88,7 +88,8 @@ def test_single_touch_finds_the_table_top(driver, robot):
 
 
 def test_slide_keeps_contact_on_the_face_and_reports_the_edge(driver, robot):
-    ev = driver.execute(command(robot, [-0.45, -0.33, 0.75], [0, 0, 1], [0, -1, 0], action=2))
+    # the edge 7 cm away; 10 cm of slide target, since the hand lags its target by about 1 cm
+    ev = driver.execute(command(robot, [-0.45, -0.33, 0.75], [0, 0, 1], [0, -1, 0], action=2, max_slide=0.1))
     tips = tips_world(robot, ev.q)
     assert str(ev.outcome) == "touched"
     assert ev.contact[:-1].all() and ev.contact[-1] == 0, ev.contact
@@ -109,6 +110,24 @@ def test_force_limit_aborts_an_action_commanded_into_a_wall(robot, env):
                                                   max_slide=0.02)))
     assert fast.stats()["max_contact_force_n"] > CFG.contact.force_limit
     assert ok.contact[0] == 1 or str(ok.outcome) == "touched"
+
+
+def test_an_approach_that_brings_a_joint_to_its_limit_ends_there(robot, env):
+    """A joint on its stop takes a torque the joint-torque source reads as a touch: the approach
+    is aborted before. Here the stop band is widened to just past the start posture's closest
+    joint, so the approach ends at once, with no event, and the arm goes home."""
+    from selfcal_core.actions import ee_pose_for_tip, transit_joint_path, transit_waypoints
+
+    cmd = command(robot, [-0.45, 0.0, 0.75], [0, 0, 1], [-1, 0, 0], max_slide=0.03)
+    T_start = ee_pose_for_tip(cmd.r_base + cmd.standoff * cmd.n_base, cmd.quat_base_ee, robot.tip_ee)
+    q_start = transit_joint_path(robot, transit_waypoints(robot.T_base_home, T_start, cmd.n_base, None), None)[-1]
+    gap = np.minimum(q_start - robot.q_lower, robot.q_upper - q_start)
+    assert gap.min() > 0.05  # planned inside the IK's margin
+    drv = make_driver(robot, env, joint_limit_stop=float(gap.min()) + 0.01)
+    ev = drv.execute(cmd)
+    assert "at its limit" in str(ev.outcome) and str(ev.outcome).startswith("aborted"), str(ev.outcome)
+    assert ev.count == 0
+    assert np.max(np.abs(drv.arm.q() - robot.q_neutral)) < 0.02
 
 
 def test_unreachable_commands_are_refused_before_moving(driver, robot):
