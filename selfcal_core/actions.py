@@ -206,6 +206,16 @@ def joint_path(ik: Callable, poses: list[np.ndarray], q0: np.ndarray) -> np.ndar
     return np.stack(path)
 
 
+def approach_posture(ik: Callable, T_start: np.ndarray, T_contact: np.ndarray,
+                     q_start: np.ndarray) -> np.ndarray | None:
+    """The contact posture the approach from q_start (at hand pose T_start) reaches by following
+    its line (joint_path), or None. A solve of the contact pose alone may land on another branch:
+    the impedance's posture target then swings the arm across at over 1 rad/s during the
+    approach, which joint torques read as a touch (MuJoCo table: 11 cm before the top)."""
+    path = joint_path(ik, [T_start, T_contact], q_start)
+    return None if path is None else path[-1]
+
+
 def transit_joint_path(robot, waypoints: list[np.ndarray], q_start: np.ndarray | None) -> np.ndarray | None:
     """The joint path from home (robot.q_neutral) through the waypoints to the start, as the
     driver moves and the planner checks it: along the Cartesian waypoints where the arm can
@@ -312,7 +322,7 @@ def plan_slide(
         q_start = ik(start, None)
         if q_start is None:
             continue
-        q_contact = ik(ee_pose_for_tip(r, q, lead), q_start)
+        q_contact = approach_posture(ik, start, ee_pose_for_tip(r, q, lead), q_start)
         if q_contact is None:
             continue
         if arm_clearance_of is not None and min(arm_clearance_of(q_start), arm_clearance_of(q_contact)) < (

@@ -20,7 +20,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from ..actions import ee_pose_for_tip, transit_joint_path, transit_waypoints
+from ..actions import approach_posture, ee_pose_for_tip, transit_joint_path, transit_waypoints
 from ..config import ContactConfig, MujocoConfig
 from ..contact import ContactDetector
 from ..robot import RobotModel
@@ -310,9 +310,9 @@ class TouchSlideSkill:
         transit = transit_joint_path(robot, way, cmd.q_start)
         if transit is None:
             return det.finish(Outcome.refused("start pose unreachable"))
-        q_contact = robot.ik(pose(r), transit[-1])
+        q_contact = approach_posture(lambda T, seed: robot.ik(T, seed, restarts=0), T_start, pose(r), transit[-1])
         if q_contact is None:
-            return det.finish(Outcome.refused("contact pose unreachable"))
+            return det.finish(Outcome.refused("contact pose unreachable along the approach"))
         far, near = self._split(transit, cmd.slow_distance)
         outcome, way_back, interrupted = Outcome.touched(), None, False
         try:

@@ -249,3 +249,23 @@ def test_planning_falls_back_to_poses_drawn_from_the_spread():
         plan_with_fallback(plan_under, mean, None, np.random.default_rng(0))
     with pytest.raises(RuntimeError, match=f"nor under {FALLBACK_POSES} poses"):
         plan_with_fallback(lambda T, tries: plan_under(mean, tries), mean, cov, np.random.default_rng(0))
+
+
+def test_the_approach_posture_follows_the_line_from_the_start_and_never_jumps_branches():
+    """The contact posture is reached from the start posture along the approach's line; where
+    only another IK branch reaches it (a solver that jumps), there is none, rather than a posture
+    the impedance would swing the arm across to during the approach."""
+    from selfcal_core.actions import approach_posture
+    from selfcal_core.config import RobotConfig
+    from selfcal_core.robot import RobotModel
+
+    robot = RobotModel.load(RobotConfig())
+    T_start = robot.fk(robot.q_neutral)
+    T_contact = np.concatenate([T_start[:3] + [0.0, 0.0, -0.12], T_start[3:]])
+    ik = lambda T, seed: robot.ik(T, seed, restarts=0)  # noqa: E731
+    q = approach_posture(ik, T_start, T_contact, robot.q_neutral)
+    np.testing.assert_allclose(robot.fk(q)[:3], T_contact[:3], atol=1e-4)
+    assert np.max(np.abs(q - robot.q_neutral)) < 0.5
+    flipped = lambda T, seed: None if seed is None else robot.ik(T, seed, restarts=0) + np.where(  # noqa: E731
+        np.linalg.norm(T[:3] - T_start[:3]) > 0.05, 1.0, 0.0)
+    assert approach_posture(flipped, T_start, T_contact, robot.q_neutral) is None
