@@ -227,12 +227,21 @@ def quat_from_rpy(rpy) -> np.ndarray:
 
 
 def rpy_from_quat(q) -> np.ndarray:
-    """Roll, pitch, yaw (..., 3), rad, inverse of quat_from_rpy (pitch in [-pi/2, pi/2])."""
+    """Roll, pitch, yaw (..., 3), rad, inverse of quat_from_rpy (pitch in [-pi/2, pi/2]).
+
+    Yaw first, then pitch and roll from Rz(-yaw) R = Ry(pitch) Rx(roll): near pitch = +-pi/2 yaw
+    is ill-conditioned, and whatever error it has, roll absorbs (Rz(a) Ry(pi/2) = Ry(pi/2)
+    Rx(-a)), so the angles give the rotation back to rounding even at the singularity."""
     q = _as(q)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     x, y, z, w = np.moveaxis(q, -1, 0)
-    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
-    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    r00, r01, r02 = 1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)
+    r10, r11, r12 = 2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)
+    r20 = 2 * (x * z - y * w)
+    yaw = np.arctan2(r10, r00)
+    c, s = np.cos(yaw), np.sin(yaw)
+    pitch = np.arctan2(-r20, c * r00 + s * r10)
+    roll = np.arctan2(-(c * r12 - s * r02), c * r11 - s * r01)
     return np.stack([roll, pitch, yaw], axis=-1)
 
 

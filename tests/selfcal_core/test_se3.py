@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
@@ -133,3 +134,20 @@ def test_geodesic_angle_small_and_large():
     q0 = se3.quat_from_rpy([0, 0, 0])
     assert np.isclose(se3.geodesic_angle(q0, se3.quat_from_rpy([0, 0, 1e-7])), 1e-7, rtol=1e-6)
     assert np.isclose(se3.geodesic_angle(q0, -se3.quat_from_rpy([0, 0, 3.0])), 3.0)
+
+
+@pytest.mark.parametrize("offset", [0.0, 1e-12, 1e-9, 1e-6, 1e-3])
+def test_rpy_gives_the_rotation_back_at_and_near_the_pitch_singularity(offset):
+    """At pitch = +-pi/2 roll and yaw are not unique; the angles must still give the rotation
+    back (hypothesis found the export's URDF rpy 2 off for the 180-degree turn about (1, 0, 1))."""
+    rng = np.random.default_rng(3)
+    for sign in (1.0, -1.0):
+        for roll, yaw in rng.uniform(-np.pi, np.pi, size=(20, 2)):
+            q = se3.quat_from_rpy(np.array([roll, sign * (np.pi / 2 - offset), yaw]))
+            back = se3.quat_from_rpy(se3.rpy_from_quat(q))
+            R = se3.as_matrix(np.concatenate([np.zeros(3), q]))[:3, :3]
+            R_back = se3.as_matrix(np.concatenate([np.zeros(3), back]))[:3, :3]
+            np.testing.assert_allclose(R_back, R, atol=1e-12)
+    q = np.array([1.0, 0.0, 1.0, 0.0]) / np.sqrt(2.0)
+    R_back = se3.as_matrix(np.concatenate([np.zeros(3), se3.quat_from_rpy(se3.rpy_from_quat(q))]))[:3, :3]
+    np.testing.assert_allclose(R_back, se3.as_matrix(np.concatenate([np.zeros(3), q]))[:3, :3], atol=1e-12)
