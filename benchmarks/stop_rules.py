@@ -20,17 +20,15 @@ import os
 
 import numpy as np
 
-FALSE_TRANS, FALSE_ROT = 0.01, 0.02  # m, rad
+from services.cli.bench_runs import FALSE_TERMINATION_M
+
+FALSE_ROT = 0.02  # rad: a stop this far off in rotation counts too (the bench counts translation only)
 
 
 def stop_at(history: list[dict], k: int) -> int | None:
-    """Index of the action at which C, S and V held for the k-th time in a row, or None."""
-    run = 0
-    for i, h in enumerate(history):
-        run = run + 1 if (h["confident"] and h["stable"] and h["consistent"]) else 0
-        if run >= k:
-            return i
-    return None
+    """Index of the action at which C, S and V held for the k-th time in a row (the verifier's
+    own count, recorded per action), or None."""
+    return next((i for i, h in enumerate(history) if h["consecutive"] >= k), None)
 
 
 def load(dirs: list[str]) -> list[tuple[str, dict]]:
@@ -70,7 +68,7 @@ def main() -> int:
             rot.append(h["rotation_error_rad"])
             if i is not None:
                 stopped += 1
-                if h["translation_error_m"] > FALSE_TRANS or h["rotation_error_rad"] > FALSE_ROT:
+                if h["translation_error_m"] > FALSE_TERMINATION_M or h["rotation_error_rad"] > FALSE_ROT:
                     false.append(f"{name} ({100 * h['translation_error_m']:.1f} cm)")
         if not acts:
             continue
