@@ -18,7 +18,9 @@ Two sources of the external force (`contact.source`):
   tau_ext_hat_filtered, from its identified dynamics at 1 kHz in the controller): through the
   same Jacobian, with no model of the arm's dynamics on this side.
 Either way, the bias is removed by averaging free-space samples at the start of each action
-("tare"). What remains is low-pass filtered (sliding contact chatters), compared with a
+("tare"), in the reading's own space: a joint torque sensor's offset is a constant torque, whose
+wrench at the hand changes with the posture (tens of newtons near a singularity), so it is taken
+off the joint torques before the Jacobian, not off the wrench after it. What remains is low-pass filtered (sliding contact chatters), compared with a
 threshold with hysteresis (per source: `ContactConfig.thresholds`), and the state only changes
 once the new one has persisted (debouncing)."""
 
@@ -59,7 +61,8 @@ class ContactDetector:
             self._dynamics = robot.model.createData()
             self._observer: tuple[float, np.ndarray, np.ndarray] | None = None  # (stamp, p_0 + integral, r)
             self.mass = 0.0  # the model's gravity torques (or the robot's estimate) hold the hand's weight
-        self.bias = np.zeros(6)  # kept across actions until the next tare
+        # the reading's offset (the wrench, or the external joint torques), kept until the next tare
+        self.bias = np.zeros(robot.nq if self._dynamics is not None else 6)
         self.force = 0.0  # filtered external force magnitude (N)
         self.max_force = 0.0  # over this detector's life, tares excluded
         self.last_peak = 0.0  # N, the larger of the filtered and unfiltered force of the last sample
@@ -97,16 +100,15 @@ class ContactDetector:
         self._last_tip, self._travel_base = None, 0.0
         self._next_event = self.spacing
 
-    def _torque_reading(self, s: RobotState) -> np.ndarray:
-        """(6,) the wrench (ee frame, at its origin) the hand exerts on the world, from the joint
-        torques: -(J J^T + eps)^-1 J r, r the momentum observer's external joint torques."""
+    def _external_torques(self, s: RobotState) -> np.ndarray:
+        """(nq,) N m, the external joint torques: the momentum observer's r, or the robot's own
+        estimate (s.tau of the "external_torque" source)."""
         import pinocchio as pin
 
+        if self.config.source == "external_torque":
+            return np.asarray(s.tau, dtype=np.float64)
         model, data = self.robot.model, self._dynamics
         q, dq = np.asarray(s.q, dtype=np.float64), np.asarray(s.dq, dtype=np.float64)
-        if self.config.source == "external_torque":  # s.tau is the robot's own tau_ext estimate
-            J = pin.computeFrameJacobian(model, data, q, self.robot.ee_frame_id, pin.ReferenceFrame.LOCAL)
-            return -np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), J @ np.asarray(s.tau, dtype=np.float64))
         pin.crba(model, data, q)
         M = np.triu(data.M) + np.triu(data.M, 1).T
         C = pin.computeCoriolisMatrix(model, data, q, dq)
@@ -119,27 +121,44 @@ class ContactDetector:
             acc = acc + (np.asarray(s.tau, dtype=np.float64) + C.T @ dq - g + r) * (s.stamp - stamp)
             r = _OBSERVER_GAIN * (p - acc)
         self._observer = (s.stamp, acc, r)
-        J = pin.computeFrameJacobian(model, data, q, self.robot.ee_frame_id, pin.ReferenceFrame.LOCAL)
-        return -np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), J @ r)
+        return r
 
-    def external_wrench(self, s: RobotState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """((6,) unfiltered external wrench on the hand in the ee frame, R_base_ee, p_base_ee):
-        the reading minus the payload's weight at the current orientation minus the bias."""
-        R, p = self.robot.fk_rotation_translation(s.q)
+    def _reading(self, s: RobotState, R: np.ndarray) -> np.ndarray:
+        """The reading the bias is taken off, in its own space: the external joint torques (nq,),
+        or the wrist wrench less the payload's weight at the hand's orientation R_base_ee (6,)."""
         if self._dynamics is not None:
-            return self._torque_reading(s) - self.bias, R, p
+            return self._external_torques(s)
         f = self.mass * (R.T @ self.g_base)
         c = self.com_ee
         weight = np.array([f[0], f[1], f[2], c[1] * f[2] - c[2] * f[1], c[2] * f[0] - c[0] * f[2],
                            c[0] * f[1] - c[1] * f[0]])  # (f, c x f); np.cross is slow at 1 kHz
-        return np.asarray(s.wrench_ee, dtype=np.float64) - weight - self.bias, R, p
+        return np.asarray(s.wrench_ee, dtype=np.float64) - weight
+
+    def _wrench(self, tared: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """(6,) a tared reading as the external wrench on the hand (ee frame, at its origin). From
+        external joint torques r: the wrench the hand exerts on the world, -(J J^T + eps)^-1 J r."""
+        if self._dynamics is None:
+            return tared
+        import pinocchio as pin
+
+        J = pin.computeFrameJacobian(self.robot.model, self._dynamics, np.asarray(q, dtype=np.float64),
+                                     self.robot.ee_frame_id, pin.ReferenceFrame.LOCAL)
+        return -np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), J @ tared)
+
+    def external_wrench(self, s: RobotState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """((6,) unfiltered external wrench on the hand in the ee frame, R_base_ee, p_base_ee):
+        the reading, less the payload's weight, less the bias."""
+        R, p = self.robot.fk_rotation_translation(s.q)
+        return self._wrench(self._reading(s, R) - self.bias, s.q), R, p
 
     def update(self, s: RobotState) -> bool:
         """Feed one sample; returns the detected contact state."""
         cfg = self.config
-        w, R, p = self.external_wrench(s)
+        R, p = self.robot.fk_rotation_translation(s.q)
+        reading = self._reading(s, R)
+        w = self._wrench(reading - self.bias, s.q)
         if self.phase == "tare":
-            self._tare.append(w + self.bias)
+            self._tare.append(reading)
         dt = 0.0 if self._last_stamp is None else max(0.0, s.stamp - self._last_stamp)
         self._last_stamp = s.stamp
         self._filtered += (dt / (cfg.lowpass_tau + dt)) * (w - self._filtered) if dt > 0 else 0.0

@@ -243,3 +243,39 @@ def test_external_torque_source_maps_the_robots_estimate_to_the_hand(robot):
         J = pin.computeFrameJacobian(model, data, q, robot.ee_frame_id, pin.ReferenceFrame.LOCAL)
         s = RobotState(k / RATE, q, rng.normal(size=robot.nq), J[:3].T @ f_env, np.zeros(6))
         np.testing.assert_allclose(det.external_wrench(s)[0][:3], -f_env, atol=2e-3)  # (the damping of the lstsq)
+
+
+def test_joint_torque_offsets_are_tared_off_the_torques_at_any_posture(robot):
+    """A constant offset on each joint torque sensor, tared at the start posture, reads as no force
+    at another one near a singularity, where the same offset taken off the wrench instead would
+    leave newtons (the false touches of the MuJoCo table's joint-torque runs, 5-15 cm in the air)."""
+    import pinocchio as pin
+
+    cfg = ContactConfig(source="joint_torque")
+    det = ContactDetector(robot, cfg)
+    model, data = robot.model, robot.model.createData()
+    offset = np.random.default_rng(5).normal(scale=0.3, size=robot.nq)  # N m, as mujoco.torque_bias
+    q_tare = robot.q_neutral
+    q_far = robot.q_neutral.copy()
+    q_far[3] = robot.q_upper[3] - 0.05  # the elbow nearly straight: the Jacobian near singular
+
+    def still(q, t):
+        return RobotState(t, q, np.zeros(robot.nq), pin.computeGeneralizedGravity(model, data, q) + offset, np.zeros(6))
+
+    det.begin(1, 0.01)
+    for k in range(100):  # standing before the tare: the observer settles on the offset
+        det.update(still(q_tare, k / RATE))
+    det.set_phase("tare")
+    for k in range(100, 300):
+        det.update(still(q_tare, k / RATE))
+    det.set_phase("transit")
+    for k in range(300, 800):
+        det.update(still(q_far, k / RATE))
+    assert det.force < 0.05, det.force
+    assert not det.in_contact
+
+    def wrench(q):  # the offset seen as a wrench at q, the hand on the world
+        J = pin.computeFrameJacobian(model, data, q, robot.ee_frame_id, pin.ReferenceFrame.LOCAL)
+        return -np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), J @ offset)
+
+    assert np.linalg.norm((wrench(q_far) - wrench(q_tare))[:3]) > 1.0  # the offset was there to tare
