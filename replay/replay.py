@@ -115,7 +115,7 @@ def replay(rec: Recording, overrides: dict | None = None, device: str | None = N
         out.stop_reason = ("recording ended" if rec.result.stop_reason == "converged" else rec.result.stop_reason)
     if out.difference is None and rec.result is not None and out.compared != rec.result.actions:
         out.difference = f"the recording ran {rec.result.actions} actions, the replay {len(out.records)}"
-    out.quality = assess_run(config, env, setup.model.cloud, loop.records)
+    out.quality = assess_run(config, env, setup.model.cloud, loop.records, T_true)
     out.wall_time_s = time.perf_counter() - t0
     return out
 

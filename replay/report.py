@@ -51,7 +51,8 @@ def assess_recording(rec: Recording):
             for topic, msgs in (("contact/events", rec.events), ("estimator/estimate", rec.estimates),
                                 ("verifier/verdict", rec.verdicts)):
                 follower.on(topic, msgs[k], 0.0)
-    return assess_run(cfg, load_environment([(rec.info.object, se3.IDENTITY)]), robot.cloud, follower.records)
+    return assess_run(cfg, load_environment([(rec.info.object, se3.IDENTITY)]), robot.cloud, follower.records,
+                      rec.T_world_base_true)
 
 
 def _quality_figure(rec: Recording, quality, path: str, plt) -> None:

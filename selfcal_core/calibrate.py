@@ -22,7 +22,7 @@ from .config import CalibrationConfig, ValidationConfig
 from .convergence import ConvergenceMonitor
 from .environment import Environment, SdfGrid, build_sdf
 from .particle_filter import FilterModel, ParticleFilter, StepResult, resolve_device
-from .quality import Assessment, assess
+from .quality import FALSE_CONTACT_M, Assessment, assess, residuals
 from .refine import refine_pose
 from .resources import check_memory
 from .robot import RobotModel
@@ -525,15 +525,18 @@ def run_calibration(
             observer(loop.records[-1], cmd, events, estimator, update)
     result = make_result(cfg, loop.records, T_world_base_guess, T_world_base_true, control.converged,
                          control.stop_reason, time.perf_counter() - t0, setup.device, seed,
-                         assess_run(cfg, setup.env, setup.model.cloud, loop.records), control.validation)
+                         assess_run(cfg, setup.env, setup.model.cloud, loop.records, T_world_base_true),
+                         control.validation)
     result.update(driver.stats())
     return result
 
 
-def assess_run(cfg: CalibrationConfig, env: Environment, cloud, history: list[ActionRecord]) -> Assessment | None:
+def assess_run(cfg: CalibrationConfig, env: Environment, cloud, history: list[ActionRecord],
+               T_world_base_true: np.ndarray | None = None) -> Assessment | None:
     """The run's final estimate -- the filter's last, refined on the exact mesh when
     refine.enabled -- and its quality (quality.assess), from its action records; None before
-    the first update. cloud: the hand's EndEffectorCloud, the one the filter used."""
+    the first update. cloud: the hand's EndEffectorCloud, the one the filter used. With the truth
+    (a simulation), the contacts' residuals there too: which touches were not of the object."""
     if not history or history[-1].covariance is None:
         return None
     exact = FilterModel(None, cloud, cfg.filter, "cpu", env=env)
@@ -541,7 +544,10 @@ def assess_run(cfg: CalibrationConfig, env: Environment, cloud, history: list[Ac
     if cfg.refine.enabled:
         refinement = refine_pose(exact, T, history, cfg.refine)
         T = refinement.T_world_base
-    return assess(exact, T, history[-1].covariance, history, cfg.filter.sigma_p, cfg.quality, refinement)
+    out = assess(exact, T, history[-1].covariance, history, cfg.filter.sigma_p, cfg.quality, refinement)
+    if T_world_base_true is not None:
+        out = dataclasses.replace(out, truth_residuals=residuals(exact, T_world_base_true, history, cfg.quality))
+    return out
 
 
 def prior_from_result(result: dict, cfg: CalibrationConfig) -> tuple[np.ndarray, tuple[float, ...]]:
@@ -598,6 +604,11 @@ def make_result(cfg: CalibrationConfig, history: list[ActionRecord], T_world_bas
     }
     if T_world_base_true is not None:
         result["translation_error_m"], result["rotation_error_rad"] = pose_errors(est, T_world_base_true)
+    if quality is not None and quality.truth_residuals is not None:
+        false = quality.truth_residuals.action[np.abs(quality.truth_residuals.distance) > FALSE_CONTACT_M]
+        result["false_contacts"] = int(len(false))
+        for h in result["history"]:
+            h["false_contacts"] = int(np.sum(false == h["action"]))
     if quality is not None:
         result["std"], result["covariance"] = quality.std.tolist(), quality.covariance.tolist()
         result["quality"] = quality.to_json()

@@ -16,7 +16,7 @@ from . import se3
 from .config import QualityConfig
 from .types import record_events
 
-__all__ = ["AXES", "Assessment", "Observability", "Residuals", "assess", "describe_direction", "information_matrix",
+__all__ = ["AXES", "FALSE_CONTACT_M", "Assessment", "Observability", "Residuals", "assess", "describe_direction", "information_matrix",
            "observability", "residuals"]
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
@@ -25,6 +25,10 @@ _AXIS_WORDS = ("translation along x", "translation along y", "translation along 
 # finite-difference step of the distance Jacobian (m, rad): far above float32's 1e-7 m at a
 # metre, far below a hand's curvature
 _STEP = 1e-4
+# In simulation, a contact event this far (m) from the object at the true pose was not a touch of
+# it: honest touches sit within 3 mm (the hand's 600 points, the tip's sliding), the false ones
+# of the joint-torque source were 2-15 cm off
+FALSE_CONTACT_M = 0.005
 
 
 @dataclass(frozen=True)
@@ -174,6 +178,8 @@ class Assessment:
     residuals: Residuals
     observability: Observability
     refinement: object = None  # refine.Refinement, when the estimate was refined
+    # the same contacts at the true pose, where there is one (simulation): for the statistics only
+    truth_residuals: Residuals | None = None
 
     @property
     def std(self) -> np.ndarray:

@@ -155,6 +155,9 @@ def summarize(objects: list[str], results: dict) -> dict:
             "robot_time_s": _mean_std(r.get("sim_time_s") for r in ok),
             "max_true_force_n": max((r["max_true_contact_force_n"] for r in ok
                                      if r.get("max_true_contact_force_n") is not None), default=None),
+            # contact events off the object at the true pose (quality.FALSE_CONTACT_M), all runs together
+            "false_contacts": None if any(r.get("false_contacts") is None for r in ok) or not ok
+            else sum(r["false_contacts"] for r in ok),
         }
     return out
 
@@ -165,19 +168,21 @@ def table_markdown(summary: dict, driver: str, seeds: int, sets: list[str], over
 
     lines = [f"Driver {driver}, {seeds} seeds per object" + (f", --set {' '.join(sets)}" if sets else ""), "",
              "| object | runs | converged | false terminations | translation (cm) | rotation (1e-2 rad) | actions "
-             "| contacts/action | wall (s) | robot time (s) | true peak (N) |", "|---|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|"]
+             "| contacts/action | wall (s) | robot time (s) | true peak (N) | false contacts |",
+             "|---|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|"]
     rows = list(summary.items()) + ([("all objects", overall)] if overall and len(summary) > 1 else [])
     for o, s in rows:
         lines.append(f"| {o} | {s['runs']} | {100 * s['convergence_rate']:.0f}% | {s['false_terminations']} | "
                      f"{ms(s['translation_cm'])} | {ms(s['rotation_1e2rad'])} | {ms(s['actions'], 1)} | "
                      f"{ms(s['contacts_per_action'], 1)} | {ms(s['wall_time_s'], 0)} | {ms(s.get('robot_time_s'), 0)} | "
-                     f"{'-' if s.get('max_true_force_n') is None else format(s['max_true_force_n'], '.1f')} |")
+                     f"{'-' if s.get('max_true_force_n') is None else format(s['max_true_force_n'], '.1f')} | "
+                     f"{'-' if s.get('false_contacts') is None else s['false_contacts']} |")
         if o in PAPER:
             p = PAPER[o]
             lines.append(f"| {o} (paper, Gazebo) | | | | {ms(p['translation_cm'])} | {ms(p['rotation_1e2rad'])} | "
-                         f"{ms(p['actions'], 1)} | {ms(p['contacts_per_action'], 1)} | | | |")
+                         f"{ms(p['actions'], 1)} | {ms(p['contacts_per_action'], 1)} | | | | |")
         elif o == "all objects" and len(summary) == 5:  # the paper's figure is over its five objects
-            lines.append(f"| all objects (paper, Gazebo) | | | | {ms(PAPER_ALL['translation_cm'])} | | | | | | |")
+            lines.append(f"| all objects (paper, Gazebo) | | | | {ms(PAPER_ALL['translation_cm'])} | | | | | | | |")
     return "\n".join(lines) + "\n"
 
 

@@ -102,7 +102,7 @@ def run(args) -> int:
     except (KeyboardInterrupt, _Ended) as exc:
         reason = exc.reason if isinstance(exc, _Ended) else "interrupted"
         result = make_result(config, records, T_guess, T_true, False, reason, time.perf_counter() - t0,
-                             setup.device, args.seed, assess_run(config, env, setup.model.cloud, records))
+                             setup.device, args.seed, assess_run(config, env, setup.model.cloud, records, T_true))
         result.update(driver.stats())
     finally:
         signal.signal(signal.SIGTERM, previous)

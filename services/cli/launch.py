@@ -149,7 +149,7 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
             say("selfcal launch: interrupted; stopping the services")
         say(f"run ended: {cause} after {len(follower.records)} actions")
         if "planner" in roles:
-            quality = assess_run(cfg, spec.environment(), robot.cloud, follower.records)
+            quality = assess_run(cfg, spec.environment(), robot.cloud, follower.records, T_true)
             result = make_result(cfg, follower.records, T_guess, T_true, converged, cause, time.monotonic() - t0,
                                  cfg.device, spec.seed, quality, None if res is None else codec.decode_validation(res))
             last = max(state["status"].values(), key=lambda m: m.action, default=None)

@@ -98,3 +98,24 @@ def test_a_refined_estimate_is_what_result_json_reports(box_model):
     assert res["refinement"]["filter_estimate"]["xyz"] == start[:3].tolist()
     assert res["estimate"]["xyz"] == r.T_world_base[:3].tolist() and res["translation_error_m"] < 2e-4
     assert "validation" not in res
+
+
+def test_result_json_counts_the_contacts_off_the_object_at_the_truth(box_model):
+    """In simulation result.json says how many contact events were not touches of the object: the
+    contacts more than quality.FALSE_CONTACT_M from it at the true pose, whatever the estimate."""
+    import dataclasses
+
+    from selfcal_core.calibrate import make_result
+    from selfcal_core.config import CalibrationConfig, QualityConfig
+    from selfcal_core.quality import FALSE_CONTACT_M, assess, residuals
+
+    records = _records(np.random.default_rng(6), outliers=3)  # 1 cm above the top
+    records[0].contact[3] = True
+    records[0].T_base_ee[3, 2] += 0.6 * FALSE_CONTACT_M  # within the tolerance: still a touch
+    estimate = se3.compose(T_TRUE, se3.pose_from_xyz_rpy([0.01, 0.0, 0.0, 0.0, 0.0, 0.0]))
+    quality = assess(box_model, estimate, np.eye(6) * 1e-6, records, 0.005, QualityConfig())
+    res = make_result(CalibrationConfig(), [], estimate, T_TRUE, False, "max_actions", 1.0, "cpu", 1, quality)
+    assert "false_contacts" not in res  # no truth was given to the assessment
+    truth = dataclasses.replace(quality, truth_residuals=residuals(box_model, T_TRUE, records, QualityConfig()))
+    res = make_result(CalibrationConfig(), [], estimate, T_TRUE, False, "max_actions", 1.0, "cpu", 1, truth)
+    assert res["false_contacts"] == 3

@@ -36,10 +36,12 @@ def test_bench_accuracy_tabulates_every_run_and_resumes(tmp_path):
     every = [100 * r["translation_error_m"] for r in res["runs"]]
     assert res["all_objects"]["runs"] == 4 and res["all_objects"]["translation_cm"][0] == pytest.approx(sum(every) / 4)
     assert "| all objects | 4 | " in table
-    # the kinematic simulator has no arm clock and no contact forces: those columns say so
-    assert "| robot time (s) | true peak (N) |" in table
+    # the kinematic simulator has no arm clock and no contact forces: those columns say so; its
+    # touches are of the object (the truth's mesh), so none is a false contact
+    assert "| robot time (s) | true peak (N) | false contacts |" in table
     assert res["summary"]["table"]["robot_time_s"] is None and res["summary"]["table"]["max_true_force_n"] is None
-    assert table.splitlines()[4].endswith("| - | - |"), table
+    assert table.splitlines()[4].endswith("| - | - | 0 |"), table
+    assert all(r["false_contacts"] == 0 for r in res["runs"]) and res["all_objects"]["false_contacts"] == 0
     again = subprocess.run([sys.executable, "-m", "services.cli", *ARGS, "--out", str(tmp_path)], capture_output=True,
                            text=True, timeout=300)
     assert again.returncode == 0 and "4 done before" in again.stdout and "[1/4]" not in again.stdout
