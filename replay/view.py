@@ -21,34 +21,62 @@ Entities (world frame = the object's mesh frame):
 from __future__ import annotations
 
 import logging
+import os
+import sys
+
 import numpy as np
 
 from selfcal_core import se3
 from services.wire import codec
 from services.wire.proto import selfcal_v1_pb2 as pb
 
-__all__ = ["RunView", "open_recording_stream", "view_recording"]
+__all__ = ["RunView", "no_display", "open_recording_stream", "serve_web_viewer", "view_recording"]
 
 log = logging.getLogger(__name__)
 
 RED, GREEN = (230, 40, 40), (40, 200, 70)
 
 
-def open_recording_stream(name: str, save: str | None = None, spawn: bool = False, connect: str | None = None):
-    """A Rerun RecordingStream writing to an .rrd file, a spawned viewer or a viewer at `connect`
-    (rerun+http://HOST:PORT/proxy)."""
+def no_display() -> str | None:
+    """Why a native viewer cannot open here (a Linux machine with neither DISPLAY nor
+    WAYLAND_DISPLAY: winit would fail in the spawned viewer, and the stream then times out), or
+    None."""
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        return "no display here (DISPLAY and WAYLAND_DISPLAY are unset)"
+    return None
+
+
+def open_recording_stream(name: str, save: str | None = None, spawn: bool = False, connect: str | None = None,
+                          serve: bool = False):
+    """A Rerun RecordingStream writing to an .rrd file, a spawned viewer, a viewer at `connect`
+    (rerun+http://HOST:PORT/proxy), or served to a web viewer (`serve_url` gives its address)."""
     import rerun as rr
 
     rec = rr.RecordingStream("selfcal", recording_id=name)
     if save:
         rec.save(save)
     elif spawn:
+        why = no_display()
+        if why:
+            raise RuntimeError(f"cannot spawn a Rerun viewer: {why}")
         rec.spawn()
     elif connect:
         rec.connect_grpc(connect)
+    elif serve:
+        rec.serve_grpc()
     else:
-        raise ValueError("rerun: give a file to save to, spawn, or an address to connect to")
+        raise ValueError("rerun: give a file to save to, spawn, serve, or an address to connect to")
     return rec
+
+
+def serve_web_viewer(rec, web_port: int) -> str:
+    """Start the web viewer on `web_port`, showing what `rec` (opened with serve=True) serves;
+    the URL to open on this machine. Both servers live as long as this process."""
+    import rerun as rr
+
+    uri = rec.serve_grpc()  # the running server's address (serving again returns it)
+    rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=uri)
+    return f"http://127.0.0.1:{web_port}/?url={uri}"
 
 
 class RunView:

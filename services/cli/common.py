@@ -66,6 +66,13 @@ def rerun_target(target: str | None) -> tuple[str, str] | None:
     if not target:
         return None
     kind, _, arg = target.partition(":")
+    if kind == "spawn" and not arg:
+        from replay.view import no_display
+
+        why = no_display()
+        if why:
+            raise UsageError(f"--rerun spawn: {why}; use --rerun save:RUN.rrd, or after the run "
+                             f"`selfcal view OUT/run.mcap --serve` for the web viewer")
     if (kind in ("save", "connect") and arg) or (kind == "spawn" and not arg):
         return kind, arg
     raise UsageError(f"--rerun {target!r}: expected save:PATH, spawn or connect:ADDR")

@@ -178,6 +178,7 @@ def particle_cloud(positions_world: np.ndarray, weights: np.ndarray, t: float) -
         PackedElementField(name=n, offset=4 * i, type=PackedElementField.FLOAT32)
         for i, n in enumerate(("x", "y", "z", "weight"))])
     stamp(m.timestamp, t)
+    m.pose.position.SetInParent()  # at the origin, but present: Rerun's importer needs both halves
     m.pose.orientation.w = 1.0
     return m
 

@@ -108,3 +108,61 @@ def test_rerun_imports_the_raw_recording_with_the_foxglove_topics_as_3d(launched
     assert "Points3D:positions" in components["estimator/particles"]
     assert "selfcal.v1.Estimate:message" in components["estimator/estimate"]
     assert "selfcal.v1.ContactEvents:message" in components["contact/events"]
+
+
+def test_rerun_converts_the_raw_recording_to_a_file_that_verifies(launched_run, tmp_path):
+    """Rerun's own MCAP importer: its .rrd passes `rerun rrd verify` (a particle cloud whose pose
+    had an orientation and no position failed it, once per message)."""
+    out, _, _ = launched_run
+    rerun = shutil.which("rerun")
+    p = subprocess.run([rerun, "mcap", "convert", str(out / "run.mcap"), "-o", str(tmp_path / "raw.rrd")],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stdout + p.stderr
+    verify = subprocess.run([rerun, "rrd", "verify", str(tmp_path / "raw.rrd")], capture_output=True, text=True,
+                            timeout=300)
+    assert verify.returncode == 0 and "Failed" not in verify.stdout + verify.stderr, verify.stdout + verify.stderr
+
+
+def test_spawn_without_a_display_says_so_in_one_line(tmp_path):
+    """Without a display a spawned viewer dies and the stream times out in a traceback: both ways
+    in refuse first, in one line that names the way that works."""
+    import os
+
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    p = subprocess.run([sys.executable, "-m", "services.cli", "view", str(tmp_path / "run.mcap"), "--spawn"],
+                       capture_output=True, text=True, timeout=120, env=env)
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+    assert [ln for ln in p.stderr.splitlines() if ln.startswith("selfcal")] == [p.stderr.strip().splitlines()[-1]]
+    assert "no display" in p.stderr and "--serve" in p.stderr
+    p = subprocess.run([sys.executable, "-m", "services.cli", "calibrate", "--rerun", "spawn", "--out",
+                        str(tmp_path / "run")], capture_output=True, text=True, timeout=120, env=env)
+    assert p.returncode == 2 and "no display" in p.stderr and "--serve" in p.stderr, p.stderr
+    assert not (tmp_path / "run").exists()  # refused before any work
+
+
+def test_serve_gives_the_web_viewer_and_ends_on_ctrl_c(launched_run):
+    import re
+    import signal
+    import socket
+    import urllib.request
+
+    out, _, _ = launched_run
+    with socket.socket() as s:  # a free port on the loopback
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    p = subprocess.Popen([sys.executable, "-m", "services.cli", "view", str(out / "run.mcap"), "--serve",
+                          "--web-port", str(port)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        lines = []
+        for line in p.stdout:
+            lines.append(line)
+            if "web viewer is at" in line:
+                break
+        url = re.search(r"(http://127\.0\.0\.1:\d+/\S*)", lines[-1]).group(1)
+        assert f":{port}/" in url and "url=rerun+http://127.0.0.1:" in url
+        with urllib.request.urlopen(url, timeout=30) as r:
+            assert r.status == 200 and b"<html" in r.read(2000).lower()
+    finally:
+        p.send_signal(signal.SIGINT)
+        rc = p.wait(timeout=60)
+    assert rc == 0 and "4 actions" in "".join(lines)
