@@ -17,7 +17,7 @@ import trimesh
 
 from . import se3
 from .config import ActionConfig, SdfConfig
-from .environment import Environment, cache_dir, save_cache
+from .environment import Environment, cache_dir, from_cache, save_cache
 from .types import TRANSIT_BACKOFF, Outcome, OutcomeKind, SlideCommand
 
 __all__ = ["ActionSelector", "Candidates", "interior_candidates", "make_candidates", "plan_slide"]
@@ -97,9 +97,15 @@ def make_candidates(env: Environment, config: ActionConfig, sdf_config: SdfConfi
         f"{config.floor_height}|{seed}".encode()
     ).hexdigest()[:20]
     path = os.path.join(cache_dir(sdf_config), f"candidates-{key}.npz")
-    if os.path.isfile(path):
+
+    def load() -> Candidates:
         with np.load(path) as z:
             return Candidates(z["r"], z["n"], z["segment"], z["segment_centroid"])
+
+    return from_cache(path, load, lambda: _sample_candidates(env, config, seed, path))
+
+
+def _sample_candidates(env: Environment, config: ActionConfig, seed: int, path: str) -> Candidates:
     parts = _segment(env, config)
     rng = np.random.default_rng(seed)
     pool_r, pool_label = [], []

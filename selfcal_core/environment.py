@@ -6,10 +6,12 @@ Sign convention: Phi < 0 inside the object, > 0 outside, metres."""
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import logging
 import os
 from dataclasses import dataclass
+from typing import Callable, TypeVar
 
 import numpy as np
 import trimesh
@@ -18,12 +20,14 @@ from . import se3
 from .config import SdfConfig
 from .sdf import BRICK, SdfGrid
 
-__all__ = ["Environment", "SdfGrid", "build_sdf", "collision_parts", "load_environment", "load_mesh_file",
-           "save_cache"]
+__all__ = ["Environment", "SdfGrid", "build_sdf", "collision_parts", "from_cache", "load_environment",
+           "load_mesh_file", "save_cache"]
 
 log = logging.getLogger(__name__)
 
 _SDF_FORMAT = 3  # bump when the grid's meaning changes, so old cache files are not reused
+
+_Cached = TypeVar("_Cached")
 
 
 @dataclass(frozen=True)
@@ -147,9 +151,15 @@ def collision_parts(env: Environment, config: SdfConfig) -> list[trimesh.Trimesh
         return list(env.convex_parts)
     key = hashlib.sha256(f"coll1|{env.content_hash()}|{_COLLISION_COACD_THRESHOLD}".encode()).hexdigest()[:20]
     path = os.path.join(cache_dir(config), f"collision-{key}.npz")
-    if os.path.isfile(path):
+
+    def load() -> list[trimesh.Trimesh]:
         with np.load(path) as z:
             return [trimesh.Trimesh(z[f"v{i}"], z[f"f{i}"]) for i in range(int(z["count"]))]
+
+    return from_cache(path, load, lambda: _decompose(env, path))
+
+
+def _decompose(env: Environment, path: str) -> list[trimesh.Trimesh]:
     import coacd
 
     coacd.set_log_level("error")
@@ -171,6 +181,37 @@ def cache_dir(config: SdfConfig) -> str:
         return config.cache_dir
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return os.path.join(base, "selfcal")
+
+
+@contextlib.contextmanager
+def _cache_lock(path: str):
+    """Held while one process builds a cache file: the other processes that need the same one
+    (the estimator and the planner of a launch both build the run's SDF) wait for it, then read it."""
+    import fcntl
+
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path + ".lock", "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def from_cache(path: str, load: Callable[[], _Cached | None], build: Callable[[], _Cached]) -> _Cached:
+    """load() when the cache file at `path` is there (None: unusable, build it again), else
+    build(), which writes it, under a lock: a cache file is built once however many processes
+    want it at the same time."""
+    if os.path.isfile(path):
+        out = load()
+        if out is not None:
+            return out
+    with _cache_lock(path):
+        if os.path.isfile(path):  # another process built it while this one waited
+            out = load()
+            if out is not None:
+                return out
+        return build()
 
 
 def save_cache(path: str, compressed: bool = False, **arrays) -> None:
@@ -209,7 +250,8 @@ def build_sdf(env: Environment, config: SdfConfig, device: str = "cpu",
         f"{_SDF_FORMAT}|{env.content_hash()}|{res:.9g}|{config.truncation:.9g}|{origin.round(9).tolist()}|{shape}".encode()
     ).hexdigest()[:20]
     path = os.path.join(cache_dir(config), f"sdf-{key}.npz")
-    if os.path.isfile(path):
+
+    def load() -> SdfGrid | None:
         try:
             with np.load(path) as z:
                 bricks, pool, header = z["bricks"], z["pool"], z["header"]
@@ -218,12 +260,17 @@ def build_sdf(env: Environment, config: SdfConfig, device: str = "cpu",
                 return SdfGrid(bricks, pool, header, shape, origin, res, config.truncation)
         except (OSError, ValueError, KeyError) as exc:
             log.warning("ignoring unreadable SDF cache %s: %s", path, exc)
-    from .kernels import compute_sdf_grid
-    from .resources import check_sdf_memory
+        return None
 
-    check_sdf_memory(shape, res, env.name)
-    log.info("building SDF of %s: %s nodes at %.1f mm", env.name, "x".join(map(str, shape)), res * 1e3)
-    grid = SdfGrid.from_values(compute_sdf_grid(env.mesh, origin, res, shape, config.truncation, device), origin, res,
-                               config.truncation)
-    save_cache(path, compressed=True, bricks=grid.bricks, pool=grid.pool, header=grid.header)
-    return grid
+    def build() -> SdfGrid:
+        from .kernels import compute_sdf_grid
+        from .resources import check_sdf_memory
+
+        check_sdf_memory(shape, res, env.name)
+        log.info("building SDF of %s: %s nodes at %.1f mm", env.name, "x".join(map(str, shape)), res * 1e3)
+        grid = SdfGrid.from_values(compute_sdf_grid(env.mesh, origin, res, shape, config.truncation, device), origin,
+                                   res, config.truncation)
+        save_cache(path, compressed=True, bricks=grid.bricks, pool=grid.pool, header=grid.header)
+        return grid
+
+    return from_cache(path, load, build)

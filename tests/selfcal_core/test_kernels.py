@@ -73,6 +73,37 @@ def test_sdf_cache_roundtrip(box_env, box_grid, tmp_path):
     np.testing.assert_array_equal(a.dense(), box_grid.dense())
 
 
+def test_sdf_wanted_twice_at_once_is_built_once(box_env, tmp_path, monkeypatch):
+    """The estimator and the planner of a launch start together and want the same SDF: the second
+    waits for the first's cache file instead of building it too."""
+    import threading
+    import time
+
+    from selfcal_core import kernels
+
+    built, compute = [], kernels.compute_sdf_grid
+
+    def slow_compute(*args, **kwargs):
+        built.append(threading.get_ident())
+        time.sleep(0.5)  # long enough for the other one to find no cache file
+        return compute(*args, **kwargs)
+
+    monkeypatch.setattr(kernels, "compute_sdf_grid", slow_compute)
+    cfg = SdfConfig(resolution=0.01, truncation=0.08, cache_dir=str(tmp_path))
+    grids = [None, None]
+
+    def build(i):
+        grids[i] = build_sdf(box_env, cfg, device=DEVICES[0])
+
+    threads = [threading.Thread(target=build, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    assert len(built) == 1, built
+    np.testing.assert_array_equal(grids[0].dense(), grids[1].dense())
+
+
 def sparse_values():
     rng = np.random.default_rng(0)
     shape = (37, 20, 9)  # no axis a multiple of the brick
