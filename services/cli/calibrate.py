@@ -12,7 +12,7 @@ import numpy as np
 from ..wire.runspec import UsageError
 from .common import (add_rerun_arg, add_run_args, confirm_motion, exit_code, make_spec, out_dir, overrides,
                      rerun_stream, rerun_target)
-from .progress import progress_line, quality_lines, sayer
+from .progress import progress_line, sayer, summary_lines
 
 __all__ = ["add_parser", "run"]
 
@@ -117,14 +117,7 @@ def run(args) -> int:
              f": error {result['translation_error_m'] * 100:.2f} cm, {result['rotation_error_rad']:.4f} rad")
     say(f"{stop} after {result['actions']} actions "
         f"({result['contacts_per_action']:.1f} contacts/action, {result['wall_time_s']:.0f} s){error}")
-    if "sim_time_s" in result:
-        per_action = result["sim_time_s"] / max(1, result["actions"])
-        say(f"simulated {result['sim_time_s']:.0f} s ({per_action:.1f} s per action); "
-            f"largest measured contact force {result['max_contact_force_n']:.1f} N "
-            f"(limit {config.contact.force_limit:g} N)")
-    say(f"estimate T_world_base xyz {np.round(result['estimate']['xyz'], 4).tolist()} "
-        f"quat_xyzw {np.round(result['estimate']['quat_xyzw'], 4).tolist()}")
-    for line in quality_lines(result):
+    for line in summary_lines(result, config.contact.force_limit):
         say(line)
     say(f"wrote {path} and {os.path.join(out, 'run.mcap')}")
     return exit_code(result["converged"], result["stop_reason"])

@@ -25,7 +25,7 @@ from selfcal_core.drivers import driver_info
 from ..wire.runspec import RunSpec, UsageError
 from .common import (add_rerun_arg, add_run_args, confirm_motion, exit_code, make_spec, out_dir, overrides,
                      rerun_stream, rerun_target)
-from .progress import progress_line, quality_lines, sayer
+from .progress import progress_line, sayer, summary_lines
 
 __all__ = ["add_parser", "free_port", "launch", "run"]
 
@@ -162,7 +162,7 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
                 json.dump(result, f, indent=2)
             error = "" if result["translation_error_m"] is None else (
                 f"error {result['translation_error_m'] * 100:.2f} cm, {result['rotation_error_rad']:.4f} rad; ")
-            for line in quality_lines(result):
+            for line in summary_lines(result, cfg.contact.force_limit):
                 say(line)
             say(f"{error}wrote {path}")
         return exit_code(converged, cause)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from typing import Callable
 
-__all__ = ["progress_line", "quality_lines", "sayer"]
+__all__ = ["progress_line", "quality_lines", "sayer", "summary_lines"]
 
 
 def sayer(quiet: bool) -> Callable[..., None]:
@@ -41,4 +41,37 @@ def quality_lines(result: dict) -> list[str]:
         lines.append(f"validation: {len(v['checks'])} of {v['planned']} touches{worst} (tolerance "
                      f"{100 * v['tolerance_m']:.2f} cm): {'PASS' if v['passed'] else 'FAIL'}")
     lines += [f"WARNING: {w}" for w in q["warnings"]]
+    return lines
+
+
+def summary_lines(result: dict, force_limit: float) -> list[str]:
+    """The lines that end a run (calibrate, launch): the estimate, the contact forces and robot
+    time where the driver measured them, the quality lines, then what a person should know about
+    the arm: a peak force within 10% of the limit, actions aborted or refused, and in simulation
+    the contact events that were not touches of the object."""
+    est = result["estimate"]
+    lines = [f"estimate T_world_base xyz {[round(x, 4) for x in est['xyz']]} "
+             f"quat_xyzw {[round(x, 4) for x in est['quat_xyzw']]}"]
+    measured, true = result.get("max_contact_force_n"), result.get("max_true_contact_force_n")
+    if measured is not None:
+        time = "" if not result.get("sim_time_s") else (
+            f"robot time {result['sim_time_s']:.0f} s ({result['sim_time_s'] / max(1, result['actions']):.1f} s per "
+            f"action); ")
+        lines.append(f"{time}largest contact force {measured:.1f} N measured"
+                     + ("" if true is None else f", {true:.1f} N true (the simulator's)") + f" (limit {force_limit:g} N)")
+    lines += quality_lines(result)
+    worst = max((f for f in (measured, true) if f is not None), default=0.0)
+    if worst >= 0.9 * force_limit:
+        lines.append(f"SAFETY: the peak contact force {worst:.1f} N came within 10% of the {force_limit:g} N limit")
+    history = result.get("history", [])
+    for kind in ("aborted", "refused"):
+        hit = [h for h in history if h["status"].startswith(kind)]
+        if hit:
+            shown = "; ".join(f"{h['action']} ({h['status'][len(kind):].lstrip(': ') or kind})" for h in hit[:3])
+            lines.append(f"note: {len(hit)} action{'s' if len(hit) > 1 else ''} {kind}: {shown}"
+                         + (f"; and {len(hit) - 3} more" if len(hit) > 3 else ""))
+    if result.get("false_contacts"):
+        actions = [h["action"] for h in history if h.get("false_contacts")]
+        lines.append(f"note: {result['false_contacts']} contact events off the object at the true pose (not touches of "
+                     f"it), in action{'s' if len(actions) > 1 else ''} {', '.join(map(str, actions))}")
     return lines

@@ -70,6 +70,8 @@ def test_calibrate_table_under_mujoco_closes_in_under_the_force_limit(tmp_path):
     assert 0.0 < result["max_contact_force_n"] < limit
     assert 0.0 < result["max_true_contact_force_n"] < limit  # the simulation's truth, not only what was measured
     assert result["sim_time_s"] > result["actions"] * 5.0  # simulated seconds, not a placeholder
+    assert result["false_contacts"] == 0  # every contact event was a touch of the table
+    assert f"{result['max_true_contact_force_n']:.1f} N true (the simulator's)" in out.stdout
 
 
 @pytest.mark.slow
