@@ -318,9 +318,7 @@ class MujocoTouchDriver(TouchSlideSkill):
 
     def stats(self) -> dict:
         """The skill's statistics and the true peak contact force of the run (N)."""
-        s = super().stats()
-        return {"max_contact_force_n": s["max_contact_force_n"], "max_true_contact_force_n": self.arm.max_true_force_n,
-                "sim_time_s": s["sim_time_s"]}
+        return {**super().stats(), "max_true_contact_force_n": self.arm.max_true_force_n}
 
 
 def make(ctx) -> MujocoTouchDriver:

@@ -22,7 +22,7 @@ import numpy as np
 
 from ..actions import approach_posture, ee_pose_for_tip, transit_joint_path, transit_waypoints
 from ..config import ContactConfig, MujocoConfig
-from ..contact import ContactDetector
+from ..contact import PHASES, ContactDetector
 from ..robot import RobotModel
 from ..types import TRANSIT_BACKOFF, ContactEvents, Outcome, RobotState, SlideCommand
 
@@ -33,6 +33,7 @@ log = logging.getLogger(__name__)
 _SETTLE_MAX = 1.0  # s a joint move may take to settle at its end
 _PRESS_HOLD = 0.2  # s of pressing after the touch, before the slide starts
 _MAX_DROP = 0.01  # m the hand may sink below the touch height while sliding before it stops
+_CLEARANCE = 0.005  # m above the touch height the way back along a slide goes
 _STOP_HOLD = 0.1  # s the arm holds still after a collision before it backs out
 _CRUSH = 2.0  # x contact.force_limit: a force this large on the way back halts the arm
 
@@ -148,12 +149,15 @@ class TouchSlideSkill:
         self.arm, self.robot, self.config = arm, robot, config
         self.detector = ContactDetector(robot, contact)
         self.on_sample, self.should_stop = on_sample, should_stop
-        self.robot_time_s = 0.0
         self.last = ActionLog()
         self._retract_from = 0.0  # N, the force when the way back began
         self._passed = 0  # the last point of the joint path being tracked that the arm has passed
+        self.robot_time_s, self.phase_time_s = 0.0, dict.fromkeys(PHASES, 0.0)
         self._hold(0.3, "tare")  # settle under the controller; the sensor's offset is tared
         self._hold(0.01, "idle")
+        # the actions' robot time (s), in all and by phase, an action cut short by a fault included:
+        # the settling above is not an action's
+        self.robot_time_s, self.phase_time_s = 0.0, dict.fromkeys(PHASES, 0.0)
 
     # --- the controller -------------------------------------------------------------------
     def _step(self, p_tip: np.ndarray, R_tip: np.ndarray, q_posture: np.ndarray, phase: str,
@@ -168,6 +172,8 @@ class TouchSlideSkill:
         returned; the force and time limits abort the action."""
         cfg = self.config
         self.last.robot_time_s += self.arm.timestep
+        self.robot_time_s += self.arm.timestep
+        self.phase_time_s[phase] += self.arm.timestep
         if self.on_sample is not None:
             self.on_sample(state, phase)
         contact = self.detector.update(state)
@@ -207,8 +213,9 @@ class TouchSlideSkill:
 
     def stats(self) -> dict:
         """Run statistics for result.json: the largest external force the detector measured
-        (what the force limit acts on), the robot time of all actions."""
-        return {"max_contact_force_n": self.detector.max_force, "sim_time_s": self.robot_time_s}
+        (what the force limit acts on), the robot time of all actions, and by phase."""
+        return {"max_contact_force_n": self.detector.max_force, "sim_time_s": self.robot_time_s,
+                "robot_time_by_phase_s": dict(self.phase_time_s)}
 
     def close(self) -> None:
         self.arm.close()
@@ -271,16 +278,18 @@ class TouchSlideSkill:
             self._step_joints(q, phase)
 
     def _move_cartesian(self, T_from: np.ndarray, T_to: np.ndarray, q_posture: np.ndarray, speed: float,
-                        phase: str, stop_on_contact: bool) -> bool:
+                        phase: str, stop_on_contact: bool, guard: float | None = None) -> bool:
         """Tip target along the straight line between two base-frame hand poses of the same
-        orientation (Cartesian impedance). Returns True if it stopped on a contact."""
+        orientation (Cartesian impedance). Returns True if it stopped on a contact, or where the
+        (low-pass filtered) force exceeded `guard` (N)."""
         tip = self.robot.tip_ee
         (p0, R), (p1, _) = self.arm.to_control(T_from, tip), self.arm.to_control(T_to, tip)
         steps = int(np.ceil(max(float(np.linalg.norm(p1 - p0)) / speed, 0.05) / self.arm.timestep))
         self.detector.set_phase(phase)
         for k in range(1, steps + 1):
             s = k / steps
-            if self._step((1 - s) * p0 + s * p1, R, q_posture, phase) and stop_on_contact:
+            contact = self._step((1 - s) * p0 + s * p1, R, q_posture, phase)
+            if (contact and stop_on_contact) or (guard is not None and self.detector.force > guard):
                 return True
         return False
 
@@ -294,6 +303,7 @@ class TouchSlideSkill:
         retract and go home. Commands the arm cannot follow are refused before it moves."""
         cfg, robot, det = self.config, self.robot, self.detector
         self.last = ActionLog()
+        self._T_touch = None  # the hand's pose where the slide began (base frame)
         self.arm.begin_action()
         try:
             cmd.check(robot.nq)
@@ -348,7 +358,6 @@ class TouchSlideSkill:
         events = det.finish(outcome)
         # an interrupted action still ends with the arm off the object and home: then the interrupt goes on
         self._retract(n, T_start, transit, way_back)
-        self.robot_time_s += self.last.robot_time_s
         log.info("action %d: %s, %d events, %.1f s of robot time", cmd.action, outcome, events.count,
                  self.last.robot_time_s)
         if interrupted:
@@ -362,6 +371,7 @@ class TouchSlideSkill:
         cfg = self.config
         n_c, d_c = self.arm.rotate(n), self.arm.rotate(d)
         p_touch = self._tip()
+        self._T_touch = self.robot.fk(self.arm.q().copy())
         R = self.arm.tip()[1].copy()
         press = -cfg.press_force * n_c
         self.detector.set_phase("slide")
@@ -382,8 +392,10 @@ class TouchSlideSkill:
 
     def _retract(self, n: np.ndarray, T_start: np.ndarray, way_in: np.ndarray, way_back: np.ndarray | None) -> None:
         """Back the way the hand came, which was free: after a collision on the way in, along
-        `way_back` (slowly: it starts at the object); else along n to the start's distance from
-        the surface, across to the start (a slide moved it sideways), then the transit reversed.
+        `way_back` (slowly: it starts at the object); after a slide, off the surface by
+        _CLEARANCE over the touch height (stopping short where the force grows: the hand may have
+        slid under something) and back along the slide to above the touch point; then along n
+        to the start's distance from the surface, across to the start, and the transit reversed.
         Contacts, the force limits and the action's time limit do not stop it: it moves away from
         the object, and the next action starts at home."""
         robot, cfg = self.robot, self.config
@@ -397,6 +409,19 @@ class TouchSlideSkill:
             return
         q_now = self.arm.q().copy()
         T_now = robot.fk(q_now)
+        if self._T_touch is not None:
+            # lifting where a slide ended can push into what the hand slid under (a table's top
+            # from below: 30.8 N true, MuJoCo table seed 4, joint torques): the way the slide came
+            # is free
+            p_touch = self._T_touch[:3]
+            rise = max(0.0, float((p_touch - T_now[:3]) @ n)) + _CLEARANCE
+            T_off = np.concatenate([T_now[:3] + rise * n, T_now[3:]])
+            self._move_cartesian(T_now, T_off, q_now, cfg.near_speed, "retract", False,
+                                 guard=max(cfg.slide_stop_force, self._retract_from))
+            T_now = robot.fk(self.arm.q().copy())
+            T_back = np.concatenate([p_touch + float((T_now[:3] - p_touch) @ n) * n, T_now[3:]])
+            self._move_cartesian(T_now, T_back, q_now, 0.05, "retract", False)
+            T_now = T_back
         lift = max(0.05, float((T_start[:3] - T_now[:3]) @ n))
         T_up = np.concatenate([T_now[:3] + lift * n, T_now[3:]])
         self._move_cartesian(T_now, T_up, q_now, 0.05, "retract", False)

@@ -136,6 +136,12 @@ def _mean_std(values) -> list[float] | None:
     return None if len(v) == 0 else [float(v.mean()), float(v.std())]
 
 
+def _phase_means(per_run: list[dict | None]) -> dict | None:
+    if not per_run or any(p is None for p in per_run):
+        return None
+    return {k: float(np.mean([p.get(k, 0.0) for p in per_run])) for k in per_run[0] if any(p.get(k) for p in per_run)}
+
+
 def summarize(objects: list[str], results: dict) -> dict:
     out = {}
     for o in objects:
@@ -155,6 +161,8 @@ def summarize(objects: list[str], results: dict) -> dict:
             "robot_time_s": _mean_std(r.get("sim_time_s") for r in ok),
             "max_true_force_n": max((r["max_true_contact_force_n"] for r in ok
                                      if r.get("max_true_contact_force_n") is not None), default=None),
+            # where the arm's time went, mean per run (s), where the driver kept it
+            "robot_time_by_phase_s": _phase_means([r.get("robot_time_by_phase_s") for r in ok]),
             # contact events off the object at the true pose (quality.FALSE_CONTACT_M), all runs together
             "false_contacts": None if any(r.get("false_contacts") is None for r in ok) or not ok
             else sum(r["false_contacts"] for r in ok),
@@ -183,6 +191,12 @@ def table_markdown(summary: dict, driver: str, seeds: int, sets: list[str], over
                          f"{ms(p['actions'], 1)} | {ms(p['contacts_per_action'], 1)} | | | | |")
         elif o == "all objects" and len(summary) == 5:  # the paper's figure is over its five objects
             lines.append(f"| all objects (paper, Gazebo) | | | | {ms(PAPER_ALL['translation_cm'])} | | | | | | | |")
+    phases = [(o, s["robot_time_by_phase_s"]) for o, s in rows if s.get("robot_time_by_phase_s")]
+    if phases:
+        lines += ["", "Robot time by phase, mean per run (s, and its share):", ""]
+        for o, p in phases:
+            total = sum(p.values()) or 1.0
+            lines.append(f"- {o}: " + ", ".join(f"{k} {v:.0f} ({100 * v / total:.0f}%)" for k, v in p.items()))
     return "\n".join(lines) + "\n"
 
 

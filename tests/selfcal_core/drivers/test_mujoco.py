@@ -142,6 +142,11 @@ def test_stats_report_simulated_time_and_forces(driver):
     assert s["sim_time_s"] > 10.0
     assert 0.0 < s["max_contact_force_n"] < CFG.contact.force_limit
     assert s["max_true_contact_force_n"] > 0.0
+    # every control period counted once, in the phase it was spent in; the touches and slides of
+    # the tests before moved the arm through each
+    by_phase = s["robot_time_by_phase_s"]
+    assert sum(by_phase.values()) == pytest.approx(s["sim_time_s"], abs=1e-6)
+    assert all(by_phase[p] > 0.0 for p in ("tare", "transit", "approach", "slide", "retract")), by_phase
 
 
 def test_a_stop_request_cuts_the_action_short_and_the_arm_goes_home(robot, env):
@@ -168,3 +173,26 @@ def test_a_non_finite_command_is_refused_before_the_arm_moves(driver, robot):
     assert ev.outcome.kind is OutcomeKind.REFUSED and "slide_base" in ev.outcome.reason and ev.count == 0
     assert driver.robot_time_s == t0 and np.array_equal(driver.arm.q(), q0)
     assert driver.arm.action_true_force_n == 0.0
+
+
+def test_after_a_slide_the_hand_goes_back_along_it_before_it_lifts(robot, env):
+    """The way a slide came is free; straight up from where it ended may not be (a hand slid under
+    a table's top pressed up into it, 30.8 N true): the retract goes back along the slide just
+    above the touch height, and rises only above the touch point."""
+    seen, drv = [], None
+
+    def on_sample(_, phase):
+        if drv is not None:  # (the driver settles its arm before it exists)
+            seen.append((phase, drv.arm.tip()[0].copy()))
+
+    drv = MujocoTouchDriver(robot, env, T_TRUE, CFG.mujoco, CFG.contact, CFG.sdf, seed=4, on_sample=on_sample)
+    ev = drv.execute(command(robot, [-0.45, 0.0, 0.75], [0, 0, 1], [0, -1, 0], max_slide=0.06))
+    assert str(ev.outcome) == "touched" and ev.contact.all(), (str(ev.outcome), ev.contact)
+    touch = tips_world(robot, ev.q[:1])[0]
+    back = np.array([p for phase, p in seen if phase == "retract"])
+    slid = np.array([p for phase, p in seen if phase == "slide"])
+    assert np.linalg.norm(slid[-1, :2] - touch[:2]) > 0.04  # the slide went somewhere
+    high = np.nonzero(back[:, 2] > touch[2] + 0.02)[0][0]  # the first sample 2 cm over the surface
+    assert np.linalg.norm(back[high, :2] - touch[:2]) < 0.01, (back[high], touch)
+    assert back[:high, 2].max() < touch[2] + 0.02 and back[:high, 2].min() > touch[2] - 0.005
+    assert drv.arm.action_true_force_n < CFG.contact.force_limit
