@@ -323,6 +323,10 @@ class MujocoConfig:
     approach_speed: float = 0.02  # m/s along -n: a 5 cm/s impact peaks near 30 N
     slide_speed: float = 0.01  # m/s
     press_force: float = 4.0  # N along -n while sliding
+    # 1/s: the slide's press follows the measured force back to press_force (0: the feed-forward
+    # alone). A Franka's impedance presses through a spring whose target is off by the kinematic
+    # models' disagreement (up to franka.model_tolerance, 2 mm: 3 N at 1500 N/m)
+    press_gain: float = 2.0
     # a slide that pushes the hand against something (a wall, a step) ends there: its events are
     # good, and pushing on would only reach the force limit. Measured (30 ms low-pass): a free
     # slide peaks at ~7.5 N; the unfiltered force there reaches 12.5 N
@@ -355,7 +359,7 @@ class MujocoConfig:
         _check(self.solref_timeconst >= 2 * self.timestep, "mujoco.solref_timeconst", self.solref_timeconst,
                f">= 2 x mujoco.timestep ({2 * self.timestep})")
         for n in ("friction", "joint_damping", "joint_armature", "nullspace_stiffness", "wrench_noise_force",
-                  "wrench_noise_torque", "encoder_noise", "torque_noise", "torque_bias"):
+                  "wrench_noise_torque", "encoder_noise", "torque_noise", "torque_bias", "press_gain"):
             _check(getattr(self, n) >= 0, f"mujoco.{n}", getattr(self, n), ">= 0")
         _check(len(self.joint_stiffness) >= 1 and all(k > 0 for k in self.joint_stiffness), "mujoco.joint_stiffness",
                self.joint_stiffness, "positive numbers, one per arm joint (N m/rad)")

@@ -373,19 +373,26 @@ class TouchSlideSkill:
         p_touch = self._tip()
         self._T_touch = self.robot.fk(self.arm.q().copy())
         R = self.arm.tip()[1].copy()
-        press = -cfg.press_force * n_c
+        press = cfg.press_force  # N along -n, commanded
         self.detector.set_phase("slide")
 
-        def target(s):
+        def step(s: float) -> None:
+            nonlocal press
             # along n the target follows the tip, so that the impedance adds nothing there and
             # the pressing force is the feed-forward alone
-            return p_touch + s * d_c + ((self._tip() - p_touch) @ n_c) * n_c
+            p = p_touch + s * d_c + ((self._tip() - p_touch) @ n_c) * n_c
+            self._step(p, R, q_posture, "slide", -press * n_c)
+            # a slow integral on the measured force holds it at press_force: a spring's feed-forward
+            # (the Franka's impedance) is off by its stiffness times the two kinematic models'
+            # disagreement, and a press the detector reads under its off threshold ends the slide
+            press += cfg.press_gain * (cfg.press_force - self.detector.force) * self.arm.timestep
+            press = min(max(press, 0.5 * cfg.press_force), 2.0 * cfg.press_force)
 
         for _ in range(int(_PRESS_HOLD / self.arm.timestep)):
-            self._step(target(0.0), R, q_posture, "slide", press)
+            step(0.0)
         steps = int(np.ceil(cmd.max_slide / cfg.slide_speed / self.arm.timestep))
         for k in range(1, steps + 1):
-            self._step(target(k / steps * cmd.max_slide), R, q_posture, "slide", press)
+            step(k / steps * cmd.max_slide)
             if (self.detector.lost or (self._tip() - p_touch) @ n_c < -_MAX_DROP
                     or self.detector.force > cfg.slide_stop_force or self._at_limit(self.arm.q()) is not None):
                 return

@@ -196,3 +196,24 @@ def test_after_a_slide_the_hand_goes_back_along_it_before_it_lifts(robot, env):
     assert np.linalg.norm(back[high, :2] - touch[:2]) < 0.01, (back[high], touch)
     assert back[:high, 2].max() < touch[2] + 0.02 and back[:high, 2].min() > touch[2] - 0.005
     assert drv.arm.action_true_force_n < CFG.contact.force_limit
+
+
+def test_a_slide_holds_the_measured_press_when_the_arm_presses_short(env):
+    """A Franka's impedance presses through a spring whose target is off by the kinematic models'
+    disagreement: here the arm's feed-forward falls 3 N short (4 N commanded, 1 N pressed, under
+    the 1.5 N off threshold). The press follows the measured force back up and the slide keeps
+    its contact to the edge."""
+    robot = RobotModel.load(CFG.robot)  # its own: the IK's restarts draw from the model's generator
+    drv = make_driver(robot, env)
+    track = drv.arm.track_cartesian
+
+    def short(p_tip, R_tip, q_posture, force):
+        return track(p_tip, R_tip, q_posture, None if force is None else force + np.array([0.0, 0.0, 3.0]))
+
+    drv.arm.track_cartesian = short
+    ev = drv.execute(command(robot, [-0.45, -0.33, 0.75], [0, 0, 1], [0, -1, 0], max_slide=0.1))
+    assert str(ev.outcome) == "touched", str(ev.outcome)
+    tips = tips_world(robot, ev.q)
+    assert ev.contact[:-1].all() and ev.contact[-1] == 0 and len(ev.contact) >= 7, ev.contact
+    assert -0.43 < tips[-1, 1] < -0.395  # contact lost at the edge, not where the slide began
+    assert drv.arm.action_true_force_n < CFG.contact.force_limit
