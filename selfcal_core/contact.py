@@ -20,9 +20,10 @@ Two sources of the external force (`contact.source`):
 Either way, the bias is removed by averaging free-space samples at the start of each action
 ("tare"), in the reading's own space: a joint torque sensor's offset is a constant torque, whose
 wrench at the hand changes with the posture (tens of newtons near a singularity), so it is taken
-off the joint torques before the Jacobian, not off the wrench after it. What remains is low-pass filtered (sliding contact chatters), compared with a
-threshold with hysteresis (per source: `ContactConfig.thresholds`), and the state only changes
-once the new one has persisted (debouncing)."""
+off the joint torques before the Jacobian, not off the wrench after it. What remains is low-pass
+filtered (sliding contact chatters), compared with a threshold with hysteresis (per source:
+`ContactConfig.thresholds`), and the state only changes once the new one has persisted
+(debouncing)."""
 
 from __future__ import annotations
 

@@ -365,7 +365,7 @@ class TouchSlideSkill:
         return events
 
     def _slide(self, cmd: SlideCommand, n: np.ndarray, d: np.ndarray, q_posture: np.ndarray) -> None:
-        """Press along -n with a constant force while the tangential target moves along d; stop
+        """Press along -n with press_force (as measured) while the tangential target moves along d; stop
         when the detector loses contact, the hand sinks past the touch height, the hand is pushed
         against something (slide_stop_force), a joint comes near its limit, or at max_slide."""
         cfg = self.config
@@ -417,9 +417,8 @@ class TouchSlideSkill:
         q_now = self.arm.q().copy()
         T_now = robot.fk(q_now)
         if self._T_touch is not None:
-            # lifting where a slide ended can push into what the hand slid under (a table's top
-            # from below: 30.8 N true, MuJoCo table seed 4, joint torques): the way the slide came
-            # is free
+            # lifting where a slide ended can push into what the hand slid under (a table's top,
+            # from below); the way the slide came is free
             p_touch = self._T_touch[:3]
             rise = max(0.0, float((p_touch - T_now[:3]) @ n)) + _CLEARANCE
             T_off = np.concatenate([T_now[:3] + rise * n, T_now[3:]])

@@ -54,11 +54,11 @@ def summary_lines(result: dict, force_limit: float) -> list[str]:
              f"quat_xyzw {[round(x, 4) for x in est['quat_xyzw']]}"]
     measured, true = result.get("max_contact_force_n"), result.get("max_true_contact_force_n")
     if measured is not None:
-        time = "" if not result.get("sim_time_s") else (
+        robot_time = "" if not result.get("sim_time_s") else (
             f"robot time {result['sim_time_s']:.0f} s ({result['sim_time_s'] / max(1, result['actions']):.1f} s per "
             f"action); ")
-        lines.append(f"{time}largest contact force {measured:.1f} N measured"
-                     + ("" if true is None else f", {true:.1f} N true (the simulator's)") + f" (limit {force_limit:g} N)")
+        truth = "" if true is None else f", {true:.1f} N true (the simulator's)"
+        lines.append(f"{robot_time}largest contact force {measured:.1f} N measured{truth} (limit {force_limit:g} N)")
     lines += quality_lines(result)
     worst = max((f for f in (measured, true) if f is not None), default=0.0)
     if worst >= 0.9 * force_limit:
