@@ -374,6 +374,8 @@ class EstimationLoop:
 
 # m of the same face all around a validation touch's place (actions.interior_candidates)
 _CHECK_MARGIN = 0.025
+# touches made for each validation touch asked for, at the most: the inconclusive ones are made up for
+_CHECK_ATTEMPTS = 2
 # candidates planned for one validation touch, under the final estimate only: a check is
 # optional, and a search as wide as an action's took minutes where none was feasible
 _CHECK_TRIES = 100
@@ -427,7 +429,10 @@ class RunControl:
             self._T_checked = np.asarray(T_world_base, dtype=np.float64).copy()
             s = self.planner.setup
             self._interior = interior_candidates(s.env, s.candidates, _CHECK_MARGIN)
-        if len(self._commanded) - self.actions >= vc.touches:
+        # an inconclusive touch (aborted or refused without a contact) is made up for, up to as
+        # many again as were asked for
+        if (self.validation.conclusive >= vc.touches
+                or len(self._commanded) - self.actions >= _CHECK_ATTEMPTS * vc.touches):
             return None
         away = np.array(self._commanded).reshape(-1, 3)
         # each check across the faces the ones before touched, while there are such faces: a
@@ -443,7 +448,7 @@ class RunControl:
                                                 only=self._interior, tries=_CHECK_TRIES, fallback=False)
         except RuntimeError as exc:  # no place left this far from the others
             log.warning("validation: %d of %d touches planned: %s", len(self.validation.checks), vc.touches, exc)
-            self.validation_config = dataclasses.replace(vc, touches=len(self._commanded) - self.actions)
+            self.validation_config = dataclasses.replace(vc, touches=self.validation.conclusive)
             return None
         self._commanded.append(self.planner.setup.candidates.r[cand])
         return cand, dataclasses.replace(cmd, validation=True)

@@ -5,7 +5,9 @@ moved, the robot not bumped) on a real arm, where there is no truth to compare w
 
 A touch's error is the signed distance (m) of the hand at its first contact to the exact mesh
 placed by the pose: 0 where the prediction holds, > 0 the surface was met before the pose says
-(a gap), < 0 after it. A touch that meets nothing where the pose puts a surface fails.
+(a gap), < 0 after it. A touch that meets nothing where the pose puts a surface (a miss) fails;
+one aborted or refused without a contact (a joint at its limit, an unreachable pose) says
+nothing of the pose: it is inconclusive, and another place is touched in its stead.
 calibrate.RunControl plans and takes them in (after convergence, and for `selfcal verify`)."""
 
 from __future__ import annotations
@@ -26,9 +28,15 @@ class Check:
     contacts: int
     candidate: int = -1  # the contact candidate it touched
 
+    @property
+    def conclusive(self) -> bool:
+        """A contact to measure, or a miss where the pose puts a surface."""
+        return self.error is not None or self.outcome.partition(":")[0].strip() == "missed"
+
     def to_json(self) -> dict:
         return {"action": self.action, "r_world": self.r_world.tolist(), "outcome": self.outcome,
-                "error_m": self.error, "contacts": self.contacts, "candidate": self.candidate}
+                "error_m": self.error, "contacts": self.contacts, "candidate": self.candidate,
+                "conclusive": self.conclusive}
 
 
 @dataclass(frozen=True)
@@ -38,15 +46,20 @@ class Validation:
     planned: int = 0  # touches asked for; fewer checks: no feasible place left
 
     def failed(self) -> list[Check]:
-        return [c for c in self.checks if c.error is None or abs(c.error) > self.tolerance]
+        return [c for c in self.checks if c.conclusive and (c.error is None or abs(c.error) > self.tolerance)]
+
+    @property
+    def conclusive(self) -> int:
+        return sum(c.conclusive for c in self.checks)
 
     @property
     def passed(self) -> bool:
-        return bool(self.checks) and not self.failed()
+        return self.conclusive > 0 and not self.failed()
 
     def to_json(self) -> dict:
         errs = [abs(c.error) for c in self.checks if c.error is not None]
         return {"passed": self.passed, "tolerance_m": self.tolerance, "planned": self.planned,
+                "conclusive": self.conclusive,
                 "max_abs_error_m": max(errs) if errs else None, "checks": [c.to_json() for c in self.checks]}
 
 

@@ -38,6 +38,8 @@ def quality_lines(result: dict) -> list[str]:
     v = result.get("validation")
     if v is not None:
         worst = "" if v["max_abs_error_m"] is None else f", largest offset {100 * v['max_abs_error_m']:.2f} cm"
+        inconclusive = len(v["checks"]) - v.get("conclusive", len(v["checks"]))
+        worst += f"; {inconclusive} inconclusive (aborted or refused without a contact)" if inconclusive else ""
         lines.append(f"validation: {len(v['checks'])} of {v['planned']} touches{worst} (tolerance "
                      f"{100 * v['tolerance_m']:.2f} cm): {'PASS' if v['passed'] else 'FAIL'}")
     lines += [f"WARNING: {w}" for w in q["warnings"]]

@@ -13,6 +13,7 @@ from selfcal_core.drivers import DriverContext, make_driver
 from selfcal_core.environment import load_environment
 from selfcal_core.objects import BUILTIN_OBJECTS
 from selfcal_core.robot import RobotModel
+from selfcal_core.types import ContactEvents, Outcome
 from services.estimator import EstimatorHandler
 from services.wire.follower import RunFollower
 from services.planner import PlannerHandler
@@ -117,9 +118,9 @@ def test_the_services_handlers_run_the_loop_as_calibrate_does(run):
     assert records_b[-1].translation_error_m < records_b[0].translation_error_m  # it did calibrate
 
 
-def test_validation_touches_after_convergence_never_reach_the_filter():
-    """Loose criteria converge within a few actions; then come validation touches: the same in
-    process and through the handlers, away from the places touched, judged on the final estimate."""
+def _loose_run(driver_around=Recorded):
+    """(setup, driver, T_true, result) of a run whose loose criteria converge within a few
+    actions, followed by two validation touches; `driver_around` wraps the kinematic simulator."""
     cfg = CalibrationConfig().replace(**{
         "filter.particles": 3000, "sdf.resolution": 0.004, "max_actions": 12, "validation.touches": 2,
         "convergence.consecutive": 2, "convergence.theta_std_trans": 0.05, "convergence.theta_std_rot": 0.1,
@@ -130,8 +131,14 @@ def test_validation_touches_after_convergence_never_reach_the_filter():
     T_true = BUILTIN_OBJECTS["table"].default_T_world_base
     T_guess = se3.compose(T_true, se3.pose_from_xyz_rpy([0.03, -0.02, 0.02, 0.02, -0.02, 0.03]))
     setup = prepare(cfg, env, robot, T_guess)
-    driver = Recorded(make_driver("kinematic", DriverContext(robot, env, cfg, SEED, T_true)))
-    result = run_calibration(setup, driver, T_guess, SEED, T_true)
+    driver = driver_around(make_driver("kinematic", DriverContext(robot, env, cfg, SEED, T_true)))
+    return setup, driver, T_guess, T_true, run_calibration(setup, driver, T_guess, SEED, T_true)
+
+
+def test_validation_touches_after_convergence_never_reach_the_filter():
+    """Loose criteria converge within a few actions; then come validation touches: the same in
+    process and through the handlers, away from the places touched, judged on the final estimate."""
+    setup, driver, T_guess, T_true, result = _loose_run()
     assert result["converged"] and result["actions"] < 12
     v = result["validation"]
     assert [c["action"] for c in v["checks"]] == [result["actions"] + 1, result["actions"] + 2]
@@ -154,6 +161,32 @@ def test_validation_touches_after_convergence_never_reach_the_filter():
     assert [c.action for c in got.checks] == [c["action"] for c in v["checks"]]
     np.testing.assert_allclose([c.error for c in got.checks], [c["error_m"] for c in v["checks"]], atol=1e-9)
     assert got.passed == v["passed"] and res.actions == result["actions"]
+
+
+class FirstCheckAborted(Recorded):
+    """The first validation touch ends as a joint limit would end it: no contact."""
+
+    def execute(self, cmd):
+        if cmd.validation and not any(c.validation for c in self.commands):
+            self.commands.append(cmd)
+            self.events[cmd.action] = ContactEvents(cmd.action, np.zeros((0, 7)), np.zeros(0, dtype=np.int32),
+                                                    Outcome.aborted("joint 5 at its limit (-2.877 rad)"))
+            return self.events[cmd.action]
+        return super().execute(cmd)
+
+
+def test_a_validation_touch_aborted_without_contact_is_made_up_for():
+    """It says nothing of the pose: it neither fails the validation nor counts as one of its
+    touches, and another place is touched in its stead."""
+    _, driver, _, _, result = _loose_run(FirstCheckAborted)
+    v = result["validation"]
+    assert [c["conclusive"] for c in v["checks"]] == [False, True, True], v["checks"]
+    assert v["conclusive"] == 2 and [c.validation for c in driver.commands].count(True) == 3
+    # the verdict is the two touches' alone (the loose criteria may stop centimetres off)
+    off = [c for c in v["checks"][1:] if abs(c["error_m"]) > v["tolerance_m"]]
+    assert v["passed"] == (not off)
+    warned = [w for w in result["quality"]["warnings"] if w.startswith("validation")]
+    assert warned == ([f"validation: {len(off)} of 3 touches off by more than 0.40 cm or without contact"] if off else [])
 
 
 def result_estimate(result):
