@@ -71,7 +71,7 @@ CASES = [
     (["replay", "{dir}/text.mcap"], "not a readable MCAP file"),
     (["replay", "{dir}"], "a directory, not a recording"),
     (["view", "{dir}/three.mcap", "--save", "{dir}/x.rrd"], "not a readable MCAP file"),
-    (["view", "{dir}/three.mcap"], "one of the arguments --save --spawn --connect is required"),
+    (["view", "{dir}/three.mcap"], "one of the arguments --save --spawn --connect --serve is required"),
     (["report", "{dir}/missing.mcap"], "no such file"),
     (["launch", "--role", "nope"], "--role nope: unknown nope"),
     (["launch", "--zenoh-config", "{dir}/missing.json5", "--out", "{dir}/l1"], "--zenoh-config"),
