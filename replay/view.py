@@ -48,17 +48,15 @@ def no_display() -> str | None:
 
 def open_recording_stream(name: str, save: str | None = None, spawn: bool = False, connect: str | None = None,
                           serve: bool = False):
-    """A Rerun RecordingStream writing to an .rrd file, a spawned viewer, a viewer at `connect`
-    (rerun+http://HOST:PORT/proxy), or served to a web viewer (`serve_url` gives its address)."""
+    """A Rerun RecordingStream writing to an .rrd file, a spawned viewer (the callers check
+    no_display first), a viewer at `connect` (rerun+http://HOST:PORT/proxy), or served for a web
+    viewer (serve_web_viewer starts it)."""
     import rerun as rr
 
     rec = rr.RecordingStream("selfcal", recording_id=name)
     if save:
         rec.save(save)
     elif spawn:
-        why = no_display()
-        if why:
-            raise RuntimeError(f"cannot spawn a Rerun viewer: {why}")
         rec.spawn()
     elif connect:
         rec.connect_grpc(connect)

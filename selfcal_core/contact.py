@@ -146,18 +146,21 @@ class ContactDetector:
                                      self.robot.ee_frame_id, pin.ReferenceFrame.LOCAL)
         return -np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), J @ tared)
 
+    def _measure(self, s: RobotState) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(the reading before the tare, the external wrench, R_base_ee, p_base_ee) of a sample."""
+        R, p = self.robot.fk_rotation_translation(s.q)
+        reading = self._reading(s, R)
+        return reading, self._wrench(reading - self.bias, s.q), R, p
+
     def external_wrench(self, s: RobotState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """((6,) unfiltered external wrench on the hand in the ee frame, R_base_ee, p_base_ee):
         the reading, less the payload's weight, less the bias."""
-        R, p = self.robot.fk_rotation_translation(s.q)
-        return self._wrench(self._reading(s, R) - self.bias, s.q), R, p
+        return self._measure(s)[1:]
 
     def update(self, s: RobotState) -> bool:
         """Feed one sample; returns the detected contact state."""
         cfg = self.config
-        R, p = self.robot.fk_rotation_translation(s.q)
-        reading = self._reading(s, R)
-        w = self._wrench(reading - self.bias, s.q)
+        reading, w, R, p = self._measure(s)
         if self.phase == "tare":
             self._tare.append(reading)
         dt = 0.0 if self._last_stamp is None else max(0.0, s.stamp - self._last_stamp)

@@ -202,16 +202,16 @@ def from_cache(path: str, load: Callable[[], _Cached | None], build: Callable[[]
     """load() when the cache file at `path` is there (None: unusable, build it again), else
     build(), which writes it, under a lock: a cache file is built once however many processes
     want it at the same time."""
-    if os.path.isfile(path):
-        out = load()
-        if out is not None:
-            return out
-    with _cache_lock(path):
-        if os.path.isfile(path):  # another process built it while this one waited
-            out = load()
-            if out is not None:
-                return out
-        return build()
+    def cached() -> _Cached | None:
+        return load() if os.path.isfile(path) else None
+
+    out = cached()
+    if out is None:
+        with _cache_lock(path):
+            out = cached()  # another process may have built it while this one waited
+            if out is None:
+                out = build()
+    return out
 
 
 def save_cache(path: str, compressed: bool = False, **arrays) -> None:

@@ -16,8 +16,8 @@ from . import se3
 from .config import QualityConfig
 from .types import record_events
 
-__all__ = ["AXES", "FALSE_CONTACT_M", "Assessment", "Observability", "Residuals", "assess", "describe_direction", "information_matrix",
-           "observability", "residuals"]
+__all__ = ["AXES", "FALSE_CONTACT_M", "Assessment", "Observability", "Residuals", "assess", "describe_direction",
+           "information_matrix", "observability", "residuals"]
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
 _AXIS_WORDS = ("translation along x", "translation along y", "translation along z", "roll about x",
