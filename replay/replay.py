@@ -137,7 +137,7 @@ def write_mcap(path: str, rec: Recording, r: Replayed) -> None:
     info = pb.RunInfo()
     info.CopyFrom(rec.info)
     info.config_json = json.dumps(r.config.to_dict())
-    log_ = McapLog(path, run_id)
+    log_ = McapLog(path)
     try:
         t = time.time_ns()
         log_.write(topics.TOPICS["run/info"], info.SerializeToString(), t)

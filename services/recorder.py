@@ -22,7 +22,7 @@ log = logging.getLogger(__name__)
 def run(node, spec) -> int:
     os.makedirs(spec.out, exist_ok=True)
     path = os.path.join(spec.out, "run.mcap")
-    mlog = McapLog(path, spec.run_id)
+    mlog = McapLog(path)
 
     def on_sample(sample):
         key, payload, t_ns = sample

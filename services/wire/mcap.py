@@ -43,10 +43,9 @@ def file_descriptor_set(message_class) -> bytes:
 class McapLog:
     """One run's MCAP file: `write(topic, payload, t_ns)` per message, then `close()`."""
 
-    def __init__(self, path: str, run_id: str):
+    def __init__(self, path: str):
         from mcap.writer import CompressionType, Writer
 
-        self.run_id = run_id
         self._f = open(path, "wb")
         self._w = Writer(self._f, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD, enable_crcs=True,
                          enable_data_crcs=True)
@@ -62,7 +61,7 @@ class McapLog:
             if name not in self._schemas:
                 self._schemas[name] = self._w.register_schema(name, "protobuf", file_descriptor_set(topic.message))
             self._channels[topic.name] = self._w.register_channel(
-                topics.key(self.run_id, topic.name), "protobuf", self._schemas[name])
+                topics.recorded(topic.name), "protobuf", self._schemas[name])
         return self._channels[topic.name]
 
     def write(self, topic: topics.Topic, payload: bytes, t_ns: int) -> None:
@@ -95,7 +94,7 @@ class RunRecorder:
 
     def __init__(self, path: str, spec):
         self.spec, self.config = spec, spec.calibration_config
-        self.log = McapLog(path, spec.run_id)
+        self.log = McapLog(path)
         self.log.write(topics.TOPICS["run/info"], spec.run_info().SerializeToString(), time.time_ns())
         self.rng = np.random.default_rng(spec.seed)  # the estimator service's cloud decimation
 
@@ -180,9 +179,9 @@ def read_recording(path: str) -> Recording:
                 if isinstance(record, Channel):
                     channels[record.id] = record.topic
                 elif isinstance(record, Message):
-                    parts = channels.get(record.channel_id, "").split("/", 2)
-                    if len(parts) == 3 and parts[0] == topics.PREFIX and parts[2] in topics.TOPICS:
-                        messages.append((topics.TOPICS[parts[2]], record.log_time, record.data))
+                    topic = topics.recorded_topic(channels.get(record.channel_id, ""))
+                    if topic is not None:
+                        messages.append((topic, record.log_time, record.data))
         except (McapError, EOFError, OSError, ValueError, struct.error) as exc:
             if not messages:
                 raise ValueError(f"{path}: not a readable MCAP file ({type(exc).__name__}: {exc})") from None

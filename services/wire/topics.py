@@ -1,6 +1,8 @@
 """Every Zenoh key of the pipeline, its payload type and how it is sent.
 
-Keys are `selfcal/<run id>/<topic>`; liveliness tokens `selfcal/<run id>/alive/<service>`.
+Keys are `selfcal/<run id>/<topic>`; liveliness tokens `selfcal/<run id>/alive/<service>`. A
+recording names its channels `/selfcal/<topic>` (`recorded`), the same in every run, so that a
+saved Foxglove layout or Rerun blueprint opens the next run too; the run id is in its metadata.
 Commands, observations and the 1 kHz robot state (the observation is made of its samples) go
 reliable with blocking congestion control (never lost: a slow subscriber slows the simulated
 arm instead); the visualization topics may be dropped under load (zenoh's DROP drops the newest
@@ -15,7 +17,8 @@ from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 
 from .proto import selfcal_v1_pb2 as pb
 
-__all__ = ["PREFIX", "SERVICES", "TOPICS", "Topic", "alive_key", "key", "run_prefix", "topic_of_key"]
+__all__ = ["PREFIX", "SERVICES", "TOPICS", "Topic", "alive_key", "key", "recorded", "recorded_topic", "run_prefix",
+           "topic_of_key"]
 
 PREFIX = "selfcal"
 
@@ -70,3 +73,20 @@ def topic_of_key(run_id: str, key_expr: str) -> Topic | None:
     """The topic a received key belongs to, or None (another run's, a liveliness token)."""
     head = run_prefix(run_id) + "/"
     return TOPICS.get(key_expr[len(head):]) if key_expr.startswith(head) else None
+
+
+def recorded(topic: str) -> str:
+    """The channel a recording keeps the topic's messages on."""
+    if topic not in TOPICS:
+        raise KeyError(f"unknown topic {topic!r}: expected one of {', '.join(TOPICS)}")
+    return f"/{PREFIX}/{topic}"
+
+
+def recorded_topic(channel: str) -> Topic | None:
+    """The topic of a recording's channel, or None (not a selfcal topic). Recordings made before
+    the channels were named `/selfcal/<topic>` named them by key, `selfcal/<run id>/<topic>`."""
+    parts = channel.split("/", 2)
+    if channel.startswith("/"):
+        parts = channel[1:].split("/", 1)
+        return TOPICS.get(parts[1]) if len(parts) == 2 and parts[0] == PREFIX else None
+    return TOPICS.get(parts[2]) if len(parts) == 3 and parts[0] == PREFIX else None

@@ -25,7 +25,7 @@ def read_mcap(path):
     with open(path, "rb") as f:
         r = make_reader(f, validate_crcs=True)
         s = r.get_summary()
-        counts = {c.topic.split("/", 2)[2]: s.statistics.channel_message_counts.get(i, 0) for i, c in s.channels.items()}
+        counts = {c.topic.removeprefix("/selfcal/"): s.statistics.channel_message_counts.get(i, 0) for i, c in s.channels.items()}
         n = sum(1 for _ in r.iter_messages())  # every chunk decompresses and checks out
     return counts, n
 

@@ -94,6 +94,26 @@ def test_topic_keys_carry_the_run_id():
     assert {n for n, t in topics.TOPICS.items() if not t.reliable} == {"estimator/tf", "estimator/particles"}
 
 
+def test_recorded_channels_are_the_same_in_every_run_and_old_names_still_read(tmp_path):
+    from mcap.reader import make_reader
+
+    channels = []
+    for run_id in ("monday", "tuesday"):
+        path = tmp_path / f"{run_id}.mcap"
+        log = McapLog(str(path))
+        log.write(topics.TOPICS["run/info"], pb.RunInfo(run_id=run_id, config_json="{}").SerializeToString(), 1)
+        log.write(topics.TOPICS["estimator/tf"], codec.frame_transform(np.array([0, 0, 0, 0, 0, 0, 1.0]), 0.0).SerializeToString(), 2)
+        log.close()
+        with open(path, "rb") as f:
+            r = make_reader(f)
+            channels.append(sorted(c.topic for c in r.get_summary().channels.values()))
+            assert [m.metadata["run_id"] for m in r.iter_metadata()] == [run_id]
+    assert channels[0] == channels[1] == ["/selfcal/estimator/tf", "/selfcal/run/info"]
+    assert topics.recorded_topic("selfcal/r1/estimator/tf") is topics.TOPICS["estimator/tf"]  # a key, as of old
+    assert topics.recorded_topic("/selfcal/estimator/tf") is topics.TOPICS["estimator/tf"]
+    assert topics.recorded_topic("/tf") is None and topics.recorded_topic("/selfcal/nope") is None
+
+
 def test_contact_stream_over_the_wire_equals_the_detector_in_process(robot):
     """A touch whose force hovers at the threshold (where the debounce decides), sent through
     the codec with its stamps rounded to 1 ns: the events must be the ones the driver's own
@@ -144,7 +164,7 @@ def test_mcap_log_is_readable_with_crcs_and_after_a_kill(tmp_path):
     from mcap.reader import make_reader
 
     path = tmp_path / "run.mcap"
-    log = McapLog(str(path), "r1")
+    log = McapLog(str(path))
     state = topics.TOPICS["robot/state"]
     payloads = [pb.RobotState(seq=i, q=[0.1 * i] * 7).SerializeToString() for i in range(50)]
     for i, p in enumerate(payloads):
@@ -153,7 +173,7 @@ def test_mcap_log_is_readable_with_crcs_and_after_a_kill(tmp_path):
     log.close()
     with open(path, "rb") as f:
         r = make_reader(f, validate_crcs=True)
-        got = [m.data for _, ch, m in r.iter_messages(topics=["selfcal/r1/robot/state"])]
+        got = [m.data for _, ch, m in r.iter_messages(topics=["/selfcal/robot/state"])]
         schemas = {sch.name for sch, _, _ in r.iter_messages()}
         assert [m.name for m in r.iter_metadata()] == ["run_info"]
         assert [a.name for a in r.iter_attachments()] == ["config.json"]
@@ -163,7 +183,7 @@ def test_mcap_log_is_readable_with_crcs_and_after_a_kill(tmp_path):
     # a recorder killed mid-run: the chunks it completed can still be read
     code = (f"import sys; sys.path.insert(0, {os.getcwd()!r}); import os\n"
             f"from services.wire.mcap import McapLog; from services.wire import topics\n"
-            f"log = McapLog({str(tmp_path / 'killed.mcap')!r}, 'r1')\n"
+            f"log = McapLog({str(tmp_path / 'killed.mcap')!r})\n"
             f"for i in range(20000): log.write(topics.TOPICS['robot/state'], bytes(os.urandom(200)), i)\n"
             f"os._exit(9)\n")
     subprocess.run([sys.executable, "-c", code], check=False, timeout=120)
@@ -249,7 +269,7 @@ def test_a_recording_with_garbage_or_cut_short_is_read_up_to_what_is_whole(tmp_p
     from services.wire.mcap import FLUSH_PERIOD, read_recording
 
     path = tmp_path / "run.mcap"
-    log = McapLog(str(path), "r1")
+    log = McapLog(str(path))
     info = pb.RunInfo(run_id="r1", config_json="{}", seed=3, object="table")
     log.write(topics.TOPICS["run/info"], info.SerializeToString(), 1)
     events = topics.TOPICS["contact/events"]
