@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["COMMAND_LIMITS", "TRANSIT_BACKOFF", "ActionRecord", "ContactEvents", "Outcome", "OutcomeKind", "RobotState", "SlideCommand",
-           "Verdict", "record_events"]
+           "STATE_QUANTA", "Verdict", "quantize_state", "record_events"]
 
 # The hand travels between actions via the home pose and a point this far behind the start
 # along n (m), so that it comes to the start from free space.
@@ -158,6 +158,23 @@ class RobotState:
     dq: np.ndarray
     tau: np.ndarray
     wrench_ee: np.ndarray
+
+
+# The resolution a sample is kept at, per field (the unit of its integer form on the wire): finer
+# than any arm's sensors (1 urad is 1 um at a metre's reach; a Franka's torque sensors resolve
+# ~0.01 N m, a wrist F/T sensor ~0.01 N), coarse enough that a 1 kHz stream packs into ~30 B a
+# sample. wrench_ee: force, then torque.
+STATE_QUANTA = {"stamp": 1e-9, "q": 1e-6, "dq": 1e-5, "tau": 1e-3, "wrench_ee": (1e-3,) * 3 + (1e-4,) * 3}
+
+
+def quantize_state(s: RobotState) -> RobotState:
+    """The sample at STATE_QUANTA: what every reader of the stream sees (the driver's own
+    detector, the contact service after the wire, replay), the same bits in all of them."""
+    def snap(x, unit):
+        return np.round(np.asarray(x, dtype=np.float64) / unit) * np.asarray(unit)
+
+    return RobotState(float(snap(s.stamp, STATE_QUANTA["stamp"])), *(snap(getattr(s, f), STATE_QUANTA[f])
+                                                                     for f in ("q", "dq", "tau", "wrench_ee")))
 
 
 @dataclass(frozen=True)

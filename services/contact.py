@@ -2,7 +2,12 @@
 stream (robot/state, with the action's end on driver/status) into each action's ContactEvents
 (contact/events); a driver that detects contact itself (the kinematic simulator) sends its events
 on driver/events and they are passed on as they are. The events of validation touches go to
-contact/checks instead, where the filter never reads them."""
+contact/checks instead, where the filter never reads them.
+
+The stream is reliable (blocking): a sample is late, not lost, while the link holds. An ended
+action whose samples are not all in waits for them until none has arrived for `FLUSH_AFTER`;
+then its events are made from what came, and `lost_samples` in them says how many never did (the
+samples' numbers show each gap as it opens)."""
 
 from __future__ import annotations
 
@@ -21,7 +26,7 @@ __all__ = ["FLUSH_AFTER", "run"]
 
 log = logging.getLogger(__name__)
 
-FLUSH_AFTER = 2.0  # s an ended action waits for samples still on the way before it goes out without them
+FLUSH_AFTER = 10.0  # s without a sample before an ended action goes out without the ones still missing
 
 
 def run(node, spec) -> int:
@@ -30,13 +35,15 @@ def run(node, spec) -> int:
     stream = ContactStream(robot, config.contact)
     spacing = {}  # action -> event spacing, from the commands
     checks = set()  # the actions that are validation touches: their events go to contact/checks
-    waiting_since = [None]
+    last_arrival = [time.monotonic()]
+    seq = {"next": 0}  # the number of the next sample expected
 
-    def out(events):
+    def out(events, lost=0):
         if events is not None:
-            waiting_since[0] = None
             check = events.action in checks
-            node.publish("contact/checks" if check else "contact/events", codec.encode_events(events, check))
+            msg = codec.encode_events(events, check)
+            msg.lost_samples = lost
+            node.publish("contact/checks" if check else "contact/events", msg)
             log.info("contact: action %d %s, %d events (%d in contact)", events.action, events.outcome, events.count,
                      int(events.contact.sum()))
 
@@ -46,22 +53,27 @@ def run(node, spec) -> int:
             checks.add(msg.action)
 
     def on_state(msg):
-        s = codec.decode_state(msg, robot.nq)
-        out(stream.state(msg.action, msg.phase, spacing.get(msg.action, config.actions.event_spacing), s))
+        samples = codec.decode_states(msg, robot.nq)
+        last_arrival[0] = time.monotonic()
+        if msg.seq > seq["next"]:
+            log.warning("contact: robot/state samples %d to %d never arrived (action %d, %s)", seq["next"],
+                        msg.seq - 1, msg.action, msg.phase)
+        seq["next"] = msg.seq + msg.count
+        event_spacing = spacing.get(msg.action, config.actions.event_spacing)
+        for s in samples:
+            out(stream.state(msg.action, msg.phase, event_spacing, s))
 
     def on_status(msg):
         if msg.state in (pb.ActionStatus.DONE, pb.ActionStatus.REFUSED):
             out(stream.done(msg.action, Outcome.parse(msg.reason), msg.samples))
-            if stream.pending() is not None:
-                waiting_since[0] = time.monotonic()
 
     def flush_late():
         pending = stream.pending()
-        if pending and waiting_since[0] is not None and time.monotonic() - waiting_since[0] > FLUSH_AFTER:
+        if pending and time.monotonic() - last_arrival[0] > FLUSH_AFTER:
             action, got, expected = pending
-            log.warning("contact: action %d: %d of %d samples arrived; its events are made from those",
-                        action, got, expected)
-            out(stream.flush(action))
+            log.warning("contact: action %d: %d of its %d samples arrived (none for %g s); its events are made "
+                        "from those", action, got, expected, FLUSH_AFTER)
+            out(stream.flush(action), lost=expected - got)
 
     if driver_info(spec.driver).streams_samples:
         node.subscribe("driver/command", on_command)

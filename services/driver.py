@@ -2,7 +2,8 @@
 `selfcal_core.drivers`, named by the run spec). A driver that streams its raw samples sends each
 on robot/state and the contact service makes the observation; one that detects contact itself
 sends its events on driver/events. Commands run one at a time, in arrival order, on the main
-thread."""
+thread. The stream goes out in batches (`BATCH` samples, or fewer where the phase or the action
+changes, and before any status), each sample numbered: the contact service can tell a gap."""
 
 from __future__ import annotations
 
@@ -15,46 +16,62 @@ from selfcal_core.types import OutcomeKind
 from .wire import codec
 from .wire.proto import selfcal_v1_pb2 as pb
 
-__all__ = ["run"]
+__all__ = ["BATCH", "run"]
 
 log = logging.getLogger(__name__)
 
 _STATES = {"approach": pb.ActionStatus.TOUCHING, "slide": pb.ActionStatus.SLIDING}
+BATCH = 50  # samples a robot/state message carries (50 ms at 1 kHz; the contact service waits for the action's end)
 
 
 def run(node, spec) -> int:
     streams = driver_info(spec.driver).streams_samples
     current = {"action": 0, "phase": "idle", "seq": 0, "samples": 0}
+    batch = []  # samples of current's action and phase not sent yet
+
+    def send():
+        if batch:
+            node.publish("robot/state", codec.encode_states(batch, current["seq"], current["action"], current["phase"]))
+            current["seq"] += len(batch)
+            batch.clear()
+
+    def status(msg):
+        send()
+        node.publish("driver/status", msg)
 
     def on_sample(state, phase):
         if phase != current["phase"]:
+            send()
             current["phase"] = phase
             if phase in _STATES:
-                node.publish("driver/status", pb.ActionStatus(action=current["action"], state=_STATES[phase]))
-        node.publish("robot/state", codec.encode_state(state, current["seq"], current["action"], phase))
-        current["seq"] += 1
+                status(pb.ActionStatus(action=current["action"], state=_STATES[phase]))
+        batch.append(state)
         current["samples"] += 1
+        if len(batch) >= BATCH:
+            send()
 
     # on SIGINT/SIGTERM an action under way is cut short: the arm stops and goes home
     driver = spec.make_driver(on_sample=on_sample if streams else None, should_stop=node.stopped.is_set)
+    send()  # the start-up's samples (the tare)
 
     def on_command(msg):
         if msg.action <= current["action"]:  # sent again: the planner missed the acceptance
             log.warning("driver: action %d was already accepted; not executed again", msg.action)
-            node.publish("driver/status", pb.ActionStatus(action=msg.action, state=pb.ActionStatus.ACCEPTED))
+            status(pb.ActionStatus(action=msg.action, state=pb.ActionStatus.ACCEPTED))
             return
         try:
             cmd = codec.decode_command(msg)
         except ValueError as exc:
             log.error("driver: refused command %d: %s", msg.action, exc)
-            node.publish("driver/status", pb.ActionStatus(action=msg.action, state=pb.ActionStatus.REFUSED,
-                                                          reason=f"refused: bad command: {exc}"))
+            status(pb.ActionStatus(action=msg.action, state=pb.ActionStatus.REFUSED, reason=f"refused: bad command: {exc}"))
             return
+        send()
         current.update(action=cmd.action, phase="idle", samples=0)
-        node.publish("driver/status", pb.ActionStatus(action=cmd.action, state=pb.ActionStatus.ACCEPTED))
+        status(pb.ActionStatus(action=cmd.action, state=pb.ActionStatus.ACCEPTED))
         try:
             events = driver.execute(cmd)
         except (ArmFault, ValueError) as exc:  # the arm stopped itself or must not go on: the run ends
+            send()
             log.error("driver: action %d: %s", cmd.action, exc)
             fault["error"] = str(exc)
             node.stopped.set()
@@ -63,7 +80,7 @@ def run(node, spec) -> int:
             node.publish("driver/events", codec.encode_events(events, cmd.validation))
         stats = driver.stats()
         state = pb.ActionStatus.REFUSED if events.outcome.kind is OutcomeKind.REFUSED else pb.ActionStatus.DONE
-        node.publish("driver/status", pb.ActionStatus(
+        status(pb.ActionStatus(
             action=cmd.action, state=state, reason=str(events.outcome), samples=current["samples"],
             max_contact_force_n=stats.get("max_contact_force_n", 0.0),
             max_true_contact_force_n=stats.get("max_true_contact_force_n", 0.0), sim_time_s=stats.get("sim_time_s", 0.0)))

@@ -24,7 +24,7 @@ from ..actions import approach_posture, ee_pose_for_tip, transit_joint_path, tra
 from ..config import ContactConfig, MujocoConfig
 from ..contact import PHASES, ContactDetector
 from ..robot import RobotModel
-from ..types import TRANSIT_BACKOFF, ContactEvents, Outcome, RobotState, SlideCommand
+from ..types import TRANSIT_BACKOFF, ContactEvents, Outcome, RobotState, SlideCommand, quantize_state
 
 __all__ = ["ActionLog", "ArmBackend", "ArmFault", "TorqueImpedance", "TouchSlideSkill"]
 
@@ -168,9 +168,10 @@ class TouchSlideSkill:
         return self._advance(self.arm.track_cartesian(p_tip, R_tip, q_posture, force), phase)
 
     def _advance(self, state: RobotState, phase: str) -> bool:
-        """The sample of one control period goes to the detector, whose contact state is
-        returned; the force and time limits abort the action."""
+        """The sample of one control period, at the stream's resolution, goes to the detector,
+        whose contact state is returned; the force and time limits abort the action."""
         cfg = self.config
+        state = quantize_state(state)  # what the contact service and replay see too, bit for bit
         self.last.robot_time_s += self.arm.timestep
         self.robot_time_s += self.arm.timestep
         self.phase_time_s[phase] += self.arm.timestep

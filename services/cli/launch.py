@@ -83,13 +83,15 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
     # the launcher that writes result.json assesses it: it needs the hand's poses of the events
     robot = RobotModel.load(cfg.robot) if "planner" in roles else None
     follower = RunFollower(T_true, robot)
-    state = {"result": None, "status": {}, "cloud": None, "plan_from": T_guess, "commanded": 0}
+    state = {"result": None, "status": {}, "cloud": None, "plan_from": T_guess, "commanded": 0, "lost": {}}
     view = _rerun_view(args, spec, T_true, T_guess)
 
     def follow(topic):
         def fn(msg):
             if topic == "driver/command":
                 state["commanded"] = max(state["commanded"], msg.action)
+            if topic == "contact/events":
+                state["lost"][msg.action] = msg.lost_samples
             done = follower.on(topic, msg, time.monotonic())
             if done is None:
                 return
@@ -107,6 +109,7 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
     for topic in ("driver/command", *RunFollower.KINDS):
         node.subscribe(topic, follow(topic))
     node.subscribe("driver/status", on_status)
+    node.subscribe("contact/checks", lambda msg: state["lost"].__setitem__(msg.action, msg.lost_samples))
     node.subscribe("run/result", lambda msg: state.__setitem__("result", msg))
     if view is not None:
         node.subscribe("estimator/particles", lambda msg: state.__setitem__("cloud", codec.decode_point_cloud(msg)))
@@ -157,6 +160,7 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
                 result.update(max_contact_force_n=last.max_contact_force_n,
                               max_true_contact_force_n=last.max_true_contact_force_n, sim_time_s=last.sim_time_s)
             result["run_id"], result["services"] = spec.run_id, {n: p.pid for n, p in procs.items()}
+            result["lost_samples"] = sum(state["lost"].values())  # robot/state samples the contact service missed
             path = os.path.join(spec.out, "result.json")
             with open(path, "w") as f:
                 json.dump(result, f, indent=2)

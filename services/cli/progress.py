@@ -49,8 +49,8 @@ def quality_lines(result: dict) -> list[str]:
 def summary_lines(result: dict, force_limit: float) -> list[str]:
     """The lines that end a run (calibrate, launch): the estimate, the contact forces and robot
     time where the driver measured them, the quality lines, then what a person should know about
-    the arm: a peak force within 10% of the limit, actions aborted or refused, and in simulation
-    the contact events that were not touches of the object."""
+    the arm: a peak force within 10% of the limit, actions aborted or refused, robot samples lost on the way to
+    the contact service, and in simulation the contact events that were not touches of the object."""
     est = result["estimate"]
     lines = [f"estimate T_world_base xyz {[round(x, 4) for x in est['xyz']]} "
              f"quat_xyzw {[round(x, 4) for x in est['quat_xyzw']]}"]
@@ -72,6 +72,9 @@ def summary_lines(result: dict, force_limit: float) -> list[str]:
             shown = "; ".join(f"{h['action']} ({h['status'][len(kind):].lstrip(': ') or kind})" for h in hit[:3])
             lines.append(f"note: {len(hit)} action{'s' if len(hit) > 1 else ''} {kind}: {shown}"
                          + (f"; and {len(hit) - 3} more" if len(hit) > 3 else ""))
+    if result.get("lost_samples"):
+        lines.append(f"WARNING: {result['lost_samples']} robot samples never reached the contact service; the events "
+                     f"of their actions were made without them (see the contact service's log)")
     if result.get("false_contacts"):
         actions = [h["action"] for h in history if h.get("false_contacts")]
         lines.append(f"note: {result['false_contacts']} contact events off the object at the true pose (not touches of "

@@ -12,18 +12,20 @@ from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from selfcal_core.calibrate import Update
 from selfcal_core.config import CalibrationConfig
 from selfcal_core.particle_filter import StepResult
-from selfcal_core.types import ContactEvents, Outcome, RobotState, SlideCommand, Verdict
+from selfcal_core.types import STATE_QUANTA, ContactEvents, Outcome, RobotState, SlideCommand, Verdict
 
 from .proto import selfcal_v1_pb2 as pb
 
 __all__ = [
     "CLOUD_POINTS", "checked_pose", "cloud_message", "decode_command", "decode_events", "decode_point_cloud", "decode_pose",
-    "decode_state", "decode_update", "decode_validation", "decode_verdict", "encode_check", "encode_command",
+    "decode_states", "decode_update", "decode_validation", "decode_verdict", "encode_check", "encode_command",
     "encode_events", "encode_pose",
-    "encode_state", "encode_update", "encode_verdict", "frame_transform", "particle_cloud", "stamp",
+    "encode_states", "encode_update", "encode_verdict", "frame_transform", "particle_cloud", "stamp",
 ]
 
 CLOUD_POINTS = 2000  # particles sent to viewers per update
+MAX_BATCH = 10_000  # samples a RobotStateBatch may hold (10 s at 1 kHz): a larger count is a corrupt one
+_STATE_FIELDS = ("q", "dq", "tau", "wrench_ee")
 
 
 def stamp(msg_field, t: float) -> None:
@@ -58,16 +60,32 @@ def _vec(values, n: int, what: str) -> np.ndarray:
     return a
 
 
-def encode_state(s: RobotState, seq: int, action: int, phase: str) -> pb.RobotState:
-    m = pb.RobotState(seq=seq, action=action, phase=phase, q=s.q, dq=s.dq, tau=s.tau, wrench_ee=s.wrench_ee)
-    stamp(m.stamp, s.stamp)
+def encode_states(samples: list[RobotState], seq: int, action: int, phase: str) -> pb.RobotStateBatch:
+    """Consecutive samples of one action and phase, taken at STATE_QUANTA (quantize_state)."""
+    m = pb.RobotStateBatch(seq=seq, action=action, phase=phase, count=len(samples))
+    columns = {"stamp_ns": np.array([[s.stamp] for s in samples]) / STATE_QUANTA["stamp"]}
+    for f in _STATE_FIELDS:
+        columns[f] = np.array([getattr(s, f) for s in samples], dtype=np.float64) / np.asarray(STATE_QUANTA[f])
+    for f, x in columns.items():
+        steps = np.diff(np.round(x).astype(np.int64), axis=0, prepend=0)  # (count, k), the first absolute
+        getattr(m, f).extend(steps.T.ravel().tolist())
     return m
 
 
-def decode_state(m: pb.RobotState, nq: int) -> RobotState:
-    return RobotState(m.stamp.seconds + 1e-9 * m.stamp.nanos, _vec(m.q, nq, "RobotState.q"),
-                      _vec(m.dq, nq, "RobotState.dq"), _vec(m.tau, nq, "RobotState.tau"),
-                      _vec(m.wrench_ee, 6, "RobotState.wrench_ee"))
+def decode_states(m: pb.RobotStateBatch, nq: int) -> list[RobotState]:
+    """The batch's samples, bit for bit those the driver quantized."""
+    n = m.count
+    if not 1 <= n <= MAX_BATCH:
+        raise ValueError(f"RobotStateBatch.count {n}: expected 1 to {MAX_BATCH} samples")
+    columns = {}
+    for f, k in (("stamp_ns", 1), ("q", nq), ("dq", nq), ("tau", nq), ("wrench_ee", 6)):
+        steps = getattr(m, f)
+        if len(steps) != k * n:
+            raise ValueError(f"RobotStateBatch.{f}: expected {k} x {n} values, got {len(steps)}")
+        columns[f] = np.cumsum(np.asarray(steps, dtype=np.int64).reshape(k, n), axis=1).T
+    t = columns["stamp_ns"][:, 0] * STATE_QUANTA["stamp"]
+    values = [columns[f] * np.asarray(STATE_QUANTA[f]) for f in _STATE_FIELDS]
+    return [RobotState(float(t[i]), *(v[i] for v in values)) for i in range(n)]
 
 
 def encode_command(c: SlideCommand, candidate: int = 0) -> pb.SlideCommand:

@@ -39,7 +39,7 @@ TOPICS = {
     for t in [
         Topic("run/info", pb.RunInfo, True, "planner"),
         Topic("run/result", pb.RunResult, True, "planner"),
-        Topic("robot/state", pb.RobotState, True, "driver"),  # every sample: the observation is made of them
+        Topic("robot/state", pb.RobotStateBatch, True, "driver"),  # every sample: the observation is made of them
         Topic("driver/command", pb.SlideCommand, True, "planner"),
         Topic("driver/status", pb.ActionStatus, True, "driver"),
         Topic("driver/events", pb.ContactEvents, True, "driver"),  # drivers that detect contact themselves

@@ -1,5 +1,6 @@
 """What the command line prints at the end of a run: the estimate, the forces, and the notes a
-person should not miss (a peak near the force limit, aborted or refused actions, false touches)."""
+person should not miss (a peak near the force limit, aborted or refused actions, false touches,
+lost robot samples)."""
 
 from services.cli.progress import summary_lines
 
@@ -33,3 +34,11 @@ def test_the_estimate_comes_first_and_aborted_refused_and_false_touches_are_name
     assert "note: 3 contact events off the object at the true pose (not touches of it), in actions 2, 4" in lines
     clean = summary_lines({**_result(), "history": [{"action": 1, "status": "touched"}], "false_contacts": 0}, 30.0)
     assert not any(ln.startswith(("note", "SAFETY")) for ln in clean)
+
+
+def test_lost_robot_samples_are_a_warning_and_none_lost_says_nothing():
+    lines = summary_lines(_result(lost_samples=1548), 30.0)
+    assert [ln for ln in lines if "robot samples" in ln] == [
+        "WARNING: 1548 robot samples never reached the contact service; the events of their actions were made "
+        "without them (see the contact service's log)"]
+    assert not any("robot samples" in ln for ln in summary_lines(_result(lost_samples=0), 30.0))

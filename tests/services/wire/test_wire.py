@@ -15,7 +15,7 @@ from selfcal_core import se3
 
 from selfcal_core.config import ContactConfig
 from selfcal_core.contact import ContactDetector, ContactStream
-from selfcal_core.types import ContactEvents, Outcome, RobotState, SlideCommand, Verdict
+from selfcal_core.types import ContactEvents, Outcome, RobotState, SlideCommand, Verdict, quantize_state
 from services.wire import codec, topics
 from services.wire.mcap import McapLog
 from services.wire.proto import selfcal_v1_pb2 as pb
@@ -70,9 +70,8 @@ def test_codec_round_trips():
 
 @pytest.mark.parametrize("t", [0.0, 0.001, 2.9999999999, 1234.5678901])
 def test_stamps_never_lose_a_second(t):
-    m = pb.RobotState()
-    codec.stamp(m.stamp, t)
-    assert abs(m.stamp.seconds + 1e-9 * m.stamp.nanos - t) < 1e-9
+    m = codec.frame_transform(np.array([0, 0, 0, 0, 0, 0, 1.0]), t)
+    assert abs(m.timestamp.seconds + 1e-9 * m.timestamp.nanos - t) < 1e-9
 
 
 def test_decoding_refuses_bad_messages_with_the_field_named():
@@ -80,13 +79,45 @@ def test_decoding_refuses_bad_messages_with_the_field_named():
         codec.decode_command(pb.SlideCommand(r_base=[0, 0, 0], n_base=[0, 0, 2], slide_base=[1, 0, 0],
                                              quat_base_ee=[0, 0, 0, 1], standoff=0.1, overshoot=0.1,
                                              max_slide=0.1, event_spacing=0.01))
-    with pytest.raises(ValueError, match="RobotState.q"):
-        codec.decode_state(pb.RobotState(q=[0.0] * 6), 7)
+    one = codec.encode_states([RobotState(0.0, np.zeros(7), np.zeros(7), np.zeros(7), np.zeros(6))], 0, 1, "slide")
+    del one.q[-1]
+    with pytest.raises(ValueError, match=r"RobotStateBatch.q: expected 7 x 1 values, got 6"):
+        codec.decode_states(one, 7)
+    with pytest.raises(ValueError, match="RobotStateBatch.count 0"):
+        codec.decode_states(pb.RobotStateBatch(), 7)
+
+
+def test_robot_state_batches_carry_the_quantized_samples_bit_for_bit_in_about_30_bytes():
+    """A 1 kHz stream of a moving, noisy arm (the MuJoCo driver's noise levels): decoded, each
+    sample is exactly quantize_state's; the batches compress to a fraction of the float64 form."""
+    import zstandard
+
+    rng = np.random.default_rng(0)
+    t = 12.3456789 + 1e-3 * np.arange(2000)
+    w = np.arange(1, 8) * 0.2
+    q = 0.3 * np.sin(np.outer(t, w)) + rng.normal(scale=1e-5, size=(2000, 7))
+    dq = 0.3 * w * np.cos(np.outer(t, w))
+    samples = [quantize_state(RobotState(t[i], q[i], dq[i], rng.normal(scale=0.05, size=7) + 10.0,
+                                         rng.normal(scale=0.3, size=6) + 5.0)) for i in range(2000)]
+    got, wire = [], []
+    for k in range(0, 2000, 50):
+        m = codec.encode_states(samples[k:k + 50], 7 + k, 3, "slide")
+        wire.append(m.SerializeToString())
+        back = pb.RobotStateBatch.FromString(wire[-1])
+        assert (back.seq, back.count, back.action, back.phase) == (7 + k, 50, 3, "slide")
+        got += codec.decode_states(back, 7)
+    for a, b in zip(samples, got):
+        assert a.stamp == b.stamp and all(np.array_equal(getattr(a, f), getattr(b, f))
+                                          for f in ("q", "dq", "tau", "wrench_ee"))
+    # the quantization is far below the noise: at most half a quantum off the float64 sample
+    assert np.abs(np.array([s.q for s in samples]) - q).max() <= 0.5e-6 + 1e-12
+    per_sample = len(zstandard.ZstdCompressor().compress(b"".join(wire))) / 2000
+    assert per_sample < 40, per_sample  # float64 protobuf samples: ~250 B, ~215 B after zstd
 
 
 def test_topic_keys_carry_the_run_id():
     assert topics.key("r1", "driver/command") == "selfcal/r1/driver/command"
-    assert topics.topic_of_key("r1", "selfcal/r1/robot/state").message is pb.RobotState
+    assert topics.topic_of_key("r1", "selfcal/r1/robot/state").message is pb.RobotStateBatch
     assert topics.topic_of_key("r2", "selfcal/r1/robot/state") is None
     with pytest.raises(ValueError, match="run id"):
         topics.key("a/b", "driver/command")
@@ -138,10 +169,11 @@ def test_contact_stream_over_the_wire_equals_the_detector_in_process(robot):
             f[2] = cfg.on_threshold + rng.normal(scale=1.0)  # at the threshold: flickers
         wrench = np.concatenate([f + weight, np.zeros(3)])
         t += 0.001
-        s = RobotState(t, q, np.zeros(7), np.zeros(7), wrench)
+        s = quantize_state(RobotState(t, q, np.zeros(7), np.zeros(7), wrench))  # as the driver samples it
         if phase != "retract":
             det.update(s)
-        wire = codec.decode_state(pb.RobotState.FromString(codec.encode_state(s, k, 1, phase).SerializeToString()), 7)
+        batch = codec.encode_states([s], k, 1, phase).SerializeToString()
+        wire, = codec.decode_states(pb.RobotStateBatch.FromString(batch), 7)
         assert stream.state(1, phase, 0.01, wire) is None
     expected = det.finish(Outcome.touched())
     out = stream.done(1, Outcome.touched(), K)
@@ -166,7 +198,7 @@ def test_mcap_log_is_readable_with_crcs_and_after_a_kill(tmp_path):
     path = tmp_path / "run.mcap"
     log = McapLog(str(path))
     state = topics.TOPICS["robot/state"]
-    payloads = [pb.RobotState(seq=i, q=[0.1 * i] * 7).SerializeToString() for i in range(50)]
+    payloads = [pb.RobotStateBatch(seq=i, q=[i] * 7).SerializeToString() for i in range(50)]
     for i, p in enumerate(payloads):
         log.write(state, p, 1000 + i)
     log.write(topics.TOPICS["run/info"], pb.RunInfo(run_id="r1", config_json="{}", seed=3).SerializeToString(), 2000)
@@ -178,7 +210,7 @@ def test_mcap_log_is_readable_with_crcs_and_after_a_kill(tmp_path):
         assert [m.name for m in r.iter_metadata()] == ["run_info"]
         assert [a.name for a in r.iter_attachments()] == ["config.json"]
     assert got == payloads  # the exact bytes
-    assert schemas == {"selfcal.v1.RobotState", "selfcal.v1.RunInfo"}
+    assert schemas == {"selfcal.v1.RobotStateBatch", "selfcal.v1.RunInfo"}
 
     # a recorder killed mid-run: the chunks it completed can still be read
     code = (f"import sys; sys.path.insert(0, {os.getcwd()!r}); import os\n"

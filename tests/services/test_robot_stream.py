@@ -1,0 +1,66 @@
+"""The raw robot stream over Zenoh: `selfcal launch --driver mujoco` (six processes, the 1 kHz
+robot/state in batches from the driver to the contact service and the recorder) while two
+processes hog both cores. Nothing may be lost on the way, and the recording must hold the stream
+the observation was made from, bit for bit, in ~30 B a sample."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.slow
+
+HOG = "import time\nt = time.monotonic() + 600\nwhile time.monotonic() < t: pass\n"  # bounded: 10 min at most
+
+
+def test_no_robot_sample_is_lost_under_load_and_the_recording_holds_them_all(tmp_path):
+    from selfcal_core.config import from_dict
+    from selfcal_core.contact import ContactStream
+    from selfcal_core.robot import RobotModel
+    from selfcal_core.types import Outcome
+    from services.wire import codec
+    from services.wire.mcap import read_recording
+    from services.wire.proto import selfcal_v1_pb2 as pb
+
+    out = tmp_path / "run"
+    hogs = [subprocess.Popen([sys.executable, "-c", HOG]) for _ in range(2)]
+    try:
+        p = subprocess.run([sys.executable, "-m", "services.cli", "launch", "--object", "table", "--seed", "1",
+                            "--driver", "mujoco", "--particles", "2000", "--set", "sdf.resolution=0.004",
+                            "--max-actions", "1", "--out", str(out)], capture_output=True, text=True, timeout=900,
+                           env=os.environ | {"PYTHONPATH": os.getcwd()})
+    finally:
+        for h in hogs:
+            h.kill()
+            h.wait()
+    assert p.returncode == 3, p.stdout[-3000:] + p.stderr[-3000:]  # its one action, not converged
+    result = json.loads((out / "result.json").read_text())
+    assert result["lost_samples"] == 0
+    assert "never reached" not in p.stdout
+
+    rec = read_recording(str(out / "run.mcap"))
+    batches = [pb.RobotStateBatch.FromString(d) for t, _, d in rec.messages if t == "robot/state"]
+    done = [pb.ActionStatus.FromString(d) for t, _, d in rec.messages if t == "driver/status"]
+    done = [m for m in done if m.state == pb.ActionStatus.DONE]
+    assert [m.action for m in done] == [1]
+    # every sample numbered, none missing, none twice; as many of the action as its driver counted
+    assert [b.seq for b in batches] == list(np.cumsum([0] + [b.count for b in batches[:-1]]))
+    assert sum(b.count for b in batches if b.action == 1) == done[0].samples > 10_000
+    assert max(b.count for b in batches) == 50
+    assert os.path.getsize(out / "run.mcap") / sum(b.count for b in batches) < 40  # B a sample, all topics
+
+    # the contact detector re-run over the recorded stream makes the recorded observation
+    cfg = from_dict(rec.config)
+    robot = RobotModel.load(cfg.robot)
+    stream, events = ContactStream(robot, cfg.contact), None
+    for b in batches:
+        if b.action == 1:
+            for s in codec.decode_states(b, robot.nq):
+                assert stream.state(1, b.phase, rec.commands[1].event_spacing, s) is None
+    events = stream.done(1, Outcome.parse(done[0].reason), done[0].samples)
+    recorded = codec.decode_events(rec.events[1], robot.nq)
+    assert events is not None and events.count == recorded.count > 0
+    assert np.array_equal(events.q, recorded.q) and np.array_equal(events.contact, recorded.contact)
