@@ -109,6 +109,9 @@ class RobotModel:
     # surface samples of the arm's moving links (not the end effector): (joint index, (P, 3)
     # points in that joint's frame), for the planner's check that the arm clears the object
     arm_points: tuple = ()
+    # the links' surfaces for viewers: (frame id, link name, mesh in that link's frame); the end
+    # effector as ee_mesh in the ee frame
+    link_meshes: tuple = ()
     _rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
 
     @property
@@ -148,6 +151,8 @@ class RobotModel:
         robot = RobotModel(config, model, data, ee_id, ee_mesh, cloud, lo, hi, q0,
                            tip_point(ee_mesh, config.approach_axis_ee), np.zeros(7), urdf, tuple(package_dirs),
                            mass, com, _arm_points(model, collision, config.ee_links, urdf))
+        robot.link_meshes = _link_meshes(model, collision, config.ee_links, urdf) + (
+            (ee_id, config.ee_frame, ee_mesh),)
         robot.T_base_home = robot.fk(q0)  # fk needs the assembled model
         return robot
 
@@ -170,6 +175,13 @@ class RobotModel:
         pin.framesForwardKinematics(self.model, self.data, np.asarray(q, dtype=np.float64))
         M = self.data.oMf[self.ee_frame_id]
         return M.rotation.copy(), M.translation.copy()
+
+    def link_poses(self, q: np.ndarray) -> np.ndarray:
+        """(len(link_meshes), 7) T_base_link of each of link_meshes at q (nq,), rad."""
+        import pinocchio as pin
+
+        pin.framesForwardKinematics(self.model, self.data, np.asarray(q, dtype=np.float64))
+        return np.array([pin.SE3ToXYZQUAT(self.data.oMf[f]) for f, _, _ in self.link_meshes])
 
     def arm_points_base(self, q: np.ndarray) -> np.ndarray:
         """(P, 3) surface samples of the arm's links (end effector excluded) at q, base frame, m."""
@@ -265,6 +277,23 @@ def _arm_points(model, collision, ee_links, urdf: str, per_link: int = 80) -> tu
         pts = sample_even_points(mesh, per_link, seed=0, oversample=10)
         out.append((int(g.parentJoint), pts @ g.placement.rotation.T + g.placement.translation))
     return tuple(out)
+
+
+def _link_meshes(model, collision, ee_links, urdf: str) -> tuple:
+    """(frame id, link name, mesh in the link's frame) of every link with collision geometry but
+    the end effector's, the shapes of one link merged."""
+    parts: dict[int, list[trimesh.Trimesh]] = {}
+    for g in collision.geometryObjects:
+        link = model.frames[g.parentFrame]
+        if link.name in ee_links:
+            continue
+        try:
+            m = _geometry_mesh(g, urdf)
+        except ValueError:
+            continue  # a shape viewers cannot be shown: the link is drawn without it
+        m.apply_transform((link.placement.inverse() * g.placement).homogeneous)  # joint frame -> link frame
+        parts.setdefault(int(g.parentFrame), []).append(m)
+    return tuple((f, model.frames[f].name, trimesh.util.concatenate(ms)) for f, ms in sorted(parts.items()))
 
 
 def _geometry_mesh(geom, urdf: str) -> trimesh.Trimesh:

@@ -3,17 +3,21 @@
 on robot/state and the contact service makes the observation; one that detects contact itself
 sends its events on driver/events. Commands run one at a time, in arrival order, on the main
 thread. The stream goes out in batches (`BATCH` samples, or fewer where the phase or the action
-changes, and before any status), each sample numbered: the contact service can tell a gap."""
+changes, and before any status), each sample numbered: the contact service can tell a gap. For
+viewers, the links' poses every scene.LINKS_PERIOD of robot time (robot/links; a driver that
+does not stream: at each action's last event)."""
 
 from __future__ import annotations
 
 import logging
+import time
 
 from selfcal_core.drivers import driver_info
 from selfcal_core.drivers.skill import ArmFault
+from selfcal_core.robot import RobotModel
 from selfcal_core.types import OutcomeKind
 
-from .wire import codec
+from .wire import codec, scene
 from .wire.proto import selfcal_v1_pb2 as pb
 
 __all__ = ["BATCH", "run"]
@@ -26,7 +30,8 @@ BATCH = 50  # samples a robot/state message carries (50 ms at 1 kHz; the contact
 
 def run(node, spec) -> int:
     streams = driver_info(spec.driver).streams_samples
-    current = {"action": 0, "phase": "idle", "seq": 0, "samples": 0}
+    robot = RobotModel.load(spec.calibration_config.robot)
+    current = {"action": 0, "phase": "idle", "seq": 0, "samples": 0, "links_at": float("-inf")}
     batch = []  # samples of current's action and phase not sent yet
 
     def send():
@@ -47,11 +52,14 @@ def run(node, spec) -> int:
                 status(pb.ActionStatus(action=current["action"], state=_STATES[phase]))
         batch.append(state)
         current["samples"] += 1
+        if state.stamp - current["links_at"] >= scene.LINKS_PERIOD:
+            current["links_at"] = state.stamp
+            node.publish("robot/links", scene.link_transforms(robot, state.q, time.time()))
         if len(batch) >= BATCH:
             send()
 
     # on SIGINT/SIGTERM an action under way is cut short: the arm stops and goes home
-    driver = spec.make_driver(on_sample=on_sample if streams else None, should_stop=node.stopped.is_set)
+    driver = spec.make_driver(robot, on_sample=on_sample if streams else None, should_stop=node.stopped.is_set)
     send()  # the start-up's samples (the tare)
 
     def on_command(msg):
@@ -78,6 +86,8 @@ def run(node, spec) -> int:
             return
         if not streams:
             node.publish("driver/events", codec.encode_events(events, cmd.validation))
+            if events.count:
+                node.publish("robot/links", scene.link_transforms(robot, events.q[-1], time.time()))
         stats = driver.stats()
         state = pb.ActionStatus.REFUSED if events.outcome.kind is OutcomeKind.REFUSED else pb.ActionStatus.DONE
         status(pb.ActionStatus(

@@ -1,6 +1,7 @@
 """`selfcal service estimator`: the particle filter. One update per action's ContactEvents, with
 the motion noise sigma_t the verifier set after the previous update; publishes the Estimate (and
-for viewers the estimated base as a transform and a decimated particle cloud). Answers queries
+for viewers the estimated base as a transform, a decimated particle cloud and every event so far
+at the estimate). Answers queries
 for its latest Estimate (the prior, before the first action)."""
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import numpy as np
 from selfcal_core.calibrate import Estimator, Setup, event_poses
 
 from .wire import codec
+from .wire.scene import ContactHistory
 from .wire.proto import selfcal_v1_pb2 as pb
 
 __all__ = ["VERDICT_WAIT", "EstimatorHandler", "run"]
@@ -39,6 +41,7 @@ class EstimatorHandler:
                                   particles=setup.config.filter.particles)
         self._pending: list[tuple[float, object]] = []  # (arrival time, ContactEvents)
         self._last_action = 0  # the newest action taken in
+        self.contacts = ContactHistory(setup.robot.tip_ee)
 
     def on_verdict(self, msg: pb.Verdict) -> None:
         self.estimator.take_verdict(msg.action, msg.sigma_scale)
@@ -69,12 +72,15 @@ class EstimatorHandler:
                 log.warning("estimator: no verdict for action %d; sigma_t stays x%.2f", ev.action - 1,
                             self.estimator.sigma_scale)
             self._pending.pop(0)
-            u = self.estimator.update(ev.action, event_poses(self.setup.robot, ev), ev.contact)
+            G = event_poses(self.setup.robot, ev)
+            u = self.estimator.update(ev.action, G, ev.contact)
             self.latest = codec.encode_update(u, self.setup.config)
+            self.contacts.add(ev.action, G, ev.contact)
             t = time.time()
             out += [("estimator/estimate", self.latest),
                     ("estimator/tf", codec.frame_transform(u.result.estimate, t)),
-                    ("estimator/particles", codec.cloud_message(self.estimator.pf.particles_numpy(), self.rng, t))]
+                    ("estimator/particles", codec.cloud_message(self.estimator.pf.particles_numpy(), self.rng, t)),
+                    ("estimator/contacts", self.contacts.cloud(self.setup.model, u.result.estimate, t))]
             log.info("estimator: action %d, %d events, update %.2f s, ESS %.0f", ev.action, ev.count,
                      u.update_time_s, u.result.ess)
         return out

@@ -3,7 +3,8 @@ action: picks the next reference contact from the latest Estimate (Sec. V-B), se
 SlideCommand, and waits for the driver's outcome, the Estimate and the Verdict; stops when the
 verifier says so, the planner finds nothing feasible, max_actions is reached or a service
 dies. After convergence come the validation touches: each waits for its outcome and its events
-on contact/checks, which the filter never sees. Publishes RunInfo at the start and RunResult at the end."""
+on contact/checks, which the filter never sees. Publishes RunInfo (and for viewers the scene, the truth in simulation) at the start, each
+command drawn in the world, and RunResult at the end."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ import numpy as np
 from selfcal_core.calibrate import STOP_CONVERGED, STOP_MAX_ACTIONS, Planner, RunControl, Setup
 from selfcal_core.types import Outcome
 
-from .wire import codec, topics
+from .wire import codec, scene, topics
 from .wire.proto import selfcal_v1_pb2 as pb
 
 __all__ = ["ACTION_TIMEOUT", "START_TIMEOUT", "PlannerHandler", "run"]
@@ -129,6 +130,10 @@ def run(node, spec) -> int:
     missing = node.wait_for(others, START_TIMEOUT)
     # once every service is up, so that a recorder on a host started after this one records it too
     node.publish("run/info", spec.run_info())
+    setup = handler.control.planner.setup
+    node.publish("run/scene", scene.run_scene(setup.env, setup.robot, time.time()))
+    if spec.truth is not None:
+        node.publish("run/truth", scene.truth_transform(spec.truth, time.time()))
     prior = node.query("estimator/estimate", START_TIMEOUT) if not missing else None
     if missing or prior is None:
         reason = f"services not up after {START_TIMEOUT:g} s: {', '.join(sorted(missing)) or 'estimator'}"
@@ -143,6 +148,7 @@ def run(node, spec) -> int:
             handler.stop("stopped")
             break
         k, t_end = cmd.action, time.monotonic() + ACTION_TIMEOUT
+        node.publish("planner/plan", scene.plan_scene(cmd, handler.T, time.time()))
         for _ in range(ACK_TRIES):  # a command sent before the driver's subscription reached us is lost
             node.publish("driver/command", cmd)
             if node.spin(until=lambda: k in accepted or dead, timeout=ACK_TIMEOUT):

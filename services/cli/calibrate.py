@@ -78,7 +78,7 @@ def run(args) -> int:
 
     stream = rerun_stream(args.rerun, os.path.basename(out))
     show = None if stream is None else _rerun_view(stream, robot, env, T_true, T_guess)
-    recorder = RunRecorder(os.path.join(out, "run.mcap"), spec)
+    recorder = RunRecorder(os.path.join(out, "run.mcap"), spec, setup)
 
     def observe(*action):
         msgs = recorder(*action)

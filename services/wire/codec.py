@@ -20,7 +20,7 @@ __all__ = [
     "CLOUD_POINTS", "checked_pose", "cloud_message", "decode_command", "decode_events", "decode_point_cloud", "decode_pose",
     "decode_states", "decode_update", "decode_validation", "decode_verdict", "encode_check", "encode_command",
     "encode_events", "encode_pose",
-    "encode_states", "encode_update", "encode_verdict", "frame_transform", "particle_cloud", "stamp",
+    "encode_states", "encode_update", "encode_verdict", "frame_transform", "particle_cloud", "point_cloud", "stamp",
 ]
 
 CLOUD_POINTS = 2000  # particles sent to viewers per update
@@ -189,16 +189,23 @@ def frame_transform(T_world_base: np.ndarray, t: float) -> FrameTransform:
     return m
 
 
-def particle_cloud(positions_world: np.ndarray, weights: np.ndarray, t: float) -> PointCloud:
-    """Particle base positions (K, 3) m and their weights (K,) as a Foxglove point cloud."""
-    pts = np.concatenate([np.asarray(positions_world, np.float32), np.asarray(weights, np.float32)[:, None]], axis=1)
-    m = PointCloud(frame_id="world", point_stride=16, data=np.ascontiguousarray(pts).tobytes(), fields=[
-        PackedElementField(name=n, offset=4 * i, type=PackedElementField.FLOAT32)
-        for i, n in enumerate(("x", "y", "z", "weight"))])
+def point_cloud(positions_world: np.ndarray, fields: dict[str, np.ndarray], t: float) -> PointCloud:
+    """Points (K, 3) m in the world with float32 fields of their own (name -> (K,)), as a
+    Foxglove point cloud."""
+    names = ("x", "y", "z", *fields)
+    pts = np.concatenate([np.asarray(positions_world, np.float32).reshape(-1, 3),
+                          *(np.asarray(v, np.float32).reshape(-1, 1) for v in fields.values())], axis=1)
+    m = PointCloud(frame_id="world", point_stride=4 * len(names), data=np.ascontiguousarray(pts).tobytes(), fields=[
+        PackedElementField(name=n, offset=4 * i, type=PackedElementField.FLOAT32) for i, n in enumerate(names)])
     stamp(m.timestamp, t)
     m.pose.position.SetInParent()  # at the origin, but present: Rerun's importer needs both halves
     m.pose.orientation.w = 1.0
     return m
+
+
+def particle_cloud(positions_world: np.ndarray, weights: np.ndarray, t: float) -> PointCloud:
+    """Particle base positions (K, 3) m and their weights (K,) as a Foxglove point cloud."""
+    return point_cloud(positions_world, {"weight": weights}, t)
 
 
 def decode_point_cloud(msg: PointCloud) -> np.ndarray:

@@ -16,7 +16,9 @@ import time
 import numpy as np
 from google.protobuf.descriptor_pb2 import FileDescriptorSet
 
-from . import codec, topics
+from selfcal_core.calibrate import event_poses
+
+from . import codec, scene, topics
 from .proto import selfcal_v1_pb2 as pb
 
 __all__ = ["CHUNK_BYTES", "FLUSH_PERIOD", "McapLog", "Recording", "RunRecorder", "file_descriptor_set", "read_recording"]
@@ -88,29 +90,44 @@ class McapLog:
 
 class RunRecorder:
     """`selfcal calibrate`'s run.mcap: per action the messages the services would have sent
-    (command, events, Estimate, tf, particle cloud, Verdict), built by the services' own
-    functions, so that `selfcal replay` reproduces it as it reproduces a pipeline's recording.
-    Use as run_calibration's observer; `close(result)` ends the file with the RunResult."""
+    (the scene at the start; command, events, Estimate, the viewers' messages, Verdict), built
+    by the services' own functions, so that `selfcal replay` reproduces it as it reproduces a
+    pipeline's recording. Use as run_calibration's observer; `close(result)` ends the file with the RunResult."""
 
-    def __init__(self, path: str, spec):
-        self.spec, self.config = spec, spec.calibration_config
+    def __init__(self, path: str, spec, setup):
+        self.spec, self.config, self.setup = spec, spec.calibration_config, setup
         self.log = McapLog(path)
-        self.log.write(topics.TOPICS["run/info"], spec.run_info().SerializeToString(), time.time_ns())
+        t = time.time()
+        self._write({"run/info": spec.run_info(), "run/scene": scene.run_scene(setup.env, setup.robot, t)})
+        if spec.truth is not None:
+            self._write({"run/truth": scene.truth_transform(spec.truth, t)})
         self.rng = np.random.default_rng(spec.seed)  # the estimator service's cloud decimation
+        self.contacts = scene.ContactHistory(setup.robot.tip_ee)
+        self.T_plan = np.array(spec.T_world_base_guess)  # the estimate the next action is planned from
+
+    def _write(self, msgs: dict) -> None:
+        for name, msg in msgs.items():
+            self.log.write(topics.TOPICS[name], msg.SerializeToString(), time.time_ns())
 
     def __call__(self, rec, cmd, events, estimator, update) -> dict:
         """Writes the action's messages; returns them by topic name."""
         now = time.time()
+        G = event_poses(self.setup.robot, events)
+        self.contacts.add(rec.action, G, events.contact)
         msgs = {
+            "planner/plan": scene.plan_scene(cmd, self.T_plan, now),
             "driver/command": codec.encode_command(cmd, rec.candidate),
             "contact/events": codec.encode_events(events),
             "estimator/estimate": codec.encode_update(update, self.config),
             "estimator/tf": codec.frame_transform(update.result.estimate, now),
             "estimator/particles": codec.cloud_message(estimator.pf.particles_numpy(), self.rng, now),
+            "estimator/contacts": self.contacts.cloud(self.setup.model, update.result.estimate, now),
             "verifier/verdict": codec.encode_verdict(rec.action, rec.verdict),
         }
-        for name, msg in msgs.items():
-            self.log.write(topics.TOPICS[name], msg.SerializeToString(), time.time_ns())
+        if events.count:  # the arm at the action's last observation (no stream in process)
+            msgs["robot/links"] = scene.link_transforms(self.setup.robot, events.q[-1], now)
+        self._write(msgs)
+        self.T_plan = update.result.estimate
         return msgs
 
     def close(self, result: dict | None) -> None:

@@ -6,14 +6,17 @@ saved Foxglove layout or Rerun blueprint opens the next run too; the run id is i
 Commands, observations and the 1 kHz robot state (the observation is made of its samples) go
 reliable with blocking congestion control (never lost: a slow subscriber slows the simulated
 arm instead); the visualization topics may be dropped under load (zenoh's DROP drops the newest
-sample when its queue is full)."""
+sample when its queue is full). The viewers' topics are Foxglove's well-known schemas
+(`scene.py` builds them)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
 from .proto import selfcal_v1_pb2 as pb
 
@@ -39,8 +42,12 @@ TOPICS = {
     for t in [
         Topic("run/info", pb.RunInfo, True, "planner"),
         Topic("run/result", pb.RunResult, True, "planner"),
+        Topic("run/scene", SceneUpdate, True, "planner"),  # the environment and the links' meshes, once
+        Topic("run/truth", FrameTransform, True, "planner"),  # world -> base_truth, once, in simulation
         Topic("robot/state", pb.RobotStateBatch, True, "driver"),  # every sample: the observation is made of them
+        Topic("robot/links", FrameTransforms, False, "driver"),  # base_estimate -> each link, 10 Hz
         Topic("driver/command", pb.SlideCommand, True, "planner"),
+        Topic("planner/plan", SceneUpdate, False, "planner"),  # the command drawn in the world
         Topic("driver/status", pb.ActionStatus, True, "driver"),
         Topic("driver/events", pb.ContactEvents, True, "driver"),  # drivers that detect contact themselves
         Topic("contact/events", pb.ContactEvents, True, "contact"),
@@ -48,6 +55,7 @@ TOPICS = {
         Topic("estimator/estimate", pb.Estimate, True, "estimator"),
         Topic("estimator/tf", FrameTransform, False, "estimator"),
         Topic("estimator/particles", PointCloud, False, "estimator"),
+        Topic("estimator/contacts", PointCloud, False, "estimator"),  # every event so far at the estimate
         Topic("verifier/verdict", pb.Verdict, True, "verifier"),
     ]
 }

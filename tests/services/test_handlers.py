@@ -85,7 +85,7 @@ def through_the_services(setup, T_guess, T_true, recorded):
         follower.on("contact/events", events, 0.0)
         estimator.on_events(events, now=0.0)
         out = dict(estimator.poll(now=0.0))
-        assert set(out) == {"estimator/estimate", "estimator/tf", "estimator/particles"}
+        assert set(out) == {"estimator/estimate", "estimator/tf", "estimator/particles", "estimator/contacts"}
         estimate = out["estimator/estimate"]
         verdict = verifier.on_estimate(estimate)
         follower.on("estimator/estimate", estimate, 0.0)
