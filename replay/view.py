@@ -1,15 +1,17 @@
-"""Runs in Rerun: `RunView` logs one run -- the environment, the robot at the estimated (and the
-true) base pose, the particle cloud, the reference contact and slide of each action, the contact
-events as red (contact) / green (no contact) points as in Fig. 2a of the paper, and plots of the
-errors, sigma_t, the criteria and the contacts -- on an `action` timeline and a `time` timeline.
-`view_recording` feeds it a recorded MCAP; `selfcal launch --rerun` feeds it live messages.
+"""Runs in Rerun: `RunView` logs one run -- the environment, the arm's meshes at the measured joint
+angles at the estimated (blue) and the true (grey) base pose, the particle cloud, the reference
+contact and slide of each action, the contact events (contacts coloured by their residual on the
+object, blue 0 to red 4 mm and over; green: no contact, as in Fig. 2a of the paper), and plots
+of the errors, sigma_t, the criteria and the contacts -- on an `action` and a `time` timeline,
+laid out by a blueprint (the 3D view large, the plots beside it). `view_recording` feeds it a
+recorded MCAP (and the links' 10 Hz poses on the `time` timeline); `selfcal launch --rerun`
+feeds it live messages.
 
 Entities (world frame = the object's mesh frame):
   world/environment                  Mesh3D (static)
   world/estimate                     Transform3D T_world_base of the estimate after the action
-  world/estimate/robot/hand          Transform3D T_base_ee at the action's last event, Mesh3D (static)
-  world/estimate/robot/arm           Points3D, the arm's links at that configuration (base frame)
-  world/estimate/contacts            Points3D, the tip at every event (red: contact, green: none)
+  world/estimate/robot/<link>        Transform3D T_base_link at the action's last event, Mesh3D (static)
+  world/estimate/contacts            Points3D, the tip at every event of the action
   world/truth, world/truth/robot/... the same at the simulated truth (when the run knows it)
   world/plan                         Transform3D, the estimate the action was planned from
   world/plan/reference               Arrows3D, r and n of the command; world/plan/slide the slide
@@ -30,11 +32,33 @@ from selfcal_core import se3
 from services.wire import codec
 from services.wire.proto import selfcal_v1_pb2 as pb
 
-__all__ = ["RunView", "no_display", "open_recording_stream", "serve_web_viewer", "view_recording"]
+__all__ = ["RunView", "no_display", "open_recording_stream", "residual_colors", "run_blueprint", "serve_web_viewer",
+           "view_recording"]
 
 log = logging.getLogger(__name__)
 
-RED, GREEN = (230, 40, 40), (40, 200, 70)
+RED, GREEN, BLUE = (230, 40, 40), (40, 200, 70), (40, 110, 255)
+RESIDUAL_FULL_SCALE_M = 0.004  # a contact this far off the object is drawn red (quality.residual_rms_max's default)
+ARM_ALBEDO = {"world/estimate": [0.35, 0.6, 0.95], "world/truth": [0.62, 0.62, 0.65]}
+
+
+def residual_colors(residual_m: np.ndarray) -> np.ndarray:
+    """(J, 3) uint8: blue at 0, red at RESIDUAL_FULL_SCALE_M and beyond, either sign."""
+    a = np.clip(np.abs(np.asarray(residual_m, dtype=np.float64)) / RESIDUAL_FULL_SCALE_M, 0.0, 1.0)[:, None]
+    return np.round((1 - a) * np.array(BLUE) + a * np.array(RED)).astype(np.uint8)
+
+
+def run_blueprint(truth: bool):
+    """The layout: the 3D view large, the plots in a column beside it (errors only with a truth)."""
+    import rerun.blueprint as rrb
+
+    plots = [rrb.TimeSeriesView(origin="plots/sigma_scale", name="sigma_t / sigma_0"),
+             rrb.TimeSeriesView(origin="plots/criteria", name="criteria C S V"),
+             rrb.TimeSeriesView(origin="plots/contacts", name="contacts per action")]
+    if truth:
+        plots.insert(0, rrb.TimeSeriesView(origin="plots/error", name="error against the truth"))
+    return rrb.Blueprint(rrb.Horizontal(rrb.Spatial3DView(origin="world", name="cell"), rrb.Vertical(*plots),
+                                        column_shares=[3, 1]), collapse_panels=True)
 
 
 def no_display() -> str | None:
@@ -91,14 +115,23 @@ class RunView:
             rec.log("world/environment", rr.Mesh3D(vertex_positions=m.vertices, triangle_indices=m.faces,
                                                     vertex_normals=m.vertex_normals, albedo_factor=[0.6, 0.45, 0.3]),
                     static=True)
-        hand = robot.ee_mesh
-        for root in ("world/estimate", "world/truth") if self.T_true is not None else ("world/estimate",):
-            rec.log(f"{root}/robot/hand", rr.Mesh3D(vertex_positions=hand.vertices, triangle_indices=hand.faces,
-                                                     albedo_factor=[0.8, 0.8, 0.85]), static=True)
+        self.roots = ("world/estimate", "world/truth") if self.T_true is not None else ("world/estimate",)
+        for root in self.roots:
+            for _, name, mesh in robot.link_meshes:
+                rec.log(f"{root}/robot/{name}", rr.Mesh3D(vertex_positions=mesh.vertices, triangle_indices=mesh.faces,
+                                                          vertex_normals=mesh.vertex_normals,
+                                                          albedo_factor=ARM_ALBEDO[root]), static=True)
         if self.T_true is not None:
             rec.log("world/truth", rr.Transform3D(translation=self.T_true[:3],
                                                   quaternion=rr.Quaternion(xyzw=self.T_true[3:])), static=True)
             rec.log("world/truth", rr.TransformAxes3D(0.2), static=True)
+        rec.send_blueprint(run_blueprint(self.T_true is not None))
+
+    def links(self, T_base_link: dict[str, np.ndarray]) -> None:
+        """The links' poses (link name -> (7,) in the base frame), at both bases, at the time set."""
+        for root in self.roots:
+            for name, T in T_base_link.items():
+                self._transform(f"{root}/robot/{name}", T)
 
     def _transform(self, path: str, T: np.ndarray) -> None:
         rr = self.rr
@@ -112,8 +145,9 @@ class RunView:
 
     def action(self, k: int, t_ns: int | None, command: pb.SlideCommand | None, events: pb.ContactEvents | None,
                estimate: pb.Estimate, verdict: pb.Verdict | None, particles=None,
-               T_plan: np.ndarray | None = None) -> None:
-        """Everything of action k (messages as on the wire; particles: (K, 3) world positions)."""
+               T_plan: np.ndarray | None = None, contacts=None) -> None:
+        """Everything of action k (messages as on the wire; particles: (K, 3) world positions;
+        contacts: the estimator's PointCloud of every event so far, for the residuals)."""
         rr, rec, robot = self.rr, self.rec, self.robot
         rec.set_time("action", sequence=k)
         if t_ns is not None:
@@ -133,14 +167,15 @@ class RunView:
             c = np.array([e.contact for e in events.events], dtype=bool)
             R, p = zip(*(robot.fk_rotation_translation(qj) for qj in q))
             tips = np.stack([pj + Rj @ robot.tip_ee for Rj, pj in zip(R, p)])
-            colors = np.where(c[:, None], np.array(RED)[None], np.array(GREEN)[None])
-            roots = ("world/estimate", "world/truth") if self.T_true is not None else ("world/estimate",)
-            T_ee = robot.fk(q[-1])
-            arm = robot.arm_points_base(q[-1])
-            for root in roots:
+            colors = np.where(c[:, None], np.array(RED)[None], np.array(GREEN)[None]).astype(np.uint8)
+            if contacts is not None:  # the estimator's residuals of this action's events, at its estimate
+                fields = codec.cloud_fields(contacts)
+                mine = fields["action"] == k
+                if mine.sum() == len(c):
+                    colors[c] = residual_colors(1e-3 * fields["residual_mm"][mine][c])
+            for root in self.roots:
                 rec.log(f"{root}/contacts", rr.Points3D(tips, colors=colors, radii=0.004))
-                self._transform(f"{root}/robot/hand", T_ee)
-                rec.log(f"{root}/robot/arm", rr.Points3D(arm, colors=[(150, 150, 160)], radii=0.003))
+            self.links({name: T for (_, name, _), T in zip(robot.link_meshes, robot.link_poses(q[-1]))})
         if particles is not None:
             rec.log("world/particles", rr.Points3D(np.asarray(particles), colors=[(120, 120, 255)], radii=0.002))
         if self.T_true is not None:
@@ -167,25 +202,33 @@ def view_recording(recording, rec, robot=None) -> int:
     view = RunView(rec, robot, env, recording.T_world_base_true)
     T_prev = codec.decode_pose(recording.info.T_world_base_guess)
     view.prior(T_prev)
-    clouds, times = {}, {}
-    order = {}
+    clouds, contacts, times, order = {}, {}, {}, {}
+    from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+    from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+
     for name, t_ns, payload in recording.messages:
         if name == "estimator/estimate":
             a = pb.Estimate.FromString(payload).action
             times.setdefault(a, t_ns)
             order[t_ns] = a
-        elif name == "estimator/particles":
-            # the cloud follows its action's Estimate: it belongs to the latest one before it
+        elif name in ("estimator/particles", "estimator/contacts"):
+            # a cloud follows its action's Estimate: it belongs to the latest one before it
             last = max((t for t in order if t <= t_ns), default=None)
             if last is not None:
-                clouds.setdefault(order[last], payload)
-    from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
-
+                (clouds if name == "estimator/particles" else contacts).setdefault(order[last], payload)
+        elif name == "robot/links":  # the arm as it moved, on the time timeline alone
+            rec.reset_time()
+            rec.set_time("time", timestamp=np.datetime64(int(t_ns), "ns"))
+            view.links({tf.child_frame_id: np.array([tf.translation.x, tf.translation.y, tf.translation.z,
+                                                     tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w])
+                        for tf in FrameTransforms.FromString(payload).transforms})
+    rec.reset_time()
     shown = 0
     for k in sorted(a for a in recording.estimates if a > 0):
         cloud = codec.decode_point_cloud(PointCloud.FromString(clouds[k])) if k in clouds else None
         view.action(k, times.get(k), recording.commands.get(k), recording.events.get(k), recording.estimates[k],
-                    recording.verdicts.get(k), cloud, T_prev)
+                    recording.verdicts.get(k), cloud, T_prev,
+                    PointCloud.FromString(contacts[k]) if k in contacts else None)
         T_prev = codec.decode_pose(recording.estimates[k].T_world_base)
         shown += 1
     return shown

@@ -83,7 +83,8 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
     # the launcher that writes result.json assesses it: it needs the hand's poses of the events
     robot = RobotModel.load(cfg.robot) if "planner" in roles else None
     follower = RunFollower(T_true, robot)
-    state = {"result": None, "status": {}, "cloud": None, "plan_from": T_guess, "commanded": 0, "lost": {}}
+    state = {"result": None, "status": {}, "cloud": None, "plan_from": T_guess, "commanded": 0, "lost": {},
+             "contacts": None}
     view = _rerun_view(args, spec, T_true, T_guess)
 
     def follow(topic):
@@ -97,7 +98,7 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
                 return
             if view is not None:
                 view.action(done.record.action, time.time_ns(), done.command, done.events, done.estimate,
-                            done.verdict, state["cloud"], state["plan_from"])
+                            done.verdict, state["cloud"], state["plan_from"], state["contacts"])
                 state["plan_from"] = done.record.estimate
             say(progress_line(done.record, cfg.convergence.consecutive))
         return fn
@@ -113,6 +114,7 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
     node.subscribe("run/result", lambda msg: state.__setitem__("result", msg))
     if view is not None:
         node.subscribe("estimator/particles", lambda msg: state.__setitem__("cloud", codec.decode_point_cloud(msg)))
+        node.subscribe("estimator/contacts", lambda msg: state.__setitem__("contacts", msg))
     node.ready()
 
     procs: dict[str, subprocess.Popen] = {}

@@ -17,7 +17,7 @@ from selfcal_core.types import STATE_QUANTA, ContactEvents, Outcome, RobotState,
 from .proto import selfcal_v1_pb2 as pb
 
 __all__ = [
-    "CLOUD_POINTS", "checked_pose", "cloud_message", "decode_command", "decode_events", "decode_point_cloud", "decode_pose",
+    "CLOUD_POINTS", "checked_pose", "cloud_fields", "cloud_message", "decode_command", "decode_events", "decode_point_cloud", "decode_pose",
     "decode_states", "decode_update", "decode_validation", "decode_verdict", "encode_check", "encode_command",
     "encode_events", "encode_pose",
     "encode_states", "encode_update", "encode_verdict", "frame_transform", "particle_cloud", "point_cloud", "stamp",
@@ -208,14 +208,22 @@ def particle_cloud(positions_world: np.ndarray, weights: np.ndarray, t: float) -
     return point_cloud(positions_world, {"weight": weights}, t)
 
 
+def cloud_fields(msg: PointCloud) -> dict[str, np.ndarray]:
+    """The float32 fields of a Foxglove PointCloud, each (K,) float64, by name."""
+    names = {f.name: f.offset for f in msg.fields if f.type == PackedElementField.FLOAT32}
+    if msg.point_stride < 4 * len(names) or any(o + 4 > msg.point_stride for o in names.values()) or \
+            len(msg.data) % max(msg.point_stride, 1):
+        raise ValueError(f"PointCloud: fields {sorted(names)} do not fit its stride {msg.point_stride}")
+    raw = np.frombuffer(msg.data, dtype=np.uint8).reshape(-1, msg.point_stride)
+    return {n: raw[:, o:o + 4].copy().view(np.float32)[:, 0].astype(np.float64) for n, o in names.items()}
+
+
 def decode_point_cloud(msg: PointCloud) -> np.ndarray:
     """(K, 3) float64 positions of a Foxglove PointCloud with float32 x, y, z fields."""
-    offsets = {f.name: f.offset for f in msg.fields}
-    if not {"x", "y", "z"} <= set(offsets) or msg.point_stride < 12:
-        raise ValueError(f"PointCloud: expected float32 x, y, z fields, got {sorted(offsets)}")
-    raw = np.frombuffer(msg.data, dtype=np.uint8).reshape(-1, msg.point_stride)
-    return np.stack([raw[:, offsets[a]:offsets[a] + 4].copy().view(np.float32)[:, 0] for a in "xyz"],
-                    axis=1).astype(np.float64)
+    fields = cloud_fields(msg)
+    if not {"x", "y", "z"} <= set(fields):
+        raise ValueError(f"PointCloud: expected float32 x, y, z fields, got {sorted(fields)}")
+    return np.stack([fields[a] for a in "xyz"], axis=1)
 
 
 def cloud_message(particles: np.ndarray, rng: np.random.Generator, t: float) -> PointCloud:

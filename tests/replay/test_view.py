@@ -8,6 +8,13 @@ import sys
 
 import numpy as np
 import pytest
+from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+
+from replay import read_recording
+from replay.view import residual_colors
+from selfcal_core.config import CalibrationConfig
+from selfcal_core.robot import RobotModel
+from services.wire import codec
 
 pytestmark = pytest.mark.slow
 
@@ -58,14 +65,46 @@ def test_view_writes_a_verified_rrd_with_the_run_in_it(launched_run, tmp_path):
     clouds = c["/world/particles"]["Points3D:positions"]
     assert [len(x) for x in clouds] == [2000] * 4
     assert np.linalg.norm(np.mean(clouds[-1], axis=0) - est[-1]) < 0.1
-    # contact events: one point per event, red where in contact
+    # contact events: one point per event, green where not in contact, the contacts coloured by
+    # the residual the estimator recorded for them
     contacts = c["/world/estimate/contacts"]
     assert [len(x) for x in contacts["Points3D:positions"]] == [h["events"] for h in result["history"]]
-    red = [sum(1 for col in row if col == 0xE62828FF) for row in contacts["Points3D:colors"]]
-    assert red == [h["contacts"] for h in result["history"]]
+    green = [sum(1 for col in row if col == 0x28C846FF) for row in contacts["Points3D:colors"]]
+    assert green == [h["events"] - h["contacts"] for h in result["history"]]
+    rec = read_recording(str(out / "run.mcap"))
+    last = codec.cloud_fields(PointCloud.FromString(
+        [d for t, _, d in rec.messages if t == "estimator/contacts"][-1]))
+    mine = (last["action"] == 4) & (last["contact"] == 1)
+    expected = [int.from_bytes(bytes([*rgb, 255]), "big") for rgb in residual_colors(1e-3 * last["residual_mm"][mine])]
+    assert [col for col in contacts["Points3D:colors"][-1] if col != 0x28C846FF] == expected
     assert len(c["/world/plan/reference"]["Arrows3D:vectors"]) == 4
-    assert len(c["/world/estimate/robot/arm"]["Points3D:positions"]) == 4
-    assert "Mesh3D:vertex_positions" in c["/world/estimate/robot/hand"]
+    # the arm: each link's mesh, at the last event of every action, at the estimate and the truth
+    robot = RobotModel.load(CalibrationConfig().robot)
+    for _, name, mesh in robot.link_meshes:
+        for root in ("/world/estimate", "/world/truth"):
+            link = c[f"{root}/robot/{name}"]
+            assert len(link["Mesh3D:vertex_positions"][0]) == len(mesh.vertices)
+            # one on the action timeline per action, one more from each robot/links message (the
+            # kinematic driver's: at each action's last event) on the time timeline
+            assert len(link["Transform3D:translation"]) == 8
+    q_last = codec.decode_events(rec.events[4], robot.nq).q[-1]
+    np.testing.assert_allclose(np.ravel(c[f"/world/estimate/robot/{robot.config.ee_frame}"]["Transform3D:translation"][-1]),
+                               robot.fk(q_last)[:3], atol=1e-6)
+    # laid out: the 3D view of the world, large, the plots beside it
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(str(rrd))
+    views, shares = {}, []
+    for chunk in reader.stream(store=reader.blueprints()[0]):
+        batch = chunk.to_record_batch()
+        if "ViewBlueprint:class_identifier" in batch.schema.names:
+            views[batch.column("ViewBlueprint:space_origin").to_pylist()[0][0]] = \
+                batch.column("ViewBlueprint:class_identifier").to_pylist()[0][0]
+        if "ContainerBlueprint:col_shares" in batch.schema.names:
+            shares += batch.column("ContainerBlueprint:col_shares").to_pylist()
+    assert views == {"world": "3D", "plots/error": "TimeSeries", "plots/sigma_scale": "TimeSeries",
+                     "plots/criteria": "TimeSeries", "plots/contacts": "TimeSeries"}
+    assert [3.0, 1.0] in shares
     errors = c["/plots/error/translation_cm"]["Scalars:scalars"]
     np.testing.assert_allclose(np.ravel(errors)[-1], 100 * result["translation_error_m"], rtol=1e-6)
     sigma = np.ravel(c["/plots/sigma_scale"]["Scalars:scalars"]).tolist()
