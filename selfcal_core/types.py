@@ -6,6 +6,7 @@ the drivers, the wire codec, the services and replay all speak these."""
 from __future__ import annotations
 
 import enum
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -170,13 +171,18 @@ STATE_QUANTA = {"stamp": 1e-9, "q": 1e-6, "dq": 1e-5, "tau": 1e-3, "wrench_ee": 
 def quantize_state(s: RobotState) -> RobotState:
     """The sample at STATE_QUANTA: what every reader of the stream sees (the driver's own
     detector, the contact service after the wire, replay), the same bits in all of them."""
-    def snap(x, unit):
-        return np.round(np.asarray(x, dtype=np.float64) / unit) * np.asarray(unit)
+    n = len(s.q)
+    units = _quanta(n)
+    x = np.concatenate((s.q, s.dq, s.tau, s.wrench_ee))
+    x = np.round(x / units) * units  # the wire's integer times its unit: the same float
+    return RobotState(round(s.stamp / STATE_QUANTA["stamp"]) * STATE_QUANTA["stamp"], x[:n], x[n:2 * n],
+                      x[2 * n:3 * n], x[3 * n:])
 
-    return RobotState(float(snap(s.stamp, STATE_QUANTA["stamp"])), *(snap(getattr(s, f), STATE_QUANTA[f])
-                                                                     for f in ("q", "dq", "tau", "wrench_ee")))
 
-
+@functools.cache
+def _quanta(nq: int) -> np.ndarray:
+    """(3 nq + 6,) the units of q, dq, tau and wrench_ee side by side (a 1 kHz loop calls this)."""
+    return np.concatenate([np.full(nq, STATE_QUANTA[f]) for f in ("q", "dq", "tau")] + [STATE_QUANTA["wrench_ee"]])
 @dataclass(frozen=True)
 class ContactEvents:
     """Z_t of one action: q (J, nq) float64 rad and contact (J,) int32 in {0, 1}, and how the
