@@ -162,10 +162,10 @@ class RobotState:
 
 
 # The resolution a sample is kept at, per field (the unit of its integer form on the wire): finer
-# than any arm's sensors (1 urad is 1 um at a metre's reach; a Franka's torque sensors resolve
-# ~0.01 N m, a wrist F/T sensor ~0.01 N), coarse enough that a 1 kHz stream packs into ~30 B a
-# sample. wrench_ee: force, then torque.
-STATE_QUANTA = {"stamp": 1e-9, "q": 1e-6, "dq": 1e-5, "tau": 1e-3, "wrench_ee": (1e-3,) * 3 + (1e-4,) * 3}
+# than any arm's sensors resolve or their noise (1 urad is 1 um at a metre's reach; joint torque
+# sensors are noisy to ~0.05 N m; a wrist F/T sensor resolves 0.03-0.1 N), coarse enough that a
+# 1 kHz stream packs into ~23 B a sample. wrench_ee: force, then torque.
+STATE_QUANTA = {"stamp": 1e-9, "q": 1e-6, "dq": 1e-4, "tau": 1e-2, "wrench_ee": (1e-2,) * 3 + (1e-3,) * 3}
 
 
 def quantize_state(s: RobotState) -> RobotState:

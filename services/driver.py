@@ -25,7 +25,7 @@ __all__ = ["BATCH", "run"]
 log = logging.getLogger(__name__)
 
 _STATES = {"approach": pb.ActionStatus.TOUCHING, "slide": pb.ActionStatus.SLIDING}
-BATCH = 50  # samples a robot/state message carries (50 ms at 1 kHz; the contact service waits for the action's end)
+BATCH = 100  # samples a robot/state message carries (0.1 s at 1 kHz; the contact service waits for the action's end)
 
 
 def run(node, spec) -> int:

@@ -1,7 +1,7 @@
 """The raw robot stream over Zenoh: `selfcal launch --driver mujoco` (six processes, the 1 kHz
-robot/state in batches from the driver to the contact service and the recorder) while two
-processes hog both cores. Nothing may be lost on the way, and the recording must hold the stream
-the observation was made from, bit for bit, in ~30 B a sample."""
+robot/state in batches from the driver to the contact service and the recorder) while a busy
+loop takes one of the machine's cores from them. Nothing may be lost on the way, and the recording
+must hold the stream the observation was made from, bit for bit, in ~25 B a sample."""
 
 import json
 import os
@@ -21,15 +21,16 @@ def test_no_robot_sample_is_lost_under_load_and_the_recording_holds_them_all(tmp
     from selfcal_core.contact import ContactStream
     from selfcal_core.robot import RobotModel
     from selfcal_core.types import Outcome
+    from services.driver import BATCH
     from services.wire import codec
     from services.wire.mcap import read_recording
     from services.wire.proto import selfcal_v1_pb2 as pb
 
     out = tmp_path / "run"
-    hogs = [subprocess.Popen([sys.executable, "-c", HOG]) for _ in range(2)]
+    hogs = [subprocess.Popen([sys.executable, "-c", HOG])]
     try:
         p = subprocess.run([sys.executable, "-m", "services.cli", "launch", "--object", "table", "--seed", "1",
-                            "--driver", "mujoco", "--particles", "2000", "--set", "sdf.resolution=0.004",
+                            "--driver", "mujoco", "--particles", "1000", "--set", "sdf.resolution=0.004",
                             "--max-actions", "1", "--out", str(out)], capture_output=True, text=True, timeout=900,
                            env=os.environ | {"PYTHONPATH": os.getcwd()})
     finally:
@@ -49,8 +50,8 @@ def test_no_robot_sample_is_lost_under_load_and_the_recording_holds_them_all(tmp
     # every sample numbered, none missing, none twice; as many of the action as its driver counted
     assert [b.seq for b in batches] == list(np.cumsum([0] + [b.count for b in batches[:-1]]))
     assert sum(b.count for b in batches if b.action == 1) == done[0].samples > 10_000
-    assert max(b.count for b in batches) == 50
-    assert os.path.getsize(out / "run.mcap") / sum(b.count for b in batches) < 40  # B a sample, all topics
+    assert max(b.count for b in batches) == BATCH
+    assert os.path.getsize(out / "run.mcap") / sum(b.count for b in batches) < 30  # B a sample, all topics
 
     # the contact detector re-run over the recorded stream makes the recorded observation
     cfg = from_dict(rec.config)

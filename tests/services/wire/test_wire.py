@@ -87,7 +87,7 @@ def test_decoding_refuses_bad_messages_with_the_field_named():
         codec.decode_states(pb.RobotStateBatch(), 7)
 
 
-def test_robot_state_batches_carry_the_quantized_samples_bit_for_bit_in_about_30_bytes():
+def test_robot_state_batches_carry_the_quantized_samples_bit_for_bit_in_about_20_bytes():
     """A 1 kHz stream of a moving, noisy arm (the MuJoCo driver's noise levels): decoded, each
     sample is exactly quantize_state's; the batches compress to a fraction of the float64 form."""
     import zstandard
@@ -112,7 +112,7 @@ def test_robot_state_batches_carry_the_quantized_samples_bit_for_bit_in_about_30
     # the quantization is far below the noise: at most half a quantum off the float64 sample
     assert np.abs(np.array([s.q for s in samples]) - q).max() <= 0.5e-6 + 1e-12
     per_sample = len(zstandard.ZstdCompressor().compress(b"".join(wire))) / 2000
-    assert per_sample < 40, per_sample  # float64 protobuf samples: ~250 B, ~215 B after zstd
+    assert per_sample < 28, per_sample  # float64 protobuf samples: ~250 B, ~215 B after zstd
 
 
 def test_topic_keys_carry_the_run_id():
