@@ -1,7 +1,7 @@
 """What a 3D panel draws, in Foxglove's well-known schemas (foxglove_schemas_protobuf): the cell's
 environment and the arm's links as meshes (SceneUpdate), the links' poses (FrameTransforms), the
 simulated truth's frame, the contact events at the estimate coloured by residual (PointCloud) and
-the planned touch (SceneUpdate). Rerun imports the same messages from a recording.
+the planned touch (SceneUpdate). `selfcal view` draws the same run in Rerun (replay/view.py).
 
 Frames: `world` (the object's mesh frame) -> `base_estimate` (estimator/tf) -> each link (robot/links,
 named as in the URDF); `world` -> `base_truth` (run/truth, in simulation). The arm is drawn where
@@ -19,7 +19,6 @@ from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
 from foxglove_schemas_protobuf.ModelPrimitive_pb2 import ModelPrimitive
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
-from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
 from selfcal_core import se3
@@ -29,7 +28,7 @@ from . import codec
 __all__ = ["BASE_FRAME", "LINKS_PERIOD", "ContactHistory", "link_transforms", "plan_scene", "run_scene",
            "truth_transform"]
 
-BASE_FRAME = "base_estimate"
+BASE_FRAME = "base_estimate"  # estimator/tf's child frame (codec.frame_transform)
 LINKS_PERIOD = 0.1  # s of robot time between two robot/links messages (10 Hz)
 # the links' poses are drawn at 2^-16 m and 2^-16 (15 um, 15 urad): binary fractions leave the
 # doubles' low bytes zero, and a recording keeps 10 Hz of links in ~80 kB a minute instead of 230
