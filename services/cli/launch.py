@@ -66,6 +66,9 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
     else:  # this launcher is the children's meeting point (--listen, or a free loopback port)
         args.listen = args.listen or [f"tcp/127.0.0.1:{free_port()}"]
         zargs = ["--connect", args.listen[0]]
+        # a router: it forwards between two of its peers that gossip has not linked yet (seen on a
+        # busy machine: a recorder that never heard the contact service, the estimator, the verifier)
+        args.mode = args.mode or "router"
     if args.zenoh_config:
         zargs += ["--zenoh-config", args.zenoh_config]
     if args.zenoh_credentials:
@@ -243,7 +246,7 @@ def run(args) -> int:
     if args.command == "demo":
         args.role, args.run_id, args.connect, args.listen, args.run_key = None, None, None, None, None
         args.zenoh_config = args.zenoh_credentials = None
-        args.mode, args.multicast_scouting = "peer", False
+        args.mode, args.multicast_scouting = None, False
     roles = topics.SERVICES if not args.role else [r.strip() for r in args.role.split(",")]
     bad = [r for r in roles if r not in topics.SERVICES]
     if bad:

@@ -31,7 +31,8 @@ def test_no_robot_sample_is_lost_under_load_and_the_recording_holds_them_all(tmp
     try:
         p = subprocess.run([sys.executable, "-m", "services.cli", "launch", "--object", "table", "--seed", "1",
                             "--driver", "mujoco", "--particles", "1000", "--set", "sdf.resolution=0.004",
-                            "--max-actions", "1", "--out", str(out)], capture_output=True, text=True, timeout=900,
+                            "--max-actions", "1", "--initial-error", "0.01", "0.01",
+                            "--out", str(out)], capture_output=True, text=True, timeout=900,
                            env=os.environ | {"PYTHONPATH": os.getcwd()})
     finally:
         for h in hogs:
@@ -43,6 +44,8 @@ def test_no_robot_sample_is_lost_under_load_and_the_recording_holds_them_all(tmp
     assert "never reached" not in p.stdout
 
     rec = read_recording(str(out / "run.mcap"))
+    assert 1 in rec.commands and 1 in rec.events and 1 in rec.estimates, \
+        f"the recorder missed messages of action 1; it recorded {sorted({t for t, _, _ in rec.messages})}"
     batches = [pb.RobotStateBatch.FromString(d) for t, _, d in rec.messages if t == "robot/state"]
     done = [pb.ActionStatus.FromString(d) for t, _, d in rec.messages if t == "driver/status"]
     done = [m for m in done if m.state == pb.ActionStatus.DONE]
