@@ -41,11 +41,16 @@ def test_a_long_sdf_build_stops_on_sigint():
             "print('finished', flush=True)\n")
     p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     assert p.stdout.readline().strip() == "building"
-    line = p.stdout.readline()
-    while line and not re.fullmatch(r"\d+ 600\n", line):  # (warp's banner) until the node planes are under way
-        line = p.stdout.readline()
+    line, stamps = p.stdout.readline(), []
+    while line and len(stamps) < 3:  # (warp's banner) until three slabs of node planes are done
+        if re.fullmatch(r"\d+ 600\n", line):
+            stamps.append(time.monotonic())
+        line = p.stdout.readline() if len(stamps) < 3 else line
     assert 0 < int(line.split()[0]) < 600, line
+    interval = (stamps[-1] - stamps[0]) / 2  # s between two slabs' ends now; a slab takes ~threads x that
     t0 = time.monotonic()
     p.send_signal(signal.SIGINT)
-    out, err = p.communicate(timeout=60)
-    assert time.monotonic() - t0 < 5.0 and "KeyboardInterrupt" in err and "finished" not in out
+    out, err = p.communicate(timeout=120)
+    # within the slabs under way (one slab on each of two threads), not at the end of the build (~50
+    # slabs): a bound at this machine's pace, which a loaded CI machine slowed 5-fold once
+    assert time.monotonic() - t0 < max(5.0, 4 * interval) and "KeyboardInterrupt" in err and "finished" not in out
