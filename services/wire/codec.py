@@ -17,13 +17,14 @@ from selfcal_core.types import STATE_QUANTA, ContactEvents, Outcome, RobotState,
 from .proto import selfcal_v1_pb2 as pb
 
 __all__ = [
-    "CLOUD_POINTS", "checked_pose", "cloud_fields", "cloud_message", "decode_command", "decode_events", "decode_point_cloud", "decode_pose",
-    "decode_states", "decode_update", "decode_validation", "decode_verdict", "encode_check", "encode_command",
-    "encode_events", "encode_pose",
-    "encode_states", "encode_update", "encode_verdict", "frame_transform", "particle_cloud", "point_cloud", "stamp",
+    "BASE_FRAME", "CLOUD_POINTS", "checked_pose", "cloud_fields", "cloud_message", "decode_command",
+    "decode_events", "decode_point_cloud", "decode_pose", "decode_states", "decode_update", "decode_validation",
+    "decode_verdict", "encode_check", "encode_command", "encode_events", "encode_pose", "encode_states",
+    "encode_update", "encode_verdict", "frame_transform", "particle_cloud", "point_cloud", "stamp", "transform",
 ]
 
 CLOUD_POINTS = 2000  # particles sent to viewers per update
+BASE_FRAME = "base_estimate"  # the estimated base's frame (estimator/tf's child)
 MAX_BATCH = 10_000  # samples a RobotStateBatch may hold (10 s at 1 kHz): a larger count is a corrupt one
 _STATE_FIELDS = ("q", "dq", "tau", "wrench_ee")
 
@@ -179,14 +180,19 @@ def decode_verdict(m: pb.Verdict) -> Verdict:
                    _vec(m.std, 6, "Verdict.std"))
 
 
+def transform(parent: str, child: str, T: np.ndarray, t: float) -> FrameTransform:
+    """A pose T (7,) of `child` in `parent` as a Foxglove transform."""
+    T = np.asarray(T, dtype=np.float64)
+    m = FrameTransform(parent_frame_id=parent, child_frame_id=child)
+    stamp(m.timestamp, t)
+    m.translation.x, m.translation.y, m.translation.z = (float(v) for v in T[:3])
+    m.rotation.x, m.rotation.y, m.rotation.z, m.rotation.w = (float(v) for v in T[3:])
+    return m
+
+
 def frame_transform(T_world_base: np.ndarray, t: float) -> FrameTransform:
     """The estimate as a Foxglove transform world -> base."""
-    T = np.asarray(T_world_base, dtype=np.float64)
-    m = FrameTransform(parent_frame_id="world", child_frame_id="base_estimate")
-    stamp(m.timestamp, t)
-    m.translation.x, m.translation.y, m.translation.z = T[:3]
-    m.rotation.x, m.rotation.y, m.rotation.z, m.rotation.w = T[3:]
-    return m
+    return transform("world", BASE_FRAME, T_world_base, t)
 
 
 def point_cloud(positions_world: np.ndarray, fields: dict[str, np.ndarray], t: float) -> PointCloud:

@@ -28,7 +28,7 @@ from . import codec
 __all__ = ["BASE_FRAME", "LINKS_PERIOD", "ContactHistory", "link_transforms", "plan_scene", "run_scene",
            "truth_transform"]
 
-BASE_FRAME = "base_estimate"  # estimator/tf's child frame (codec.frame_transform)
+BASE_FRAME = codec.BASE_FRAME
 LINKS_PERIOD = 0.1  # s of robot time between two robot/links messages (10 Hz)
 # the links' poses are drawn at 2^-16 m and 2^-16 (15 um, 15 urad): binary fractions leave the
 # doubles' low bytes zero, and a recording keeps 10 Hz of links in ~80 kB a minute instead of 230
@@ -46,14 +46,6 @@ def _color(rgba) -> Color:
 def _set_pose(pose, T: np.ndarray) -> None:
     pose.position.x, pose.position.y, pose.position.z = (float(v) for v in T[:3])
     pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = (float(v) for v in T[3:])
-
-
-def _transform(parent: str, child: str, T: np.ndarray, t: float) -> FrameTransform:
-    m = FrameTransform(parent_frame_id=parent, child_frame_id=child)
-    codec.stamp(m.timestamp, t)
-    m.translation.x, m.translation.y, m.translation.z = (float(v) for v in T[:3])
-    m.rotation.x, m.rotation.y, m.rotation.z, m.rotation.w = (float(v) for v in T[3:])
-    return m
 
 
 def _model(mesh, rgba) -> ModelPrimitive:
@@ -93,11 +85,11 @@ def run_scene(env, robot, t: float) -> SceneUpdate:
 def link_transforms(robot, q: np.ndarray, t: float) -> FrameTransforms:
     """base_estimate -> each link at joint angles q (nq,), rad."""
     poses = np.round(robot.link_poses(q) * _LINK_GRID) / _LINK_GRID
-    return FrameTransforms(transforms=[_transform(BASE_FRAME, name, T, t) for (_, name, _), T in zip(robot.link_meshes, poses)])
+    return FrameTransforms(transforms=[codec.transform(BASE_FRAME, name, T, t) for (_, name, _), T in zip(robot.link_meshes, poses)])
 
 
 def truth_transform(T_world_base_true: np.ndarray, t: float) -> FrameTransform:
-    return _transform("world", "base_truth", np.asarray(T_world_base_true, dtype=np.float64), t)
+    return codec.transform("world", "base_truth", T_world_base_true, t)
 
 
 class ContactHistory:
