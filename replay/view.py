@@ -1,6 +1,6 @@
 """Runs in Rerun: `RunView` logs one run -- the environment, the arm's meshes at the measured joint
-angles at the estimated (blue) and the true (grey) base pose, the particle cloud, the reference
-contact and slide of each action, the contact events (contacts coloured by their residual on the
+angles at the estimated (blue) and the true (grey) base pose, the particle cloud, the candidate
+touches weighed for each action and the reference contact and slide chosen, the contact events (contacts coloured by their residual on the
 object, blue 0 to red 4 mm and over; green: no contact, as in Fig. 2a of the paper), and plots
 of the errors, sigma_t, the criteria and the contacts -- on an `action` and a `time` timeline,
 laid out by a blueprint (the 3D view large, the plots beside it). `view_recording` feeds it a
@@ -15,6 +15,9 @@ Entities (world frame = the object's mesh frame):
   world/truth, world/truth/robot/... the same at the simulated truth (when the run knows it)
   world/plan                         Transform3D, the estimate the action was planned from
   world/plan/reference               Arrows3D, r and n of the command; world/plan/slide the slide
+  world/candidates                   Points3D, the candidate touches weighed for the action: by
+                                     expected variance reduction (dark: least, yellow: most),
+                                     grey those planned and infeasible, white the chosen one
   world/particles                    Points3D, the decimated particle cloud (base positions)
   plots/error/translation_cm, plots/error/rotation_rad, plots/sigma_scale,
   plots/criteria/{confident,stable,consistent}, plots/contacts   Scalars
@@ -32,14 +35,23 @@ from selfcal_core import se3
 from services.wire import codec
 from services.wire.proto import selfcal_v1_pb2 as pb
 
-__all__ = ["RunView", "no_display", "open_recording_stream", "residual_colors", "run_blueprint", "serve_web_viewer",
-           "view_recording"]
+__all__ = ["RunView", "no_display", "open_recording_stream", "residual_colors", "run_blueprint", "score_colors",
+           "serve_web_viewer", "view_recording"]
 
 log = logging.getLogger(__name__)
 
 RED, GREEN, BLUE = (230, 40, 40), (40, 200, 70), (40, 110, 255)
+LOW_SCORE, HIGH_SCORE, INFEASIBLE, CHOSEN = (60, 20, 110), (250, 220, 40), (110, 110, 110), (255, 255, 255)
 RESIDUAL_FULL_SCALE_M = 0.004  # a contact this far off the object is drawn red (quality.residual_rms_max's default)
 ARM_ALBEDO = {"world/estimate": [0.35, 0.6, 0.95], "world/truth": [0.62, 0.62, 0.65]}
+
+
+def score_colors(score: np.ndarray) -> np.ndarray:
+    """(D, 3) uint8: dark violet at the lowest score, yellow at the highest."""
+    score = np.asarray(score, dtype=np.float64)
+    span = np.ptp(score) if len(score) else 0.0
+    a = ((score - score.min()) / span if span > 0 else np.ones(len(score)))[:, None]
+    return np.round((1 - a) * np.array(LOW_SCORE) + a * np.array(HIGH_SCORE)).astype(np.uint8)
 
 
 def residual_colors(residual_m: np.ndarray) -> np.ndarray:
@@ -137,6 +149,15 @@ class RunView:
         rr = self.rr
         self.rec.log(path, rr.Transform3D(translation=T[:3], quaternion=rr.Quaternion(xyzw=T[3:])))
 
+    def candidates(self, fields: dict[str, np.ndarray]) -> None:
+        """world/candidates from planner/candidates' fields (scene.CANDIDATE_STATES)."""
+        weighed = fields["state"] >= 1
+        p = np.stack([fields[a][weighed] for a in "xyz"], axis=1)
+        state = fields["state"][weighed]
+        colors = score_colors(fields["score"][weighed])
+        colors[state == 2], colors[state == 3] = INFEASIBLE, CHOSEN
+        self.rec.log("world/candidates", self.rr.Points3D(p, colors=colors, radii=np.where(state == 3, 0.012, 0.005)))
+
     def prior(self, T_world_base: np.ndarray) -> None:
         """The initial guess, at action 0."""
         self.rec.set_time("action", sequence=0)
@@ -145,9 +166,10 @@ class RunView:
 
     def action(self, k: int, t_ns: int | None, command: pb.SlideCommand | None, events: pb.ContactEvents | None,
                estimate: pb.Estimate, verdict: pb.Verdict | None, particles=None,
-               T_plan: np.ndarray | None = None, contacts=None) -> None:
+               T_plan: np.ndarray | None = None, contacts=None, candidates=None) -> None:
         """Everything of action k (messages as on the wire; particles: (K, 3) world positions;
-        contacts: the estimator's PointCloud of every event so far, for the residuals)."""
+        contacts: the estimator's PointCloud of every event so far, for the residuals;
+        candidates: the planner's PointCloud of the touches it weighed)."""
         rr, rec, robot = self.rr, self.rec, self.robot
         rec.set_time("action", sequence=k)
         if t_ns is not None:
@@ -162,6 +184,8 @@ class RunView:
                 labels=[f"action {k}"]))
             rec.log("world/plan/slide", rr.Arrows3D(origins=[r], vectors=[command.max_slide * d],
                                                     colors=[(0, 160, 255)]))
+        if candidates is not None:
+            self.candidates(codec.cloud_fields(candidates))
         if events is not None and len(events.events):
             q = np.stack([np.asarray(e.q, dtype=np.float64) for e in events.events])
             c = np.array([e.contact for e in events.events], dtype=bool)
@@ -202,7 +226,7 @@ def view_recording(recording, rec, robot=None) -> int:
     view = RunView(rec, robot, env, recording.T_world_base_true)
     T_prev = codec.decode_pose(recording.info.T_world_base_guess)
     view.prior(T_prev)
-    clouds, contacts, times, order = {}, {}, {}, {}
+    clouds, contacts, candidates, times, order = {}, {}, {}, {}, {}
     from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
     from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 
@@ -216,6 +240,10 @@ def view_recording(recording, rec, robot=None) -> int:
             last = max((t for t in order if t <= t_ns), default=None)
             if last is not None:
                 (clouds if name == "estimator/particles" else contacts).setdefault(order[last], payload)
+        elif name == "planner/candidates":
+            fields = codec.cloud_fields(PointCloud.FromString(payload))
+            if len(fields["action"]):
+                candidates[int(fields["action"][0])] = payload
         elif name == "robot/links":  # the arm as it moved, on the time timeline alone
             rec.reset_time()
             rec.set_time("time", timestamp=np.datetime64(int(t_ns), "ns"))
@@ -228,7 +256,8 @@ def view_recording(recording, rec, robot=None) -> int:
         cloud = codec.decode_point_cloud(PointCloud.FromString(clouds[k])) if k in clouds else None
         view.action(k, times.get(k), recording.commands.get(k), recording.events.get(k), recording.estimates[k],
                     recording.verdicts.get(k), cloud, T_prev,
-                    PointCloud.FromString(contacts[k]) if k in contacts else None)
+                    PointCloud.FromString(contacts[k]) if k in contacts else None,
+                    PointCloud.FromString(candidates[k]) if k in candidates else None)
         T_prev = codec.decode_pose(recording.estimates[k].T_world_base)
         shown += 1
     return shown

@@ -19,6 +19,7 @@ _EXPORTS = {
     "BuiltinObject": "objects",
     "CalibrationConfig": "config",
     "Candidates": "actions",
+    "Choice": "calibrate",
     "ConfigError": "config",
     "ContactEvents": "types",
     "ConvergenceConfig": "config",

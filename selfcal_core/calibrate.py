@@ -32,6 +32,7 @@ from .validate import Check, Validation, check_error
 __all__ = [
     "STOP_CONVERGED",
     "STOP_MAX_ACTIONS",
+    "Choice",
     "EstimationLoop",
     "Estimator",
     "Planner",
@@ -192,8 +193,22 @@ class Verifier:
                                    update.consistency_contact)
 
 
+@dataclass
+class Choice:
+    """How one action's touch was chosen, for viewers: `allowed` (D,) bool, the candidates
+    within reach under the estimate it was planned from; `score` (D,) their expected variance
+    reduction (ActionSelector.variance_reduction; None with the "sparsity" strategy); `planned`
+    the candidates whose slide was planned, in order: each infeasible but the last, the chosen."""
+
+    action: int
+    allowed: np.ndarray
+    score: np.ndarray | None
+    planned: list[int]
+
+
 class Planner:
-    """Chooses the next reference contact (Sec. V-B) and plans its slide under the estimate."""
+    """Chooses the next reference contact (Sec. V-B) and plans its slide under the estimate;
+    `choice` says how it chose the last one."""
 
     def __init__(self, setup: Setup, seed: int):
         self.setup = setup
@@ -202,6 +217,7 @@ class Planner:
         self.action = 0
         self.hand_points = setup.robot.cloud.points.astype(np.float64)  # where a tilted hand leads
         self.reach_centre, self.reach_about_centre = reach_sphere(setup.robot)
+        self.choice: Choice | None = None
 
     def _ik(self, T_base_ee, q_seed):
         # fewer restarts than the driver: a candidate that needs many is not worth planning
@@ -217,6 +233,7 @@ class Planner:
         only (D,) bool, only at those candidates. At most `tries` candidates are planned; with
         fallback, then under poses drawn from the covariance (plan_with_fallback)."""
         self.action += 1
+        self.choice = Choice(self.action, np.zeros(len(self.setup.candidates.r), dtype=bool), None, [])
 
         def plan_under(T, n):
             return self._plan(T, covariance, n, away_from, min_distance, across, only)
@@ -254,6 +271,7 @@ class Planner:
             return None if qs is None else (qs, s.robot.fk(qs))
 
         def feasible(i, slide_world):
+            self.choice.planned.append(i)
             plan, _ = plan_slide(self.action, c.r[i], c.n[i], slide_world, est, self._ik, clearance, s.robot.tip_ee,
                                  s.robot.config.approach_axis_ee, s.config.actions, s.robot.T_base_home, margin,
                                  arm_clearance, slow_clearance, transit_path, self.hand_points)
@@ -278,6 +296,7 @@ class Planner:
             # the way under a surface passes close beneath it: while its place is that uncertain,
             # the hand hits it on the way (benchmarks/DECISIONS.md)
             allowed &= c.n[:, 2] > -0.5
+        self.choice.allowed, self.choice.score = allowed, score  # under the last pose planned from
         return self.selector.select(feasible, allowed=allowed, score=score, max_tries=max_tries)
 
 
@@ -498,12 +517,12 @@ def run_calibration(
     seed: int,
     T_world_base_true: np.ndarray | None = None,
     progress: Callable[[ActionRecord], None] | None = None,
-    observer: Callable[[ActionRecord, SlideCommand, ContactEvents, Estimator, Update], None] | None = None,
+    observer: Callable[[ActionRecord, SlideCommand, ContactEvents, Estimator, Update, Choice], None] | None = None,
 ) -> dict:
     """The loop of Alg. 1 until the verifier terminates or max_actions. `driver` is a
     drivers.TouchDriver; its `stats()` are added to the result. The truth, when given, is only
-    used for reporting errors. observer(record, command, events, estimator, update), when given,
-    sees each action whole (a viewer, a recorder)."""
+    used for reporting errors. observer(record, command, events, estimator, update, choice), when
+    given, sees each action whole (a viewer, a recorder)."""
     cfg = setup.config
     t0 = time.perf_counter()
     loop = EstimationLoop(setup, T_world_base_guess, seed, T_world_base_true)
@@ -527,7 +546,7 @@ def run_calibration(
         if progress:
             progress(loop.records[-1])
         if observer:
-            observer(loop.records[-1], cmd, events, estimator, update)
+            observer(loop.records[-1], cmd, events, estimator, update, control.planner.choice)
     result = make_result(cfg, loop.records, T_world_base_guess, T_world_base_true, control.converged,
                          control.stop_reason, time.perf_counter() - t0, setup.device, seed,
                          assess_run(cfg, setup.env, setup.model.cloud, loop.records, T_world_base_true),

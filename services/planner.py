@@ -3,8 +3,9 @@ action: picks the next reference contact from the latest Estimate (Sec. V-B), se
 SlideCommand, and waits for the driver's outcome, the Estimate and the Verdict; stops when the
 verifier says so, the planner finds nothing feasible, max_actions is reached or a service
 dies. After convergence come the validation touches: each waits for its outcome and its events
-on contact/checks, which the filter never sees. Publishes RunInfo (and for viewers the scene, the truth in simulation) at the start, each
-command drawn in the world, and RunResult at the end."""
+on contact/checks, which the filter never sees. Publishes RunInfo (and for viewers the scene, the
+truth in simulation) at the start, each command drawn in the world with the candidates it was
+chosen from, and RunResult at the end."""
 
 from __future__ import annotations
 
@@ -66,6 +67,11 @@ class PlannerHandler:
             return None
         self._candidate, cmd = planned
         return codec.encode_command(cmd, self._candidate)
+
+    def candidates(self, t: float):
+        """planner/candidates of the command last returned."""
+        p = self.control.planner
+        return scene.candidate_cloud(p.setup.candidates.r, p.choice, t)
 
     def stop(self, reason: str) -> None:
         self.control.stop(reason)
@@ -148,6 +154,7 @@ def run(node, spec) -> int:
             handler.stop("stopped")
             break
         k, t_end = cmd.action, time.monotonic() + ACTION_TIMEOUT
+        node.publish("planner/candidates", handler.candidates(time.time()))
         node.publish("planner/plan", scene.plan_scene(cmd, handler.T, time.time()))
         for _ in range(ACK_TRIES):  # a command sent before the driver's subscription reached us is lost
             node.publish("driver/command", cmd)

@@ -42,7 +42,7 @@ def _rerun_view(stream, robot, env, T_true, T_guess):
         est = msgs["estimator/estimate"]
         view.action(est.action, time.time_ns(), msgs["driver/command"], msgs["contact/events"], est,
                     msgs["verifier/verdict"], codec.decode_point_cloud(msgs["estimator/particles"]), prev[0],
-                    msgs["estimator/contacts"])
+                    msgs["estimator/contacts"], msgs["planner/candidates"])
         prev[0] = codec.decode_pose(est.T_world_base)
 
     return show

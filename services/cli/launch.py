@@ -87,7 +87,7 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
     robot = RobotModel.load(cfg.robot) if "planner" in roles else None
     follower = RunFollower(T_true, robot)
     state = {"result": None, "status": {}, "cloud": None, "plan_from": T_guess, "commanded": 0, "lost": {},
-             "contacts": None}
+             "contacts": None, "candidates": {}}
     view = _rerun_view(args, spec, T_true, T_guess)
 
     def follow(topic):
@@ -101,7 +101,8 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
                 return
             if view is not None:
                 view.action(done.record.action, time.time_ns(), done.command, done.events, done.estimate,
-                            done.verdict, state["cloud"], state["plan_from"], state["contacts"])
+                            done.verdict, state["cloud"], state["plan_from"], state["contacts"],
+                            state["candidates"].pop(done.record.action, None))
                 state["plan_from"] = done.record.estimate
             say(progress_line(done.record, cfg.convergence.consecutive))
         return fn
@@ -118,6 +119,8 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
     if view is not None:
         node.subscribe("estimator/particles", lambda msg: state.__setitem__("cloud", codec.decode_point_cloud(msg)))
         node.subscribe("estimator/contacts", lambda msg: state.__setitem__("contacts", msg))
+        node.subscribe("planner/candidates", lambda msg: state["candidates"].__setitem__(
+            int(codec.cloud_fields(msg)["action"][0]), msg))
     node.ready()
 
     procs: dict[str, subprocess.Popen] = {}

@@ -109,12 +109,13 @@ class RunRecorder:
         for name, msg in msgs.items():
             self.log.write(topics.TOPICS[name], msg.SerializeToString(), time.time_ns())
 
-    def __call__(self, rec, cmd, events, estimator, update) -> dict:
+    def __call__(self, rec, cmd, events, estimator, update, choice) -> dict:
         """Writes the action's messages; returns them by topic name."""
         now = time.time()
         G = event_poses(self.setup.robot, events)
         self.contacts.add(rec.action, G, events.contact)
         msgs = {
+            "planner/candidates": scene.candidate_cloud(self.setup.candidates.r, choice, now),
             "planner/plan": scene.plan_scene(cmd, self.T_plan, now),
             "driver/command": codec.encode_command(cmd, rec.candidate),
             "contact/events": codec.encode_events(events),

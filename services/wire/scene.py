@@ -1,7 +1,7 @@
 """What a 3D panel draws, in Foxglove's well-known schemas (foxglove_schemas_protobuf): the cell's
 environment and the arm's links as meshes (SceneUpdate), the links' poses (FrameTransforms), the
-simulated truth's frame, the contact events at the estimate coloured by residual (PointCloud) and
-the planned touch (SceneUpdate). `selfcal view` draws the same run in Rerun (replay/view.py).
+simulated truth's frame, the contact events at the estimate coloured by residual (PointCloud),
+the candidate touches the planner weighed (PointCloud) and the planned touch (SceneUpdate). `selfcal view` draws the same run in Rerun (replay/view.py).
 
 Frames: `world` (the object's mesh frame) -> `base_estimate` (estimator/tf) -> each link (robot/links,
 named as in the URDF); `world` -> `base_truth` (run/truth, in simulation). The arm is drawn where
@@ -25,8 +25,8 @@ from selfcal_core import se3
 
 from . import codec
 
-__all__ = ["BASE_FRAME", "LINKS_PERIOD", "ContactHistory", "link_transforms", "plan_scene", "run_scene",
-           "truth_transform"]
+__all__ = ["BASE_FRAME", "CANDIDATE_STATES", "LINKS_PERIOD", "ContactHistory", "candidate_cloud", "link_transforms",
+           "plan_scene", "run_scene", "truth_transform"]
 
 BASE_FRAME = codec.BASE_FRAME
 LINKS_PERIOD = 0.1  # s of robot time between two robot/links messages (10 Hz)
@@ -117,6 +117,23 @@ class ContactHistory:
             residual[touching] = distance_model.distances(T, self.T_base_ee[touching])[0]
         return codec.point_cloud(tips, {"residual_mm": 1e3 * residual, "contact": self.contact,
                                         "action": self.action}, t)
+
+
+# planner/candidates' `state` field: not weighed (out of reach, or excluded under this estimate),
+# weighed, planned but infeasible, chosen
+CANDIDATE_STATES = ("excluded", "weighed", "infeasible", "chosen")
+
+
+def candidate_cloud(r_world: np.ndarray, choice, t: float) -> PointCloud:
+    """Every candidate touch (r_world (D, 3) m, the object's fixed candidates) as the planner saw
+    it for one action (calibrate.Choice): `score` its expected variance reduction (0 without
+    one), `state` an index into CANDIDATE_STATES, and the `action`."""
+    state = choice.allowed.astype(np.int32)
+    if choice.planned:
+        state[choice.planned] = 2
+        state[choice.planned[-1]] = 3
+    score = np.zeros(len(r_world)) if choice.score is None else choice.score
+    return codec.point_cloud(r_world, {"score": score, "state": state, "action": np.full(len(r_world), choice.action)}, t)
 
 
 def plan_scene(command, T_world_base_plan: np.ndarray, t: float) -> SceneUpdate:

@@ -48,6 +48,7 @@ TOPICS = {
         Topic("robot/links", FrameTransforms, False, "driver"),  # base_estimate -> each link, 10 Hz
         Topic("driver/command", pb.SlideCommand, True, "planner"),
         Topic("planner/plan", SceneUpdate, False, "planner"),  # the command drawn in the world
+        Topic("planner/candidates", PointCloud, False, "planner"),  # the touches weighed for it
         Topic("driver/status", pb.ActionStatus, True, "driver"),
         Topic("driver/events", pb.ContactEvents, True, "driver"),  # drivers that detect contact themselves
         Topic("contact/events", pb.ContactEvents, True, "contact"),

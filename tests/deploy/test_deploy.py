@@ -145,7 +145,8 @@ def test_the_routers_access_list_is_the_topic_tables():
     rules = {r["id"]: r for r in acl.access_control()["rules"]}
     assert rules["planner publishes"]["key_exprs"] == ["selfcal/*/run/info", "selfcal/*/run/result",
                                                        "selfcal/*/run/scene", "selfcal/*/run/truth",
-                                                       "selfcal/*/driver/command", "selfcal/*/planner/plan"]
+                                                       "selfcal/*/driver/command", "selfcal/*/planner/plan",
+                                                       "selfcal/*/planner/candidates"]
     assert not [r for r in rules.values() if "put" in r["messages"] and "ingress" in r["flows"]
                 and any("**" in k for k in r["key_exprs"])]
 

@@ -78,6 +78,21 @@ def test_view_writes_a_verified_rrd_with_the_run_in_it(launched_run, tmp_path):
     expected = [int.from_bytes(bytes([*rgb, 255]), "big") for rgb in residual_colors(1e-3 * last["residual_mm"][mine])]
     assert [col for col in contacts["Points3D:colors"][-1] if col != 0x28C846FF] == expected
     assert len(c["/world/plan/reference"]["Arrows3D:vectors"]) == 4
+    # the candidates weighed for each action, the chosen one white: the command's candidate
+    recorded = {}
+    for t, _, d in rec.messages:
+        if t == "planner/candidates":
+            f = codec.cloud_fields(PointCloud.FromString(d))
+            recorded[int(f["action"][0])] = f
+    cands = c["/world/candidates"]
+    assert sorted(recorded) == [1, 2, 3, 4] and len(cands["Points3D:positions"]) == 4
+    for k, pos, col in zip(sorted(recorded), cands["Points3D:positions"], cands["Points3D:colors"]):
+        f = recorded[k]
+        assert len(pos) == np.sum(f["state"] >= 1) > 10
+        white = [i for i, x in enumerate(col) if x == 0xFFFFFFFF]
+        chosen = int(np.flatnonzero(f["state"] == 3)[0])
+        assert len(white) == 1 and chosen == rec.commands[k].candidate
+        np.testing.assert_allclose(pos[white[0]], [f[a][chosen] for a in "xyz"], atol=1e-6)
     # the arm: each link's mesh, at the last event of every action, at the estimate and the truth
     robot = RobotModel.load(CalibrationConfig().robot)
     for _, name, mesh in robot.link_meshes:

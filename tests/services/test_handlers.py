@@ -59,9 +59,10 @@ def run():
     T_guess = se3.compose(T_true, se3.pose_from_xyz_rpy(rng.uniform(-1, 1, 6) * np.array([0.15] * 3 + [0.15] * 3)))
     setup = prepare(cfg, env, robot, T_guess)
     driver = Recorded(make_driver("kinematic", DriverContext(robot, env, cfg, SEED, T_true)))
-    records = []
-    result = run_calibration(setup, driver, T_guess, SEED, T_true, progress=records.append)
-    return setup, T_guess, T_true, driver, records, result
+    records, choices = [], []
+    result = run_calibration(setup, driver, T_guess, SEED, T_true, progress=records.append,
+                             observer=lambda *action: choices.append(action[-1]))
+    return setup, T_guess, T_true, driver, records, result, choices
 
 
 def through_the_services(setup, T_guess, T_true, recorded):
@@ -72,9 +73,11 @@ def through_the_services(setup, T_guess, T_true, recorded):
     planner = PlannerHandler(setup, "test", SEED)
     follower = RunFollower(T_true)
     commands = []
+    through_the_services.candidates = {}
     cmd = planner.start(estimator.latest)
     while cmd is not None:
         commands.append(codec.decode_command(cmd))
+        through_the_services.candidates[cmd.action] = codec.cloud_fields(planner.candidates(0.0))
         follower.on("driver/command", cmd, 0.0)
         ev = recorded[cmd.action]
         events = codec.encode_events(ev, cmd.validation)  # what the driver (kinematic), then the contact service send
@@ -105,7 +108,7 @@ def comparable(r):
 
 
 def test_the_services_handlers_run_the_loop_as_calibrate_does(run):
-    setup, T_guess, T_true, driver, records_a, result = run
+    setup, T_guess, T_true, driver, records_a, result, _ = run
     assert len(records_a) == result["actions"] >= 5 and sum(r.contacts for r in records_a) > 10
     assert len({r.sigma_scale for r in records_a}) > 1  # sigma_t was adapted along the run
     cmds_b, records_b, stop_b = through_the_services(setup, T_guess, T_true, driver.events)
@@ -116,6 +119,27 @@ def test_the_services_handlers_run_the_loop_as_calibrate_does(run):
     for a, b in zip(records_a, records_b):
         assert comparable(a) == comparable(b), a.action
     assert records_b[-1].translation_error_m < records_b[0].translation_error_m  # it did calibrate
+
+
+def test_the_candidates_shown_are_those_the_planner_weighed_in_process_and_as_a_service(run):
+    """planner/candidates (the service) and the in-process observer's Choice agree, action by
+    action: the chosen touch is the action's candidate, the infeasible ones came before it, every
+    one planned was weighed, and the first planned was near the top of the expected gain."""
+    setup, T_guess, T_true, driver, records, _, choices = run
+    through_the_services(setup, T_guess, T_true, driver.events)
+    clouds = through_the_services.candidates
+    assert [c.action for c in choices] == [r.action for r in records]
+    for choice, rec in zip(choices, records):
+        f = clouds[rec.action]
+        np.testing.assert_allclose(np.stack([f[a] for a in "xyz"], axis=1), setup.candidates.r, atol=1e-6)
+        assert choice.planned[-1] == rec.candidate and np.flatnonzero(f["state"] == 3).tolist() == [rec.candidate]
+        assert sorted(np.flatnonzero(f["state"] == 2)) == sorted(set(choice.planned[:-1]))
+        assert np.all(f["action"] == rec.action) and np.all(choice.allowed[choice.planned])
+        assert np.array_equal(f["state"] >= 1, choice.allowed)
+        np.testing.assert_allclose(f["score"], choice.score, rtol=1e-6, atol=1e-6 * choice.score.max())
+        # near-ties are broken by a factor in [0.8, 1]: none weighed scores over 1/0.8 of the first
+        assert choice.score[choice.planned[0]] >= 0.8 * choice.score[choice.allowed].max()
+    assert any(len(c.planned) > 1 for c in choices)  # some actions found infeasible candidates first
 
 
 def _loose_run(driver_around=Recorded):
@@ -199,7 +223,7 @@ def test_a_verdict_that_never_comes_is_waited_for_then_done_without(run):
     VERDICT_WAIT it updates with the sigma_t it has."""
     from services.estimator import VERDICT_WAIT
 
-    setup, T_guess, _, driver, _, _ = run
+    setup, T_guess, _, driver, _, _, _ = run
     estimator = EstimatorHandler(setup, T_guess, SEED)
     first, second = codec.encode_events(driver.events[1]), codec.encode_events(driver.events[2])
     estimator.on_events(first, now=0.0)
@@ -213,7 +237,7 @@ def test_a_verdict_that_never_comes_is_waited_for_then_done_without(run):
 def test_events_past_the_joint_limits_or_out_of_turn_are_dropped_and_change_nothing(run):
     """One forged event with q[0] = 3.5 rad (the Panda stops at 2.90) once collapsed the particles
     (ESS 1) and left the estimate 22 cm off for good."""
-    setup, T_guess, _, driver, _, _ = run
+    setup, T_guess, _, driver, _, _, _ = run
     estimator = EstimatorHandler(setup, T_guess, SEED)
     before = estimator.estimator.pf.particles_numpy().copy()
     forged = codec.encode_events(driver.events[1])

@@ -10,7 +10,7 @@ import pytest
 import trimesh
 
 from selfcal_core import se3
-from services.wire import scene, topics
+from services.wire import codec, scene, topics
 from services.wire.proto import selfcal_v1_pb2 as pb
 
 
@@ -80,6 +80,20 @@ def test_the_plan_is_an_arrow_onto_the_reference_contact_and_the_slide_from_it()
         assert np.allclose(se3.quat_rotate(scene._x_onto(v), np.array([1.0, 0, 0])), v)
 
 
+def test_the_candidates_carry_their_score_and_what_the_planner_made_of_them():
+    from selfcal_core.calibrate import Choice
+
+    r = np.arange(15, dtype=np.float64).reshape(5, 3)
+    choice = Choice(7, np.array([True, True, False, True, True]), np.array([0.5, 2.0, 0.0, 1.0, 0.25]), [1, 3])
+    f = codec.cloud_fields(scene.candidate_cloud(r, choice, 0.0))
+    assert np.allclose(np.stack([f[a] for a in "xyz"], axis=1), r)
+    assert [scene.CANDIDATE_STATES[int(s)] for s in f["state"]] == ["weighed", "infeasible", "excluded", "chosen",
+                                                                    "weighed"]
+    assert f["score"].tolist() == [0.5, 2.0, 0.0, 1.0, 0.25] and f["action"].tolist() == [7] * 5
+    unscored = codec.cloud_fields(scene.candidate_cloud(r, Choice(1, np.ones(5, bool), None, [4]), 0.0))
+    assert unscored["score"].tolist() == [0.0] * 5 and unscored["state"].tolist() == [1, 1, 1, 1, 3]
+
+
 def test_contacts_carry_the_filters_distances_as_residuals(robot):
     class Distances:  # the FilterModel's distances, a known function here
         def distances(self, T_world_base, T_base_ee):
@@ -130,7 +144,7 @@ def test_the_recordings_foxglove_topics_decode_with_their_embedded_schemas_and_j
     assert seen == {"estimator/tf": "foxglove.FrameTransform", "estimator/particles": "foxglove.PointCloud",
                     "estimator/contacts": "foxglove.PointCloud", "run/scene": "foxglove.SceneUpdate",
                     "run/truth": "foxglove.FrameTransform", "robot/links": "foxglove.FrameTransforms",
-                    "planner/plan": "foxglove.SceneUpdate"}
+                    "planner/plan": "foxglove.SceneUpdate", "planner/candidates": "foxglove.PointCloud"}
 
     def root(frame):
         while frame in frames:

@@ -123,7 +123,8 @@ def test_topic_keys_carry_the_run_id():
         topics.key("a/b", "driver/command")
     # what an observation is made of is never dropped; only what viewers draw may be
     assert {n for n, t in topics.TOPICS.items() if not t.reliable} == {
-        "estimator/tf", "estimator/particles", "estimator/contacts", "robot/links", "planner/plan"}
+        "estimator/tf", "estimator/particles", "estimator/contacts", "robot/links", "planner/plan",
+        "planner/candidates"}
 
 
 def test_recorded_channels_are_the_same_in_every_run_and_old_names_still_read(tmp_path):
