@@ -61,7 +61,8 @@ def residual_colors(residual_m: np.ndarray) -> np.ndarray:
 
 
 def run_blueprint(truth: bool):
-    """The layout: the 3D view large, the plots in a column beside it (errors only with a truth)."""
+    """The layout: the 3D view large, the plots in a column beside it (errors only with a truth),
+    on the action timeline (the arm's motion is on `time`)."""
     import rerun.blueprint as rrb
 
     plots = [rrb.TimeSeriesView(origin="plots/sigma_scale", name="sigma_t / sigma_0"),
@@ -70,7 +71,8 @@ def run_blueprint(truth: bool):
     if truth:
         plots.insert(0, rrb.TimeSeriesView(origin="plots/error", name="error against the truth"))
     return rrb.Blueprint(rrb.Horizontal(rrb.Spatial3DView(origin="world", name="cell"), rrb.Vertical(*plots),
-                                        column_shares=[3, 1]), collapse_panels=True)
+                                        column_shares=[3, 1]),
+                         rrb.TimePanel(timeline="action", state="collapsed"), collapse_panels=True)
 
 
 def no_display() -> str | None:
@@ -85,8 +87,8 @@ def no_display() -> str | None:
 def open_recording_stream(name: str, save: str | None = None, spawn: bool = False, connect: str | None = None,
                           serve: bool = False):
     """A Rerun RecordingStream writing to an .rrd file, a spawned viewer (the callers check
-    no_display first), a viewer at `connect` (rerun+http://HOST:PORT/proxy), or served for a web
-    viewer (serve_web_viewer starts it)."""
+    no_display first), a viewer at `connect` (rerun+http://HOST:PORT/proxy), or, with `serve`,
+    kept in memory until serve_web_viewer gives it its server."""
     import rerun as rr
 
     rec = rr.RecordingStream("selfcal", recording_id=name)
@@ -96,19 +98,19 @@ def open_recording_stream(name: str, save: str | None = None, spawn: bool = Fals
         rec.spawn()
     elif connect:
         rec.connect_grpc(connect)
-    elif serve:
-        rec.serve_grpc()
-    else:
+    elif not serve:
         raise ValueError("rerun: give a file to save to, spawn, serve, or an address to connect to")
     return rec
 
 
 def serve_web_viewer(rec, web_port: int) -> str:
-    """Start the web viewer on `web_port`, showing what `rec` (opened with serve=True) serves;
-    the URL to open on this machine. Both servers live as long as this process."""
+    """Serve `rec` (opened with serve=True) and the web viewer on `web_port` that shows it; the
+    URL to open on this machine. Both servers live as long as this process; they listen on every
+    interface (Rerun's servers have no bind address)."""
     import rerun as rr
 
-    uri = rec.serve_grpc()  # the running server's address (serving again returns it)
+    # once: a second serve_grpc starts a second, empty server (rerun 0.46)
+    uri = rec.serve_grpc()
     rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=uri)
     return f"http://127.0.0.1:{web_port}/?url={uri}"
 

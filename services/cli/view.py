@@ -13,7 +13,8 @@ def add_parser(sub) -> None:
     g.add_argument("--spawn", action="store_true", help="open a Rerun viewer")
     g.add_argument("--connect", metavar="ADDR", help="stream to a viewer (rerun+http://HOST:9876/proxy)")
     g.add_argument("--serve", action="store_true",
-                   help="serve Rerun's web viewer (no display needed; open the printed URL); Ctrl-C ends it")
+                   help="serve Rerun's web viewer (no display needed; open the printed URL; it listens on every "
+                        "interface); Ctrl-C ends it")
     p.add_argument("--web-port", type=int, default=9090, help="the web viewer's port with --serve (default 9090)")
 
 
@@ -27,8 +28,12 @@ def run(args) -> int:
 
     why = no_display() if args.spawn else None
     if why:  # the spawned viewer would die and the stream time out in a traceback
-        print(f"selfcal view: --spawn: {why}; use --serve for the web viewer on this machine's 127.0.0.1, "
+        print(f"selfcal view: --spawn: {why}; use --serve for Rerun's web viewer (open its URL in a browser), "
               f"or --save RUN.rrd", file=sys.stderr, flush=True)
+        return 2
+    if args.serve and not _port_free(args.web_port):
+        print(f"selfcal view: --web-port {args.web_port}: the port is in use; give a free one", file=sys.stderr,
+              flush=True)
         return 2
     rec = read_recording(args.mcap)
     for note in rec.notes:
@@ -51,3 +56,15 @@ def run(args) -> int:
         except KeyboardInterrupt:
             print("selfcal view: stopped", flush=True)
     return 0
+
+
+def _port_free(port: int) -> bool:
+    """Whether the web viewer can listen on `port` (it binds every interface)."""
+    import socket
+
+    with socket.socket() as s:
+        try:
+            s.bind(("0.0.0.0", port))
+        except OSError:
+            return False
+    return True

@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import numpy as np
+import psutil
 import pytest
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 
@@ -120,6 +121,10 @@ def test_view_writes_a_verified_rrd_with_the_run_in_it(launched_run, tmp_path):
     assert views == {"world": "3D", "plots/error": "TimeSeries", "plots/sigma_scale": "TimeSeries",
                      "plots/criteria": "TimeSeries", "plots/contacts": "TimeSeries"}
     assert [3.0, 1.0] in shares
+    timelines = [chunk.to_record_batch().column("TimePanelBlueprint:timeline").to_pylist()
+                 for chunk in reader.stream(store=reader.blueprints()[0])
+                 if "TimePanelBlueprint:timeline" in chunk.to_record_batch().schema.names]
+    assert timelines == [[["action"]]]  # opens on the action timeline
     errors = c["/plots/error/translation_cm"]["Scalars:scalars"]
     np.testing.assert_allclose(np.ravel(errors)[-1], 100 * result["translation_error_m"], rtol=1e-6)
     sigma = np.ravel(c["/plots/sigma_scale"]["Scalars:scalars"]).tolist()
@@ -216,6 +221,15 @@ def test_serve_gives_the_web_viewer_and_ends_on_ctrl_c(launched_run):
         assert f":{port}/" in url and "url=rerun+http://127.0.0.1:" in url
         with urllib.request.urlopen(url, timeout=30) as r:
             assert r.status == 200 and b"<html" in r.read(2000).lower()
+        # the URL names the one gRPC server the run was logged to: a second serve_grpc once
+        # started an empty server beside it, and the viewer showed a recording of 0 rows
+        grpc = int(re.search(r"url=rerun\+http://127\.0\.0\.1:(\d+)/proxy", url).group(1))
+        listening = {c.laddr.port for c in psutil.Process(p.pid).net_connections("tcp") if c.status == "LISTEN"}
+        assert listening == {port, grpc}, listening
+        busy = subprocess.run([sys.executable, "-m", "services.cli", "view", str(out / "run.mcap"), "--serve",
+                               "--web-port", str(port)], capture_output=True, text=True, timeout=120)
+        assert busy.returncode == 2 and busy.stderr.strip() == \
+            f"selfcal view: --web-port {port}: the port is in use; give a free one", busy.stderr
     finally:
         p.send_signal(signal.SIGINT)
         rc = p.wait(timeout=60)
