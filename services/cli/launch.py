@@ -25,7 +25,7 @@ from selfcal_core.drivers import driver_info
 from ..wire.runspec import RunSpec, UsageError
 from .common import (add_rerun_arg, add_run_args, confirm_motion, exit_code, make_spec, out_dir, overrides,
                      rerun_stream, rerun_target)
-from .progress import progress_line, sayer, summary_lines
+from .progress import StartupProgress, progress_line, sayer, summary_lines
 
 __all__ = ["add_parser", "free_port", "launch", "run"]
 
@@ -136,12 +136,17 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
                                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
         say(f"started {', '.join(f'{n} (pid {p.pid})' for n, p in procs.items())}; logs in {spec.out}/logs")
 
-        def child_died():
+        startup = StartupProgress(procs, os.path.join(spec.out, "logs"), say, t0)
+        up: set[str] = set()
+        node.watch_alive(lambda service, alive: (up.add if alive else up.discard)(service))
+
+        def idle():
             for name, p in procs.items():
                 if p.poll() is not None and "died" not in state:
                     state["died"] = (name, p.returncode, state["commanded"])
+            startup.poll(up, time.monotonic())
 
-        node.spin(until=lambda: state["result"] is not None or "died" in state, idle=child_died, idle_period=0.5)
+        node.spin(until=lambda: state["result"] is not None or "died" in state, idle=idle, idle_period=0.5)
         if state["result"] is None and "died" in state:  # its result may still be on the way
             node.spin(until=lambda: state["result"] is not None, timeout=2.0)
         res = state["result"]

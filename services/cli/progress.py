@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import math
+import os
 from typing import Callable
 
-__all__ = ["progress_line", "quality_lines", "sayer", "summary_lines"]
+__all__ = ["StartupProgress", "progress_line", "quality_lines", "sayer", "summary_lines"]
 
 
 def sayer(quiet: bool) -> Callable[..., None]:
@@ -80,3 +81,36 @@ def summary_lines(result: dict, force_limit: float) -> list[str]:
         lines.append(f"note: {result['false_contacts']} contact events off the object at the true pose (not touches of "
                      f"it), in action{'s' if len(actions) > 1 else ''} {', '.join(map(str, actions))}")
     return lines
+
+
+class StartupProgress:
+    """What the launcher says while its services start: the first time, the estimator and the
+    planner build the object's SDF for minutes. `poll(up, now)` says every `period` s which
+    services are not up yet, with the last line each logged (logs/<service>.log), and once that
+    all are up."""
+
+    def __init__(self, services, log_dir: str, say: Callable[..., None], t0: float, period: float = 15.0):
+        self.services, self.log_dir, self.say, self.t0, self.period = list(services), log_dir, say, t0, period
+        self._said = t0
+        self.done = False
+
+    def poll(self, up: set[str], now: float) -> None:
+        if self.done:
+            return
+        waiting = [s for s in self.services if s not in up]
+        if not waiting:
+            self.done = True
+            self.say(f"all services up after {now - self.t0:.0f} s")
+        elif now - self._said >= self.period:
+            self._said = now
+            self.say(f"waiting for {', '.join(waiting)} ({now - self.t0:.0f} s): " + "; ".join(
+                f"{s}: {self._last_line(s)}" for s in waiting))
+
+    def _last_line(self, service: str) -> str:
+        try:
+            with open(os.path.join(self.log_dir, f"{service}.log"), "rb") as f:
+                f.seek(max(0, os.fstat(f.fileno()).st_size - 4096))
+                lines = [ln.strip() for ln in f.read().decode("utf-8", "replace").splitlines() if ln.strip()]
+        except OSError:
+            lines = []
+        return lines[-1][:160] if lines else "nothing logged yet"

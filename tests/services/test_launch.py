@@ -31,9 +31,15 @@ def read_mcap(path):
 
 
 def test_launch_runs_six_processes_records_everything_and_leaves_none(launched_run):
-    out, _, launcher = launched_run
+    out, log, launcher = launched_run
     result = json.loads((out / "result.json").read_text())
     pids = result["services"]
+    # said once, between the start and the first action
+    lines = log.splitlines()
+    up = [i for i, ln in enumerate(lines) if ln.startswith("all services up after ")]
+    first = next(i for i, ln in enumerate(lines) if ln.startswith("action "))
+    assert len(up) == 1 and up[0] < first, lines
+    assert lines[up[0] - 1].startswith(("started ", "waiting for ")), lines
     assert set(pids) == {"recorder", "driver", "contact", "estimator", "verifier", "planner"}
     assert len(set(pids.values())) == 6 and launcher not in pids.values()
     assert not [n for n, pid in pids.items() if alive(pid)]
@@ -41,7 +47,7 @@ def test_launch_runs_six_processes_records_everything_and_leaves_none(launched_r
     counts, n = read_mcap(out / "run.mcap")
     for topic, expected in [("driver/command", 4), ("contact/events", 4), ("estimator/estimate", 4),
                             ("verifier/verdict", 4), ("run/info", 1), ("run/result", 1), ("driver/events", 4),
-                            ("estimator/tf", 4), ("estimator/particles", 4)]:
+                            ("estimator/tf", 4), ("estimator/particles", 4), ("planner/candidates", 4)]:
         assert counts.get(topic) == expected, (topic, counts)
     assert counts["driver/status"] == 8  # accepted + done per action
     assert n == sum(counts.values())

@@ -1,8 +1,8 @@
-"""What the command line prints at the end of a run: the estimate, the forces, and the notes a
-person should not miss (a peak near the force limit, aborted or refused actions, false touches,
-lost robot samples)."""
+"""What the command line prints while the services start, and at the end of a run: the
+estimate, the forces, and the notes a person should not miss (a peak near the force limit,
+aborted or refused actions, false touches, lost robot samples)."""
 
-from services.cli.progress import summary_lines
+from services.cli.progress import StartupProgress, summary_lines
 
 
 def _result(**extra):
@@ -42,3 +42,20 @@ def test_lost_robot_samples_are_a_warning_and_none_lost_says_nothing():
         "WARNING: 1548 robot samples never reached the contact service; the events of their actions were made "
         "without them (see the contact service's log)"]
     assert not any("robot samples" in ln for ln in summary_lines(_result(lost_samples=0), 30.0))
+
+
+def test_the_start_up_names_who_is_still_starting_and_what_it_last_logged(tmp_path):
+    (tmp_path / "estimator.log").write_text("INFO selfcal: loading\nINFO selfcal_core.environment: building SDF of "
+                                            "table: 160x110x90 nodes at 2.0 mm\n\n")
+    said = []
+    p = StartupProgress(["driver", "estimator", "planner"], str(tmp_path), said.append, t0=100.0, period=15.0)
+    p.poll({"driver"}, 110.0)
+    assert said == []  # not yet a period
+    p.poll({"driver"}, 116.0)
+    assert said == ["waiting for estimator, planner (16 s): estimator: INFO selfcal_core.environment: building SDF "
+                    "of table: 160x110x90 nodes at 2.0 mm; planner: nothing logged yet"]
+    p.poll({"driver", "estimator"}, 125.0)
+    assert len(said) == 1  # the next line one period after the last
+    p.poll({"driver", "estimator", "planner", "launch"}, 128.0)
+    p.poll(set(), 200.0)  # a service that goes later is the run's business, not the start-up's
+    assert said[1:] == ["all services up after 28 s"]
