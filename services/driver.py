@@ -93,7 +93,8 @@ def run(node, spec) -> int:
         status(pb.ActionStatus(
             action=cmd.action, state=state, reason=str(events.outcome), samples=current["samples"],
             max_contact_force_n=stats.get("max_contact_force_n", 0.0),
-            max_true_contact_force_n=stats.get("max_true_contact_force_n", 0.0), sim_time_s=stats.get("sim_time_s", 0.0)))
+            max_true_contact_force_n=stats.get("max_true_contact_force_n", 0.0), sim_time_s=stats.get("sim_time_s", 0.0),
+            robot_time_by_phase_s=stats.get("robot_time_by_phase_s", {})))
         log.info("driver: action %d %s (%d samples, %d events)", cmd.action, events.outcome, current["samples"],
                  events.count)
 

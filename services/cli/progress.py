@@ -59,7 +59,7 @@ def summary_lines(result: dict, force_limit: float) -> list[str]:
     if measured is not None:
         robot_time = "" if not result.get("sim_time_s") else (
             f"robot time {result['sim_time_s']:.0f} s ({result['sim_time_s'] / max(1, result['actions']):.1f} s per "
-            f"action); ")
+            f"action{_phase_shares(result.get('robot_time_by_phase_s'), result['sim_time_s'])}); ")
         truth = "" if true is None else f", {true:.1f} N true (the simulator's)"
         lines.append(f"{robot_time}largest contact force {measured:.1f} N measured{truth} (limit {force_limit:g} N)")
     lines += quality_lines(result)
@@ -81,6 +81,14 @@ def summary_lines(result: dict, force_limit: float) -> list[str]:
         lines.append(f"note: {result['false_contacts']} contact events off the object at the true pose (not touches of "
                      f"it), in action{'s' if len(actions) > 1 else ''} {', '.join(map(str, actions))}")
     return lines
+
+
+def _phase_shares(by_phase: dict | None, total: float) -> str:
+    """", transit 40%, retract 23%, ...": where the robot time went, the largest share first."""
+    if not by_phase or total <= 0:
+        return ""
+    shares = sorted(((t / total, p) for p, t in by_phase.items() if t / total >= 0.01), reverse=True)
+    return "".join(f", {p} {100 * f:.0f}%" for f, p in shares)
 
 
 class StartupProgress:

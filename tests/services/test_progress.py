@@ -24,6 +24,10 @@ def test_a_peak_within_ten_percent_of_the_limit_is_a_safety_line():
     measured = summary_lines(_result(max_contact_force_n=28.0), 30.0)  # a real arm: no truth
     assert any(ln.startswith("SAFETY: the peak contact force 28.0 N") for ln in measured)
     assert "true" not in measured[1]
+    phases = {"transit": 48.0, "retract": 27.6, "slide": 22.0, "approach": 21.8, "tare": 0.6, "idle": 0.0}
+    split = summary_lines(_result(max_contact_force_n=5.0, sim_time_s=120.0, robot_time_by_phase_s=phases), 30.0)
+    assert split[1].startswith("robot time 120 s (30.0 s per action, transit 40%, retract 23%, slide 18%, "
+                               "approach 18%); ")  # a share under 1% (the tare's 0.5%) is left out
 
 
 def test_the_estimate_comes_first_and_aborted_refused_and_false_touches_are_named():

@@ -56,8 +56,20 @@ def test_no_robot_sample_is_lost_under_load_and_the_recording_holds_them_all(tmp
     assert max(b.count for b in batches) == BATCH
     assert os.path.getsize(out / "run.mcap") / sum(b.count for b in batches) < 30  # B a sample, all topics
 
-    # the contact detector re-run over the recorded stream makes the recorded observation
+    # the robot time by phase in result.json (from the driver's DONE) is the action's samples' by
+    # phase (the arm's settling when the driver starts is no action's)
     cfg = from_dict(rec.config)
+    phases = {}
+    for b in batches:
+        if b.action == 1:
+            phases[b.phase] = phases.get(b.phase, 0) + b.count
+    by_phase = result["robot_time_by_phase_s"]
+    assert {p for p, t in by_phase.items() if t > 0} == set(phases) >= {"transit", "approach", "retract"}, by_phase
+    for phase, n in phases.items():
+        assert abs(by_phase[phase] - n * cfg.mujoco.timestep) < 1e-6, (phase, by_phase, phases)
+    assert abs(sum(by_phase.values()) - result["sim_time_s"]) < 1e-6
+
+    # the contact detector re-run over the recorded stream makes the recorded observation
     robot = RobotModel.load(cfg.robot)
     stream, events = ContactStream(robot, cfg.contact), None
     for b in batches:

@@ -1,4 +1,4 @@
-"""Regenerate selfcal_v1_pb2.py from selfcal_v1.proto: `python -m services.proto.generate`
+"""Regenerate selfcal_v1_pb2.py from selfcal_v1.proto: `python -m services.wire.proto.generate`
 (needs grpcio-tools, a test dependency)."""
 
 from __future__ import annotations
