@@ -82,9 +82,10 @@ def test_calibrate_user_mesh_with_true_pose(tmp_path):
     desk = trimesh.boolean.union([top, side], engine="manifold")
     path = tmp_path / "desk.stl"
     desk.export(path)
-    # 20k particles: the suite's time
+    # 20k particles and a 4 mm SDF: the suite's time
     out = selfcal("calibrate", "--object", str(path), "--true-pose", "-0.65", "0.05", "0.75", "0", "0", "0.1",
-                  "--seed", "2", "--set", "filter.particles=20000", "--out", str(tmp_path / "run"))
+                  "--seed", "2", "--set", "filter.particles=20000", "--set", "sdf.resolution=0.004", "--out",
+                  str(tmp_path / "run"))
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     result = json.loads((tmp_path / "run" / "result.json").read_text())
     assert result["converged"] is True
