@@ -92,6 +92,7 @@ def open_recording_stream(name: str, save: str | None = None, spawn: bool = Fals
     import rerun as rr
 
     rec = rr.RecordingStream("selfcal", recording_id=name)
+    rec.send_recording_name(name)  # the viewer's source list shows it, not "<unknown>"
     if save:
         rec.save(save)
     elif spawn:

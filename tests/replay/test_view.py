@@ -54,6 +54,7 @@ def test_view_writes_a_verified_rrd_with_the_run_in_it(launched_run, tmp_path):
 
     result = json.loads((out / "result.json").read_text())
     c = columns(rrd)
+    assert c["/__properties"]["RecordingInfo:name"] == [["run"]]  # the run id, in the viewer's source list
     env = c["/world/environment"]
     assert len(env["Mesh3D:vertex_positions"][0]) > 8 and len(env["Mesh3D:triangle_indices"][0]) > 12
     # the estimate: the prior, then one pose per action, the last one result.json's
