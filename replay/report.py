@@ -3,7 +3,7 @@ rotation error against the number of actions (the initial guess's at action 0), 
 the verifier judged confident, stable and consistent marked -- a figure of how far the result can
 be trusted without a truth (the 1-sigma per axis over the actions against the convergence
 thresholds, the histogram of the contacts' residuals), and a markdown summary with the verdict on
-top, next to the run. Centimetres and degrees throughout."""
+top and the arm's time by action and phase, next to the run. Centimetres and degrees throughout."""
 
 from __future__ import annotations
 
@@ -12,11 +12,14 @@ import os
 import numpy as np
 
 from selfcal_core import se3
+from selfcal_core.contact import PHASES
+from selfcal_core.types import STATE_QUANTA
 from services.wire import codec
+from services.wire.proto import selfcal_v1_pb2 as pb
 
 from services.wire.mcap import Recording
 
-__all__ = ["assess_recording", "write_report"]
+__all__ = ["assess_recording", "robot_time", "write_report"]
 
 
 def _series(rec: Recording):
@@ -30,6 +33,41 @@ def _series(rec: Recording):
     e_r = np.array([se3.geodesic_angle(t[3:], T_true[3:]) for t in T]) if e_t is not None else None
     contacts = [sum(e.contact for e in rec.events[k].events) if k in rec.events else 0 for k in ks]
     return np.array([0, *ks]), e_t, e_r, contacts, [rec.verdicts.get(k) for k in ks]
+
+
+def robot_time(rec: Recording) -> dict[int, dict[str, float]]:
+    """Robot time (s) by action and phase from the recorded robot/state batches, each sample one
+    period of the stream's clock (its median step); {} where the driver streams no samples (the
+    kinematic simulator). The driver's settling before the first action (action 0) is left out."""
+    batches = [pb.RobotStateBatch.FromString(d) for name, _, d in rec.messages if name == "robot/state"]
+    steps = [np.median(b.stamp_ns[1:]) for b in batches if b.count > 1]  # stamps are delta-coded
+    if not steps:
+        return {}
+    period = float(np.median(steps)) * STATE_QUANTA["stamp"]
+    out: dict[int, dict[str, float]] = {}
+    for b in batches:
+        if b.action > 0:
+            phases = out.setdefault(b.action, {})
+            phases[b.phase] = phases.get(b.phase, 0.0) + b.count * period
+    return out
+
+
+def _robot_time_lines(rec: Recording) -> list[str]:
+    """The arm's time, in all and by phase, and a table of it by action."""
+    t = robot_time(rec)
+    if not t:
+        return []
+    phases = [p for p in PHASES if any(p in row for row in t.values())]
+    phases += sorted({p for row in t.values() for p in row} - set(phases))
+    total = {p: sum(row.get(p, 0.0) for row in t.values()) for p in phases}
+    whole = sum(total.values())
+    lines = ["", f"Robot time: {whole:.0f} s over {len(t)} commands, the validation touches among them ("
+             + ", ".join(f"{p} {total[p]:.0f} s, {100 * total[p] / whole:.0f}%" for p in phases) + ")", "",
+             "| action | " + " | ".join(phases) + " | total (s) |", "|--:|" + "--:|" * (len(phases) + 1)]
+    for k in sorted(t):
+        lines.append(f"| {k} | " + " | ".join(f"{t[k].get(p, 0.0):.1f}" for p in phases)
+                     + f" | {sum(t[k].values()):.1f} |")
+    return lines
 
 
 def assess_recording(rec: Recording):
@@ -166,6 +204,7 @@ def write_report(rec: Recording, out_dir: str) -> tuple[str, str]:
         lines += [f"- estimate T_world_base: xyz {np.round(est[:3], 4).tolist()} m, rpy "
                   f"{np.round(np.degrees(se3.rpy_from_quat(est[3:])), 2).tolist()} deg"
                   + (" (refined)" if quality.refinement is not None else "")]
+    lines += _robot_time_lines(rec)
     lines += ["", "![errors](errors.png)", "", "![quality](quality.png)", ""]
     with open(md, "w") as f:
         f.write("\n".join(lines))

@@ -138,13 +138,18 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
 
         startup = StartupProgress(procs, os.path.join(spec.out, "logs"), say, t0)
         up: set[str] = set()
-        node.watch_alive(lambda service, alive: (up.add if alive else up.discard)(service))
+
+        def on_alive(service, alive):
+            (up.add if alive else up.discard)(service)
+            startup.poll(up, time.monotonic())  # here: once the run is on, the inbox is seldom idle
+
+        node.watch_alive(on_alive)
 
         def idle():
             for name, p in procs.items():
                 if p.poll() is not None and "died" not in state:
                     state["died"] = (name, p.returncode, state["commanded"])
-            startup.poll(up, time.monotonic())
+            startup.poll(up, time.monotonic())  # the waiting lines, while nothing else arrives
 
         node.spin(until=lambda: state["result"] is not None or "died" in state, idle=idle, idle_period=0.5)
         if state["result"] is None and "died" in state:  # its result may still be on the way

@@ -35,3 +35,36 @@ def test_report_draws_the_errors_and_summarizes_the_run(launched_run, tmp_path):
     assert f"residuals of {q['residuals']['contacts']} contacts on the mesh: RMS {100 * q['residuals']['rms_m']:.2f} cm" in md
     with Image.open(tmp_path / "quality.png") as im:
         assert im.size[1] > 800 and len(im.convert("RGB").getcolors(1 << 20)) > 50  # drawn, not blank
+
+
+def test_the_robot_time_is_counted_by_action_and_phase_from_the_recorded_stream():
+    """Each recorded sample is one period of the stream's clock (here 1 ms): the settling before
+    the first action is no action's, and a stream that skips a sample does not stretch the time."""
+    from replay.report import _robot_time_lines, robot_time
+    from selfcal_core.types import RobotState
+    from services.wire import codec
+    from services.wire.mcap import Recording
+    from services.wire.proto import selfcal_v1_pb2 as pb
+
+    t = [0.0]
+
+    def batch(action, phase, n, step=1e-3):
+        samples = []
+        for _ in range(n):
+            t[0] += step
+            samples.append(RobotState(t[0], np.zeros(7), np.zeros(7), np.zeros(7), np.zeros(6)))
+        return ("robot/state", 0, codec.encode_states(samples, 0, action, phase).SerializeToString())
+
+    msgs = [batch(0, "tare", 300), batch(1, "transit", 2500), batch(1, "approach", 1200), batch(1, "transit", 500),
+            batch(2, "transit", 100, step=2e-3), batch(2, "slide", 800), ("estimator/estimate", 0, b"")]
+    rec = Recording("run.mcap", pb.RunInfo(), {}, {}, {}, {}, None, msgs)
+    got = robot_time(rec)
+    assert got.keys() == {1, 2}
+    assert abs(got[1]["transit"] - 3.0) < 1e-9 and abs(got[1]["approach"] - 1.2) < 1e-9
+    assert abs(got[2]["transit"] - 0.1) < 1e-9 and abs(got[2]["slide"] - 0.8) < 1e-9
+    lines = _robot_time_lines(rec)
+    assert lines[1] == ("Robot time: 5 s over 2 commands, the validation touches among them (transit 3 s, 61%, "
+                        "approach 1 s, 24%, slide 1 s, 16%)")
+    assert lines[3:] == ["| action | transit | approach | slide | total (s) |", "|--:|--:|--:|--:|--:|",
+                         "| 1 | 3.0 | 1.2 | 0.0 | 4.2 |", "| 2 | 0.1 | 0.0 | 0.8 | 0.9 |"]
+    assert _robot_time_lines(Recording("run.mcap", pb.RunInfo(), {}, {}, {}, {}, None, msgs[-1:])) == []

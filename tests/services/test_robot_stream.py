@@ -17,6 +17,7 @@ HOG = "import time\nt = time.monotonic() + 600\nwhile time.monotonic() < t: pass
 
 
 def test_no_robot_sample_is_lost_under_load_and_the_recording_holds_them_all(tmp_path):
+    from replay.report import robot_time
     from selfcal_core.config import from_dict
     from selfcal_core.contact import ContactStream
     from selfcal_core.robot import RobotModel
@@ -68,6 +69,9 @@ def test_no_robot_sample_is_lost_under_load_and_the_recording_holds_them_all(tmp
     for phase, n in phases.items():
         assert abs(by_phase[phase] - n * cfg.mujoco.timestep) < 1e-6, (phase, by_phase, phases)
     assert abs(sum(by_phase.values()) - result["sim_time_s"]) < 1e-6
+    assert robot_time(rec).keys() == {1}  # what `selfcal report` reads from the recording alone
+    for phase, seconds in robot_time(rec)[1].items():
+        assert abs(seconds - by_phase[phase]) < 1e-6, (phase, seconds, by_phase)
 
     # the contact detector re-run over the recorded stream makes the recorded observation
     robot = RobotModel.load(cfg.robot)
