@@ -36,9 +36,21 @@ def _series(rec: Recording):
 
 
 def robot_time(rec: Recording) -> dict[int, dict[str, float]]:
-    """Robot time (s) by action and phase from the recorded robot/state batches, each sample one
-    period of the stream's clock (its median step); {} where the driver streams no samples (the
-    kinematic simulator). The driver's settling before the first action (action 0) is left out."""
+    """Robot time (s) by action and phase: from the driver's DONE statuses (each says its robot
+    time by phase so far), else -- a recording made before they did -- from the robot/state
+    batches, each sample one period of the stream's clock (its median step). {} where the driver
+    keeps no robot time (the kinematic simulator). The driver's settling before the first action
+    is no action's."""
+    ends = sorted((m for m in (pb.ActionStatus.FromString(d) for name, _, d in rec.messages if name == "driver/status")
+                   if m.state in (pb.ActionStatus.DONE, pb.ActionStatus.REFUSED) and m.robot_time_by_phase_s),
+                  key=lambda m: m.action)
+    if ends:
+        out, before = {}, {}
+        for m in ends:
+            now = dict(m.robot_time_by_phase_s)
+            out[m.action] = {p: t - before.get(p, 0.0) for p, t in now.items() if t > before.get(p, 0.0)}
+            before = now
+        return out
     batches = [pb.RobotStateBatch.FromString(d) for name, _, d in rec.messages if name == "robot/state"]
     steps = [np.median(b.stamp_ns[1:]) for b in batches if b.count > 1]  # stamps are delta-coded
     if not steps:

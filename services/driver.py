@@ -15,7 +15,6 @@ import time
 from selfcal_core.drivers import driver_info
 from selfcal_core.drivers.skill import ArmFault
 from selfcal_core.robot import RobotModel
-from selfcal_core.types import OutcomeKind
 
 from .wire import codec, scene
 from .wire.proto import selfcal_v1_pb2 as pb
@@ -88,13 +87,7 @@ def run(node, spec) -> int:
             node.publish("driver/events", codec.encode_events(events, cmd.validation))
             if events.count:
                 node.publish("robot/links", scene.link_transforms(robot, events.q[-1], time.time()))
-        stats = driver.stats()
-        state = pb.ActionStatus.REFUSED if events.outcome.kind is OutcomeKind.REFUSED else pb.ActionStatus.DONE
-        status(pb.ActionStatus(
-            action=cmd.action, state=state, reason=str(events.outcome), samples=current["samples"],
-            max_contact_force_n=stats.get("max_contact_force_n", 0.0),
-            max_true_contact_force_n=stats.get("max_true_contact_force_n", 0.0), sim_time_s=stats.get("sim_time_s", 0.0),
-            robot_time_by_phase_s=stats.get("robot_time_by_phase_s", {})))
+        status(codec.action_end(cmd.action, events.outcome, current["samples"], driver.stats()))
         log.info("driver: action %d %s (%d samples, %d events)", cmd.action, events.outcome, current["samples"],
                  events.count)
 

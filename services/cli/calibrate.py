@@ -82,7 +82,7 @@ def run(args) -> int:
     recorder = RunRecorder(os.path.join(out, "run.mcap"), spec, setup)
 
     def observe(*action):
-        msgs = recorder(*action)
+        msgs = recorder(*action, driver_stats=driver.stats())
         if show:
             show(msgs)
 

@@ -12,12 +12,12 @@ from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from selfcal_core.calibrate import Update
 from selfcal_core.config import CalibrationConfig
 from selfcal_core.particle_filter import StepResult
-from selfcal_core.types import STATE_QUANTA, ContactEvents, Outcome, RobotState, SlideCommand, Verdict
+from selfcal_core.types import STATE_QUANTA, ContactEvents, Outcome, OutcomeKind, RobotState, SlideCommand, Verdict
 
 from .proto import selfcal_v1_pb2 as pb
 
 __all__ = [
-    "BASE_FRAME", "CLOUD_POINTS", "checked_pose", "cloud_fields", "cloud_message", "decode_command",
+    "BASE_FRAME", "CLOUD_POINTS", "action_end", "checked_pose", "cloud_fields", "cloud_message", "decode_command",
     "decode_events", "decode_point_cloud", "decode_pose", "decode_states", "decode_update", "decode_validation",
     "decode_verdict", "encode_check", "encode_command", "encode_events", "encode_pose", "encode_states",
     "encode_update", "encode_verdict", "frame_transform", "particle_cloud", "point_cloud", "stamp", "transform",
@@ -87,6 +87,18 @@ def decode_states(m: pb.RobotStateBatch, nq: int) -> list[RobotState]:
     t = columns["stamp_ns"][:, 0] * STATE_QUANTA["stamp"]
     values = [columns[f] * np.asarray(STATE_QUANTA[f]) for f in _STATE_FIELDS]
     return [RobotState(float(t[i]), *(v[i] for v in values)) for i in range(n)]
+
+
+def action_end(action: int, outcome, samples: int, stats: dict) -> pb.ActionStatus:
+    """The driver's last word on an action: DONE (REFUSED when it never moved) with its outcome,
+    the robot samples it streamed, and the driver's `stats()` so far (peak forces, robot time in
+    all and by phase)."""
+    state = pb.ActionStatus.REFUSED if outcome.kind is OutcomeKind.REFUSED else pb.ActionStatus.DONE
+    return pb.ActionStatus(action=action, state=state, reason=str(outcome), samples=samples,
+                           max_contact_force_n=stats.get("max_contact_force_n", 0.0),
+                           max_true_contact_force_n=stats.get("max_true_contact_force_n", 0.0),
+                           sim_time_s=stats.get("sim_time_s", 0.0),
+                           robot_time_by_phase_s=stats.get("robot_time_by_phase_s", {}))
 
 
 def encode_command(c: SlideCommand, candidate: int = 0) -> pb.SlideCommand:

@@ -90,9 +90,10 @@ class McapLog:
 
 class RunRecorder:
     """`selfcal calibrate`'s run.mcap: per action the messages the services would have sent
-    (the scene at the start; command, events, Estimate, the viewers' messages, Verdict), built
-    by the services' own functions, so that `selfcal replay` reproduces it as it reproduces a
-    pipeline's recording. Use as run_calibration's observer; `close(result)` ends the file with the RunResult."""
+    (the scene at the start; command, events, Estimate, the viewers' messages, Verdict, the
+    driver's DONE status), built by the services' own functions, so that `selfcal replay`
+    reproduces it as it reproduces a pipeline's recording. Use as run_calibration's observer;
+    `close(result)` ends the file with the RunResult."""
 
     def __init__(self, path: str, spec, setup):
         self.spec, self.config, self.setup = spec, spec.calibration_config, setup
@@ -109,8 +110,9 @@ class RunRecorder:
         for name, msg in msgs.items():
             self.log.write(topics.TOPICS[name], msg.SerializeToString(), time.time_ns())
 
-    def __call__(self, rec, cmd, events, estimator, update, choice) -> dict:
-        """Writes the action's messages; returns them by topic name."""
+    def __call__(self, rec, cmd, events, estimator, update, choice, driver_stats: dict | None = None) -> dict:
+        """Writes the action's messages; returns them by topic name. driver_stats: the driver's
+        `stats()` after the action, for its DONE status (as the driver service sends it)."""
         now = time.time()
         G = event_poses(self.setup.robot, events)
         self.contacts.add(rec.action, G, events.contact)
@@ -125,6 +127,8 @@ class RunRecorder:
             "estimator/contacts": self.contacts.cloud(self.setup.model, update.result.estimate, now),
             "verifier/verdict": codec.encode_verdict(rec.action, rec.verdict),
         }
+        if driver_stats is not None:  # (the samples: none streamed in process)
+            msgs["driver/status"] = codec.action_end(rec.action, events.outcome, 0, driver_stats)
         if events.count:  # the arm at the action's last observation (no stream in process)
             msgs["robot/links"] = scene.link_transforms(self.setup.robot, events.q[-1], now)
         self._write(msgs)

@@ -68,3 +68,12 @@ def test_the_robot_time_is_counted_by_action_and_phase_from_the_recorded_stream(
     assert lines[3:] == ["| action | transit | approach | slide | total (s) |", "|--:|--:|--:|--:|--:|",
                          "| 1 | 3.0 | 1.2 | 0.0 | 4.2 |", "| 2 | 0.1 | 0.0 | 0.8 | 0.9 |"]
     assert _robot_time_lines(Recording("run.mcap", pb.RunInfo(), {}, {}, {}, {}, None, msgs[-1:])) == []
+    # the driver's DONE statuses, where recorded, say it themselves: their robot time by phase so far
+    def done(action, **so_far):
+        return ("driver/status", 0, pb.ActionStatus(action=action, state=pb.ActionStatus.DONE,
+                                                    robot_time_by_phase_s=so_far).SerializeToString())
+
+    accepted = ("driver/status", 0, pb.ActionStatus(action=1, state=pb.ActionStatus.ACCEPTED).SerializeToString())
+    statuses = [accepted, done(2, transit=7.0, slide=2.0, tare=0.5), done(1, transit=4.0, tare=0.5)]
+    got = robot_time(Recording("run.mcap", pb.RunInfo(), {}, {}, {}, {}, None, msgs + statuses))
+    assert got == {1: {"transit": 4.0, "tare": 0.5}, 2: {"transit": 3.0, "slide": 2.0}}

@@ -72,6 +72,15 @@ def test_calibrate_table_under_mujoco_closes_in_under_the_force_limit(tmp_path):
     assert result["sim_time_s"] > result["actions"] * 5.0  # simulated seconds, not a placeholder
     assert result["false_contacts"] == 0  # every contact event was a touch of the table
     assert f"{result['max_true_contact_force_n']:.1f} N true (the simulator's)" in out.stdout
+    # the recording holds the driver's DONE statuses as a launched run's does: the report's robot
+    # time by action adds up to result.json's
+    from replay import read_recording
+    from replay.report import robot_time
+
+    by_action = robot_time(read_recording(str(tmp_path / "run" / "run.mcap")))
+    assert sorted(by_action) == [1, 2, 3, 4, 5]
+    for phase, seconds in result["robot_time_by_phase_s"].items():
+        assert abs(sum(row.get(phase, 0.0) for row in by_action.values()) - seconds) < 1e-6, phase
 
 
 @pytest.mark.slow
