@@ -1,7 +1,8 @@
 """Runs in Rerun: `RunView` logs one run -- the environment, the arm's meshes at the measured joint
 angles at the estimated (blue) and the true (grey) base pose, the particle cloud, the candidate
-touches weighed for each action and the reference contact and slide chosen, the contact events (contacts coloured by their residual on the
-object, blue 0 to red 4 mm and over; green: no contact, as in Fig. 2a of the paper), and plots
+touches weighed for each action and the reference contact and slide chosen, the contact events
+(contacts coloured by their residual on the object, blue 0 to red 4 mm and over; green: no
+contact, as in Fig. 2a of the paper), and plots
 of the errors, sigma_t, the criteria and the contacts -- on an `action` and a `time` timeline,
 laid out by a blueprint (the 3D view large, the plots beside it). `view_recording` feeds it a
 recorded MCAP (and the links' 10 Hz poses on the `time` timeline); `selfcal launch --rerun`
@@ -46,18 +47,23 @@ RESIDUAL_FULL_SCALE_M = 0.004  # a contact this far off the object is drawn red 
 ARM_ALBEDO = {"world/estimate": [0.35, 0.6, 0.95], "world/truth": [0.62, 0.62, 0.65]}
 
 
+def _blend(a: np.ndarray, low, high) -> np.ndarray:
+    """(K, 3) uint8: the colour `low` at a = 0 to `high` at a = 1, a (K,) in [0, 1]."""
+    a = np.asarray(a, dtype=np.float64)[:, None]
+    return np.round((1 - a) * np.array(low) + a * np.array(high)).astype(np.uint8)
+
+
 def score_colors(score: np.ndarray) -> np.ndarray:
     """(D, 3) uint8: dark violet at the lowest score, yellow at the highest."""
     score = np.asarray(score, dtype=np.float64)
     span = np.ptp(score) if len(score) else 0.0
-    a = ((score - score.min()) / span if span > 0 else np.ones(len(score)))[:, None]
-    return np.round((1 - a) * np.array(LOW_SCORE) + a * np.array(HIGH_SCORE)).astype(np.uint8)
+    return _blend((score - score.min()) / span if span > 0 else np.ones(len(score)), LOW_SCORE, HIGH_SCORE)
 
 
 def residual_colors(residual_m: np.ndarray) -> np.ndarray:
     """(J, 3) uint8: blue at 0, red at RESIDUAL_FULL_SCALE_M and beyond, either sign."""
-    a = np.clip(np.abs(np.asarray(residual_m, dtype=np.float64)) / RESIDUAL_FULL_SCALE_M, 0.0, 1.0)[:, None]
-    return np.round((1 - a) * np.array(BLUE) + a * np.array(RED)).astype(np.uint8)
+    return _blend(np.clip(np.abs(np.asarray(residual_m, dtype=np.float64)) / RESIDUAL_FULL_SCALE_M, 0.0, 1.0),
+                  BLUE, RED)
 
 
 def run_blueprint(truth: bool):
@@ -244,9 +250,10 @@ def view_recording(recording, rec, robot=None) -> int:
             if last is not None:
                 (clouds if name == "estimator/particles" else contacts).setdefault(order[last], payload)
         elif name == "planner/candidates":
-            fields = codec.cloud_fields(PointCloud.FromString(payload))
-            if len(fields["action"]):
-                candidates[int(fields["action"][0])] = payload
+            cloud = PointCloud.FromString(payload)
+            action = codec.cloud_fields(cloud)["action"]
+            if len(action):
+                candidates[int(action[0])] = cloud
         elif name == "robot/links":  # the arm as it moved, on the time timeline alone
             rec.reset_time()
             rec.set_time("time", timestamp=np.datetime64(int(t_ns), "ns"))
@@ -260,7 +267,7 @@ def view_recording(recording, rec, robot=None) -> int:
         view.action(k, times.get(k), recording.commands.get(k), recording.events.get(k), recording.estimates[k],
                     recording.verdicts.get(k), cloud, T_prev,
                     PointCloud.FromString(contacts[k]) if k in contacts else None,
-                    PointCloud.FromString(candidates[k]) if k in candidates else None)
+                    candidates.get(k))
         T_prev = codec.decode_pose(recording.estimates[k].T_world_base)
         shown += 1
     return shown

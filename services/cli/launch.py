@@ -175,9 +175,7 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
                                  cfg.device, spec.seed, quality, None if res is None else codec.decode_validation(res))
             last = max(state["status"].values(), key=lambda m: m.action, default=None)
             if last is not None and driver_info(spec.driver).streams_samples:
-                result.update(max_contact_force_n=last.max_contact_force_n,
-                              max_true_contact_force_n=last.max_true_contact_force_n, sim_time_s=last.sim_time_s,
-                              robot_time_by_phase_s=dict(last.robot_time_by_phase_s))
+                result.update(codec.action_stats(last))
             result["run_id"], result["services"] = spec.run_id, {n: p.pid for n, p in procs.items()}
             result["lost_samples"] = sum(state["lost"].values())  # robot/state samples the contact service missed
             path = os.path.join(spec.out, "result.json")

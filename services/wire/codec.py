@@ -17,10 +17,11 @@ from selfcal_core.types import STATE_QUANTA, ContactEvents, Outcome, OutcomeKind
 from .proto import selfcal_v1_pb2 as pb
 
 __all__ = [
-    "BASE_FRAME", "CLOUD_POINTS", "action_end", "checked_pose", "cloud_fields", "cloud_message", "decode_command",
-    "decode_events", "decode_point_cloud", "decode_pose", "decode_states", "decode_update", "decode_validation",
-    "decode_verdict", "encode_check", "encode_command", "encode_events", "encode_pose", "encode_states",
-    "encode_update", "encode_verdict", "frame_transform", "particle_cloud", "point_cloud", "stamp", "transform",
+    "BASE_FRAME", "CLOUD_POINTS", "action_end", "action_stats", "checked_pose", "cloud_fields", "cloud_message",
+    "decode_command", "decode_events", "decode_point_cloud", "decode_pose", "decode_states", "decode_update",
+    "decode_validation", "decode_verdict", "encode_check", "encode_command", "encode_events", "encode_pose",
+    "encode_states", "encode_update", "encode_verdict", "frame_transform", "particle_cloud", "point_cloud", "stamp",
+    "transform",
 ]
 
 CLOUD_POINTS = 2000  # particles sent to viewers per update
@@ -99,6 +100,12 @@ def action_end(action: int, outcome, samples: int, stats: dict) -> pb.ActionStat
                            max_true_contact_force_n=stats.get("max_true_contact_force_n", 0.0),
                            sim_time_s=stats.get("sim_time_s", 0.0),
                            robot_time_by_phase_s=stats.get("robot_time_by_phase_s", {}))
+
+
+def action_stats(m: pb.ActionStatus) -> dict:
+    """What action_end carried of the driver's `stats()`, by the same keys."""
+    return {"max_contact_force_n": m.max_contact_force_n, "max_true_contact_force_n": m.max_true_contact_force_n,
+            "sim_time_s": m.sim_time_s, "robot_time_by_phase_s": dict(m.robot_time_by_phase_s)}
 
 
 def encode_command(c: SlideCommand, candidate: int = 0) -> pb.SlideCommand:

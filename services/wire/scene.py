@@ -1,7 +1,8 @@
 """What a 3D panel draws, in Foxglove's well-known schemas (foxglove_schemas_protobuf): the cell's
 environment and the arm's links as meshes (SceneUpdate), the links' poses (FrameTransforms), the
 simulated truth's frame, the contact events at the estimate coloured by residual (PointCloud),
-the candidate touches the planner weighed (PointCloud) and the planned touch (SceneUpdate). `selfcal view` draws the same run in Rerun (replay/view.py).
+the candidate touches the planner weighed (PointCloud) and the planned touch (SceneUpdate).
+`selfcal view` draws the same run in Rerun (replay/view.py).
 
 Frames: `world` (the object's mesh frame) -> `base_estimate` (estimator/tf) -> each link (robot/links,
 named as in the URDF); `world` -> `base_truth` (run/truth, in simulation). The arm is drawn where

@@ -68,6 +68,16 @@ def test_codec_round_trips():
     assert v2.consecutive == 2 and np.array_equal(v2.std, v.std) and not v2.stable
 
 
+def test_an_actions_end_carries_the_drivers_stats_and_gives_them_back():
+    stats = {"max_contact_force_n": 7.25, "max_true_contact_force_n": 16.5, "sim_time_s": 55.0,
+             "robot_time_by_phase_s": {"transit": 31.1, "approach": 12.8, "slide": 1.4, "retract": 9.4, "tare": 0.3}}
+    done = pb.ActionStatus.FromString(codec.action_end(3, Outcome.touched(), 55000, stats).SerializeToString())
+    assert (done.action, done.state, done.reason, done.samples) == (3, pb.ActionStatus.DONE, "touched", 55000)
+    assert codec.action_stats(done) == stats
+    refused = codec.action_end(4, Outcome.refused("start pose unreachable"), 0, {})
+    assert refused.state == pb.ActionStatus.REFUSED and codec.action_stats(refused)["robot_time_by_phase_s"] == {}
+
+
 @pytest.mark.parametrize("t", [0.0, 0.001, 2.9999999999, 1234.5678901])
 def test_stamps_never_lose_a_second(t):
     m = codec.frame_transform(np.array([0, 0, 0, 0, 0, 0, 1.0]), t)
