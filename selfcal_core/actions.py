@@ -256,6 +256,39 @@ def interpolate_poses(T_a: np.ndarray, T_b: np.ndarray, step: float, lever: floa
     return np.concatenate([(1 - s) * T_a[:3] + s * T_b[:3], se3.quat_multiply(q_a, se3.so3_exp(w * s))], axis=1)
 
 
+# The arm moves at full speed only where it stays actions.slow_clearance from the object under
+# every pose this many standard deviations from the estimate (benchmarks/DECISIONS.md: at two, a
+# first action crossed a shelf at full speed)
+SPREAD_SIGMAS = 3.0
+MIN_STANDOFF = 0.03  # m: the approach starts no nearer than this (the nearest point its check samples)
+TRANSIT_SETTLE = 0.02  # m: the least of a transit's end that goes slowly, into the start
+
+
+def spread_poses(T_world_base: np.ndarray, covariance: np.ndarray, sigmas: float = SPREAD_SIGMAS) -> np.ndarray:
+    """(13, 7): the estimate T_world_base, then the poses `sigmas` standard deviations from it
+    along each principal axis of covariance (6, 6) (the 6-vector x, y, z, roll, pitch, yaw of
+    mean^-1 X, m and rad), the six + then the six -. What `least_clearance` reads."""
+    cov = np.asarray(covariance, dtype=np.float64)
+    w, V = np.linalg.eigh(0.5 * (cov + cov.T))
+    S = V * (sigmas * np.sqrt(np.clip(w, 0.0, None)))  # its columns: the axes, scaled
+    T = np.asarray(T_world_base, dtype=np.float64)
+    return np.concatenate([T[None], se3.compose(T, se3.pose_from_xyz_rpy(np.concatenate([S.T, -S.T])))])
+
+
+def least_clearance(gaps: np.ndarray) -> np.ndarray:
+    """(K,) the least clearance (m) at each of K places from gaps (13, K), the clearances there
+    under `spread_poses`. Were the clearance linear in the pose error, its minimum over the
+    ellipsoid of those standard deviations would be g0 - sqrt(sum_k ((g+_k - g-_k) / 2)^2),
+    whatever square root of the covariance gave the axes; the poses' own minimum adds what the
+    linearization misses (an edge, a corner). Directional: a table top touched once is known in
+    height while still uncertain across, and the hand above it may go fast."""
+    gaps = np.asarray(gaps, dtype=np.float64)
+    if len(gaps) == 1:
+        return gaps[0]
+    half = 0.5 * (gaps[1:7] - gaps[7:13])
+    return np.minimum(gaps[0] - np.sqrt(np.sum(half * half, axis=0)), gaps.min(axis=0))
+
+
 def _in_base_column(T_base_ee: np.ndarray, points_ee: np.ndarray, config: ActionConfig) -> bool:
     """Whether the hand (points_ee (P, 3) at the poses (K, 7)) enters the robot's own base and
     shoulder: a vertical column of actions.base_keepout_radius about the base's z axis, up to
@@ -284,6 +317,7 @@ def plan_slide(
     slow_clearance: float = 0.0,
     transit_path_of: Callable[[list[np.ndarray], np.ndarray], tuple[np.ndarray, np.ndarray] | None] | None = None,
     hand_points_ee: np.ndarray | None = None,
+    least_clearance_of: Callable[[np.ndarray, np.ndarray | None], np.ndarray] | None = None,
 ) -> tuple[SlideCommand | None, str]:
     """The candidate as a sliding action under the estimate T_world_base, or (None, reason).
 
@@ -298,8 +332,13 @@ def plan_slide(
     (joint path (K, nq), hand poses (K, 7)) the very path the driver will move along, for the
     hand and (with arm_clearance_of) every link. The transit goes slowly from where the arm first
     comes within `slow_clearance` (m) of the object: an estimate that is off makes its
-    collisions there, and a slow one stays gentle. hand_points_ee (P, 3): the hand's shape, for
-    the point a tilted hand leads with (without it the hand is not tilted)."""
+    collisions there, and a slow one stays gentle. least_clearance_of(T_base_ee (K, 7), q (K, nq)
+    or None) -> (K,): how near the hand (and, given q, the arm) may come to the object there
+    under the estimate's uncertainty (`least_clearance`); without it, under the estimate. The
+    approach starts where it first comes within `slow_clearance` by that measure (at most
+    actions.standoff from r): nearer once the estimate is sure of the face, the rest of the way
+    in at transit speed. hand_points_ee (P, 3): the hand's shape, for the point a tilted hand
+    leads with (without it the hand is not tilted)."""
     T_base_world = se3.inverse(T_world_base)
     r = se3.transform_points(T_base_world, r_world)
     n = se3.quat_rotate(T_base_world[3:], n_world)
@@ -310,11 +349,17 @@ def plan_slide(
     # shelf's boards neither the hand 12 cm above a board nor the wrist stacked on it fit.
     away = r - (r @ n) * n
     tilts = (0.0, HAND_TILT) if np.linalg.norm(away) > 0.05 and hand_points_ee is not None else (0.0,)
+    tried = set()
     for tilt, standoff, yaw in itertools.product(tilts, (config.standoff, 0.5 * config.standoff),
                                                  (0.0, np.pi, 0.5 * np.pi, -0.5 * np.pi)):
         facing = n - np.tan(tilt) * away / max(np.linalg.norm(away), 1e-9)
         q = hand_quat(approach_axis_ee, facing / np.linalg.norm(facing), d, yaw)
         lead = tip_ee if tilt == 0.0 else hand_points_ee[np.argmax(-se3.quat_rotate(q, hand_points_ee) @ n)]
+        if least_clearance_of is not None:
+            standoff = _approach_start(r, n, q, lead, standoff, least_clearance_of, slow_clearance)
+            if (tilt, standoff, yaw) in tried:  # the half standoff came to the same start
+                continue
+            tried.add((tilt, standoff, yaw))
         start = ee_pose_for_tip(r + standoff * n, q, lead)
         # approach: hand clear of the object along the way down, until its lead is 5 mm above r
         path = [ee_pose_for_tip(r + s * n, q, lead) for s in (standoff, 0.5 * standoff, 0.03, 0.005)]
@@ -350,7 +395,7 @@ def plan_slide(
         via, slow = None, TRANSIT_BACKOFF
         if T_base_home is not None:
             route = _transit_route(T_base_home, start, n, q_start, clearance_of, config.clearance + margin,
-                                   slow_clearance, arm_clearance_of, transit_path_of)
+                                   slow_clearance, arm_clearance_of, transit_path_of, least_clearance_of)
             if route is None:
                 reason = "transit blocked"
                 continue
@@ -360,10 +405,24 @@ def plan_slide(
     return None, reason
 
 
+def _approach_start(r, n, q, lead, standoff, least_clearance_of, slow_clearance) -> float:
+    """The standoff (m) nearest r, in 5 mm steps from `standoff` down to MIN_STANDOFF, above
+    which the hand's least clearance along the approach stays at least slow_clearance."""
+    if standoff <= MIN_STANDOFF:
+        return standoff
+    s = np.arange(standoff, MIN_STANDOFF - 1e-9, -0.005)
+    least = least_clearance_of(np.stack([ee_pose_for_tip(r + k * n, q, lead) for k in s]), None)
+    close = np.nonzero(least < slow_clearance)[0]
+    last = (close[0] if len(close) else len(s)) - 1  # the last one before the first too close
+    return float(s[max(last, 0)])
+
+
 def _transit_route(T_base_home, start, n, q_start, clearance_of, clearance, slow_clearance,
-                   arm_clearance_of, transit_path_of) -> tuple[np.ndarray, float] | None:
+                   arm_clearance_of, transit_path_of, least_clearance_of=None) -> tuple[np.ndarray, float] | None:
     """(via points, slow distance) of the first of `transit_routes` that keeps the hand (and the
-    arm, given the driver's joint path) `clearance` away from the object, or None."""
+    arm, given the driver's joint path) `clearance` away from the object, or None. The slow
+    part: from where the least clearance (`least_clearance_of`, else the clearance under the
+    estimate) first falls under `slow_clearance`, and at least TRANSIT_SETTLE."""
     for via in transit_routes(start, n):
         way = transit_waypoints(T_base_home, start, n, via)
         qs = None
@@ -381,8 +440,9 @@ def _transit_route(T_base_home, start, n, q_start, clearance_of, clearance, slow
         # puts the object over it, the way out must only not go deeper than that
         if np.any(gaps < min(clearance, gaps[0])):
             continue
-        near = np.nonzero(gaps < slow_clearance)[0]
-        slow = TRANSIT_BACKOFF
+        least = gaps if least_clearance_of is None else least_clearance_of(poses, qs)
+        near = np.nonzero(least < slow_clearance)[0]
+        slow = TRANSIT_SETTLE
         if len(near):  # the hand's travel (its frame's), as the driver measures it
             slow = max(slow, float(np.linalg.norm(np.diff(poses[near[0]:, :3], axis=0), axis=1).sum()))
         return via, slow

@@ -17,7 +17,8 @@ from typing import Callable
 import numpy as np
 
 from . import se3
-from .actions import ActionSelector, Candidates, interior_candidates, make_candidates, plan_slide, transit_joint_path
+from .actions import (ActionSelector, Candidates, interior_candidates, least_clearance, make_candidates, plan_slide,
+                      spread_poses, transit_joint_path)
 from .config import CalibrationConfig, ValidationConfig
 from .convergence import ConvergenceMonitor
 from .environment import Environment, SdfGrid, build_sdf
@@ -258,13 +259,22 @@ class Planner:
             std = np.sqrt(np.diag(covariance))
             uncertainty = float(std[:3].max() + 0.5 * std[3:].max())
         margin = min(0.01, uncertainty)
-        # three standard deviations (benchmarks/DECISIONS.md: at two, a collision at full speed)
-        slow_clearance = s.config.actions.slow_clearance + 3.0 * uncertainty
+        # the poses the uncertainty allows, for where the arm may move fast (actions.least_clearance)
+        spread = est[None] if covariance is None else spread_poses(est, covariance)
 
         arm_clearance = None
         if s.sdf is not None:  # (with the exact mesh distances of sdf.exact the arm is not checked)
             def arm_clearance(q):
                 return float(s.sdf.sample(se3.transform_points(est, s.robot.arm_points_base(q))).min())
+
+        def least(G, qs=None):
+            hand = least_clearance(s.model.distances(spread, G))
+            if qs is None or s.sdf is None:
+                return hand
+            pts = [s.robot.arm_points_base(q) for q in qs]
+            arm = np.stack([s.sdf.sample(se3.transform_points(spread[:, None, :], p[None])).min(axis=1) for p in pts],
+                           axis=1)  # (13, K)
+            return np.minimum(hand, least_clearance(arm))
 
         def transit_path(way, q_start):  # what the driver will move along
             qs = transit_joint_path(s.robot, way, q_start)
@@ -274,7 +284,8 @@ class Planner:
             self.choice.planned.append(i)
             plan, _ = plan_slide(self.action, c.r[i], c.n[i], slide_world, est, self._ik, clearance, s.robot.tip_ee,
                                  s.robot.config.approach_axis_ee, s.config.actions, s.robot.T_base_home, margin,
-                                 arm_clearance, slow_clearance, transit_path, self.hand_points)
+                                 arm_clearance, s.config.actions.slow_clearance, transit_path, self.hand_points,
+                                 least)
             return plan
 
         # candidates beyond the arm's reach from the estimated base are not worth an IK solve

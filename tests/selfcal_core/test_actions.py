@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 
 from selfcal_core import se3
-from selfcal_core.actions import (HAND_TILT, ActionSelector, Candidates, hand_quat,
-                                  plan_slide)
+from selfcal_core.actions import (HAND_TILT, MIN_STANDOFF, TRANSIT_SETTLE, ActionSelector, Candidates, hand_quat,
+                                  least_clearance, plan_slide, spread_poses)
 from selfcal_core.config import ActionConfig
 from selfcal_core.types import TRANSIT_BACKOFF, Outcome
 
@@ -209,6 +209,62 @@ def test_plan_slide_tilts_the_hand_away_from_the_base_when_it_cannot_face_the_su
                               se3.IDENTITY, ik, lambda T: np.full(len(np.atleast_2d(T)), 1.0), tip,
                               np.array([0, 0, 1.0]), ActionConfig(), arm_clearance_of=arm_clearance_of)
     assert plan is None and reason == "arm blocked"
+
+
+def test_spread_poses_carry_the_covariance_and_the_least_clearance_is_its_ellipsoids_minimum():
+    """The 12 poses about the estimate are +-3 standard deviations along axes that hold the
+    covariance (sum v v^T / 18 = covariance). For a clearance linear in the pose error the least
+    clearance is exactly its minimum over the 3-sigma ellipsoid, c0 - 3 sqrt(a^T C a); for one
+    that is not (an edge: c0 - |a . v|) it is no more than the poses' own minimum."""
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(6, 6)) * np.array([0.02] * 3 + [0.05] * 3)
+    cov = A @ A.T
+    T = se3.pose_from_xyz_rpy([0.3, -0.2, 0.7, 0.1, -0.05, 0.4])
+    poses = spread_poses(T, cov)
+    assert poses.shape == (13, 7)
+    np.testing.assert_allclose(poses[0], T)
+    v = se3.relative_6vec(T, poses[1:])
+    np.testing.assert_allclose(v[:6], -v[6:], atol=1e-12)
+    np.testing.assert_allclose(v.T @ v / 18.0, cov, atol=1e-12)
+    a = rng.normal(size=(6, 4))  # four places, each with its own gradient
+    c0 = np.array([0.1, 0.2, 0.05, 0.3])
+    linear = np.concatenate([c0[None], c0 + v @ a])
+    np.testing.assert_allclose(least_clearance(linear), c0 - 3.0 * np.sqrt(np.einsum("ik,ij,jk->k", a, cov, a)),
+                               atol=1e-12)
+    edge = np.concatenate([c0[None], c0 - np.abs(v @ a)])
+    np.testing.assert_allclose(least_clearance(edge), edge.min(axis=0))
+    np.testing.assert_array_equal(least_clearance(linear[:1]), c0)  # no covariance: the estimate's
+
+
+def test_the_approach_starts_nearer_a_face_the_estimate_is_sure_of():
+    """A table top (z = 0.3, base frame = world) under an estimate sure of its height (1 mm) but
+    not of where it is across (5 cm): the approach starts slow_clearance plus ~3 mm above it, and
+    the transit goes fast all the way but its last TRANSIT_SETTLE. Unsure of the height too
+    (5 cm), the approach starts at the full standoff and the transit slows down where 3 sigma
+    of the top come within slow_clearance."""
+    home = np.array([0.2, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0])
+
+    def clearance_under(T_world_base, G):  # (P, K): the hand as its frame origin, over an endless top
+        return se3.transform_points(T_world_base[:, None, :], np.atleast_2d(G)[None, :, :3])[..., 2] - 0.3
+
+    config = ActionConfig()
+    plans = {}
+    for name, std in (("sure", [0.05, 0.05, 0.001, 0.0, 0.0, 0.0]), ("unsure", [0.05, 0.05, 0.05, 0.0, 0.0, 0.0])):
+        spread = spread_poses(se3.IDENTITY, np.diag(std) ** 2)
+        plan, reason = plan_slide(1, np.array([0.5, 0.0, 0.3]), np.array([0, 0, 1.0]), np.array([1.0, 0, 0]),
+                                  se3.IDENTITY, lambda T, seed: np.zeros(7),
+                                  lambda G: clearance_under(se3.IDENTITY[None], G)[0], np.zeros(3),
+                                  np.array([0, 0, 1.0]), config, T_base_home=home,
+                                  slow_clearance=config.slow_clearance,
+                                  least_clearance_of=lambda G, qs: least_clearance(clearance_under(spread, G)))
+        assert reason == "ok", name
+        plans[name] = plan
+    assert plans["sure"].standoff == pytest.approx(config.slow_clearance + 0.005)  # 5.3 cm, in 5 mm steps
+    assert plans["sure"].slow_distance == TRANSIT_SETTLE
+    assert plans["unsure"].standoff == config.standoff
+    # slow from 5 + 15 cm above the top: the last 20 - 12 cm of the way down to the start
+    assert plans["unsure"].slow_distance == pytest.approx(0.08, abs=0.03)
+    assert MIN_STANDOFF < plans["sure"].standoff < plans["unsure"].standoff
 
 
 def test_plan_slide_keeps_the_hand_out_of_the_robots_own_base():
