@@ -279,16 +279,17 @@ class TouchSlideSkill:
             self._step_joints(q, phase)
 
     def _move_cartesian(self, T_from: np.ndarray, T_to: np.ndarray, q_posture: np.ndarray, speed: float,
-                        phase: str, stop_on_contact: bool, guard: float | None = None) -> bool:
+                        phase: str, stop_on_contact: bool, guard: float | None = None, smooth: bool = False) -> bool:
         """Tip target along the straight line between two base-frame hand poses of the same
-        orientation (Cartesian impedance). Returns True if it stopped on a contact, or where the
+        orientation (Cartesian impedance), at a constant speed, or with `smooth` at that speed on
+        average from rest to rest. Returns True if it stopped on a contact, or where the
         (low-pass filtered) force exceeded `guard` (N)."""
         tip = self.robot.tip_ee
         (p0, R), (p1, _) = self.arm.to_control(T_from, tip), self.arm.to_control(T_to, tip)
         steps = int(np.ceil(max(float(np.linalg.norm(p1 - p0)) / speed, 0.05) / self.arm.timestep))
         self.detector.set_phase(phase)
         for k in range(1, steps + 1):
-            s = k / steps
+            s = 0.5 - 0.5 * np.cos(np.pi * k / steps) if smooth else k / steps
             contact = self._step((1 - s) * p0 + s * p1, R, q_posture, phase)
             if (contact and stop_on_contact) or (guard is not None and self.detector.force > guard):
                 return True
@@ -431,6 +432,9 @@ class TouchSlideSkill:
             T_now = T_back
         lift = max(0.05, float((T_start[:3] - T_now[:3]) @ n))
         T_up = np.concatenate([T_now[:3] + lift * n, T_now[3:]])
-        self._move_cartesian(T_now, T_up, q_now, 0.05, "retract", False)
+        # back up the line the approach came down, which was free: after a slide, off the surface
+        # already (by _CLEARANCE), at transit speed; from where the approach ended, slowly
+        slid = self._T_touch is not None
+        self._move_cartesian(T_now, T_up, q_now, cfg.transit_speed if slid else 0.05, "retract", False, smooth=slid)
         self._move_cartesian(T_up, T_start, way_in[-1], 0.05, "retract", False)
         self._move_joints(np.concatenate([self.arm.q()[None], way_in[::-1]]), cfg.transit_speed, "retract", False)

@@ -196,6 +196,14 @@ def test_after_a_slide_the_hand_goes_back_along_it_before_it_lifts(robot, env):
     assert np.linalg.norm(back[high, :2] - touch[:2]) < 0.01, (back[high], touch)
     assert back[:high, 2].max() < touch[2] + 0.02 and back[:high, 2].min() > touch[2] - 0.005
     assert drv.arm.action_true_force_n < CFG.contact.force_limit
+    # then up the approach's line, which was free, at transit speed: 2 to 10 cm over the surface
+    # in well under the 1.6 s it took at the approach's 5 cm/s, smoothly (the speed peaks at pi/2
+    # times its mean)
+    up = np.nonzero(back[:, 2] > touch[2] + 0.10)[0][0]
+    dt = CFG.mujoco.timestep
+    assert (up - high) * dt < 1.0, (up - high) * dt
+    speed = np.linalg.norm(np.diff(back[high:up + 1], axis=0), axis=1) / dt
+    assert speed.max() < 2.0 * CFG.mujoco.transit_speed, speed.max()
 
 
 def test_a_slide_holds_the_measured_press_when_the_arm_presses_short(env):
