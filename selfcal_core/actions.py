@@ -241,9 +241,76 @@ def transit_joint_path(robot, waypoints: list[np.ndarray], q_start: np.ndarray |
                 break
             qs.insert(1, q)
         path = np.stack(qs + [np.asarray(q_start, dtype=np.float64)])
-    steps = np.maximum(1, np.ceil(np.max(np.abs(np.diff(path, axis=0)), axis=1) / 0.02)).astype(int)
+    return resample_joints(path)
+
+
+def resample_joints(path: np.ndarray, step: float = 0.02) -> np.ndarray:
+    """The joint path (K, nq) with points added so that no joint moves more than `step` (rad)
+    between two."""
+    steps = np.maximum(1, np.ceil(np.max(np.abs(np.diff(path, axis=0)), axis=1) / step)).astype(int)
     return np.concatenate([path[:1]] + [a + (b - a) * (np.arange(1, k + 1) / k)[:, None]
                                         for a, b, k in zip(path[:-1], path[1:], steps)])
+
+
+def command_start(cmd: SlideCommand, tip_ee: np.ndarray) -> np.ndarray:
+    """T_base_ee (7,) where the command's approach starts."""
+    lead = tip_ee if cmd.lead_ee is None else cmd.lead_ee
+    return ee_pose_for_tip(np.asarray(cmd.r_base) + cmd.standoff * np.asarray(cmd.n_base), cmd.quat_base_ee, lead)
+
+
+def command_route(robot, cmd: SlideCommand) -> np.ndarray | None:
+    """The joint path (K, nq) of the command's transit from home, as the driver moves it and the
+    way back home reverses it; None if its start is unreachable."""
+    T_start = command_start(cmd, robot.tip_ee)
+    return transit_joint_path(robot, transit_waypoints(robot.T_base_home, T_start, cmd.n_base, cmd.via_base),
+                              cmd.q_start)
+
+
+def hop_via(T_base_from: np.ndarray, n_from: np.ndarray, T_base_to: np.ndarray, n_to: np.ndarray) -> np.ndarray:
+    """(2, 7) the via poses of the way from one action's start to the next one's: TRANSIT_BACKOFF
+    back along the first's normal, across to TRANSIT_BACKOFF in front of the second."""
+    return np.stack([np.concatenate([T[:3] + TRANSIT_BACKOFF * np.asarray(n), T[3:]])
+                     for T, n in ((T_base_from, n_from), (T_base_to, n_to))])
+
+
+def hop_joint_path(robot, q_from: np.ndarray, via_base: np.ndarray, T_base_to: np.ndarray,
+                   q_to: np.ndarray) -> np.ndarray | None:
+    """The joint path (K, nq) of a hop, as the driver moves it: from the arm at q_from straight
+    back to via_base[0] (`joint_path`), across in joint space, and straight from via_base[1] to
+    T_base_to, ending at q_to (where the arm would come from home: the way home starts there;
+    that last line is solved backwards from it). Across in joint space, because the two hands
+    may be turned far apart about the normal, and a straight Cartesian turn takes the wrist to its
+    limit. None where the arm cannot follow the lines."""
+    ik = lambda T, seed: robot.ik(T, seed, restarts=0)  # noqa: E731
+    via = np.asarray(via_base, dtype=np.float64).reshape(-1, 7)
+    up = joint_path(ik, [robot.fk(q_from), via[0]], q_from)
+    down = joint_path(ik, [T_base_to, via[-1]], q_to)
+    if up is None or down is None:
+        return None
+    return resample_joints(np.concatenate([up, down[::-1]]))
+
+
+def joint_travel(robot, path: np.ndarray) -> np.ndarray:
+    """(K - 1,) m each step of a joint path counts as when the driver times it: the hand's travel,
+    or the joints' at 0.2 m of lever where the hand barely moves (a wrist turning in place)."""
+    tips = np.stack([robot.fk_rotation_translation(q)[1] for q in path])
+    return np.maximum(np.linalg.norm(np.diff(tips, axis=0), axis=1), np.max(np.abs(np.diff(path, axis=0)), axis=1) * 0.2)
+
+
+def slow_stretch(poses: np.ndarray, least: np.ndarray, slow_clearance: float) -> float:
+    """The hand travel (m) of a way through `poses` (K, 7) from where its least clearance (K,)
+    first comes under slow_clearance to its end, at least TRANSIT_SETTLE."""
+    near = np.nonzero(least < slow_clearance)[0]
+    if not len(near):
+        return TRANSIT_SETTLE
+    return max(TRANSIT_SETTLE, float(np.linalg.norm(np.diff(poses[near[0]:, :3], axis=0), axis=1).sum()))
+
+
+def travel_time(robot, path: np.ndarray, slow: float, fast_speed: float, slow_speed: float) -> float:
+    """s a joint path (K, nq) takes at fast_speed, its last `slow` m at slow_speed (`joint_travel`)."""
+    length = float(joint_travel(robot, path).sum())
+    slow = min(slow, length)
+    return (length - slow) / fast_speed + slow / slow_speed
 
 
 def interpolate_poses(T_a: np.ndarray, T_b: np.ndarray, step: float, lever: float) -> np.ndarray:
@@ -441,11 +508,7 @@ def _transit_route(T_base_home, start, n, q_start, clearance_of, clearance, slow
         if np.any(gaps < min(clearance, gaps[0])):
             continue
         least = gaps if least_clearance_of is None else least_clearance_of(poses, qs)
-        near = np.nonzero(least < slow_clearance)[0]
-        slow = TRANSIT_SETTLE
-        if len(near):  # the hand's travel (its frame's), as the driver measures it
-            slow = max(slow, float(np.linalg.norm(np.diff(poses[near[0]:, :3], axis=0), axis=1).sum()))
-        return via, slow
+        return via, slow_stretch(poses, least, slow_clearance)
     return None
 
 

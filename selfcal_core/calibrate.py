@@ -17,8 +17,9 @@ from typing import Callable
 import numpy as np
 
 from . import se3
-from .actions import (ActionSelector, Candidates, interior_candidates, least_clearance, make_candidates, plan_slide,
-                      spread_poses, transit_joint_path)
+from .actions import (ActionSelector, Candidates, command_route, command_start, hop_joint_path, hop_via,
+                      interior_candidates, least_clearance, make_candidates, plan_slide, slow_stretch, spread_poses,
+                      transit_joint_path, travel_time)
 from .config import CalibrationConfig, ValidationConfig
 from .convergence import ConvergenceMonitor
 from .environment import Environment, SdfGrid, build_sdf
@@ -27,7 +28,7 @@ from .quality import FALSE_CONTACT_M, Assessment, assess, residuals
 from .refine import refine_pose
 from .resources import check_memory
 from .robot import RobotModel
-from .types import ActionRecord, ContactEvents, Outcome, SlideCommand, Verdict
+from .types import ActionRecord, ContactEvents, Outcome, OutcomeKind, SlideCommand, Verdict
 from .validate import Check, Validation, check_error
 
 __all__ = [
@@ -219,6 +220,10 @@ class Planner:
         self.hand_points = setup.robot.cloud.points.astype(np.float64)  # where a tilted hand leads
         self.reach_centre, self.reach_about_centre = reach_sphere(setup.robot)
         self.choice: Choice | None = None
+        self._last: SlideCommand | None = None
+        # the command whose start the arm waits at (`ended`) and its route from home: the next
+        # action may hop from there
+        self.parked: tuple[SlideCommand, np.ndarray] | None = None
 
     def _ik(self, T_base_ee, q_seed):
         # fewer restarts than the driver: a candidate that needs many is not worth planning
@@ -239,8 +244,52 @@ class Planner:
         def plan_under(T, n):
             return self._plan(T, covariance, n, away_from, min_distance, across, only)
         if not fallback:
-            return plan_under(np.asarray(T_world_base_estimate), tries)
-        return plan_with_fallback(plan_under, np.asarray(T_world_base_estimate), covariance, self.selector.rng, tries)
+            planned = plan_under(np.asarray(T_world_base_estimate), tries)
+        else:
+            planned = plan_with_fallback(plan_under, np.asarray(T_world_base_estimate), covariance, self.selector.rng,
+                                         tries)
+        self._last = planned[1]
+        return planned
+
+    def ended(self, outcome: Outcome) -> None:
+        """The last planned action's end, as the driver reports it: after a touch or a miss a
+        driver that parks (mujoco.park_timeout) waits at its start; after an abort the arm went
+        home; a refused action never moved the arm."""
+        if outcome.kind in (OutcomeKind.TOUCHED, OutcomeKind.MISSED):
+            route = None
+            if self._last is not None and self.setup.config.mujoco.park_timeout > 0:
+                route = command_route(self.setup.robot, self._last)
+            self.parked = None if route is None else (self._last, route)
+        elif outcome.kind == OutcomeKind.ABORTED:
+            self.parked = None
+
+    def _hop(self, cmd: SlideCommand, clearance_of, arm_clearance_of, least_of, clearance: float) -> SlideCommand:
+        """cmd with the way to its start from the start the arm waits at, where that way is clear
+        (as a transit: `clearance` m, hand and arm) and takes less time than going home first."""
+        s, (before, route_before) = self.setup, self.parked
+        robot, mj = s.robot, s.config.mujoco
+        route = command_route(robot, cmd)
+        if route is None:
+            return cmd
+        T_to = command_start(cmd, robot.tip_ee)
+        via = hop_via(command_start(before, robot.tip_ee), before.n_base, T_to, cmd.n_base)
+        qs = hop_joint_path(robot, route_before[-1], via, T_to, route[-1])
+        if qs is None:
+            return cmd
+        home_first = (travel_time(robot, route_before, 0.0, mj.transit_speed, mj.near_speed)
+                      + travel_time(robot, route, cmd.slow_distance, mj.transit_speed, mj.near_speed))
+        if travel_time(robot, qs, 0.0, mj.transit_speed, mj.near_speed) >= home_first:  # (not even all fast)
+            return cmd
+        poses = robot.fk(qs)
+        gaps = clearance_of(poses)
+        if arm_clearance_of is not None:
+            gaps = np.minimum(gaps, [arm_clearance_of(q) for q in qs])
+        if np.any(gaps < min(clearance, gaps[0])):  # (it starts near the object: only not deeper than there)
+            return cmd
+        slow = slow_stretch(poses, least_of(poses, qs), s.config.actions.slow_clearance)
+        if travel_time(robot, qs, slow, mj.transit_speed, mj.near_speed) >= home_first:
+            return cmd
+        return dataclasses.replace(cmd, hop_from=before.action, hop_via_base=via, hop_slow_distance=slow)
 
     def _plan(self, est: np.ndarray, covariance: np.ndarray | None, max_tries: int, away_from: np.ndarray | None = None,
               min_distance: float = 0.0, across: np.ndarray | None = None,
@@ -286,6 +335,8 @@ class Planner:
                                  s.robot.config.approach_axis_ee, s.config.actions, s.robot.T_base_home, margin,
                                  arm_clearance, s.config.actions.slow_clearance, transit_path, self.hand_points,
                                  least)
+            if plan is not None and self.parked is not None:
+                plan = self._hop(plan, clearance, arm_clearance, least, s.config.actions.clearance + margin)
             return plan
 
         # candidates beyond the arm's reach from the estimated base are not worth an IK solve
@@ -489,6 +540,7 @@ class RunControl:
         if self._exact is None:
             self._exact = FilterModel(None, s.model.cloud, s.config.filter, "cpu", env=s.env)
         self.planner.selector.report(candidate, events.outcome)
+        self.planner.ended(events.outcome)
         error = check_error(self._exact, self._T_checked, event_poses(s.robot, events), events.contact)
         check = Check(events.action, s.candidates.r[candidate].copy(), str(events.outcome), error,
                       int(np.sum(events.contact)), candidate)
@@ -503,6 +555,7 @@ class RunControl:
 
     def done(self, candidate: int, outcome: Outcome, verdict: Verdict) -> None:
         self.planner.selector.report(candidate, outcome)
+        self.planner.ended(outcome)
         self.actions += 1
         if verdict.terminate:
             self.converged, self.stop_reason = True, STOP_CONVERGED
@@ -518,6 +571,7 @@ def run_validation(setup: Setup, driver, T_world_base: np.ndarray, seed: int, co
         check = control.checked(planned[0], driver.execute(planned[1]))
         if progress:
             progress(check)
+    driver.go_home()
     return control.validation or Validation([], setup.config.validation.tolerance, 0)
 
 
@@ -558,6 +612,7 @@ def run_calibration(
             progress(loop.records[-1])
         if observer:
             observer(loop.records[-1], cmd, events, estimator, update, control.planner.choice)
+    driver.go_home()  # (an arm that waits at the last action's start)
     result = make_result(cfg, loop.records, T_world_base_guess, T_world_base_true, control.converged,
                          control.stop_reason, time.perf_counter() - t0, setup.device, seed,
                          assess_run(cfg, setup.env, setup.model.cloud, loop.records, T_world_base_true),

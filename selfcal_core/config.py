@@ -321,7 +321,9 @@ class MujocoConfig:
     # 32.6 N (true contact force; the wrist read 30.8 N and aborted)
     near_speed: float = 0.03
     approach_speed: float = 0.02  # m/s along -n: a 5 cm/s impact peaks near 30 N
-    slide_speed: float = 0.01  # m/s
+    # m/s: at 2 cm/s four MuJoCo table seeds made as many contacts an action and as small an error
+    # as at 1 cm/s (benchmarks/ACCURACY.md)
+    slide_speed: float = 0.02
     press_force: float = 4.0  # N along -n while sliding
     # 1/s: the slide's press follows the measured force back to press_force (0: the feed-forward
     # alone). A Franka's impedance presses through a spring whose target is off by the kinematic
@@ -348,6 +350,10 @@ class MujocoConfig:
     # s of simulated time per action (to the end of the slide) before it is aborted: an early,
     # uncertain action goes slowly most of the way (~40 s)
     max_action_time: float = 120.0
+    # after a touch or a miss the arm waits at the action's start for the next command this long
+    # (s of wall time), which may go straight from there (SlideCommand.hop_from); then, or when a
+    # command comes that does not, or when the driver closes, it goes home. 0: home at once
+    park_timeout: float = 30.0
     render_width: int = 640
     render_height: int = 480
 
@@ -358,6 +364,7 @@ class MujocoConfig:
         _check(self.timestep <= 0.005, "mujoco.timestep", self.timestep, "<= 0.005 s for stable contact")
         _check(self.solref_timeconst >= 2 * self.timestep, "mujoco.solref_timeconst", self.solref_timeconst,
                f">= 2 x mujoco.timestep ({2 * self.timestep})")
+        _check(self.park_timeout >= 0, "mujoco.park_timeout", self.park_timeout, ">= 0 s")
         for n in ("friction", "joint_damping", "joint_armature", "nullspace_stiffness", "wrench_noise_force",
                   "wrench_noise_torque", "encoder_noise", "torque_noise", "torque_bias", "press_gain"):
             _check(getattr(self, n) >= 0, f"mujoco.{n}", getattr(self, n), ">= 0")

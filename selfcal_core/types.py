@@ -83,7 +83,10 @@ class SlideCommand:
     action; standoff, overshoot, max_slide, event_spacing in metres. The hand goes from home
     through the poses via_base (K, 7) to the start (`actions.transit_waypoints`); slow_distance
     (m): the last stretch of that way, which comes near the estimated object and so goes at the
-    driver's near speed."""
+    driver's near speed. An arm that waits at the start of action hop_from (where it stays after
+    a touch or a miss, until the next command or `mujoco.park_timeout`) goes straight from there
+    through the poses hop_via_base (K, 7), its last hop_slow_distance (m) slowly
+    (`actions.plan_hop`); else home first. The way home is always the one from home."""
 
     action: int
     r_base: np.ndarray
@@ -102,6 +105,9 @@ class SlideCommand:
     lead_ee: np.ndarray | None = None
     # a validation touch of the final estimate (validate.py): its events never enter the filter
     validation: bool = False
+    hop_from: int = 0  # 0: no hop
+    hop_via_base: np.ndarray | None = None
+    hop_slow_distance: float = TRANSIT_BACKOFF
 
     def check(self, nq: int | None = None) -> None:
         """Refuse, before any motion, what no arm should execute: a value that is not finite,
@@ -113,8 +119,10 @@ class SlideCommand:
             vectors["lead_ee"] = (self.lead_ee, 3)
         if self.q_start is not None:
             vectors["q_start"] = (self.q_start, nq or len(np.ravel(self.q_start)))
-        if self.via_base is not None:
-            vectors["via_base"] = (np.ravel(self.via_base), 7 * (len(np.ravel(self.via_base)) // 7 or 1))
+        for name in ("via_base", "hop_via_base"):
+            if getattr(self, name) is not None:
+                v = np.ravel(getattr(self, name))
+                vectors[name] = (v, 7 * (len(v) // 7 or 1))
         for name, (v, n) in vectors.items():
             a = np.asarray(v, dtype=np.float64).ravel()
             if a.shape != (n,) or not np.all(np.isfinite(a)):
@@ -123,10 +131,11 @@ class SlideCommand:
             norm = float(np.linalg.norm(getattr(self, name)))
             if abs(norm - 1.0) > 1e-3:
                 raise ValueError(f"SlideCommand.{name} has length {norm:.6g}: expected a unit vector")
-        if self.via_base is not None:
-            q = np.asarray(self.via_base, dtype=np.float64).reshape(-1, 7)[:, 3:]
-            if np.any(np.abs(np.linalg.norm(q, axis=1) - 1.0) > 1e-3):
-                raise ValueError("SlideCommand.via_base: expected unit quaternions (x, y, z, qx, qy, qz, qw) poses")
+        for name in ("via_base", "hop_via_base"):
+            if getattr(self, name) is not None:
+                q = np.asarray(getattr(self, name), dtype=np.float64).reshape(-1, 7)[:, 3:]
+                if np.any(np.abs(np.linalg.norm(q, axis=1) - 1.0) > 1e-3):
+                    raise ValueError(f"SlideCommand.{name}: expected unit quaternions (x, y, z, qx, qy, qz, qw) poses")
         if abs(float(np.dot(self.n_base, self.slide_base))) > 1e-3:
             raise ValueError("SlideCommand.slide_base is not perpendicular to n_base")
         for name, (lo, hi) in COMMAND_LIMITS.items():
@@ -139,13 +148,18 @@ class SlideCommand:
                                  f"expected under {limit:g} m")
         if not (isinstance(self.action, (int, np.integer)) and self.action >= 1):
             raise ValueError(f"SlideCommand.action = {self.action!r}: expected an integer >= 1")
+        if not (isinstance(self.hop_from, (int, np.integer)) and 0 <= self.hop_from < self.action):
+            raise ValueError(f"SlideCommand.hop_from = {self.hop_from!r}: expected 0 or an earlier action")
+        if self.hop_from and self.hop_via_base is None:
+            raise ValueError("SlideCommand.hop_via_base: a hop needs its via poses")
 
 
 # what a SlideCommand's distances may be (m): wider than any plan, narrow enough that a forged or
 # corrupted command cannot ask for a runaway motion (event_spacing: the events of a slide;
 # slow_distance: all of a transit that goes around the object, 2.2 m seen)
 COMMAND_LIMITS = {"standoff": (1e-3, 0.5), "overshoot": (1e-3, 0.5), "max_slide": (1e-3, 1.0),
-                  "event_spacing": (1e-3, 0.5), "slow_distance": (1e-3, 5.0)}
+                  "event_spacing": (1e-3, 0.5), "slow_distance": (1e-3, 5.0),
+                  "hop_slow_distance": (1e-3, 5.0)}
 
 
 @dataclass(frozen=True)

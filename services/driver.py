@@ -5,7 +5,8 @@ sends its events on driver/events. Commands run one at a time, in arrival order,
 thread. The stream goes out in batches (`BATCH` samples, or fewer where the phase or the action
 changes, and before any status), each sample numbered: the contact service can tell a gap. For
 viewers, the links' poses every scene.LINKS_PERIOD of robot time (robot/links; a driver that
-does not stream: at each action's last event)."""
+does not stream: at each action's last event). An arm left waiting at its last action's start
+goes home after `mujoco.park_timeout` without a command, and when the service stops."""
 
 from __future__ import annotations
 
@@ -30,7 +31,8 @@ BATCH = 100  # samples a robot/state message carries (0.1 s at 1 kHz; the contac
 def run(node, spec) -> int:
     streams = driver_info(spec.driver).streams_samples
     robot = RobotModel.load(spec.calibration_config.robot)
-    current = {"action": 0, "phase": "idle", "seq": 0, "samples": 0, "links_at": float("-inf")}
+    current = {"action": 0, "phase": "idle", "seq": 0, "samples": 0, "links_at": float("-inf"),
+               "ended": time.monotonic()}
     batch = []  # samples of current's action and phase not sent yet
 
     def send():
@@ -88,15 +90,27 @@ def run(node, spec) -> int:
             if events.count:
                 node.publish("robot/links", scene.link_transforms(robot, events.q[-1], time.time()))
         status(codec.action_end(cmd.action, events.outcome, current["samples"], driver.stats()))
+        current["ended"] = time.monotonic()
         log.info("driver: action %d %s (%d samples, %d events)", cmd.action, events.outcome, current["samples"],
                  events.count)
 
     fault = {"error": None}
+    park_timeout = spec.calibration_config.mujoco.park_timeout
+
+    def idle():  # an arm left waiting at its last action's start goes home (a no-op at home)
+        if time.monotonic() - current["ended"] >= park_timeout:
+            try:
+                driver.go_home()
+            except ArmFault as exc:
+                log.error("driver: on the way home: %s", exc)
+                fault["error"] = str(exc)
+                node.stopped.set()
+
     node.subscribe("driver/command", on_command)
     node.ready()
     log.info("driver: %s robot ready", spec.driver)
     try:
-        node.spin()
+        node.spin(idle=idle)
     finally:
         driver.close()
     return 1 if fault["error"] else 0

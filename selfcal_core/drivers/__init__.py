@@ -28,11 +28,14 @@ __all__ = ["DRIVERS", "DriverContext", "DriverInfo", "TouchDriver", "driver_info
 
 
 class TouchDriver(Protocol):
-    """An arm that touches and slides. `execute` runs one command to its end (the arm back at its
-    start pose) and returns its events; `stats` adds run statistics to result.json (forces in
-    N, times in s); `close` releases the arm."""
+    """An arm that touches and slides. `execute` runs one command to its end (the arm back home,
+    or waiting at the action's start for a next command that may hop from there) and returns its
+    events; `go_home` brings a waiting arm home; `stats` adds run statistics to result.json
+    (forces in N, times in s); `close` brings the arm home and releases it."""
 
     def execute(self, cmd: SlideCommand) -> ContactEvents: ...
+
+    def go_home(self) -> None: ...
 
     def stats(self) -> dict: ...
 

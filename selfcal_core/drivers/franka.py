@@ -299,6 +299,9 @@ class FrankaDryRun:
     def close(self) -> None:
         """Nothing moved: nothing to bring back."""
 
+    def go_home(self) -> None:
+        """Nothing moved."""
+
 
 def make(ctx) -> FrankaTouchDriver | FrankaDryRun:
     """The registry's factory (`drivers.DRIVERS`): ctx.robot_ip is the robot's FCI address."""

@@ -48,6 +48,9 @@ class KinematicTouchSimulator:
     def close(self) -> None:
         """Nothing to release."""
 
+    def go_home(self) -> None:
+        """Every action ends at home here."""
+
     def gap(self, T_base_ee: np.ndarray) -> float:
         """Signed distance between the true hand and the true object (m, < 0 in penetration):
         hand surface samples against the object mesh, and object vertices near the hand

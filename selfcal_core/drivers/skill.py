@@ -1,9 +1,11 @@
-"""The touch-and-slide skill of Section V-A, for any arm behind an `ArmBackend`: from home, the
-transit to the start along the planner's waypoints (joint impedance), the approach along -n
-(Cartesian impedance) until the contact detector sees a touch, the slide pressing with a constant
-force, the retract and the way home; the force, collision and time limits abort an action, and
-the retract always brings the arm home. The contact detector runs on every raw sample, so the
-skill returns the action's ContactEvents as a contact service would make them from the stream.
+"""The touch-and-slide skill of Section V-A, for any arm behind an `ArmBackend`: from home (or
+from the start of the action before, `SlideCommand.hop_from`), the transit to the start along
+the planner's waypoints (joint impedance), the approach along -n (Cartesian impedance) until the
+contact detector sees a touch, the slide pressing with a constant force, the retract to the
+start; there the arm waits for the next command (`mujoco.park_timeout`) or goes home. The force,
+collision and time limits abort an action, and an aborted one always ends at home. The contact
+detector runs on every raw sample, so the skill returns the action's ContactEvents as a contact
+service would make them from the stream.
 
 The backend is the arm: its state, one control period of tracking a joint or a Cartesian target,
 its own collision reflex. A torque-controlled simulator closes the impedance law here in Python
@@ -20,11 +22,11 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from ..actions import approach_posture, ee_pose_for_tip, transit_joint_path, transit_waypoints
+from ..actions import approach_posture, command_route, command_start, ee_pose_for_tip, hop_joint_path, joint_travel
 from ..config import ContactConfig, MujocoConfig
 from ..contact import PHASES, ContactDetector
 from ..robot import RobotModel
-from ..types import TRANSIT_BACKOFF, ContactEvents, Outcome, RobotState, SlideCommand, quantize_state
+from ..types import TRANSIT_BACKOFF, ContactEvents, Outcome, OutcomeKind, RobotState, SlideCommand, quantize_state
 
 __all__ = ["ActionLog", "ArmBackend", "ArmFault", "TorqueImpedance", "TouchSlideSkill"]
 
@@ -152,6 +154,8 @@ class TouchSlideSkill:
         self.last = ActionLog()
         self._retract_from = 0.0  # N, the force when the way back began
         self._passed = 0  # the last point of the joint path being tracked that the arm has passed
+        # (action, its route from home (K, nq)) while the arm waits at that action's start
+        self._parked: tuple[int, np.ndarray] | None = None
         self.robot_time_s, self.phase_time_s = 0.0, dict.fromkeys(PHASES, 0.0)
         self._hold(0.3, "tare")  # settle under the controller; the sensor's offset is tared
         self._hold(0.01, "idle")
@@ -219,7 +223,38 @@ class TouchSlideSkill:
                 "robot_time_by_phase_s": dict(self.phase_time_s)}
 
     def close(self) -> None:
+        self.go_home()
         self.arm.close()
+
+    def go_home(self) -> None:
+        """An arm that waits at an action's start goes home the way it came (at transit speed:
+        away from the object); at home, nothing moves."""
+        if self._parked is not None:
+            route = self._parked[1]
+            self._parked = None
+            self._back_home(route)
+
+    def _back_home(self, route: np.ndarray) -> None:
+        """From the start of `route` (a way from home), home along it reversed."""
+        self._move_joints(np.concatenate([self.arm.q()[None], route[::-1]]), self.config.transit_speed, "retract",
+                          False)
+
+    def _way_in(self, cmd: SlideCommand, route: np.ndarray) -> tuple[np.ndarray, float, np.ndarray | None]:
+        """(joint path from where the arm is to the start, its slow distance, the way home from
+        its first point or None at home). From home: the command's route. Waiting at the start
+        of action cmd.hop_from: the hop; waiting elsewhere, or where the arm cannot follow the
+        hop: home first, along the way it came, then the route."""
+        if self._parked is None:
+            return route, cmd.slow_distance, None
+        parked, before = self._parked
+        q_now = self.arm.q().copy()
+        home = np.concatenate([q_now[None], before[::-1]])
+        if cmd.hop_from == parked:
+            hop = hop_joint_path(self.robot, q_now, cmd.hop_via_base, command_start(cmd, self.robot.tip_ee), route[-1])
+            if hop is not None:
+                return hop, cmd.hop_slow_distance, home
+            log.info("action %d: the arm cannot follow the hop from action %d: home first", cmd.action, parked)
+        return np.concatenate([home, route[1:]]), cmd.slow_distance, home
 
     # --- motions ----------------------------------------------------------------------------
     def _tip(self) -> np.ndarray:
@@ -247,11 +282,7 @@ class TouchSlideSkill:
         dt = self.arm.timestep
         if len(path) < 2:  # nothing to move along (all of a transit slow, or all fast)
             return None
-        tips = np.stack([self.robot.fk_rotation_translation(q)[1] for q in path])
-        # segment lengths: the tip's travel, or the joints' at 0.2 m of lever where the tip barely moves
-        seg = np.maximum(np.linalg.norm(np.diff(tips, axis=0), axis=1),
-                         np.max(np.abs(np.diff(path, axis=0)), axis=1) * 0.2)
-        t_knots = np.concatenate([[0.0], np.cumsum(seg / speed)])
+        t_knots = np.concatenate([[0.0], np.cumsum(joint_travel(self.robot, path) / speed)])
         total = max(t_knots[-1], 0.05)
         steps = int(np.ceil(total / dt))
         self.detector.set_phase(phase)
@@ -300,9 +331,11 @@ class TouchSlideSkill:
 
     # --- one action --------------------------------------------------------------------------
     def execute(self, cmd: SlideCommand) -> ContactEvents:
-        """From home: transit to the start (joint space, along the planner's waypoints), tare,
-        approach along -n under Cartesian impedance until the detector sees contact, slide,
-        retract and go home. Commands the arm cannot follow are refused before it moves."""
+        """From home, or the start of an earlier action where the arm waits (`_way_in`): transit
+        to the start (joint space, along the planner's waypoints), tare, approach along -n under
+        Cartesian impedance until the detector sees contact, slide, retract to the start and wait
+        there (mujoco.park_timeout) or go home. Commands the arm cannot follow are refused
+        before it moves."""
         cfg, robot, det = self.config, self.robot, self.detector
         self.last = ActionLog()
         self._T_touch = None  # the hand's pose where the slide began (base frame)
@@ -317,15 +350,16 @@ class TouchSlideSkill:
         pose = lambda p: ee_pose_for_tip(p, cmd.quat_base_ee, lead)  # noqa: E731
         det.begin(cmd.action, cmd.event_spacing)
         r = np.asarray(cmd.r_base, dtype=np.float64)
-        T_start, T_far = pose(r + cmd.standoff * n), pose(r - cmd.overshoot * n)
-        way = transit_waypoints(robot.T_base_home, T_start, n, cmd.via_base)
-        transit = transit_joint_path(robot, way, cmd.q_start)
+        T_start, T_far = command_start(cmd, robot.tip_ee), pose(r - cmd.overshoot * n)
+        transit = command_route(robot, cmd)
         if transit is None:
             return det.finish(Outcome.refused("start pose unreachable"))
         q_contact = approach_posture(lambda T, seed: robot.ik(T, seed, restarts=0), T_start, pose(r), transit[-1])
         if q_contact is None:
             return det.finish(Outcome.refused("contact pose unreachable along the approach"))
-        far, near = self._split(transit, cmd.slow_distance)
+        way_in, slow, way_out = self._way_in(cmd, transit)
+        self._parked = None  # (from here on the arm leaves where it waited)
+        far, near = self._split(way_in, slow)
         outcome, way_back, interrupted = Outcome.touched(), None, False
         try:
             self._hold(det.config.tare_time + 0.05, "tare")
@@ -343,7 +377,8 @@ class TouchSlideSkill:
                     passed = np.concatenate([far, near[: stopped + 1]]) if leg is near else far[: stopped + 1]
                     q_now = self.arm.q().copy()
                     j = int(np.argmin(np.linalg.norm(passed - q_now, axis=1)))
-                    way_back = np.concatenate([q_now[None], passed[:max(j, 1)][::-1]])
+                    way_back = np.concatenate([q_now[None], passed[:max(j, 1)][::-1]]
+                                              + ([] if way_out is None else [way_out]))
                     raise _Abort(reason)
             self._hold(det.config.tare_time + 0.05, "tare")
             touched = self._move_cartesian(T_start, T_far, q_contact, cfg.approach_speed, "approach", True)
@@ -359,7 +394,9 @@ class TouchSlideSkill:
             outcome, interrupted = Outcome.aborted("interrupted"), True
         events = det.finish(outcome)
         # an interrupted action still ends with the arm off the object and home: then the interrupt goes on
-        self._retract(n, T_start, transit, way_back)
+        # after a touch or a miss the arm may wait at the start, for a next action that goes on from there
+        park = not interrupted and outcome.kind in (OutcomeKind.TOUCHED, OutcomeKind.MISSED) and cfg.park_timeout > 0
+        self._retract(n, T_start, transit, way_back, cmd.action if park else None)
         log.info("action %d: %s, %d events, %.1f s of robot time", cmd.action, outcome, events.count,
                  self.last.robot_time_s)
         if interrupted:
@@ -399,14 +436,16 @@ class TouchSlideSkill:
                     or self.detector.force > cfg.slide_stop_force or self._at_limit(self.arm.q()) is not None):
                 return
 
-    def _retract(self, n: np.ndarray, T_start: np.ndarray, way_in: np.ndarray, way_back: np.ndarray | None) -> None:
+    def _retract(self, n: np.ndarray, T_start: np.ndarray, way_in: np.ndarray, way_back: np.ndarray | None,
+                 park: int | None = None) -> None:
         """Back the way the hand came, which was free: after a collision on the way in, along
         `way_back` (slowly: it starts at the object); after a slide, off the surface by
         _CLEARANCE over the touch height (stopping short where the force grows: the hand may have
         slid under something) and back along the slide to above the touch point; then along n
-        to the start's distance from the surface, across to the start, and the transit reversed.
+        to the start's distance from the surface, across to the start, and the way from home
+        (`way_in`) reversed; or, with `park` (the action), it waits at the start (`go_home`).
         Contacts, the force limits and the action's time limit do not stop it: it moves away from
-        the object, and the next action starts at home."""
+        the object."""
         robot, cfg = self.robot, self.config
         self._retract_from = max(self.detector.last_peak, self.detector.peak_force)
         # the action's events are out: the way home starts from a fresh detector state
@@ -437,4 +476,7 @@ class TouchSlideSkill:
         slid = self._T_touch is not None
         self._move_cartesian(T_now, T_up, q_now, cfg.transit_speed if slid else 0.05, "retract", False, smooth=slid)
         self._move_cartesian(T_up, T_start, way_in[-1], 0.05, "retract", False)
-        self._move_joints(np.concatenate([self.arm.q()[None], way_in[::-1]]), cfg.transit_speed, "retract", False)
+        if park is None:
+            self._back_home(way_in)
+        else:
+            self._parked = (park, way_in)

@@ -12,7 +12,7 @@ from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from selfcal_core.calibrate import Update
 from selfcal_core.config import CalibrationConfig
 from selfcal_core.particle_filter import StepResult
-from selfcal_core.types import STATE_QUANTA, ContactEvents, Outcome, OutcomeKind, RobotState, SlideCommand, Verdict
+from selfcal_core.types import STATE_QUANTA, TRANSIT_BACKOFF, ContactEvents, Outcome, OutcomeKind, RobotState, SlideCommand, Verdict
 
 from .proto import selfcal_v1_pb2 as pb
 
@@ -115,23 +115,31 @@ def encode_command(c: SlideCommand, candidate: int = 0) -> pb.SlideCommand:
                            q_start=[] if c.q_start is None else c.q_start, candidate=candidate,
                            slow_distance=c.slow_distance,
                            via_base=[] if c.via_base is None else np.asarray(c.via_base).ravel(),
-                           lead_ee=[] if c.lead_ee is None else c.lead_ee, validation=c.validation)
+                           lead_ee=[] if c.lead_ee is None else c.lead_ee, validation=c.validation,
+                           hop_from=c.hop_from, hop_via_base=[] if c.hop_via_base is None else np.ravel(c.hop_via_base),
+                           hop_slow_distance=c.hop_slow_distance)
+
+
+def _poses(values, name: str) -> np.ndarray | None:
+    """(K, 7) poses of a repeated field, None where it is empty."""
+    if not len(values):
+        return None
+    if len(values) % 7:
+        raise ValueError(f"SlideCommand.{name} has {len(values)} numbers: expected poses of 7")
+    return np.asarray(values, dtype=np.float64).reshape(-1, 7)
 
 
 def decode_command(m: pb.SlideCommand) -> SlideCommand:
     """The command, checked (`SlideCommand.check`): a driver executes what this returns."""
     n = _vec(m.n_base, 3, "SlideCommand.n_base")
     q_start = np.asarray(m.q_start, dtype=np.float64) if len(m.q_start) else None
-    via = None
-    if len(m.via_base):
-        if len(m.via_base) % 7:
-            raise ValueError(f"SlideCommand.via_base has {len(m.via_base)} numbers: expected poses of 7")
-        via = np.asarray(m.via_base, dtype=np.float64).reshape(-1, 7)
+    via, hop_via = (_poses(m.via_base, "via_base"), _poses(m.hop_via_base, "hop_via_base"))
     cmd = SlideCommand(m.action, _vec(m.r_base, 3, "SlideCommand.r_base"), n,
                        _vec(m.slide_base, 3, "SlideCommand.slide_base"),
                        _vec(m.quat_base_ee, 4, "SlideCommand.quat_base_ee"), m.standoff, m.overshoot, m.max_slide,
                        m.event_spacing, q_start, m.slow_distance, via,
-                       _vec(m.lead_ee, 3, "SlideCommand.lead_ee") if len(m.lead_ee) else None, m.validation)
+                       _vec(m.lead_ee, 3, "SlideCommand.lead_ee") if len(m.lead_ee) else None, m.validation,
+                       m.hop_from, hop_via, m.hop_slow_distance if m.hop_from else TRANSIT_BACKOFF)
     cmd.check()
     return cmd
 

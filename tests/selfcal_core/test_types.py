@@ -46,6 +46,11 @@ def test_a_planned_command_passes_its_check():
     (dict(overshoot=-0.1), "overshoot"),
     (dict(slow_distance=100.0), "slow_distance"),
     (dict(action=0), "action"),
+    (dict(hop_from=1), "hop_from"),  # GOOD is action 1: a hop from itself
+    (dict(action=3, hop_from=2), "hop_via_base"),
+    (dict(action=3, hop_from=2, hop_via_base=np.full((2, 7), np.nan)), "hop_via_base"),
+    (dict(action=3, hop_from=2, hop_via_base=np.array([[0.4, 0.0, 0.5, 0, 0, 0, 1.0]]), hop_slow_distance=9.0),
+     "hop_slow_distance"),
 ])
 def test_a_command_no_arm_should_execute_is_refused_naming_the_field(change, field):
     with pytest.raises(ValueError, match=field):

@@ -3,6 +3,8 @@ as `selfcal calibrate` runs it) through the services' handlers (planner, estimat
 verifier handlers, the launcher's follower) joined by their protobuf messages, as the processes
 exchange them over Zenoh, give the same commands, ActionRecords and stop reason."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -38,6 +40,9 @@ class Recorded:
 
     def stats(self):
         return {}
+
+    def go_home(self):
+        self.driver.go_home()
 
     def close(self):
         pass
@@ -253,3 +258,37 @@ def test_events_past_the_joint_limits_or_out_of_turn_are_dropped_and_change_noth
     nan.events[0].q[3] = float("nan")
     with pytest.raises(ValueError, match="finite"):
         estimator.on_events(nan, now=0.0)
+
+
+def test_after_a_touch_the_planner_hops_from_its_start_to_a_nearby_one(run):
+    """Sure of the pose, after a touch the next action on the same face nearby goes straight
+    from the start the arm waits at (the via poses back along the one normal and in along the
+    other); after an abort, or with mujoco.park_timeout = 0, it comes from home."""
+    from selfcal_core.actions import command_start, hop_via
+    from selfcal_core.calibrate import Planner
+
+    setup, _, T_true, *_ = run
+    cov = np.diag([0.002] * 3 + [0.002] * 3) ** 2
+    c = setup.candidates
+
+    def next_to(planner, first_cand):
+        near = (np.linalg.norm(c.r - c.r[first_cand], axis=1) < 0.15) & (c.n @ c.n[first_cand] > 0.99)
+        near[first_cand] = False
+        return planner.handle(T_true, cov, only=near)
+
+    planner = Planner(setup, SEED)
+    cand, first = planner.handle(T_true, cov)
+    planner.ended(Outcome.touched())
+    _, hop = next_to(planner, cand)
+    assert hop.hop_from == first.action == hop.action - 1
+    tip = setup.robot.tip_ee
+    np.testing.assert_allclose(hop.hop_via_base, hop_via(command_start(first, tip), first.n_base,
+                                                         command_start(hop, tip), hop.n_base))
+    assert 0 < hop.hop_slow_distance <= 0.1
+    planner.ended(Outcome.aborted("force limit"))
+    _, after_abort = next_to(planner, cand)
+    assert after_abort.hop_from == 0 and after_abort.hop_via_base is None
+    planner = Planner(dataclasses.replace(setup, config=setup.config.replace(**{"mujoco.park_timeout": 0.0})), SEED)
+    cand, _ = planner.handle(T_true, cov)
+    planner.ended(Outcome.touched())
+    assert next_to(planner, cand)[1].hop_from == 0

@@ -71,6 +71,8 @@ def test_a_touch_on_the_table_and_a_slide_towards_its_edge(fr3, tmp_path):
                                0.08, 0.1, 0.08, 0.01)
             events = driver.execute(cmd)
             q_end = driver.arm.q().copy()
+            driver.go_home()
+            q_home = driver.arm.q().copy()
         finally:
             driver.close()
         true_peak = json.loads(truth.read_text())["max_true_contact_force_n"]
@@ -83,7 +85,9 @@ def test_a_touch_on_the_table_and_a_slide_towards_its_edge(fr3, tmp_path):
     # comes 2-3 cm early: the pressing force measured there is about half the commanded one)
     assert events.contact[-1] == 0 and events.contact[:-1].sum() >= 2, events.contact
     assert tips[-1, 1] < tips[0, 1] - 0.01, tips
-    assert np.max(np.abs(q_end - robot.q_neutral)) < 0.02  # back home after the action
+    # after the action the arm waits at its start, for a next one that may go on from there
+    assert np.linalg.norm(tip_of(robot, q_end) - (r + cmd.standoff * cmd.n_base)) < 0.02, tip_of(robot, q_end)
+    assert np.max(np.abs(q_home - robot.q_neutral)) < 0.02  # and goes home from there
     assert true_peak < config.contact.force_limit, true_peak
 
 

@@ -196,12 +196,13 @@ def test_after_a_slide_the_hand_goes_back_along_it_before_it_lifts(robot, env):
     assert np.linalg.norm(back[high, :2] - touch[:2]) < 0.01, (back[high], touch)
     assert back[:high, 2].max() < touch[2] + 0.02 and back[:high, 2].min() > touch[2] - 0.005
     assert drv.arm.action_true_force_n < CFG.contact.force_limit
-    # then up the approach's line, which was free, at transit speed: 2 to 10 cm over the surface
-    # in well under the 1.6 s it took at the approach's 5 cm/s, smoothly (the speed peaks at pi/2
+    # then up the approach's line, which was free, at transit speed: 2 to 8 cm over the surface
+    # in well under the 1.2 s it took at the approach's 5 cm/s, smoothly (the speed peaks at pi/2
     # times its mean)
-    up = np.nonzero(back[:, 2] > touch[2] + 0.10)[0][0]
+    assert back[:, 2].max() > touch[2] + 0.08, back[:, 2].max() - touch[2]
+    up = np.nonzero(back[:, 2] > touch[2] + 0.08)[0][0]
     dt = CFG.mujoco.timestep
-    assert (up - high) * dt < 1.0, (up - high) * dt
+    assert (up - high) * dt < 0.7, (up - high) * dt
     speed = np.linalg.norm(np.diff(back[high:up + 1], axis=0), axis=1) / dt
     assert speed.max() < 2.0 * CFG.mujoco.transit_speed, speed.max()
 
@@ -225,3 +226,38 @@ def test_a_slide_holds_the_measured_press_when_the_arm_presses_short(env):
     assert ev.contact[:-1].all() and ev.contact[-1] == 0 and len(ev.contact) >= 7, ev.contact
     assert -0.43 < tips[-1, 1] < -0.395  # contact lost at the edge, not where the slide began
     assert drv.arm.action_true_force_n < CFG.contact.force_limit
+
+
+def test_the_arm_waits_at_the_start_and_hops_from_there_to_the_next_one(robot, env):
+    """After a touch the arm waits at the action's start. A next command that hops from there
+    goes straight on, never near home, in less robot time than a command that does not: that
+    one goes home first, the way the arm came, then out. go_home brings a waiting arm home."""
+    from selfcal_core.actions import command_route, command_start, hop_joint_path, hop_via
+
+    seen, drv = [], None
+
+    def on_sample(_, phase):
+        if drv is not None:
+            seen.append((drv.detector.action, phase, drv.arm.q().copy()))
+
+    drv = MujocoTouchDriver(robot, env, T_TRUE, CFG.mujoco, CFG.contact, CFG.sdf, seed=4, on_sample=on_sample)
+    a, b, c = (command(robot, r, [0, 0, 1], [-1, 0, 0], action=k + 1, max_slide=0.03)
+               for k, r in enumerate(([-0.45, 0.0, 0.75], [-0.40, 0.1, 0.75], [-0.45, -0.1, 0.75])))
+    assert str(drv.execute(a).outcome) == "touched"
+    start_a, start_b = command_start(a, robot.tip_ee), command_start(b, robot.tip_ee)
+    assert np.linalg.norm(robot.fk(drv.arm.q())[:3] - start_a[:3]) < 0.02  # it waits there (as it tracked it)
+    via = hop_via(start_a, a.n_base, start_b, b.n_base)
+    assert hop_joint_path(robot, drv.arm.q(), via, start_b, command_route(robot, b)[-1]) is not None
+    time_in = {}
+    for cmd in (dataclasses.replace(b, hop_from=1, hop_via_base=via, hop_slow_distance=0.02), c):
+        t0 = drv.phase_time_s["transit"]
+        assert str(drv.execute(cmd).outcome) == "touched"
+        time_in[cmd.action] = drv.phase_time_s["transit"] - t0
+    from_home = lambda k: min(np.max(np.abs(q - robot.q_neutral))  # noqa: E731
+                              for action, phase, q in seen if action == k and phase == "transit")
+    # (through home without stopping there: the arm lags its target by ~0.2 rad at speed)
+    assert from_home(2) > 1.0 and from_home(3) < 0.3, (from_home(2), from_home(3))
+    assert time_in[2] < time_in[3] - 2.0, time_in
+    drv.go_home()
+    assert np.max(np.abs(drv.arm.q() - robot.q_neutral)) < 0.02
+    assert drv.arm.max_true_force_n < CFG.contact.force_limit

@@ -53,6 +53,10 @@ def test_codec_round_trips():
     for f in ("r_base", "n_base", "slide_base", "quat_base_ee", "q_start", "via_base", "lead_ee"):
         assert np.array_equal(getattr(back, f), getattr(cmd, f))
     assert (back.action, back.standoff, back.max_slide, back.slow_distance) == (3, 0.12, 0.08, 0.37)
+    assert (back.hop_from, back.hop_via_base) == (0, None)
+    hop = dataclasses.replace(cmd, hop_from=2, hop_via_base=cmd.via_base[::-1], hop_slow_distance=0.21)
+    back = codec.decode_command(pb.SlideCommand.FromString(codec.encode_command(hop).SerializeToString()))
+    assert (back.hop_from, back.hop_slow_distance) == (2, 0.21) and np.array_equal(back.hop_via_base, hop.hop_via_base)
     plain = codec.decode_command(pb.SlideCommand.FromString(codec.encode_command(
         dataclasses.replace(cmd, via_base=None, lead_ee=None)).SerializeToString()))
     assert plain.via_base is None and plain.lead_ee is None  # the defaults: behind the start, the tip
