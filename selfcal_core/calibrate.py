@@ -612,12 +612,12 @@ def run_calibration(
             progress(loop.records[-1])
         if observer:
             observer(loop.records[-1], cmd, events, estimator, update, control.planner.choice)
-    driver.go_home()  # (an arm that waits at the last action's start)
     result = make_result(cfg, loop.records, T_world_base_guess, T_world_base_true, control.converged,
                          control.stop_reason, time.perf_counter() - t0, setup.device, seed,
                          assess_run(cfg, setup.env, setup.model.cloud, loop.records, T_world_base_true),
                          control.validation)
-    result.update(driver.stats())
+    result.update(driver.stats())  # the actions' robot time: not the way home after the last one
+    driver.go_home()
     return result
 
 

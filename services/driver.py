@@ -31,7 +31,7 @@ BATCH = 100  # samples a robot/state message carries (0.1 s at 1 kHz; the contac
 def run(node, spec) -> int:
     streams = driver_info(spec.driver).streams_samples
     robot = RobotModel.load(spec.calibration_config.robot)
-    current = {"action": 0, "phase": "idle", "seq": 0, "samples": 0, "links_at": float("-inf"),
+    current = {"action": 0, "phase": "idle", "seq": 0, "samples": 0, "links_at": float("-inf"), "last": 0,
                "ended": time.monotonic()}
     batch = []  # samples of current's action and phase not sent yet
 
@@ -64,7 +64,7 @@ def run(node, spec) -> int:
     send()  # the start-up's samples (the tare)
 
     def on_command(msg):
-        if msg.action <= current["action"]:  # sent again: the planner missed the acceptance
+        if msg.action <= current["last"]:  # sent again: the planner missed the acceptance
             log.warning("driver: action %d was already accepted; not executed again", msg.action)
             status(pb.ActionStatus(action=msg.action, state=pb.ActionStatus.ACCEPTED))
             return
@@ -75,7 +75,7 @@ def run(node, spec) -> int:
             status(pb.ActionStatus(action=msg.action, state=pb.ActionStatus.REFUSED, reason=f"refused: bad command: {exc}"))
             return
         send()
-        current.update(action=cmd.action, phase="idle", samples=0)
+        current.update(action=cmd.action, phase="idle", samples=0, last=cmd.action)
         status(pb.ActionStatus(action=cmd.action, state=pb.ActionStatus.ACCEPTED))
         try:
             events = driver.execute(cmd)
@@ -97,8 +97,13 @@ def run(node, spec) -> int:
     fault = {"error": None}
     park_timeout = spec.calibration_config.mujoco.park_timeout
 
+    def homeward():  # the way home after an action is no action's (as the settling at the start)
+        send()
+        current.update(action=0, phase="idle")
+
     def idle():  # an arm left waiting at its last action's start goes home (a no-op at home)
         if time.monotonic() - current["ended"] >= park_timeout:
+            homeward()
             try:
                 driver.go_home()
             except ArmFault as exc:
@@ -112,5 +117,7 @@ def run(node, spec) -> int:
     try:
         node.spin(idle=idle)
     finally:
+        homeward()
         driver.close()
+        send()
     return 1 if fault["error"] else 0
