@@ -77,6 +77,9 @@ class SdfField:
     inv_resolution: float
     lipschitz: float  # sqrt(3) (1 + 2 e / Delta) for the grid with node error e, 1 for the exact mesh distance
     slack: float  # 2 (sqrt(3) Delta + e) for the grid, ~0 for the mesh
+    # Phi~ never goes below -truncation (a far inside brick's value): a running minimum down there
+    # cannot be beaten but by float rounding (this bound is a few ulps above it); -inf for the mesh
+    floor: float
     mesh: wp.uint64  # exact mode: the mesh BVH
     exact: int  # 1: distances from `mesh` instead of the grid
 
@@ -214,6 +217,8 @@ def cluster_min(sdf: SdfField, T_world_ee: wp.transform, cloud: CloudArrays, c: 
     for i in range(start, start + cloud.cluster_count[c]):
         if anchored == 0 or anchored_bound(sdf, anchor.points[j, i], offset) < best:
             best = wp.min(best, sdf_sample(sdf, wp.transform_point(T_world_ee, cloud.points[i]))[0])
+            if best <= sdf.floor:  # deep inside: nothing is deeper
+                return best
     return best
 
 
@@ -269,14 +274,14 @@ def ee_min_distance_culled(sdf: SdfField, T_world_base: wp.transform, T_base_ee:
             first_lb = lb
             first = c
     best = cluster_min(sdf, T, cloud, first, float(1.0e9), anchor, j, offset, anchored)
-    if best < stop_below:
+    if best < stop_below or best <= sdf.floor:
         return best
     for c in range(k):
         if c != first:
             if anchored == 0 or anchored_bound(sdf, anchor.clusters[j, c], offset) < best:
                 if cluster_lower_bound(sdf, T, cloud, c) < best:
                     best = cluster_min(sdf, T, cloud, c, best, anchor, j, offset, anchored)
-                    if best < stop_below:
+                    if best < stop_below or best <= sdf.floor:
                         return best
     return best
 

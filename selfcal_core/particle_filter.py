@@ -64,6 +64,8 @@ class FilterModel:
             e = sdf.node_error
             field.lipschitz = math.sqrt(3.0) * (1.0 + 2.0 * e / sdf.resolution) * (1.0 + 1e-5)
             field.slack = 2.0 * (math.sqrt(3.0) * float(sdf.resolution) + e) + 1e-5
+            # (float32 trilinear weights may land a sample a few ulps off the nodes' -truncation)
+            field.floor = -float(sdf.truncation) * (1.0 - 1e-6)
             field.exact = 0
             field.mesh = wp.uint64(0)
         else:
@@ -78,6 +80,7 @@ class FilterModel:
             field.origin = wp.vec3(0.0, 0.0, 0.0)
             field.resolution = field.inv_resolution = 1.0
             field.lipschitz, field.slack, field.exact = 1.0, 1e-5, 1
+            field.floor = -1.0e30
             field.mesh = self._mesh.id
         self.sdf = field
         c = kernels.CloudArrays()

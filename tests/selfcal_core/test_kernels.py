@@ -226,6 +226,23 @@ def test_log_likelihood_matches_reference(device, cull, anchor, box_grid, cloud)
     assert np.array_equal(got[nc] < -1, d[nc] < -cfg.delta_p)
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_a_hand_deep_inside_gets_the_exact_likelihood_of_the_truncated_depth(device, box_grid, cloud):
+    """Hands in the middle of the box, deeper than the truncation at their deepest points: the
+    culled kernel stops at the first point at -truncation (nothing can be deeper) and still gives
+    every event the reference's likelihood."""
+    rng = np.random.default_rng(7)
+    X = random_particles(rng, 300, spread=0.01, rot=0.05)
+    G = se3.pose_from_xyz_rpy([[0.0, 0.0, 0.1, 0, 0, yaw] for yaw in rng.uniform(-0.3, 0.3, 5)])
+    contact = np.ones(5, dtype=np.int32)
+    d = reference_distances(box_grid, cloud, X, G)
+    saturated = np.isclose(d, -box_grid.truncation, atol=1e-6)  # the case the early stop takes
+    assert saturated.mean() > 0.5 and d.max() < -0.05
+    cfg = FilterConfig(particles=300)
+    got = FilterModel(box_grid, cloud, cfg, device).log_likelihoods(_transforms_device(X, device), G, contact)
+    np.testing.assert_allclose(got.numpy(), reference_log_likelihood(d, contact, cfg), atol=2e-3)
+
+
 def _transforms_device(T, device):
     return wp.array(T.astype(np.float32), dtype=wp.transform, device=device)
 
