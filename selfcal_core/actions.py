@@ -512,9 +512,6 @@ def _transit_route(T_base_home, start, n, q_start, clearance_of, clearance, slow
     return None
 
 
-NEAR_TIE = 0.8  # candidates scoring at least this fraction of the best are as good as it
-
-
 class ActionSelector:
     """Chooses the next reference contact among the candidates (see `select`), remembering the
     normals of previous actions (Eq. rho) and which candidates' actions failed on the robot."""
@@ -574,14 +571,12 @@ class ActionSelector:
                 se3.quat_rotate(T_base_world[3:], self._slides))
 
     def select(self, feasible: Callable[[int, np.ndarray], object | None], allowed: np.ndarray | None = None,
-               score: np.ndarray | None = None, max_tries: int = 400, near: np.ndarray | None = None):
+               score: np.ndarray | None = None, max_tries: int = 400):
         """(candidate index, plan) of the next action; `feasible(i, slide_dir)` returns a plan
         or None; `allowed` (D,) bool masks out candidates known to be useless (out of reach);
-        `score` (D,) is `variance_reduction`, used by the "uncertainty" strategy; `near` (3,),
-        world, m: where the arm waits.
+        `score` (D,) is `variance_reduction`, used by the "uncertainty" strategy.
 
-        "uncertainty": the candidates by score, best first, those within NEAR_TIE of the best
-        nearest `near` first (the arm's way there is short). "sparsity" (the paper): a segment
+        "uncertainty": the candidates by score, best first. "sparsity" (the paper): a segment
         uniformly at random, its candidates by normal sparsity, moving to another segment with
         probability switch_prob after each infeasible one. Candidates that failed on the robot
         twice come last. Raises RuntimeError if nothing feasible is found."""
@@ -589,7 +584,7 @@ class ActionSelector:
         score = score if self.config.strategy == "uncertainty" else None
         self.tried = 0
         for untried in (allowed & (self.failures < 2), allowed & (self.failures >= 2)):
-            for i in self._order(untried, score, near):
+            for i in self._order(untried, score):
                 if self.tried >= max_tries:
                     break
                 self.tried += 1
@@ -599,18 +594,13 @@ class ActionSelector:
                     return int(i), plan
         raise RuntimeError(f"no feasible contact candidate found after checking {self.tried}")
 
-    def _order(self, untried: np.ndarray, score: np.ndarray | None, near: np.ndarray | None = None):
+    def _order(self, untried: np.ndarray, score: np.ndarray | None):
         """The candidates of `untried` (D,) bool in the order `select` checks them; the generator
         goes on past one only when it was infeasible."""
         if score is not None:
             idx = np.nonzero(untried)[0]
-            # near-ties are broken at random, so that different places of a face get touched; or,
-            # where the arm waits near the object, by distance from it
-            key = -score[idx] * self.rng.uniform(NEAR_TIE, 1.0, len(idx))
-            if near is not None and len(idx):
-                tie = score[idx] >= NEAR_TIE * score[idx].max()
-                key = np.where(tie, np.linalg.norm(self.c.r[idx] - near, axis=1) - 1e3, key)
-            yield from idx[np.argsort(key)]
+            # near-ties are broken at random: different places of a face get touched
+            yield from idx[np.argsort(-score[idx] * self.rng.uniform(0.8, 1.0, len(idx)))]
             return
         untried = untried.copy()
         while True:

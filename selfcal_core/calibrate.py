@@ -359,10 +359,7 @@ class Planner:
             # the hand hits it on the way (benchmarks/DECISIONS.md)
             allowed &= c.n[:, 2] > -0.5
         self.choice.allowed, self.choice.score = allowed, score  # under the last pose planned from
-        near = None  # where the arm waits: the start of the action before
-        if self.parked is not None and s.config.actions.prefer_near:
-            near = se3.transform_points(est, command_start(self.parked[0], s.robot.tip_ee)[:3])
-        return self.selector.select(feasible, allowed=allowed, score=score, max_tries=max_tries, near=near)
+        return self.selector.select(feasible, allowed=allowed, score=score, max_tries=max_tries)
 
 
 UNDERSIDE_UNCERTAINTY = 0.02  # m: no touch from below (world normal z < -0.5) while the estimate is less sure

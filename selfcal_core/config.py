@@ -185,9 +185,6 @@ class ActionConfig:
     # estimate, of the events along the slide), so that touches go where the estimate is weakest.
     strategy: str = "uncertainty"
     switch_prob: float = 0.1  # "sparsity": chance of moving to another segment after an infeasible candidate
-    # "uncertainty": of the candidates that score nearly as well as the best, the one nearest the
-    # arm, where it waits at the last start (a short hop); else one of them at random
-    prefer_near: bool = True
     standoff: float = 0.12  # approach starts this far from r along n (m)
     overshoot: float = 0.20  # and may go this far past r before it counts as a miss
     max_slide: float = 0.08  # maximum sliding distance (m)

@@ -28,25 +28,6 @@ def test_sparsity_prefers_normals_unlike_previous_actions():
     np.testing.assert_allclose(sel.previous_normals[-1], [0, -1, 0])
 
 
-def test_near_ties_go_to_the_candidate_nearest_the_arm():
-    """Candidates that score at least NEAR_TIE of the best are as good as it: the one nearest
-    where the arm waits is checked first, then the others of them by distance, then the rest by
-    score, whatever the random factor that breaks near-ties otherwise."""
-    from selfcal_core.actions import NEAR_TIE
-
-    c = box_candidates()
-    score = np.array([1.0, 0.9, 0.85, 0.5, 0.3, 0.95, 0.2])
-    for seed in range(5):
-        sel = ActionSelector(c, ActionConfig(), np.random.default_rng(seed))
-        order = list(sel._order(np.ones(7, dtype=bool), score, near=np.array([0.9, 0.0, 0.5])))
-        assert order[0] == 5  # the +x side (0.95, 0.1 m away) before the top's best (1.0)
-        tied = [i for i in order if score[i] >= NEAR_TIE * score.max()]
-        assert order[:len(tied)] == tied and set(tied[1:]) == {0, 1, 2}  # the top's three, equidistant
-        assert order[len(tied):] == [3, 4, 6]
-        first = next(iter(sel._order(np.ones(7, dtype=bool), score)))
-        assert score[first] >= NEAR_TIE * score.max()
-
-
 def test_infeasible_candidates_are_skipped_in_order_of_sparsity():
     sel = ActionSelector(box_candidates(), ActionConfig(switch_prob=0.0), np.random.default_rng(1))
     sel.previous_normals = [np.array([0, -1.0, 0])]
