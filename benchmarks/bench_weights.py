@@ -1,7 +1,7 @@
 """Particle weight evaluation (the hot path: M particles x J events x L points), one table.
 
     python benchmarks/bench_weights.py [--device cpu|cuda] [--particles 10000,100000] [--points 60,600]
-                                       [--events 6] [--spread 0.005,0.15]
+                                       [--events 6] [--spread 0.005,0.15] [--object top|block]
 
 Compares, on the same inputs: the warp kernel with culling and an anchor (the pose the filter
 passes: its last estimate, here the particles' centre), with culling alone, without culling, and
@@ -33,13 +33,19 @@ from selfcal_core.particle_filter import FilterModel, _transforms  # noqa: E402
 from selfcal_core.cloud import EndEffectorCloud  # noqa: E402
 
 
-def box_grid(resolution=0.002, truncation=0.05) -> SdfGrid:
-    """A 1.2 x 0.8 x 0.04 m table top at z = 0.73..0.75, dense grid over it plus 5 cm."""
-    lo, hi = np.array([-0.65, -0.45, 0.65]), np.array([0.65, 0.45, 0.85])
+# box centre and half extents (m), world frame: the hands of the events touch the top of either
+OBJECTS = {"top": ((0.0, 0.0, 0.74), (0.6, 0.4, 0.01)),  # a 1.2 x 0.8 m table top, 2 cm thick
+           "block": ((-0.3, 0.05, 0.5), (0.25, 0.2, 0.25))}  # a 50 x 40 x 50 cm solid block (a nightstand)
+
+
+def box_grid(kind="top", resolution=0.002, truncation=0.05) -> SdfGrid:
+    """A box's SDF on a dense grid over it plus 5 cm (OBJECTS)."""
+    centre, half = (np.asarray(v) for v in OBJECTS[kind])
+    lo, hi = centre - half - 0.05, centre + half + 0.05
     shape = np.ceil((hi - lo) / resolution).astype(int) + 1
     axes = [lo[i] + np.arange(shape[i]) * resolution for i in range(3)]
-    X, Y, Z = np.meshgrid(*axes, indexing="ij")
-    q = np.stack([np.abs(X) - 0.6, np.abs(Y) - 0.4, np.abs(Z - 0.74) - 0.01], axis=-1)
+    P = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+    q = np.abs(P - centre) - half
     d = np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(axis=-1), 0)
     return SdfGrid.from_values(d, lo, resolution, truncation)
 
@@ -91,12 +97,14 @@ def main() -> None:
     ap.add_argument("--events", default="6")
     ap.add_argument("--spread", default="0.005,0.15", help="particle spread (m and rad per axis)")
     ap.add_argument("--numpy-sample", type=int, default=2000, help="particles the numpy reference evaluates")
+    ap.add_argument("--object", default="top", choices=sorted(OBJECTS),
+                    help="top: a thin table top; block: a solid block, where the hands of spread particles lie deep")
     a = ap.parse_args()
     wp.init()
-    grid = box_grid()
+    grid = box_grid(a.object)
     rng = np.random.default_rng(1)
     T_true = se3.pose_from_xyz_rpy([-0.75, 0.05, 0.75, 0, 0, 0])
-    print(f"device {a.device}; table-top SDF {grid.shape} at {grid.resolution * 1e3:.0f} mm")
+    print(f"device {a.device}; {a.object} SDF {grid.shape} at {grid.resolution * 1e3:.0f} mm")
     print(f"{'M':>8} {'L':>5} {'J':>3} {'spread':>7} | {'anchored s':>10} {'culled s':>9} {'full s':>9} "
           f"{'numpy64 s':>10} | {'speed-up':>8} {'same bits':>9} {'max |dlogw|':>11}")
     for L in map(int, a.points.split(",")):
