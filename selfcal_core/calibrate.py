@@ -210,9 +210,11 @@ class Choice:
 
 class Planner:
     """Chooses the next reference contact (Sec. V-B) and plans its slide under the estimate;
-    `choice` says how it chose the last one."""
+    `choice` says how it chose the last one. With `hops` (a driver whose arm waits at an
+    action's start: `TouchSlideSkill.parks`, `DriverInfo.parks`) each command may hop from the
+    start before."""
 
-    def __init__(self, setup: Setup, seed: int):
+    def __init__(self, setup: Setup, seed: int, hops: bool = False):
         self.setup = setup
         self.selector = ActionSelector(setup.candidates, setup.config.actions,
                                        np.random.default_rng(seed + setup.config.actions.seed_offset))
@@ -220,6 +222,7 @@ class Planner:
         self.hand_points = setup.robot.cloud.points.astype(np.float64)  # where a tilted hand leads
         self.reach_centre, self.reach_about_centre = reach_sphere(setup.robot)
         self.choice: Choice | None = None
+        self.hops = hops
         self._last: SlideCommand | None = None
         # the command whose start the arm waits at (`ended`) and its route from home: the next
         # action may hop from there
@@ -257,7 +260,7 @@ class Planner:
         home; a refused action never moved the arm."""
         if outcome.kind in (OutcomeKind.TOUCHED, OutcomeKind.MISSED):
             route = None
-            if self._last is not None and self.setup.config.mujoco.park_timeout > 0:
+            if self.hops and self._last is not None and self.setup.config.mujoco.park_timeout > 0:
                 route = command_route(self.setup.robot, self._last)
             self.parked = None if route is None else (self._last, route)
         elif outcome.kind == OutcomeKind.ABORTED:
@@ -565,7 +568,7 @@ def run_validation(setup: Setup, driver, T_world_base: np.ndarray, seed: int, co
                    progress: Callable[[Check], None] | None = None) -> Validation:
     """The validation touches of T_world_base (7,) alone, no calibration (`selfcal verify`):
     RunControl's, as after a run's convergence. progress(check) sees each one."""
-    control = RunControl(Planner(setup, seed), 0, setup.config.validation)
+    control = RunControl(Planner(setup, seed, getattr(driver, "parks", False)), 0, setup.config.validation)
     control.verify_only()
     while (planned := control.next(T_world_base, covariance)) is not None:
         check = control.checked(planned[0], driver.execute(planned[1]))
@@ -591,7 +594,7 @@ def run_calibration(
     cfg = setup.config
     t0 = time.perf_counter()
     loop = EstimationLoop(setup, T_world_base_guess, seed, T_world_base_true)
-    control = RunControl(Planner(setup, seed), cfg.max_actions, cfg.validation)
+    control = RunControl(Planner(setup, seed, getattr(driver, "parks", False)), cfg.max_actions, cfg.validation)
     estimator = loop.estimator
     while True:
         ta = time.perf_counter()

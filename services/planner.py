@@ -15,6 +15,7 @@ import time
 import numpy as np
 
 from selfcal_core.calibrate import STOP_CONVERGED, STOP_MAX_ACTIONS, Planner, RunControl, Setup
+from selfcal_core.drivers import driver_info
 from selfcal_core.types import Outcome
 
 from .wire import codec, scene, topics
@@ -35,9 +36,9 @@ class PlannerHandler:
     estimate, verdict)` each return the next SlideCommand, or None once the run stops; `stop(reason)`
     ends it from outside (a dead service, a timeout); `result()` is the RunResult."""
 
-    def __init__(self, setup: Setup, run_id: str, seed: int):
+    def __init__(self, setup: Setup, run_id: str, seed: int, hops: bool = False):
         self.run_id = run_id
-        self.control = RunControl(Planner(setup, seed), setup.config.max_actions, setup.config.validation)
+        self.control = RunControl(Planner(setup, seed, hops), setup.config.max_actions, setup.config.validation)
         self.T = None
         self.covariance = None
         self._candidate = -1
@@ -91,7 +92,7 @@ class PlannerHandler:
 
 
 def run(node, spec) -> int:
-    handler = PlannerHandler(spec.setup(), spec.run_id, spec.seed)
+    handler = PlannerHandler(spec.setup(), spec.run_id, spec.seed, driver_info(spec.driver).parks)
     got: dict[tuple[str, int], object] = {}
     dead: list[str] = []
 

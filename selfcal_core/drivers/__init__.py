@@ -73,6 +73,7 @@ class DriverInfo:
     simulated: bool
     description: str
     contact_source: str = "wrench"  # contact.source unless the user sets it: what the arm senses with
+    parks: bool = False  # its arm waits at an action's start (`TouchSlideSkill.parks`): the planner plans hops
 
     def factory(self) -> Callable[[DriverContext], TouchDriver]:
         module, _, name = self.target.partition(":")
@@ -83,10 +84,10 @@ DRIVERS = {d.name: d for d in (
     DriverInfo("kinematic", "selfcal_core.drivers.kinematic:make", False, True,
                "the exact kinematic touch simulator (no physics)"),
     DriverInfo("mujoco", "selfcal_core.drivers.mujoco:make", True, True,
-               "MuJoCo physics: impedance control, wrist force/torque sensor, contact detector"),
+               "MuJoCo physics: impedance control, wrist force/torque sensor, contact detector", parks=True),
     DriverInfo("franka", "selfcal_core.drivers.franka:make", True, False,
                "a Franka FR3 or Panda through franky (--robot-ip; contact from its external-torque estimate)",
-               "external_torque"),
+               "external_torque", parks=True),
 )}
 
 

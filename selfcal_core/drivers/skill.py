@@ -222,6 +222,11 @@ class TouchSlideSkill:
         return {"max_contact_force_n": self.detector.max_force, "sim_time_s": self.robot_time_s,
                 "robot_time_by_phase_s": dict(self.phase_time_s)}
 
+    @property
+    def parks(self) -> bool:
+        """Whether the arm waits at an action's start after a touch or a miss (`go_home`)."""
+        return self.config.park_timeout > 0
+
     def close(self) -> None:
         self.go_home()
         self.arm.close()
@@ -395,7 +400,7 @@ class TouchSlideSkill:
         events = det.finish(outcome)
         # an interrupted action still ends with the arm off the object and home: then the interrupt goes on
         # after a touch or a miss the arm may wait at the start, for a next action that goes on from there
-        park = not interrupted and outcome.kind in (OutcomeKind.TOUCHED, OutcomeKind.MISSED) and cfg.park_timeout > 0
+        park = not interrupted and outcome.kind in (OutcomeKind.TOUCHED, OutcomeKind.MISSED) and self.parks
         self._retract(n, T_start, transit, way_back, cmd.action if park else None)
         log.info("action %d: %s, %d events, %.1f s of robot time", cmd.action, outcome, events.count,
                  self.last.robot_time_s)

@@ -32,6 +32,9 @@ __all__ = ["add_parser", "free_port", "launch", "run"]
 log = logging.getLogger(__name__)
 
 STOP_GRACE = 15.0  # s a service gets to finish after SIGTERM (the driver ends its action) before SIGKILL
+# s the launcher waits for the planner's own account of a run whose service died (the planner
+# notices between two commands, and planning one takes seconds); then it writes its own
+RESULT_GRACE = 10.0
 
 
 def free_port() -> int:
@@ -152,8 +155,8 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
             startup.poll(up, time.monotonic())  # the waiting lines, while nothing else arrives
 
         node.spin(until=lambda: state["result"] is not None or "died" in state, idle=idle, idle_period=0.5)
-        if state["result"] is None and "died" in state:  # its result may still be on the way
-            node.spin(until=lambda: state["result"] is not None, timeout=2.0)
+        if state["result"] is None and "died" in state:  # the planner's may still come: it may be planning
+            node.spin(until=lambda: state["result"] is not None, timeout=RESULT_GRACE)
         res = state["result"]
         if res is not None:
             # the last action's messages come from other processes than the result

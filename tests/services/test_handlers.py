@@ -276,7 +276,7 @@ def test_after_a_touch_the_planner_hops_from_its_start_to_a_nearby_one(run):
         near[first_cand] = False
         return planner.handle(T_true, cov, only=near)
 
-    planner = Planner(setup, SEED)
+    planner = Planner(setup, SEED, hops=True)
     cand, first = planner.handle(T_true, cov)
     planner.ended(Outcome.touched())
     _, hop = next_to(planner, cand)
@@ -288,7 +288,9 @@ def test_after_a_touch_the_planner_hops_from_its_start_to_a_nearby_one(run):
     planner.ended(Outcome.aborted("force limit"))
     _, after_abort = next_to(planner, cand)
     assert after_abort.hop_from == 0 and after_abort.hop_via_base is None
-    planner = Planner(dataclasses.replace(setup, config=setup.config.replace(**{"mujoco.park_timeout": 0.0})), SEED)
+    assert next_to(Planner(setup, SEED), cand)[1].hop_from == 0  # a driver that does not park
+    planner = Planner(dataclasses.replace(setup, config=setup.config.replace(**{"mujoco.park_timeout": 0.0})), SEED,
+                      hops=True)
     cand, _ = planner.handle(T_true, cov)
     planner.ended(Outcome.touched())
     assert next_to(planner, cand)[1].hop_from == 0
