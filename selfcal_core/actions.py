@@ -422,12 +422,6 @@ def plan_slide(
         facing = n - np.tan(tilt) * away / max(np.linalg.norm(away), 1e-9)
         q = hand_quat(approach_axis_ee, facing / np.linalg.norm(facing), d, yaw)
         lead = tip_ee if tilt == 0.0 else hand_points_ee[np.argmax(-se3.quat_rotate(q, hand_points_ee) @ n)]
-        if least_clearance_of is not None:
-            standoff = _approach_start(r, n, q, lead, standoff, least_clearance_of, slow_clearance)
-            if (tilt, standoff, yaw) in tried:  # the half standoff came to the same start
-                continue
-            tried.add((tilt, standoff, yaw))
-        start = ee_pose_for_tip(r + standoff * n, q, lead)
         # approach: hand clear of the object along the way down, until its lead is 5 mm above r
         path = [ee_pose_for_tip(r + s * n, q, lead) for s in (standoff, 0.5 * standoff, 0.03, 0.005)]
         gaps = clearance_of(np.stack(path))
@@ -437,6 +431,12 @@ def plan_slide(
         if _in_base_column(np.stack(path), tip_ee if hand_points_ee is None else hand_points_ee, config):
             reason = "the hand would hit the robot's own base"
             continue
+        if least_clearance_of is not None:  # (then: only the last part of a line already checked)
+            standoff = _approach_start(r, n, q, lead, standoff, least_clearance_of, slow_clearance)
+            if (tilt, standoff, yaw) in tried:  # the half standoff came to the same start
+                continue
+            tried.add((tilt, standoff, yaw))
+        start = ee_pose_for_tip(r + standoff * n, q, lead)
         q_start = ik(start, None)
         if q_start is None:
             continue
