@@ -63,8 +63,9 @@ def _first_difference(recorded, replayed) -> str | None:
 
 def replay(rec: Recording, overrides: dict | None = None, device: str | None = None,
            progress: Callable[[ActionRecord], None] | None = None) -> Replayed:
-    """Re-run estimator and verifier over the recorded events, in action order, until the
-    verifier terminates or the recording ends."""
+    """Re-run estimator and verifier over the recorded events, in action order, until the stop
+    rule holds or the recording ends. Where the live run's checks sent it back to its actions, an
+    identical replay goes on with it; one that differs stops where its own rule holds."""
     from selfcal_core.environment import load_environment
     from selfcal_core import se3
 
@@ -106,7 +107,14 @@ def replay(rec: Recording, overrides: dict | None = None, device: str | None = N
                 out.compared += 1
         if progress:
             progress(loop.records[-1])
-        if loop.converged:
+        if loop.converged and loop.stop.gated and out.difference is None and any(a > k for a in rec.events):
+            # the live run went on from here: its checks failed, or none could be planned
+            check = rec.commands.get(k + 1)
+            if check is not None and check.validation:
+                loop.stop.resume()
+            else:
+                loop.stop.ungate()
+        elif loop.converged:
             out.converged, out.stop_reason = True, "converged"
             break
     if rec.result is not None and not out.converged and len(out.records) == rec.result.actions:

@@ -40,6 +40,7 @@ __all__ = [
     "Planner",
     "RunControl",
     "Setup",
+    "StopRule",
     "Update",
     "Verifier",
     "assess_run",
@@ -56,7 +57,7 @@ __all__ = [
     "sdf_region",
 ]
 
-STOP_CONVERGED = "converged"  # the verifier terminated the run
+STOP_CONVERGED = "converged"  # the stop rule held (and the checks, when they decide, passed)
 STOP_MAX_ACTIONS = "max_actions"  # the configured number of actions ran out
 
 log = logging.getLogger(__name__)
@@ -141,8 +142,8 @@ def event_poses(robot: RobotModel, events: ContactEvents) -> np.ndarray:
 
 class Estimator:
     """Particle filter state; `update(action, Gamma(q_j), c_j)` is one update of Alg. 1 lines
-    7-15, with the motion noise sigma_t the verifier set after the previous action
-    (`take_verdict`)."""
+    7-15, with the motion noise sigma_t the verifier set after the previous update's action
+    (`take_verdict`): the action before, or the one before the validation touches between."""
 
     def __init__(self, setup: Setup, T_world_base_guess: np.ndarray, seed: int):
         cfg = setup.config
@@ -156,22 +157,24 @@ class Estimator:
         self.covariance = se3.tangent_covariance(self.pf.particles_numpy())
         self.sigma_scale = 1.0
         self.sigma_scales = {0: 1.0}  # the verdicts' sigma_t scale by action
+        self.previous = 0  # the action of the last update
         self.observed: list[tuple[np.ndarray, np.ndarray]] = []  # (Gamma(q_j), c_j) per action
 
     def take_verdict(self, action: int, sigma_scale: float) -> None:
         self.sigma_scales[action] = sigma_scale
 
-    def has_verdict_before(self, action: int) -> bool:
-        """Whether the verdict the update of `action` takes its sigma_t from is in."""
-        return action - 1 in self.sigma_scales
+    def has_previous_verdict(self) -> bool:
+        """Whether the verdict the next update takes its sigma_t from is in."""
+        return self.previous in self.sigma_scales
 
     def update(self, action: int, T_base_ee: np.ndarray, contact: np.ndarray) -> "Update":
         """The events' Gamma(q_j) (J, 7) and c_j (J,) of `action`; sigma_t from the verdict of
-        action - 1 (or, when it never came, the last one). The Update carries d^{E,j} of the new
+        the previous update (or, when it never came, the last one). The Update carries d^{E,j} of the new
         estimate and c_j over the events of the last `convergence.consistency_actions` actions
         (0: all) -- what the verifier checks."""
         f = self.setup.config.filter
-        self.sigma_scale = self.sigma_scales.get(action - 1, self.sigma_scale)
+        self.sigma_scale = self.sigma_scales.get(self.previous, self.sigma_scale)
+        self.previous = action
         t0 = time.perf_counter()
         G = np.asarray(T_base_ee, dtype=np.float64).reshape(-1, 7)
         res = self.pf.step(G, contact, f.sigma_trans0 * self.sigma_scale, f.sigma_rot0 * self.sigma_scale)
@@ -427,18 +430,44 @@ def make_record(action: int, candidate: int, outcome: Outcome, contact: np.ndarr
     return r
 
 
+class StopRule:
+    """When the criteria end a run: C, S and V held `validation.check_after` times in a row, after
+    which validation touches decide (`resume()` after a failed one restarts the count), or, without
+    such checks (check_after 0, no touches, or none that can be planned: `ungate()`), the paper's
+    `convergence.consecutive` times in a row. The verifier's own count runs on regardless."""
+
+    def __init__(self, config: CalibrationConfig):
+        self.consecutive = config.convergence.consecutive
+        self.gated = config.validation.check_after > 0 and config.validation.touches > 0
+        self.count = config.validation.check_after if self.gated else self.consecutive
+        self._since = 0  # actions since the run resumed
+
+    def take(self, verdict: Verdict) -> bool:
+        """One action's verdict: whether the run stops (or goes to its checks) after it."""
+        self._since += 1
+        return min(verdict.consecutive, self._since) >= self.count
+
+    def resume(self) -> None:
+        self._since = 0
+
+    def ungate(self) -> None:
+        self.gated, self.count = False, self.consecutive
+
+
 class EstimationLoop:
     """The estimator and the verifier of one run, fed one action's events at a time: live
     (run_calibration), in replay and in the sweep, so that all three compute the same. The
     update of action k uses the sigma_t scale the verifier gave after action k-1, as the
-    estimator service applies it; `converged` once the verifier terminates. `records` holds an
-    ActionRecord per action, with the errors against the truth when it is known."""
+    estimator service applies it; `converged` once the stop rule holds (`stop`; with checks, they
+    are the planner's to make). `records` holds an ActionRecord per action, with the errors
+    against the truth when it is known."""
 
     def __init__(self, setup: Setup, T_world_base_guess: np.ndarray, seed: int,
                  T_world_base_true: np.ndarray | None = None):
         self.estimator, self.verifier = Estimator(setup, T_world_base_guess, seed), Verifier(setup.config)
         self.T_world_base_true = T_world_base_true
         self.records: list[ActionRecord] = []
+        self.stop = StopRule(setup.config)
         self.converged = False
 
     def update(self, action: int, candidate: int, outcome: Outcome, T_base_ee: np.ndarray, contact: np.ndarray,
@@ -452,7 +481,7 @@ class EstimationLoop:
         res = update.result
         self.records.append(make_record(action, candidate, outcome, contact, res.estimate, res.ess, res.stages, v,
                                         time.perf_counter() - ta, self.T_world_base_true, T_base_ee, res.covariance))
-        self.converged = v.terminate
+        self.converged = self.stop.take(v)
         return update, v
 
 
@@ -468,10 +497,12 @@ _CHECK_TRIES = 100
 class RunControl:
     """The planner's side of the loop: `next(estimate, covariance)` gives the next (candidate,
     command), or None once the run stops, with `stop_reason` saying why; `done(candidate,
-    outcome, verdict)` takes each action's end. Once the verifier terminates, the run goes on
-    with `validation.touches` validation touches of the final estimate (commands with
+    outcome, verdict)` takes each action's end. Once the stop rule holds, the run goes on with
+    `validation.touches` validation touches of the final estimate (commands with
     validation=True), at least `validation.min_distance` from every place commanded before, each
-    taken in by `checked(candidate, events)`; `validation` holds them. The planner service,
+    taken in by `checked(candidate, events)`; `validation` holds them. With
+    `validation.check_after`, a failed touch sends the run back to its actions (`failed_rounds`
+    keeps those checks), and the checks of a later estimate decide. The planner service,
     run_calibration and `selfcal verify` share it."""
 
     def __init__(self, planner: Planner, max_actions: int, validation: ValidationConfig | None = None):
@@ -481,6 +512,8 @@ class RunControl:
         self.stop_reason: str | None = None
         self.validation_config = validation
         self.validation: Validation | None = None  # once the checks begin
+        self.failed_rounds: list[Validation] = []  # checks that sent the run back to its actions
+        self.rule = StopRule(planner.setup.config)
         self._T_checked: np.ndarray | None = None
         self._commanded: list[np.ndarray] = []  # the planned place (world, m) of every command
         self._exact: FilterModel | None = None
@@ -503,6 +536,7 @@ class RunControl:
     def verify_only(self) -> None:
         """No calibration: the pose given to next() is checked at once (`selfcal verify`)."""
         self.converged, self.stop_reason = True, "verify"
+        self.rule.ungate()  # the checks report; there is no run to go back to
 
     def _next_check(self, T_world_base: np.ndarray, covariance: np.ndarray | None):
         vc = self.validation_config
@@ -513,10 +547,14 @@ class RunControl:
             self._T_checked = np.asarray(T_world_base, dtype=np.float64).copy()
             s = self.planner.setup
             self._interior = interior_candidates(s.env, s.candidates, _CHECK_MARGIN)
+        if self.rule.gated and (failed := self.validation.failed()):
+            c = failed[0]
+            return self._resume(T_world_base, covariance, f"validation touch {c.action} " + (
+                "met nothing" if c.error is None else f"off by {c.error * 1e3:.1f} mm"))
         # an inconclusive touch (aborted or refused without a contact) is made up for, up to as
         # many again as were asked for
         if (self.validation.conclusive >= vc.touches
-                or len(self._commanded) - self.actions >= _CHECK_ATTEMPTS * vc.touches):
+                or len(self.validation.checks) >= _CHECK_ATTEMPTS * vc.touches):
             return None
         away = np.array(self._commanded).reshape(-1, 3)
         # each check across the faces the ones before touched, while there are such faces: a
@@ -533,9 +571,33 @@ class RunControl:
         except RuntimeError as exc:  # no place left this far from the others
             log.warning("validation: %d of %d touches planned: %s", len(self.validation.checks), vc.touches, exc)
             self.validation_config = dataclasses.replace(vc, touches=self.validation.conclusive)
+            if self.rule.gated and not self.validation.conclusive:
+                # nothing can check this estimate: the paper's count stops the run instead
+                self.rule.ungate()
+                return self._resume(T_world_base, covariance, "no validation touch could be planned", failed=False)
             return None
         self._commanded.append(self.planner.setup.candidates.r[cand])
         return cand, dataclasses.replace(cmd, validation=True)
+
+    def _resume(self, T_world_base: np.ndarray, covariance: np.ndarray | None, why: str, failed: bool = True):
+        """Back to the run's actions; after a failed check, C, S and V count again from none."""
+        log.warning("validation: %s; the calibration goes on", why)
+        if failed:
+            self.failed_rounds.append(self.validation)
+            self.validation = None
+            self.rule.resume()
+        self.converged, self.stop_reason = False, None
+        return self.next(T_world_base, covariance)
+
+    @property
+    def report(self) -> Validation | None:
+        """The validation touches for the result: the last round's, with the failed checks of
+        the rounds before it (`earlier`); None where none was made."""
+        earlier = [c for r in self.failed_rounds for c in r.checks]
+        if self.validation is not None:
+            return dataclasses.replace(self.validation, earlier=earlier)
+        tolerance = self.planner.setup.config.validation.tolerance
+        return Validation([], tolerance, 0, earlier) if earlier else None
 
     def checked(self, candidate: int, events: ContactEvents) -> Check:
         """A validation touch's events: its error under the final estimate, on the exact mesh."""
@@ -560,7 +622,7 @@ class RunControl:
         self.planner.selector.report(candidate, outcome)
         self.planner.ended(outcome)
         self.actions += 1
-        if verdict.terminate:
+        if self.rule.take(verdict):
             self.converged, self.stop_reason = True, STOP_CONVERGED
 
 
@@ -618,7 +680,7 @@ def run_calibration(
     result = make_result(cfg, loop.records, T_world_base_guess, T_world_base_true, control.converged,
                          control.stop_reason, time.perf_counter() - t0, setup.device, seed,
                          assess_run(cfg, setup.env, setup.model.cloud, loop.records, T_world_base_true),
-                         control.validation)
+                         control.report)
     result.update(driver.stats())  # the actions' robot time: not the way home after the last one
     driver.go_home()
     return result
@@ -712,7 +774,8 @@ def make_result(cfg: CalibrationConfig, history: list[ActionRecord], T_world_bas
             result["quality"]["warnings"].append(
                 f"validation: {len(failed)} of {len(validation.checks)} touches off by more than "
                 f"{100 * validation.tolerance:.2f} cm or without contact" if validation.checks else
-                "validation: no validation touch could be planned")
+                "validation: no validation touch could be planned" if validation.planned else
+                f"validation: {len(validation.earlier)} checks failed and the run ended before it checked again")
             result["quality"]["trusted"] = False
     if validation is not None:
         result["validation"] = validation.to_json()

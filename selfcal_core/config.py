@@ -456,10 +456,16 @@ class ValidationConfig:
     tolerance: float = 0.004
     # checks go at least this far (m) from the places touched before, and from each other
     min_distance: float = 0.05
+    # C, S and V held this many times in a row, the touches check the estimate and decide the stop:
+    # passing, the run ends; at the first failed touch it goes on, and checks again after as many in
+    # a row. 0: the run stops by convergence.consecutive alone (the paper's), the touches only report.
+    check_after: int = 1
 
     def __post_init__(self):
         _check(isinstance(self.touches, int) and self.touches >= 0, "validation.touches", self.touches,
                "an integer >= 0")
+        _check(isinstance(self.check_after, int) and self.check_after >= 0, "validation.check_after",
+               self.check_after, "an integer >= 0")
         _positive(self, "tolerance")
         _check(self.min_distance >= 0, "validation.min_distance", self.min_distance, ">= 0 m")
 

@@ -44,6 +44,7 @@ class Validation:
     checks: list[Check] = field(default_factory=list)
     tolerance: float = 0.004
     planned: int = 0  # touches asked for; fewer checks: no feasible place left
+    earlier: list[Check] = field(default_factory=list)  # failed checks of earlier estimates, run resumed
 
     def failed(self) -> list[Check]:
         return [c for c in self.checks if c.conclusive and (c.error is None or abs(c.error) > self.tolerance)]
@@ -60,7 +61,8 @@ class Validation:
         errs = [abs(c.error) for c in self.checks if c.error is not None]
         return {"passed": self.passed, "tolerance_m": self.tolerance, "planned": self.planned,
                 "conclusive": self.conclusive,
-                "max_abs_error_m": max(errs) if errs else None, "checks": [c.to_json() for c in self.checks]}
+                "max_abs_error_m": max(errs) if errs else None, "checks": [c.to_json() for c in self.checks],
+                "earlier_failed": [c.to_json() for c in self.earlier]}
 
 
 def check_error(distance_model, T_world_base: np.ndarray, T_base_ee: np.ndarray, contact: np.ndarray) -> float | None:

@@ -66,10 +66,10 @@ class EstimatorHandler:
         out = []
         while self._pending:
             t_arrived, ev = self._pending[0]
-            if not self.estimator.has_verdict_before(ev.action):
+            if not self.estimator.has_previous_verdict():
                 if now - t_arrived < VERDICT_WAIT:
                     break
-                log.warning("estimator: no verdict for action %d; sigma_t stays x%.2f", ev.action - 1,
+                log.warning("estimator: no verdict for action %d; sigma_t stays x%.2f", self.estimator.previous,
                             self.estimator.sigma_scale)
             self._pending.pop(0)
             G = event_poses(self.setup.robot, ev)

@@ -81,9 +81,10 @@ class PlannerHandler:
         c = self.control
         res = pb.RunResult(run_id=self.run_id, converged=c.converged, stop_reason=c.stop_reason, actions=c.actions,
                            T_world_base=codec.encode_pose(self.T))
-        if c.validation is not None:
-            res.validation_tolerance, res.validation_planned = c.validation.tolerance, c.validation.planned
-            res.checks.extend(codec.encode_check(ch) for ch in c.validation.checks)
+        if (v := c.report) is not None:
+            res.validation_tolerance, res.validation_planned = v.tolerance, v.planned
+            res.checks.extend(codec.encode_check(ch) for ch in v.checks)
+            res.earlier_checks.extend(codec.encode_check(ch) for ch in v.earlier)
         return res
 
     @property

@@ -159,11 +159,14 @@ def decode_validation(res: pb.RunResult):
     """The validate.Validation of a RunResult, or None when it had no validation touches."""
     from selfcal_core.validate import Check, Validation
 
-    if not res.validation_planned:
+    if not res.validation_planned and not res.earlier_checks:
         return None
-    checks = [Check(c.action, _vec(c.r_world, 3, "ValidationCheck.r_world"), c.outcome,
-                    c.error_m if c.touched else None, c.contacts, c.candidate) for c in res.checks]
-    return Validation(checks, res.validation_tolerance, res.validation_planned)
+
+    def checks(ms):
+        return [Check(c.action, _vec(c.r_world, 3, "ValidationCheck.r_world"), c.outcome,
+                      c.error_m if c.touched else None, c.contacts, c.candidate) for c in ms]
+
+    return Validation(checks(res.checks), res.validation_tolerance, res.validation_planned, checks(res.earlier_checks))
 
 
 def decode_events(m: pb.ContactEvents, nq: int) -> ContactEvents:

@@ -89,3 +89,28 @@ def test_sigma_rule_and_termination():
     # stable and consistent: sigma shrank by beta per iteration, never below the floor
     assert scales[-1] < scales[0] and scales[-1] >= fcfg.sigma_scale_min
     assert np.isclose(scales[1] / scales[0], CFG.beta)
+
+
+def _verdicts(counts):
+    from selfcal_core.types import Verdict
+
+    return [Verdict(i + 1, c > 0, c > 0, c > 0, c, 1.0, c >= 5, np.zeros(6)) for i, c in enumerate(counts)]
+
+
+def test_the_stop_rule_checks_after_one_in_a_row_and_counts_again_after_a_failed_check():
+    from selfcal_core.calibrate import StopRule
+    from selfcal_core.config import CalibrationConfig
+
+    counts = [0, 1, 2, 3, 4, 5, 6, 0, 1]  # the verifier's consecutive count, action by action
+    gated = StopRule(CalibrationConfig())
+    assert [gated.take(v) for v in _verdicts(counts[:2])] == [False, True]
+    gated.resume()  # the checks after action 2 failed: its streak no longer counts
+    assert [gated.take(v) for v in _verdicts(counts)[2:4]] == [True, True]  # one action since, in a row
+    paper = StopRule(CalibrationConfig().replace(**{"validation.check_after": 0}))
+    assert [paper.take(v) for v in _verdicts(counts)] == [c >= 5 for c in counts]
+    none = StopRule(CalibrationConfig().replace(**{"validation.touches": 0}))  # nothing to check with
+    assert not none.gated and [none.take(v) for v in _verdicts(counts)] == [c >= 5 for c in counts]
+    ungated = StopRule(CalibrationConfig().replace(**{"validation.check_after": 2}))
+    assert [ungated.take(v) for v in _verdicts(counts[:3])] == [False, False, True]
+    ungated.ungate()  # no check could be planned: the paper's count, the streak kept
+    assert [ungated.take(v) for v in _verdicts(counts)[3:6]] == [False, False, True]

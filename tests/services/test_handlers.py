@@ -147,11 +147,13 @@ def test_the_candidates_shown_are_those_the_planner_weighed_in_process_and_as_a_
     assert any(len(c.planned) > 1 for c in choices)  # some actions found infeasible candidates first
 
 
-def _loose_run(driver_around=Recorded):
+def _loose_run(driver_around=Recorded, **overrides):
     """(setup, driver, T_true, result) of a run whose loose criteria converge within a few
-    actions, followed by two validation touches; `driver_around` wraps the kinematic simulator."""
+    actions, centimetres off, followed by two validation touches that report (check_after 0);
+    `driver_around` wraps the kinematic simulator."""
     cfg = CalibrationConfig().replace(**{
         "filter.particles": 3000, "sdf.resolution": 0.004, "max_actions": 12, "validation.touches": 2,
+        "validation.check_after": 0, **overrides,
         "convergence.consecutive": 2, "convergence.theta_std_trans": 0.05, "convergence.theta_std_rot": 0.1,
         "convergence.delta_e": 0.02, "convergence.window": 2, "convergence.eps_mean_trans": 0.05,
         "convergence.eps_mean_rot": 0.1, "convergence.eps_std_trans": 0.05, "convergence.eps_std_rot": 0.1})
@@ -216,6 +218,38 @@ def test_a_validation_touch_aborted_without_contact_is_made_up_for():
     assert v["passed"] == (not off)
     warned = [w for w in result["quality"]["warnings"] if w.startswith("validation")]
     assert warned == ([f"validation: {len(off)} of 3 touches off by more than 0.40 cm or without contact"] if off else [])
+
+
+class FirstCheckMissed(Recorded):
+    """The first validation touch meets nothing where the estimate puts the table (it was moved
+    between the calibration and its check); the touches after it meet the table."""
+
+    def execute(self, cmd):
+        if cmd.validation and not any(c.validation for c in self.commands):
+            self.commands.append(cmd)
+            self.events[cmd.action] = ContactEvents(cmd.action, np.zeros((0, 7)), np.zeros(0, dtype=np.int32),
+                                                    Outcome.missed("no contact along the approach"))
+            return self.events[cmd.action]
+        return super().execute(cmd)
+
+
+def test_a_failed_check_sends_the_run_back_to_its_actions_and_later_checks_decide():
+    """With validation.check_after, a failed check does not end the run: it goes on with actions
+    (the check never reaches the filter), C, S and V count again, and the next round's checks
+    end it. In process and through the handlers alike."""
+    # the loose criteria stop centimetres off: a tolerance that passes such an estimate
+    setup, driver, T_guess, T_true, result = _loose_run(FirstCheckMissed, **{
+        "validation.check_after": 1, "validation.tolerance": 0.1, "max_actions": 20})
+    v = result["validation"]
+    first = next(c for c in driver.commands if c.validation).action
+    assert [(c["action"], c["outcome"]) for c in v["earlier_failed"]] == [(first, "missed: no contact along the approach")]
+    assert first not in [h["action"] for h in result["history"]]  # never in the filter
+    assert max(h["action"] for h in result["history"]) > first  # the run went on with actions
+    assert result["converged"] and v["passed"] and all(c["action"] > first + 1 for c in v["checks"])
+    cmds, records, stop = through_the_services(setup, T_guess, T_true, driver.events)
+    res = through_the_services.result
+    assert stop == "converged" and [r.action for r in records] == [h["action"] for h in result["history"]]
+    assert [c.action for c in codec.decode_validation(res).earlier] == [first]
 
 
 def result_estimate(result):
