@@ -40,7 +40,9 @@ def load(dirs: list[str]) -> list[tuple[str, dict]]:
                 continue
             hist = [h for h in r["history"] if h.get("translation_error_m") is not None]
             if hist:
-                runs.append((os.path.relpath(os.path.dirname(path), d), {**r, "history": hist}))
+                # named with its folder: runs of two benches share names (table-s1)
+                name = os.path.join(os.path.basename(os.path.normpath(d)), os.path.relpath(os.path.dirname(path), d))
+                runs.append((name, {**r, "history": hist}))
     return runs
 
 
@@ -52,7 +54,9 @@ def main() -> int:
     runs = load(args.dirs)
     if not runs:
         raise SystemExit(f"no result.json with a truth and a history under {args.dirs}")
-    k_run = {name: r["config"]["convergence"]["consecutive"] for name, r in runs}
+    # a run whose validation touches decided its stop (validation.check_after) ran to that count
+    k_run = {name: (r["config"].get("validation", {}).get("touches") and r["config"]["validation"].get("check_after"))
+             or r["config"]["convergence"]["consecutive"] for name, r in runs}
     print(f"{len(runs)} runs; the strictest rule each ran to: {sorted(set(k_run.values()))} in a row\n")
     print("| rule | stopped | actions | translation (cm) | rotation (1e-2 rad) | worst (cm) | false terminations |")
     print("|---|--:|--:|--:|--:|--:|--:|")

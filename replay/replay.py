@@ -84,6 +84,7 @@ def replay(rec: Recording, overrides: dict | None = None, device: str | None = N
     loop = EstimationLoop(setup, T_guess, int(rec.info.seed), T_true)
     out = Replayed(config, [], [], [], loop.records, False, "recording ended", 0.0, setup.device, None)
     cloud_rng = np.random.default_rng(int(rec.info.seed))  # the live estimator's
+    failed_checks = {c.action for c in rec.result.earlier_checks} if rec.result is not None else set()
     for k in sorted(rec.events):
         ta = time.perf_counter()
         ev = codec.decode_events(rec.events[k], setup.robot.nq)
@@ -107,10 +108,10 @@ def replay(rec: Recording, overrides: dict | None = None, device: str | None = N
                 out.compared += 1
         if progress:
             progress(loop.records[-1])
-        if loop.converged and loop.stop.gated and out.difference is None and any(a > k for a in rec.events):
+        later = [a for a in rec.events if a > k]
+        if loop.converged and loop.stop.gated and out.difference is None and later:
             # the live run went on from here: its checks failed, or none could be planned
-            check = rec.commands.get(k + 1)
-            if check is not None and check.validation:
+            if any(k < a < min(later) for a in failed_checks):
                 loop.stop.resume()
             else:
                 loop.stop.ungate()

@@ -142,7 +142,7 @@ def _verdict_lines(rec: Recording, quality) -> list[str]:
                 [f"the run did not converge ({res.stop_reason if res is not None else 'no RunResult recorded'})"])
     problems += quality.warnings
     val = codec.decode_validation(res) if res is not None else None
-    if val is not None and not val.passed:
+    if val is not None and val.planned and not val.passed:
         problems.append(f"validation: {len(val.failed())} of {len(val.checks)} touches off by more than "
                         f"{100 * val.tolerance:.2f} cm or without contact")
     s, r = quality.std, quality.residuals
@@ -157,6 +157,9 @@ def _verdict_lines(rec: Recording, quality) -> list[str]:
         lines.append("- validation touches: " + ", ".join(
             f"{c.action} {'no contact' if c.error is None else f'{100 * c.error:+.2f} cm'}" for c in val.checks)
             + f" (tolerance {100 * val.tolerance:.2f} cm)")
+    if val is not None and val.earlier:
+        lines.append("- failed checks of earlier estimates, after which the run went on: " + ", ".join(
+            f"{c.action} {'no contact' if c.error is None else f'{100 * c.error:+.2f} cm'}" for c in val.earlier))
     if quality.observability.excited:  # (else a warning above says which direction is weak)
         lines.append(f"- observability: every direction constrained, the weakest "
                      f"{quality.observability.ratios[0]:.0f}x more weakly than the best")

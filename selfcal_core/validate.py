@@ -38,6 +38,11 @@ class Check:
                 "error_m": self.error, "contacts": self.contacts, "candidate": self.candidate,
                 "conclusive": self.conclusive}
 
+    @classmethod
+    def from_json(cls, d: dict) -> "Check":
+        return cls(int(d["action"]), np.asarray(d["r_world"], dtype=np.float64), d["outcome"], d["error_m"],
+                   int(d["contacts"]), int(d.get("candidate", -1)))
+
 
 @dataclass(frozen=True)
 class Validation:
@@ -63,6 +68,12 @@ class Validation:
                 "conclusive": self.conclusive,
                 "max_abs_error_m": max(errs) if errs else None, "checks": [c.to_json() for c in self.checks],
                 "earlier_failed": [c.to_json() for c in self.earlier]}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "Validation":
+        """A result.json's `validation` back."""
+        return cls([Check.from_json(c) for c in d["checks"]], d["tolerance_m"], d["planned"],
+                   [Check.from_json(c) for c in d.get("earlier_failed", [])])
 
 
 def check_error(distance_model, T_world_base: np.ndarray, T_base_ee: np.ndarray, contact: np.ndarray) -> float | None:

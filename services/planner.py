@@ -81,10 +81,8 @@ class PlannerHandler:
         c = self.control
         res = pb.RunResult(run_id=self.run_id, converged=c.converged, stop_reason=c.stop_reason, actions=c.actions,
                            T_world_base=codec.encode_pose(self.T))
-        if (v := c.report) is not None:
-            res.validation_tolerance, res.validation_planned = v.tolerance, v.planned
-            res.checks.extend(codec.encode_check(ch) for ch in v.checks)
-            res.earlier_checks.extend(codec.encode_check(ch) for ch in v.earlier)
+        if c.report is not None:
+            codec.encode_validation(res, c.report)
         return res
 
     @property

@@ -41,8 +41,12 @@ def quality_lines(result: dict) -> list[str]:
         worst = "" if v["max_abs_error_m"] is None else f", largest offset {100 * v['max_abs_error_m']:.2f} cm"
         inconclusive = len(v["checks"]) - v.get("conclusive", len(v["checks"]))
         worst += f"; {inconclusive} inconclusive (aborted or refused without a contact)" if inconclusive else ""
-        lines.append(f"validation: {len(v['checks'])} of {v['planned']} touches{worst} (tolerance "
-                     f"{100 * v['tolerance_m']:.2f} cm): {'PASS' if v['passed'] else 'FAIL'}")
+        if v["planned"]:
+            lines.append(f"validation: {len(v['checks'])} of {v['planned']} touches{worst} (tolerance "
+                         f"{100 * v['tolerance_m']:.2f} cm): {'PASS' if v['passed'] else 'FAIL'}")
+        if v.get("earlier_failed"):
+            lines.append(f"validation: {len(v['earlier_failed'])} failed checks of earlier estimates (actions "
+                         f"{', '.join(str(c['action']) for c in v['earlier_failed'])}); the run went on after each")
     lines += [f"WARNING: {w}" for w in q["warnings"]]
     return lines
 

@@ -155,6 +155,13 @@ def encode_check(c) -> pb.ValidationCheck:
                               error_m=c.error or 0.0, contacts=c.contacts, candidate=c.candidate)
 
 
+def encode_validation(res: pb.RunResult, v) -> None:
+    """A validate.Validation into its RunResult's fields."""
+    res.validation_tolerance, res.validation_planned = v.tolerance, v.planned
+    res.checks.extend(encode_check(c) for c in v.checks)
+    res.earlier_checks.extend(encode_check(c) for c in v.earlier)
+
+
 def decode_validation(res: pb.RunResult):
     """The validate.Validation of a RunResult, or None when it had no validation touches."""
     from selfcal_core.validate import Check, Validation

@@ -17,6 +17,7 @@ import numpy as np
 from google.protobuf.descriptor_pb2 import FileDescriptorSet
 
 from selfcal_core.calibrate import event_poses
+from selfcal_core.validate import Validation
 
 from . import codec, scene, topics
 from .proto import selfcal_v1_pb2 as pb
@@ -142,6 +143,8 @@ class RunRecorder:
             msg = pb.RunResult(run_id=self.spec.run_id, converged=result["converged"],
                                stop_reason=result["stop_reason"], actions=result["actions"],
                                T_world_base=codec.encode_pose(est))
+            if result.get("validation") is not None:
+                codec.encode_validation(msg, Validation.from_json(result["validation"]))
             self.log.write(topics.TOPICS["run/result"], msg.SerializeToString(), time.time_ns())
         self.log.close()
 

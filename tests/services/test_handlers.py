@@ -4,10 +4,12 @@ verifier handlers, the launcher's follower) joined by their protobuf messages, a
 exchange them over Zenoh, give the same commands, ActionRecords and stop reason."""
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
 
+from replay.replay import replay
 from selfcal_core import se3
 from selfcal_core.calibrate import prepare, run_calibration
 from selfcal_core.config import CalibrationConfig
@@ -16,8 +18,10 @@ from selfcal_core.environment import load_environment
 from selfcal_core.objects import BUILTIN_OBJECTS
 from selfcal_core.robot import RobotModel
 from selfcal_core.types import ContactEvents, Outcome
+from services.cli.progress import quality_lines
 from services.estimator import EstimatorHandler
 from services.wire.follower import RunFollower
+from services.wire.mcap import Recording
 from services.planner import PlannerHandler
 from services.verifier import VerifierHandler
 from services.wire import codec
@@ -79,6 +83,7 @@ def through_the_services(setup, T_guess, T_true, recorded):
     follower = RunFollower(T_true)
     commands = []
     through_the_services.candidates = {}
+    through_the_services.sent = sent = {"events": {}, "commands": {}, "estimates": {}, "verdicts": {}}
     cmd = planner.start(estimator.latest)
     while cmd is not None:
         commands.append(codec.decode_command(cmd))
@@ -87,15 +92,18 @@ def through_the_services(setup, T_guess, T_true, recorded):
         ev = recorded[cmd.action]
         events = codec.encode_events(ev, cmd.validation)  # what the driver (kinematic), then the contact service send
         status = pb.ActionStatus(action=cmd.action, state=pb.ActionStatus.DONE, reason=str(ev.outcome))
+        sent["commands"][cmd.action] = cmd
         if cmd.validation:  # on contact/checks: to the planner alone
             cmd = planner.on_check(events)
             continue
+        sent["events"][cmd.action] = events
         follower.on("contact/events", events, 0.0)
         estimator.on_events(events, now=0.0)
         out = dict(estimator.poll(now=0.0))
         assert set(out) == {"estimator/estimate", "estimator/tf", "estimator/particles", "estimator/contacts"}
         estimate = out["estimator/estimate"]
         verdict = verifier.on_estimate(estimate)
+        sent["estimates"][cmd.action], sent["verdicts"][cmd.action] = estimate, verdict
         follower.on("estimator/estimate", estimate, 0.0)
         follower.on("verifier/verdict", verdict, 0.0)
         estimator.on_verdict(verdict)
@@ -246,10 +254,19 @@ def test_a_failed_check_sends_the_run_back_to_its_actions_and_later_checks_decid
     assert first not in [h["action"] for h in result["history"]]  # never in the filter
     assert max(h["action"] for h in result["history"]) > first  # the run went on with actions
     assert result["converged"] and v["passed"] and all(c["action"] > first + 1 for c in v["checks"])
+    assert f"validation: 1 failed checks of earlier estimates (actions {first}); the run went on after each" \
+        in quality_lines(result)
     cmds, records, stop = through_the_services(setup, T_guess, T_true, driver.events)
     res = through_the_services.result
     assert stop == "converged" and [r.action for r in records] == [h["action"] for h in result["history"]]
     assert [c.action for c in codec.decode_validation(res).earlier] == [first]
+    # a replay of its recording goes on past the failed check as the run did, and stops where it stopped
+    sent = through_the_services.sent
+    info = pb.RunInfo(config_json=json.dumps(setup.config.to_dict()), seed=SEED, object="table",
+                      T_world_base_guess=codec.encode_pose(T_guess), T_world_base_true=codec.encode_pose(T_true))
+    again = replay(Recording("in memory", info, sent["events"], sent["commands"], sent["estimates"], sent["verdicts"],
+                             res, []))
+    assert again.difference is None and again.converged and len(again.records) == result["actions"]
 
 
 def result_estimate(result):
