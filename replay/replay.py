@@ -19,6 +19,7 @@ from selfcal_core.calibrate import EstimationLoop, assess_run, event_poses, make
 from selfcal_core.quality import Assessment
 from selfcal_core.config import CalibrationConfig, ConfigError, from_dict
 from selfcal_core.types import ActionRecord
+from selfcal_core.validate import Validation
 from services.wire import codec, topics
 from services.wire.mcap import McapLog, Recording, read_recording
 from services.wire.proto import selfcal_v1_pb2 as pb
@@ -49,6 +50,7 @@ class Replayed:
     difference: str | None  # the first field that differs from the recording, with its action; None: none
     compared: int = 0  # actions whose Estimate and Verdict the recording holds and were compared
     quality: Assessment | None = None  # of the replayed estimate (assess_run)
+    validation: Validation | None = None  # the recorded checks, for an identical replay
 
 
 def _first_difference(recorded, replayed) -> str | None:
@@ -124,16 +126,16 @@ def replay(rec: Recording, overrides: dict | None = None, device: str | None = N
         out.stop_reason = ("recording ended" if rec.result.stop_reason == "converged" else rec.result.stop_reason)
     if out.difference is None and rec.result is not None and out.compared != rec.result.actions:
         out.difference = f"the recording ran {rec.result.actions} actions, the replay {len(out.records)}"
-    out.quality = assess_run(config, env, setup.model.cloud, loop.records, T_true)
+    # the recorded validation touches checked the recorded estimate: they stand for an identical replay
+    out.validation = codec.decode_validation(rec.result) if rec.result is not None and out.difference is None else None
+    out.quality = assess_run(config, env, setup.model.cloud, loop.records, T_true, out.validation)
     out.wall_time_s = time.perf_counter() - t0
     return out
 
 
 def result_json(rec: Recording, r: Replayed) -> dict:
-    # the recorded validation touches checked the recorded estimate: they stand for an identical replay
-    validation = codec.decode_validation(rec.result) if rec.result is not None and r.difference is None else None
     res = make_result(r.config, r.records, codec.decode_pose(rec.info.T_world_base_guess), rec.T_world_base_true,
-                      r.converged, r.stop_reason, r.wall_time_s, r.device, int(rec.info.seed), r.quality, validation)
+                      r.converged, r.stop_reason, r.wall_time_s, r.device, int(rec.info.seed), r.quality, r.validation)
     res.update(replay_of=os.path.abspath(rec.path), run_id=rec.info.run_id, identical_to_recording=r.difference is None,
                first_difference=r.difference)
     return res

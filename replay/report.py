@@ -102,7 +102,7 @@ def assess_recording(rec: Recording):
                                 ("verifier/verdict", rec.verdicts)):
                 follower.on(topic, msgs[k], 0.0)
     return assess_run(cfg, load_environment([(rec.info.object, se3.IDENTITY)]), robot.cloud, follower.records,
-                      rec.T_world_base_true)
+                      rec.T_world_base_true, codec.decode_validation(rec.result) if rec.result is not None else None)
 
 
 def _quality_figure(rec: Recording, quality, path: str, plt) -> None:
@@ -141,7 +141,7 @@ def _verdict_lines(rec: Recording, quality) -> list[str]:
     problems = ([] if res is not None and res.converged else
                 [f"the run did not converge ({res.stop_reason if res is not None else 'no RunResult recorded'})"])
     problems += quality.warnings
-    val = codec.decode_validation(res) if res is not None else None
+    val = quality.validation or (codec.decode_validation(res) if res is not None else None)
     if val is not None and val.planned and not val.passed:
         problems.append(f"validation: {len(val.failed())} of {len(val.checks)} touches off by more than "
                         f"{100 * val.tolerance:.2f} cm or without contact")

@@ -29,7 +29,7 @@ from .refine import refine_pose
 from .resources import check_memory
 from .robot import RobotModel
 from .types import ActionRecord, ContactEvents, Outcome, OutcomeKind, SlideCommand, Verdict
-from .validate import Check, Validation, check_error
+from .validate import Check, Validation, check_error, first_contact
 
 __all__ = [
     "STOP_CONVERGED",
@@ -606,9 +606,9 @@ class RunControl:
             self._exact = FilterModel(None, s.model.cloud, s.config.filter, "cpu", env=s.env)
         self.planner.selector.report(candidate, events.outcome)
         self.planner.ended(events.outcome)
-        error = check_error(self._exact, self._T_checked, event_poses(s.robot, events), events.contact)
-        check = Check(events.action, s.candidates.r[candidate].copy(), str(events.outcome), error,
-                      int(np.sum(events.contact)), candidate)
+        pose = first_contact(event_poses(s.robot, events), events.contact)
+        check = Check(events.action, s.candidates.r[candidate].copy(), str(events.outcome),
+                      check_error(self._exact, self._T_checked, pose), int(np.sum(events.contact)), candidate, pose)
         self.validation.checks.append(check)
         return check
 
@@ -679,19 +679,20 @@ def run_calibration(
             observer(loop.records[-1], cmd, events, estimator, update, control.planner.choice)
     result = make_result(cfg, loop.records, T_world_base_guess, T_world_base_true, control.converged,
                          control.stop_reason, time.perf_counter() - t0, setup.device, seed,
-                         assess_run(cfg, setup.env, setup.model.cloud, loop.records, T_world_base_true),
-                         control.report)
+                         assess_run(cfg, setup.env, setup.model.cloud, loop.records, T_world_base_true,
+                                    control.report), control.report)
     result.update(driver.stats())  # the actions' robot time: not the way home after the last one
     driver.go_home()
     return result
 
 
 def assess_run(cfg: CalibrationConfig, env: Environment, cloud, history: list[ActionRecord],
-               T_world_base_true: np.ndarray | None = None) -> Assessment | None:
+               T_world_base_true: np.ndarray | None = None, validation: Validation | None = None) -> Assessment | None:
     """The run's final estimate -- the filter's last, refined on the exact mesh when
     refine.enabled -- and its quality (quality.assess), from its action records; None before
     the first update. cloud: the hand's EndEffectorCloud, the one the filter used. With the truth
-    (a simulation), the contacts' residuals there too: which touches were not of the object."""
+    (a simulation), the contacts' residuals there too: which touches were not of the object.
+    The validation touches, when given, are judged again at a refinement."""
     if not history or history[-1].covariance is None:
         return None
     exact = FilterModel(None, cloud, cfg.filter, "cpu", env=env)
@@ -702,6 +703,8 @@ def assess_run(cfg: CalibrationConfig, env: Environment, cloud, history: list[Ac
     out = assess(exact, T, history[-1].covariance, history, cfg.filter.sigma_p, cfg.quality, refinement)
     if T_world_base_true is not None:
         out = dataclasses.replace(out, truth_residuals=residuals(exact, T_world_base_true, history, cfg.quality))
+    if refinement is not None and validation is not None:
+        out = dataclasses.replace(out, validation=validation.judged_at(exact, T, "refined"))
     return out
 
 
@@ -725,7 +728,10 @@ def make_result(cfg: CalibrationConfig, history: list[ActionRecord], T_world_bas
                 validation: Validation | None = None) -> dict:
     """result.json of a run, from its action records (in one process or from the pipeline's
     messages), the assessment of its estimate (assess_run) and its validation touches, when
-    made. Failed validation touches are a warning of the quality: the result is not trusted."""
+    made (judged at the refinement, where the assessment has them so). Failed validation touches
+    are a warning of the quality: the result is not trusted."""
+    if quality is not None and quality.validation is not None:
+        validation = quality.validation
     est = quality.T_world_base if quality is not None else (
         history[-1].estimate if history else np.asarray(T_world_base_guess))
     pose_json = lambda T: {"xyz": [float(x) for x in T[:3]], "quat_xyzw": [float(x) for x in T[3:]]}  # noqa: E731

@@ -180,6 +180,9 @@ class Assessment:
     refinement: object = None  # refine.Refinement, when the estimate was refined
     # the same contacts at the true pose, where there is one (simulation): for the statistics only
     truth_residuals: Residuals | None = None
+    # the run's validation touches judged at T_world_base where that is a refinement (the checks
+    # were planned from, and decided the stop on, the filter's estimate)
+    validation: object = None
 
     @property
     def std(self) -> np.ndarray:

@@ -12,11 +12,12 @@ calibrate.RunControl plans and takes them in (after convergence, and for `selfca
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Check", "Validation", "check_error"]
+__all__ = ["Check", "Validation", "check_error", "first_contact"]
 
 
 @dataclass(frozen=True)
@@ -27,6 +28,7 @@ class Check:
     error: float | None  # m, at the first contact; None: no contact (a miss, an abort)
     contacts: int
     candidate: int = -1  # the contact candidate it touched
+    T_base_ee: np.ndarray | None = None  # (7,) Gamma(q) at the first contact, where there was one
 
     @property
     def conclusive(self) -> bool:
@@ -36,12 +38,14 @@ class Check:
     def to_json(self) -> dict:
         return {"action": self.action, "r_world": self.r_world.tolist(), "outcome": self.outcome,
                 "error_m": self.error, "contacts": self.contacts, "candidate": self.candidate,
-                "conclusive": self.conclusive}
+                "conclusive": self.conclusive,
+                "T_base_ee_contact": None if self.T_base_ee is None else self.T_base_ee.tolist()}
 
     @classmethod
     def from_json(cls, d: dict) -> "Check":
+        pose = d.get("T_base_ee_contact")
         return cls(int(d["action"]), np.asarray(d["r_world"], dtype=np.float64), d["outcome"], d["error_m"],
-                   int(d["contacts"]), int(d.get("candidate", -1)))
+                   int(d["contacts"]), int(d.get("candidate", -1)), None if pose is None else np.asarray(pose))
 
 
 @dataclass(frozen=True)
@@ -50,6 +54,9 @@ class Validation:
     tolerance: float = 0.004
     planned: int = 0  # touches asked for; fewer checks: no feasible place left
     earlier: list[Check] = field(default_factory=list)  # failed checks of earlier estimates, run resumed
+    # the pose the errors are of: the filter's estimate the checks were planned from, or the
+    # refinement of it that the run reports (judged_at)
+    estimate: str = "filter"
 
     def failed(self) -> list[Check]:
         return [c for c in self.checks if c.conclusive and (c.error is None or abs(c.error) > self.tolerance)]
@@ -67,20 +74,35 @@ class Validation:
         return {"passed": self.passed, "tolerance_m": self.tolerance, "planned": self.planned,
                 "conclusive": self.conclusive,
                 "max_abs_error_m": max(errs) if errs else None, "checks": [c.to_json() for c in self.checks],
-                "earlier_failed": [c.to_json() for c in self.earlier]}
+                "earlier_failed": [c.to_json() for c in self.earlier], "estimate": self.estimate}
+
+    def judged_at(self, distance_model, T_world_base: np.ndarray, estimate: str) -> "Validation":
+        """The same touches, each error the first contact's distance under T_world_base (7,):
+        the checks of the filter's estimate applied to its refinement. distance_model: a
+        FilterModel in exact mode."""
+        checks = [c if c.T_base_ee is None else dataclasses.replace(c, error=check_error(distance_model, T_world_base,
+                                                                                          c.T_base_ee))
+                  for c in self.checks]
+        return dataclasses.replace(self, checks=checks, estimate=estimate)
 
     @classmethod
     def from_json(cls, d: dict) -> "Validation":
         """A result.json's `validation` back."""
         return cls([Check.from_json(c) for c in d["checks"]], d["tolerance_m"], d["planned"],
-                   [Check.from_json(c) for c in d.get("earlier_failed", [])])
+                   [Check.from_json(c) for c in d.get("earlier_failed", [])], d.get("estimate", "filter"))
 
 
-def check_error(distance_model, T_world_base: np.ndarray, T_base_ee: np.ndarray, contact: np.ndarray) -> float | None:
-    """The error (m) of one validation touch from its events (Gamma(q_j) (J, 7), c_j (J,)): the
-    first contact's signed distance under T_world_base (7,); None without a contact.
-    distance_model: a FilterModel in exact mode."""
+def first_contact(T_base_ee: np.ndarray, contact: np.ndarray) -> np.ndarray | None:
+    """Gamma(q_j) (7,) of a touch's first contact event, from its events (J, 7) and c_j (J,);
+    None without a contact."""
     hit = np.nonzero(np.asarray(contact))[0]
-    if not len(hit):
+    return np.asarray(T_base_ee, dtype=np.float64)[hit[0]].copy() if len(hit) else None
+
+
+def check_error(distance_model, T_world_base: np.ndarray, T_base_ee: np.ndarray | None) -> float | None:
+    """The error (m) of one validation touch: the signed distance of the hand at its first
+    contact, Gamma(q) (7,), under T_world_base (7,); None without a contact.
+    distance_model: a FilterModel in exact mode."""
+    if T_base_ee is None:
         return None
-    return float(distance_model.distances(T_world_base, np.asarray(T_base_ee)[hit[:1]])[0, 0])
+    return float(distance_model.distances(T_world_base, np.asarray(T_base_ee).reshape(1, 7))[0, 0])

@@ -173,9 +173,10 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
             say("selfcal launch: interrupted; stopping the services")
         say(f"run ended: {cause} after {len(follower.records)} actions")
         if "planner" in roles:
-            quality = assess_run(cfg, spec.environment(), robot.cloud, follower.records, T_true)
+            validation = None if res is None else codec.decode_validation(res)
+            quality = assess_run(cfg, spec.environment(), robot.cloud, follower.records, T_true, validation)
             result = make_result(cfg, follower.records, T_guess, T_true, converged, cause, time.monotonic() - t0,
-                                 cfg.device, spec.seed, quality, None if res is None else codec.decode_validation(res))
+                                 cfg.device, spec.seed, quality, validation)
             last = max(state["status"].values(), key=lambda m: m.action, default=None)
             if last is not None and driver_info(spec.driver).streams_samples:
                 result.update(codec.action_stats(last))

@@ -152,7 +152,8 @@ def encode_events(e: ContactEvents, validation: bool = False) -> pb.ContactEvent
 def encode_check(c) -> pb.ValidationCheck:
     """A validate.Check as its message."""
     return pb.ValidationCheck(action=c.action, r_world=c.r_world, outcome=c.outcome, touched=c.error is not None,
-                              error_m=c.error or 0.0, contacts=c.contacts, candidate=c.candidate)
+                              error_m=c.error or 0.0, contacts=c.contacts, candidate=c.candidate,
+                              T_base_ee=[] if c.T_base_ee is None else c.T_base_ee)
 
 
 def encode_validation(res: pb.RunResult, v) -> None:
@@ -171,7 +172,9 @@ def decode_validation(res: pb.RunResult):
 
     def checks(ms):
         return [Check(c.action, _vec(c.r_world, 3, "ValidationCheck.r_world"), c.outcome,
-                      c.error_m if c.touched else None, c.contacts, c.candidate) for c in ms]
+                      c.error_m if c.touched else None, c.contacts, c.candidate,
+                      _vec(c.T_base_ee, 7, "ValidationCheck.T_base_ee") if len(c.T_base_ee) else None)
+                for c in ms]
 
     return Validation(checks(res.checks), res.validation_tolerance, res.validation_planned, checks(res.earlier_checks))
 

@@ -16,6 +16,7 @@ from selfcal_core.config import CalibrationConfig
 from selfcal_core.drivers import DriverContext, make_driver
 from selfcal_core.environment import load_environment
 from selfcal_core.objects import BUILTIN_OBJECTS
+from selfcal_core.particle_filter import FilterModel
 from selfcal_core.robot import RobotModel
 from selfcal_core.types import ContactEvents, Outcome
 from services.cli.progress import quality_lines
@@ -176,8 +177,10 @@ def _loose_run(driver_around=Recorded, **overrides):
 
 def test_validation_touches_after_convergence_never_reach_the_filter():
     """Loose criteria converge within a few actions; then come validation touches: the same in
-    process and through the handlers, away from the places touched, judged on the final estimate."""
-    setup, driver, T_guess, T_true, result = _loose_run()
+    process and through the handlers, away from the places touched, judged on the final estimate
+    (the filter's, refined: the result's)."""
+    setup, driver, T_guess, T_true, result = _loose_run(**{"refine.enabled": True})
+    assert result["refinement"] is not None and result["validation"]["estimate"] == "refined"
     assert result["converged"] and result["actions"] < 12
     v = result["validation"]
     assert [c["action"] for c in v["checks"]] == [result["actions"] + 1, result["actions"] + 2]
@@ -196,10 +199,14 @@ def test_validation_touches_after_convergence_never_reach_the_filter():
     cmds, records, stop = through_the_services(setup, T_guess, T_true, driver.events)
     res = through_the_services.result
     assert stop == "converged" and len(records) == result["actions"] and len(cmds) == len(driver.commands)
-    got = codec.decode_validation(res)
+    got = codec.decode_validation(res)  # the planner's: judged at the filter's estimate
     assert [c.action for c in got.checks] == [c["action"] for c in v["checks"]]
-    np.testing.assert_allclose([c.error for c in got.checks], [c["error_m"] for c in v["checks"]], atol=1e-9)
-    assert got.passed == v["passed"] and res.actions == result["actions"]
+    exact = FilterModel(None, setup.model.cloud, setup.config.filter, "cpu", env=setup.env)
+    refined = got.judged_at(exact, result_estimate(result), "refined")
+    np.testing.assert_allclose([c.error for c in refined.checks], [c["error_m"] for c in v["checks"]], atol=1e-9)
+    # the refinement moved the surface the checks are measured against
+    assert max(abs(a.error - b.error) for a, b in zip(got.checks, refined.checks)) > 1e-5
+    assert refined.passed == v["passed"] and res.actions == result["actions"]
 
 
 class FirstCheckAborted(Recorded):
