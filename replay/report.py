@@ -12,6 +12,7 @@ import os
 import numpy as np
 
 from selfcal_core import se3
+from selfcal_core.calibrate import pose_errors
 from selfcal_core.contact import PHASES
 from selfcal_core.types import STATE_QUANTA
 from services.wire import codec
@@ -211,7 +212,11 @@ def write_report(rec: Recording, out_dir: str) -> tuple[str, str]:
     if e_t is not None:
         lines += [f"- initial error (the guess, action 0): {100 * e_t[0]:.2f} cm, {np.degrees(e_r[0]):.2f} deg"]
     if e_t is not None and actions:
-        lines += [f"- final error: {100 * e_t[-1]:.2f} cm, {np.degrees(e_r[-1]):.2f} deg",
+        final = f"{100 * e_t[-1]:.2f} cm, {np.degrees(e_r[-1]):.2f} deg"
+        if quality is not None and quality.refinement is not None:  # the result is the refined pose
+            t, r = pose_errors(quality.T_world_base, rec.T_world_base_true)
+            final = f"{100 * t:.2f} cm, {np.degrees(r):.2f} deg (the filter's: {final})"
+        lines += [f"- final error: {final}",
                   f"- first action under 1 cm and 1 deg: "
                   f"{next((int(k) for k, a, b in zip(ks[1:], e_t[1:], e_r[1:]) if a < 0.01 and b < np.radians(1)), 'none')}"]
     est = quality.T_world_base if quality is not None else None

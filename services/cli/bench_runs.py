@@ -70,8 +70,10 @@ def _run(obj: str, seed: int, driver: str, sets: list[str], out: str) -> dict:
 
 
 def _replay(mcap: str, key: str, value, device: str | None, out: str) -> dict:
-    """One re-estimation of a recorded run with key = value."""
-    return _cli(["replay", mcap, "--set", f"{key}={value}"] + (["--device", device] if device else []), out)
+    """One re-estimation of a recorded run with key = value: the filter's estimate, as the
+    paper's sweeps (Fig. 5) measure it and a pack's re-estimation (no exact mesh) can."""
+    return _cli(["replay", mcap, "--set", "refine.enabled=false", "--set", f"{key}={value}"]
+                + (["--device", device] if device else []), out)
 
 
 def _spread(tasks: dict, work, jobs: int, say, line) -> dict:

@@ -55,7 +55,8 @@ def test_bench_accuracy_tabulates_every_run_and_resumes(tmp_path):
     assert "[8/8]" in p.stdout and "ETA" in p.stdout
     sw = json.loads((sweep_out / "results.json").read_text())
     assert sw["key"] == "filter.sigma_p" and len(sw["runs"]) == 8
-    live = {(r["object"], r["seed"]): r for r in res["runs"]}
+    # (a sweep measures the filter's estimate: the live runs' before their refinement)
+    live = {(r["object"], r["seed"]): r["history"][-1] for r in res["runs"]}
     for r in sw["runs"]:
         assert r["config"]["filter"]["sigma_p"] == r["value"]
         if r["value"] == 0.005:

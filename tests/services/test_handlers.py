@@ -209,16 +209,24 @@ def test_validation_touches_after_convergence_never_reach_the_filter():
     assert refined.passed == v["passed"] and res.actions == result["actions"]
 
 
-class FirstCheckAborted(Recorded):
-    """The first validation touch ends as a joint limit would end it: no contact."""
+class FirstCheckEnds(Recorded):
+    """The first validation touch ends without a contact, with `outcome`."""
+
+    outcome: Outcome
 
     def execute(self, cmd):
         if cmd.validation and not any(c.validation for c in self.commands):
             self.commands.append(cmd)
             self.events[cmd.action] = ContactEvents(cmd.action, np.zeros((0, 7)), np.zeros(0, dtype=np.int32),
-                                                    Outcome.aborted("joint 5 at its limit (-2.877 rad)"))
+                                                    self.outcome)
             return self.events[cmd.action]
         return super().execute(cmd)
+
+
+class FirstCheckAborted(FirstCheckEnds):
+    """As a joint limit would end it."""
+
+    outcome = Outcome.aborted("joint 5 at its limit (-2.877 rad)")
 
 
 def test_a_validation_touch_aborted_without_contact_is_made_up_for():
@@ -235,17 +243,11 @@ def test_a_validation_touch_aborted_without_contact_is_made_up_for():
     assert warned == ([f"validation: {len(off)} of 3 touches off by more than 0.40 cm or without contact"] if off else [])
 
 
-class FirstCheckMissed(Recorded):
-    """The first validation touch meets nothing where the estimate puts the table (it was moved
-    between the calibration and its check); the touches after it meet the table."""
+class FirstCheckMissed(FirstCheckEnds):
+    """Meeting nothing where the estimate puts the table (it was moved between the calibration
+    and its check); the touches after it meet the table."""
 
-    def execute(self, cmd):
-        if cmd.validation and not any(c.validation for c in self.commands):
-            self.commands.append(cmd)
-            self.events[cmd.action] = ContactEvents(cmd.action, np.zeros((0, 7)), np.zeros(0, dtype=np.int32),
-                                                    Outcome.missed("no contact along the approach"))
-            return self.events[cmd.action]
-        return super().execute(cmd)
+    outcome = Outcome.missed("no contact along the approach")
 
 
 def test_a_failed_check_sends_the_run_back_to_its_actions_and_later_checks_decide():
