@@ -41,6 +41,12 @@ def columns(path):
     return out
 
 
+def filter_estimate(result):
+    """xyz (3,) of the filter's last estimate: result.json's, before any refinement."""
+    refinement = result.get("refinement")
+    return (refinement["filter_estimate"] if refinement else result["estimate"])["xyz"]
+
+
 def test_view_writes_a_verified_rrd_with_the_run_in_it(launched_run, tmp_path):
     out, _, _ = launched_run
     rrd = tmp_path / "run.rrd"
@@ -57,11 +63,11 @@ def test_view_writes_a_verified_rrd_with_the_run_in_it(launched_run, tmp_path):
     assert c["/__properties"]["RecordingInfo:name"] == [["run"]]  # the run id, in the viewer's source list
     env = c["/world/environment"]
     assert len(env["Mesh3D:vertex_positions"][0]) > 8 and len(env["Mesh3D:triangle_indices"][0]) > 12
-    # the estimate: the prior, then the filter's after each action, the last one the start of
-    # result.json's refinement
+    # the estimate: the prior, then the filter's after each action, the last one result.json's
+    # (the start of its refinement, when refined)
     est = [np.ravel(x) for x in c["/world/estimate"]["Transform3D:translation"]]
     assert len(est) == 5
-    np.testing.assert_allclose(est[-1], result["refinement"]["filter_estimate"]["xyz"], atol=1e-6)
+    np.testing.assert_allclose(est[-1], filter_estimate(result), atol=1e-6)
     np.testing.assert_allclose(np.ravel(c["/world/truth"]["Transform3D:translation"][0]), result["truth"]["xyz"],
                                atol=1e-6)
     # the particle cloud: min(2000, M = 3000) particles per action, near the estimate
@@ -144,7 +150,7 @@ def test_calibrate_streams_the_same_entities_with_rerun_save(tmp_path):
     c = columns(rrd)
     est = [np.ravel(x) for x in c["/world/estimate"]["Transform3D:translation"]]
     assert len(est) == 4  # the prior and three actions
-    np.testing.assert_allclose(est[-1], result["refinement"]["filter_estimate"]["xyz"], atol=1e-6)
+    np.testing.assert_allclose(est[-1], filter_estimate(result), atol=1e-6)
     assert [len(x) for x in c["/world/particles"]["Points3D:positions"]] == [2000] * 3
     assert [len(x) for x in c["/world/estimate/contacts"]["Points3D:positions"]] == [
         h["events"] for h in result["history"] if h["events"]]
