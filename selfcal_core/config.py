@@ -428,10 +428,9 @@ class RefineConfig:
     """The least-squares refinement of the filter's estimate on the exact mesh (selfcal_core.refine)."""
 
     section = "refine"
-    # off for now: under MuJoCo it lowered the error and each object's worst case on all five
-    # objects (39 runs: the table 0.16 -> 0.07 cm; benchmarks/ACCURACY.md), but it adds ~8 s to a
-    # small run on 2 cores, which took the test suite past 15 minutes
-    enabled: bool = False
+    # on: under MuJoCo it lowered the error and each object's worst case on all five objects
+    # (39 runs: the table 0.16 -> 0.07 cm; benchmarks/ACCURACY.md)
+    enabled: bool = True
     # m: the Cauchy loss's scale; a residual far beyond it hardly pulls (a contact the detector got wrong)
     loss_scale: float = 0.002
     # a no-contact event may sit this deep in the mesh before it counts (the filter's delta_p)

@@ -1,7 +1,9 @@
 """Warp kernels of the particle filter's hot path and of the SDF build.
 
 Stages, one kernel each: `perturb_particles` (motion model), `event_distances` (d^{m,j} of
-Eq. hypo_dist, exact over all L points), `anchor_samples` (the SDF at the hand's points under the
+Eq. hypo_dist, exact over all L points, with the point that attains it), `point_distances` (Phi~
+at one given point of the hand per event: the derivatives of d^{m,j} by finite differences of
+poses, where only the nearest point moves the minimum), `anchor_samples` (the SDF at the hand's points under the
 anchor pose, for culling), `event_log_likelihood` (the log of one factor of Eq. weight, with
 culling), `sum_log_weights` (product over the action's events), then the weighted set's
 statistics without leaving the device: `array_max`, `tempering_sums` (ESS of candidate
@@ -46,6 +48,7 @@ __all__ = [
     "event_distances",
     "event_log_likelihood",
     "perturb_particles",
+    "point_distances",
     "points_signed_distance",
     "moment_sums",
     "chunk_offsets",
@@ -308,9 +311,32 @@ def event_distances(
     sdf: SdfField,
     cloud: CloudArrays,
     out: wp.array2d(dtype=wp.float32),  # (M, J) d^{m,j}, m
+    nearest: wp.array2d(dtype=wp.int32),  # (M, J) the index into cloud.points of the minimum
 ):
     m, j = wp.tid()
-    out[m, j] = ee_min_distance(sdf, particles[m] * T_base_ee[j], cloud)
+    T = particles[m] * T_base_ee[j]
+    best = float(1.0e9)
+    arg = int(0)
+    for i in range(cloud.points.shape[0]):
+        d = sdf_sample(sdf, wp.transform_point(T, cloud.points[i]))[0]
+        if d < best:
+            best = d
+            arg = i
+    out[m, j] = best
+    nearest[m, j] = arg
+
+
+@wp.kernel
+def point_distances(
+    particles: wp.array(dtype=wp.transform),  # T_world_base per pose
+    T_base_ee: wp.array(dtype=wp.transform),  # Gamma(q_j) per event
+    point: wp.array(dtype=wp.int32),  # (J,) the index into cloud.points to sample for event j
+    sdf: SdfField,
+    cloud: CloudArrays,
+    out: wp.array2d(dtype=wp.float32),  # (K, J) Phi~ there, m
+):
+    k, j = wp.tid()
+    out[k, j] = sdf_sample(sdf, wp.transform_point(particles[k] * T_base_ee[j], cloud.points[point[j]]))[0]
 
 
 @wp.kernel

@@ -103,13 +103,33 @@ class FilterModel:
 
     def distances(self, T_world_base: np.ndarray, T_base_ee: np.ndarray) -> np.ndarray:
         """d[k, j] = min_l Phi(T_world_base[k] Gamma_j p_l), (K, J) float64, m -- every point."""
+        return self.nearest(T_world_base, T_base_ee)[0]
+
+    def nearest(self, T_world_base: np.ndarray, T_base_ee: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(distances as above, the index l into cloud.points that attains each) -- (K, J) float64
+        m, (K, J) int32."""
+        T_world_base = np.asarray(T_world_base).reshape(-1, 7)
+        T_base_ee = np.asarray(T_base_ee).reshape(-1, 7)
+        shape = (len(T_world_base), len(T_base_ee))
+        out = wp.empty(shape, dtype=wp.float32, device=self.device)
+        index = wp.empty(shape, dtype=wp.int32, device=self.device)
+        if out.size:
+            wp.launch(kernels.event_distances, dim=shape,
+                      inputs=[_transforms(T_world_base, self.device), _transforms(T_base_ee, self.device), self.sdf,
+                              self.cloud_arrays, out, index], device=self.device)
+        return out.numpy().astype(np.float64), index.numpy()
+
+    def point_distances(self, T_world_base: np.ndarray, T_base_ee: np.ndarray, point: np.ndarray) -> np.ndarray:
+        """d[k, j] = Phi(T_world_base[k] Gamma_j p_point[j]), (K, J) float64, m: one point of the
+        hand per event (the derivatives of `distances` where `nearest` gave the point)."""
         T_world_base = np.asarray(T_world_base).reshape(-1, 7)
         T_base_ee = np.asarray(T_base_ee).reshape(-1, 7)
         out = wp.empty((len(T_world_base), len(T_base_ee)), dtype=wp.float32, device=self.device)
         if out.size:
-            wp.launch(kernels.event_distances, dim=out.shape,
-                      inputs=[_transforms(T_world_base, self.device), _transforms(T_base_ee, self.device), self.sdf,
-                              self.cloud_arrays, out], device=self.device)
+            wp.launch(kernels.point_distances, dim=out.shape,
+                      inputs=[_transforms(T_world_base, self.device), _transforms(T_base_ee, self.device),
+                              wp.array(np.asarray(point, dtype=np.int32), dtype=wp.int32, device=self.device),
+                              self.sdf, self.cloud_arrays, out], device=self.device)
         return out.numpy().astype(np.float64)
 
     def plan(self, m: int, j: int) -> "WeightsPlan":

@@ -147,10 +147,12 @@ def residuals(distance_model, T_world_base: np.ndarray, records, config: Quality
 
 def information_matrix(distance_model, T_world_base: np.ndarray, T_base_ee: np.ndarray, sigma_p: float) -> np.ndarray:
     """(6, 6) sum_j g_j g_j^T / sigma_P^2, g_j = d d_j / d delta at delta = 0 (central
-    differences of the exact distances), over contact events Gamma(q_j) (C, 7)."""
+    differences of the exact distances at each event's nearest point), over contact events
+    Gamma(q_j) (C, 7)."""
     steps = np.concatenate([np.eye(6), -np.eye(6)]) * _STEP
     T = se3.compose(np.asarray(T_world_base, dtype=np.float64)[None], se3.pose_from_xyz_rpy(steps))
-    d = distance_model.distances(T, T_base_ee)  # (12, C)
+    nearest = distance_model.nearest(T_world_base, T_base_ee)[1][0]
+    d = distance_model.point_distances(T, T_base_ee, nearest)  # (12, C)
     g = (d[:6] - d[6:]) / (2.0 * _STEP)  # (6, C)
     return g @ g.T / sigma_p**2
 

@@ -65,7 +65,10 @@ def refine_pose(distance_model, T_world_base: np.ndarray, records, config: Refin
         key = delta.tobytes()
         if key not in cache:
             cache.clear()
-            cache[key] = distance_model.distances(poses(delta), G)  # (13, J)
+            # the derivatives move only the point that attains each minimum (away from ties)
+            T = poses(delta)
+            d, nearest = distance_model.nearest(T[0], G)
+            cache[key] = np.concatenate([d, distance_model.point_distances(T[1:], G, nearest[0])])  # (13, J)
         return cache[key]
 
     def fun(delta):

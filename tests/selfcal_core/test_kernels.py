@@ -189,6 +189,27 @@ def test_event_distances_match_float64_reference(device, box_grid, cloud):
     np.testing.assert_allclose(model.distances(X, G), reference_distances(box_grid, cloud, X, G), atol=2e-5)
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_the_nearest_point_attains_the_minimum_and_point_distances_sample_it(device, box_grid, cloud):
+    """nearest's index is a float64 argmin of the hand's points (up to float32 ties), and
+    point_distances samples that point: at the same poses it gives the minimum back, and at other
+    poses the float64 reference at that one point."""
+    rng = np.random.default_rng(2)
+    X, G = random_particles(rng, 40), random_events(rng, 7)
+    model = FilterModel(box_grid, cloud, FilterConfig(particles=40), device)
+    d, index = model.nearest(X, G)
+    T = se3.compose(X[:, None, :], G[None, :, :])  # (M, J, 7)
+    every = box_grid.sample(se3.transform_points(T[:, :, None, :], cloud.points.astype(np.float64)[None, None]))
+    np.testing.assert_allclose(np.take_along_axis(every, index[..., None], axis=-1)[..., 0], every.min(axis=-1),
+                               atol=2e-5)
+    np.testing.assert_allclose(d, every.min(axis=-1), atol=2e-5)
+    np.testing.assert_allclose(model.point_distances(X[:1], G, index[0]), d[:1], atol=1e-6)
+    Y = random_particles(rng, 5)
+    T = se3.compose(Y[:, None, :], G[None, :, :])
+    want = box_grid.sample(se3.transform_points(T, cloud.points.astype(np.float64)[index[0]][None]))
+    np.testing.assert_allclose(model.point_distances(Y, G, index[0]), want, atol=2e-5)
+
+
 def reference_log_likelihood(d, contact, cfg):
     gauss = -math.log(math.sqrt(2 * math.pi) * cfg.sigma_p) - d**2 / (2 * cfg.sigma_p**2)
     reject = np.where(d < -cfg.delta_p, math.log(cfg.epsilon), 0.0)
