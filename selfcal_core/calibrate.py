@@ -320,15 +320,14 @@ class Planner:
         arm_clearance = None
         if s.sdf is not None:  # (with the exact mesh distances of sdf.exact the arm is not checked)
             def arm_clearance(q):
-                return float(s.sdf.sample(se3.transform_points(est, s.robot.arm_points_base(q))).min())
+                return float(s.model.field_samples(est, s.robot.arm_points_base(q)).min())
 
         def least(G, qs=None):
             hand = least_clearance(s.model.distances(spread, G))
             if qs is None or s.sdf is None:
                 return hand
             pts = [s.robot.arm_points_base(q) for q in qs]
-            arm = np.stack([s.sdf.sample(se3.transform_points(spread[:, None, :], p[None])).min(axis=1) for p in pts],
-                           axis=1)  # (13, K)
+            arm = np.stack([s.model.field_samples(spread, p).min(axis=1) for p in pts], axis=1)  # (13, K)
             return np.minimum(hand, least_clearance(arm))
 
         def transit_path(way, q_start):  # what the driver will move along

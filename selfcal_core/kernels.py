@@ -3,7 +3,8 @@
 Stages, one kernel each: `perturb_particles` (motion model), `event_distances` (d^{m,j} of
 Eq. hypo_dist, exact over all L points, with the point that attains it), `point_distances` (Phi~
 at one given point of the hand per event: the derivatives of d^{m,j} by finite differences of
-poses, where only the nearest point moves the minimum), `anchor_samples` (the SDF at the hand's points under the
+poses, where only the nearest point moves the minimum), `field_samples` (Phi~ at any points: the
+planner's clearance of the arm's links), `anchor_samples` (the SDF at the hand's points under the
 anchor pose, for culling), `event_log_likelihood` (the log of one factor of Eq. weight, with
 culling), `sum_log_weights` (product over the action's events), then the weighted set's
 statistics without leaving the device: `array_max`, `tempering_sums` (ESS of candidate
@@ -47,6 +48,7 @@ __all__ = [
     "compute_sdf_grid",
     "event_distances",
     "event_log_likelihood",
+    "field_samples",
     "perturb_particles",
     "point_distances",
     "points_signed_distance",
@@ -324,6 +326,17 @@ def event_distances(
             arg = i
     out[m, j] = best
     nearest[m, j] = arg
+
+
+@wp.kernel
+def field_samples(
+    poses: wp.array(dtype=wp.transform),  # T_world_base per pose
+    points: wp.array(dtype=wp.vec3),  # (P,) base frame, m
+    sdf: SdfField,
+    out: wp.array2d(dtype=wp.float32),  # (K, P) Phi~ at poses[k] points[i], m
+):
+    k, i = wp.tid()
+    out[k, i] = sdf_sample(sdf, wp.transform_point(poses[k], points[i]))[0]
 
 
 @wp.kernel

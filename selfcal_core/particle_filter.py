@@ -119,6 +119,18 @@ class FilterModel:
                               self.cloud_arrays, out, index], device=self.device)
         return out.numpy().astype(np.float64), index.numpy()
 
+    def field_samples(self, T_world_base: np.ndarray, p_base: np.ndarray) -> np.ndarray:
+        """Phi(T_world_base[k] p_base[i]), (K, P) float64, m: the field the filter weighs with
+        (the grid, or the mesh in exact mode) at points (P, 3) of the base frame under K poses."""
+        T_world_base = np.asarray(T_world_base).reshape(-1, 7)
+        p_base = np.ascontiguousarray(np.asarray(p_base, dtype=np.float32).reshape(-1, 3))
+        out = wp.empty((len(T_world_base), len(p_base)), dtype=wp.float32, device=self.device)
+        if out.size:
+            wp.launch(kernels.field_samples, dim=out.shape,
+                      inputs=[_transforms(T_world_base, self.device), wp.array(p_base, dtype=wp.vec3, device=self.device),
+                              self.sdf, out], device=self.device)
+        return out.numpy().astype(np.float64)
+
     def point_distances(self, T_world_base: np.ndarray, T_base_ee: np.ndarray, point: np.ndarray) -> np.ndarray:
         """d[k, j] = Phi(T_world_base[k] Gamma_j p_point[j]), (K, J) float64, m: one point of the
         hand per event (the derivatives of `distances` where `nearest` gave the point)."""

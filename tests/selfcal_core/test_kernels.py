@@ -210,6 +210,16 @@ def test_the_nearest_point_attains_the_minimum_and_point_distances_sample_it(dev
     np.testing.assert_allclose(model.point_distances(Y, G, index[0]), want, atol=2e-5)
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_field_samples_match_the_float64_grid_under_each_pose(device, box_grid, cloud):
+    rng = np.random.default_rng(4)
+    X = random_particles(rng, 6)
+    p = rng.uniform([-0.35, -0.3, -0.05], [0.35, 0.3, 0.4], size=(500, 3))
+    model = FilterModel(box_grid, cloud, FilterConfig(particles=10), device)
+    want = box_grid.sample(se3.transform_points(X[:, None, :], p[None]))
+    np.testing.assert_allclose(model.field_samples(X, p), want, atol=2e-5)
+
+
 def reference_log_likelihood(d, contact, cfg):
     gauss = -math.log(math.sqrt(2 * math.pi) * cfg.sigma_p) - d**2 / (2 * cfg.sigma_p**2)
     reject = np.where(d < -cfg.delta_p, math.log(cfg.epsilon), 0.0)
