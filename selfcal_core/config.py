@@ -53,7 +53,9 @@ def _positive(obj, *names: str) -> None:
 @dataclass(frozen=True)
 class RobotConfig:
     section = "robot"
-    urdf: str = ""  # a path; empty: the Franka Panda of example-robot-data; "fr3": the built-in FR3
+    # a path; empty: the Franka Panda of example-robot-data; "fr3": the built-in FR3; "ur5": the
+    # UR5 with its gripper of example-robot-data (ROBOT_PRESETS has the keys that go with each)
+    urdf: str = ""
     package_dirs: tuple[str, ...] = ()
     ee_frame: str = "panda_hand"
     ee_links: tuple[str, ...] = ("panda_hand", "panda_leftfinger", "panda_rightfinger")
@@ -479,6 +481,10 @@ ROBOT_PRESETS = {
     "fr3": {"robot.urdf": "fr3", "robot.ee_frame": "fr3_hand",
             "robot.ee_links": ["fr3_hand", "fr3_leftfinger", "fr3_rightfinger"],
             "robot.locked_joints": {"fr3_finger_joint1": 0.0, "fr3_finger_joint2": 0.0}},
+    # the gripper is rigid boxes on tool0 (fingers along +z); the wrist's last link moves with
+    # it, so it is part of the end effector; at home tool0 points down at (0.35, 0.15, 0.45) m
+    "ur5": {"robot.urdf": "ur5", "robot.ee_frame": "tool0", "robot.ee_links": ["wrist_3_link", "tool0"],
+            "robot.locked_joints": {}, "robot.q_home": [0.114, -1.858, 1.767, -1.48, -1.571, -1.457]},
 }
 
 

@@ -21,7 +21,7 @@ IK_STALL = 10  # iterations over which an IK seed must gain 1% (RobotModel.ik)
 IK_LIMIT_MARGIN = 0.05
 
 __all__ = ["EndEffectorCloud", "RobotModel", "default_panda_urdf", "fr3_urdf", "resolve_urdf", "sample_even_points", "tip_point",
-           "urdf_root_link"]
+           "ur5_urdf", "urdf_root_link"]
 
 
 def _example_robot_data_share() -> str:
@@ -48,10 +48,20 @@ def fr3_urdf() -> str:
     return os.path.join(os.path.dirname(__file__), "assets", "fr3", "fr3.urdf")
 
 
+def ur5_urdf() -> tuple[str, str]:
+    """(urdf path, package dir) of the UR5 with its two-finger gripper (the `tool0` link's boxes)
+    shipped by example-robot-data."""
+    share = _example_robot_data_share()
+    return os.path.join(share, "example-robot-data", "robots", "ur_description", "urdf", "ur5_gripper.urdf"), share
+
+
 def resolve_urdf(config: RobotConfig) -> tuple[str, list[str]]:
-    """(URDF path, package dirs) of robot.urdf: "fr3", a file, or empty for the Panda."""
+    """(URDF path, package dirs) of robot.urdf: "fr3", "ur5", a file, or empty for the Panda."""
     if config.urdf == "fr3":
         return fr3_urdf(), [os.path.dirname(os.path.dirname(fr3_urdf())), *config.package_dirs]
+    if config.urdf == "ur5":
+        urdf, share = ur5_urdf()
+        return urdf, [share, *config.package_dirs]
     if config.urdf:
         if not os.path.isfile(config.urdf):
             raise FileNotFoundError(f"robot.urdf: no such file {config.urdf!r}")
@@ -138,6 +148,10 @@ class RobotModel:
         model, collision = pin.buildReducedModel(full, collision, lock_ids, q_ref)
         if not model.existFrame(config.ee_frame):
             raise ValueError(f"robot.ee_frame: {config.ee_frame!r} is not a frame of {urdf}")
+        links = [f.name for f in full.frames if f.type == pin.FrameType.BODY]
+        for link in config.ee_links:
+            if link not in links:
+                raise ValueError(f"robot.ee_links: {link!r} is not a link of {urdf} (links: {links})")
         data = model.createData()
         ee_id = model.getFrameId(config.ee_frame)
         ee_mesh = _ee_mesh(model, data, collision, ee_id, config.ee_links, urdf)

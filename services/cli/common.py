@@ -9,6 +9,7 @@ import os
 
 import numpy as np
 
+from selfcal_core.config import ROBOT_PRESETS
 from selfcal_core.drivers import DRIVERS
 
 from ..wire.runspec import RunSpec, UsageError
@@ -111,7 +112,7 @@ def add_run_args(p, driver_default: str) -> None:
     p.add_argument("--driver", default=driver_default, choices=list(DRIVERS),
                    help="the robot: " + "; ".join(f"{d.name}: {d.description}" for d in DRIVERS.values())
                         + f" (default {driver_default})")
-    p.add_argument("--robot", choices=["panda", "fr3"], help="the arm's built-in model (its robot.* keys; default "
+    p.add_argument("--robot", choices=sorted(ROBOT_PRESETS), help="the arm's built-in model (its robot.* keys; default "
                                                             "the config's, or fr3 with --driver franka)")
     p.add_argument("--robot-ip", metavar="IP", help="a real arm's address (the Franka's FCI)")
     p.add_argument("--dry-run", action="store_true", help="a real arm: connect and check it, plan and show each "
@@ -158,7 +159,6 @@ def make_spec(args, overrides: dict, run_id: str, out: str) -> RunSpec:
     from selfcal_core.objects import BUILTIN_OBJECTS
     from selfcal_core.robot import RobotModel
 
-    from selfcal_core.config import ROBOT_PRESETS
     from selfcal_core.drivers import driver_info
 
     info = driver_info(args.driver)

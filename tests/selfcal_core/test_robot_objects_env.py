@@ -3,10 +3,10 @@ import pytest
 import trimesh
 
 from selfcal_core import se3
-from selfcal_core.config import ConfigError, RobotConfig, load_config
+from selfcal_core.config import ROBOT_PRESETS, ConfigError, RobotConfig, load_config
 from selfcal_core.environment import load_environment, load_mesh_file
 from selfcal_core.objects import BUILTIN_OBJECTS
-from selfcal_core.robot import RobotModel
+from selfcal_core.robot import RobotModel, urdf_root_link
 
 
 @pytest.fixture(scope="module")
@@ -91,6 +91,57 @@ def test_robot_config_errors_name_the_value(tmp_path):
         RobotModel.load(RobotConfig(ee_frame="no_such_frame"))
     with pytest.raises(ConfigError, match="robot.ee_points = 3"):
         RobotConfig(ee_points=3)
+
+
+def ur5_config(**overrides):
+    return load_config(None, {**ROBOT_PRESETS["ur5"], **overrides})
+
+
+def test_the_ur5_preset_has_its_gripper_as_the_hand_and_points_it_down_at_home():
+    robot = RobotModel.load(ur5_config().robot)
+    assert robot.nq == 6 and urdf_root_link(robot.config) == "world"
+    # the two fingers (5 cm boxes, 6 cm out along tool0's z) lead; the wrist link is behind them
+    np.testing.assert_allclose(robot.tip_ee, [0.0, 0.0, 0.06], atol=1e-6)
+    assert robot.ee_mesh.is_watertight
+    pts = robot.cloud.points
+    fingers = pts[:, 2] > 0.0125
+    assert fingers.any() and np.all(np.abs(np.abs(pts[fingers, 0]) - 0.03) <= 0.0025 + 1e-6)
+    assert (pts[:, 2] < 0.0).sum() > 100  # the wrist
+    R = se3.as_matrix(robot.T_base_home)[:3, :3]
+    np.testing.assert_allclose(robot.T_base_home[:3], [0.35, 0.15, 0.45], atol=1e-3)
+    np.testing.assert_allclose(R[:, 2], [0.0, 0.0, -1.0], atol=1e-3)
+    # the middle of the table's top (its default placement: z = 0 in the base frame) within reach
+    top = se3.compose(se3.pose([0.6, 0.3, 0.1], [0, 0, 0, 1]), se3.pose_from_xyz_rpy([0, 0, 0, np.pi, 0, 0]))
+    q = robot.ik(top, robot.q_neutral)
+    assert q is not None
+    np.testing.assert_allclose(se3.as_matrix(robot.fk(q)), se3.as_matrix(top), atol=1e-4)
+
+
+def test_an_end_effector_link_the_urdf_lacks_is_refused_with_its_links():
+    # the UR5's URDF with the Panda's hand links (robot.urdf alone, without the preset's keys)
+    with pytest.raises(ValueError, match=r"robot.ee_links: 'panda_hand' is not a link of .*ur5_gripper.urdf "
+                                         r"\(links: .*'tool0'"):
+        RobotModel.load(ur5_config(**{"robot.ee_links": ["panda_hand"]}).robot)
+
+
+@pytest.mark.slow
+def test_the_ur5_converges_on_the_table_under_exact_touches():
+    """The whole loop with another arm: the UR5 and its gripper, exact touches (the kinematic
+    driver), M = 3000 on a 4 mm SDF, from 3 cm and 0.03 rad off."""
+    from selfcal_core.calibrate import prepare, run_calibration
+    from selfcal_core.drivers import DriverContext, make_driver
+
+    cfg = ur5_config(**{"filter.particles": 3000, "sdf.resolution": 0.004, "max_actions": 20,
+                        "initial_error_trans": 0.03, "initial_error_rot": 0.03})
+    env = load_environment([("table", se3.IDENTITY)])
+    robot = RobotModel.load(cfg.robot)
+    T_true = BUILTIN_OBJECTS["table"].default_T_world_base
+    T_guess = se3.compose(T_true, se3.pose_from_xyz_rpy(np.random.default_rng(1).uniform(-0.03, 0.03, 6)))
+    driver = make_driver("kinematic", DriverContext(robot, env, cfg, 1, T_true))
+    result = run_calibration(prepare(cfg, env, robot, T_guess), driver, T_guess, 1, T_true)
+    assert result["converged"] and result["validation"]["passed"]
+    assert result["translation_error_m"] < 0.01 and result["rotation_error_rad"] < 0.02
+    assert result["contacts_per_action"] > 3
 
 
 @pytest.mark.parametrize("name", list(BUILTIN_OBJECTS))
