@@ -24,7 +24,7 @@ from .config import CalibrationConfig, ValidationConfig
 from .convergence import ConvergenceMonitor
 from .environment import Environment, SdfGrid, build_sdf
 from .particle_filter import FilterModel, ParticleFilter, StepResult, resolve_device
-from .quality import FALSE_CONTACT_M, Assessment, assess, residuals
+from .quality import FALSE_CONTACT_M, Assessment, assess, observability, residuals
 from .refine import refine_pose
 from .resources import check_memory
 from .robot import RobotModel
@@ -696,7 +696,9 @@ def assess_run(cfg: CalibrationConfig, env: Environment, cloud, history: list[Ac
         return None
     exact = FilterModel(None, cloud, cfg.filter, "cpu", env=env)
     T, refinement = history[-1].estimate, None
-    if cfg.refine.enabled:
+    # a direction the contacts barely constrain is the particles' to hold, not the fit's: it
+    # would wander there as far as its bounds (a 3-action run: 1.5 cm off -> 3.3 cm)
+    if cfg.refine.enabled and observability(exact, T, history, cfg.filter.sigma_p, cfg.quality).excited:
         refinement = refine_pose(exact, T, history, cfg.refine)
         T = refinement.T_world_base
     out = assess(exact, T, history[-1].covariance, history, cfg.filter.sigma_p, cfg.quality, refinement)

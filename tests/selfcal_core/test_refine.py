@@ -119,3 +119,26 @@ def test_result_json_counts_the_contacts_off_the_object_at_the_truth(box_model):
     truth = dataclasses.replace(quality, truth_residuals=residuals(box_model, T_TRUE, records, QualityConfig()))
     res = make_result(CalibrationConfig(), [], estimate, T_TRUE, False, "max_actions", 1.0, "cpu", 1, truth)
     assert res["false_contacts"] == 3
+
+
+def test_only_a_run_whose_contacts_constrain_every_direction_is_refined():
+    """On the top face alone (x, y and yaw free) the fit would wander as far as its bounds allow:
+    assess_run keeps the filter's estimate there, and refines the same start on three faces."""
+    from selfcal_core.calibrate import assess_run
+    from selfcal_core.config import CalibrationConfig
+
+    mesh = trimesh.creation.box(extents=2 * HALF)
+    mesh.apply_translation(CENTER)
+    env, cloud = Environment(mesh, "box"), EndEffectorCloud.from_points(np.zeros((1, 3)))
+    rng = np.random.default_rng(7)
+    start = se3.compose(T_TRUE, se3.pose_from_xyz_rpy([0.004, -0.003, 0.005, 0.01, -0.008, 0.012]))
+    top = [_record(_face_points(rng, 24, 2, 1), np.ones(24))]
+    faces = _records(rng)
+    for records in (top, faces):
+        records[-1].estimate, records[-1].covariance = start, np.eye(6) * 1e-6
+    one = assess_run(CalibrationConfig(), env, cloud, top)
+    assert not one.observability.excited and one.refinement is None
+    np.testing.assert_array_equal(one.T_world_base, start)
+    three = assess_run(CalibrationConfig(), env, cloud, faces)
+    assert three.observability.excited and three.refinement is not None
+    assert np.linalg.norm(three.T_world_base[:3] - T_TRUE[:3]) < 2e-4

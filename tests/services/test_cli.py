@@ -54,6 +54,25 @@ def test_calibrate_table_end_to_end_converges_within_bounds(tmp_path):
 
 
 @pytest.mark.slow
+def test_the_ur5_touches_the_table_under_mujoco_where_its_model_says(tmp_path):
+    """Another arm in the physics: the UR5 (torque motors sized from its URDF's effort limits),
+    two actions from 3 cm off. Every contact it reports lies on the table at the true pose (its
+    kinematics and the simulation agree), the true force stays under the limit, and a run that
+    has seen too little is not refined (the filter's estimate is the result)."""
+    out = selfcal("calibrate", "--robot", "ur5", "--driver", "mujoco", "--object", "table", "--seed", "1",
+                  "--particles", "3000", "--initial-error", "0.03", "0.03", "--max-actions", "2", "--set",
+                  "sdf.resolution=0.004", "--out", str(tmp_path / "run"))
+    assert out.returncode == 3, out.stdout[-3000:] + out.stderr[-3000:]  # out of actions, as asked
+    result = json.loads((tmp_path / "run" / "result.json").read_text())
+    assert result["config"]["robot"]["ee_frame"] == "tool0" and len(result["config"]["robot"]["q_home"]) == 6
+    assert [h["status"] for h in result["history"]] == ["touched", "touched"]
+    assert all(h["contacts"] >= 5 for h in result["history"]) and result["false_contacts"] == 0
+    assert result["max_true_contact_force_n"] < result["config"]["contact"]["force_limit"]
+    assert not result["quality"]["refined"] and "refinement" not in result
+    assert "insufficient excitation" in out.stdout
+
+
+@pytest.mark.slow
 def test_calibrate_table_under_mujoco_closes_in_under_the_force_limit(tmp_path):
     """The MuJoCo driver through the whole loop: physics, noisy sensors, the contact detector; 5
     actions of the ~20 it takes to converge from 5 cm (benchmarks/ACCURACY.md has converged runs):
