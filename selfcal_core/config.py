@@ -63,6 +63,11 @@ class RobotConfig:
     locked_joints: Mapping[str, float] = field(
         default_factory=lambda: MappingProxyType({"panda_finger_joint1": 0.0, "panda_finger_joint2": 0.0})
     )
+    # a tool on the hand (a probe, an open gripper): a closed mesh file in metres, placed in
+    # ee_frame by ee_mesh_pose (x y z roll pitch yaw, m and rad); it joins ee_links' geometry
+    # as the hand (with no ee_links, it is the hand)
+    ee_mesh: str = ""
+    ee_mesh_pose: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     q_home: tuple[float, ...] = (0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785)
     approach_axis_ee: tuple[float, float, float] = (0.0, 0.0, 1.0)  # the fingers point along +z of panda_hand
     ee_points: int = 600  # L
@@ -74,6 +79,8 @@ class RobotConfig:
                "an integer >= 8")
         _check(isinstance(self.cluster_size, int) and self.cluster_size >= 1, "robot.cluster_size",
                self.cluster_size, "an integer >= 1")
+        _check(len(self.ee_mesh_pose) == 6 and all(math.isfinite(float(v)) for v in self.ee_mesh_pose),
+               "robot.ee_mesh_pose", self.ee_mesh_pose, "x y z roll pitch yaw (6 finite numbers, m and rad)")
         _check(len(self.approach_axis_ee) == 3 and math.hypot(*self.approach_axis_ee) > 0.5,
                "robot.approach_axis_ee", self.approach_axis_ee, "a unit 3-vector")
         object.__setattr__(self, "locked_joints", MappingProxyType(dict(self.locked_joints)))

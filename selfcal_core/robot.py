@@ -12,8 +12,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import trimesh
 
+from . import se3
 from .cloud import EndEffectorCloud
 from .config import RobotConfig
+from .environment import load_mesh_file
 
 IK_STALL = 10  # iterations over which an IK seed must gain 1% (RobotModel.ik)
 # rad an IK solution keeps from every joint limit: a plan at the limit drives the joint against
@@ -122,6 +124,7 @@ class RobotModel:
     # the links' surfaces for viewers: (frame id, link name, mesh in that link's frame); the end
     # effector as ee_mesh in the ee frame
     link_meshes: tuple = ()
+    tool_mesh: trimesh.Trimesh | None = None  # robot.ee_mesh placed in the ee frame, when given
     _rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
 
     @property
@@ -154,7 +157,8 @@ class RobotModel:
                 raise ValueError(f"robot.ee_links: {link!r} is not a link of {urdf} (links: {links})")
         data = model.createData()
         ee_id = model.getFrameId(config.ee_frame)
-        ee_mesh = _ee_mesh(model, data, collision, ee_id, config.ee_links, urdf)
+        tool = _tool_mesh(config)
+        ee_mesh = _ee_mesh(model, data, collision, ee_id, config.ee_links, urdf, tool)
         pts = sample_even_points(ee_mesh, config.ee_points, seed=config.ee_points_seed)
         cloud = EndEffectorCloud.from_points(pts, config.cluster_size)
         lo, hi = model.lowerPositionLimit.copy(), model.upperPositionLimit.copy()
@@ -165,6 +169,7 @@ class RobotModel:
         robot = RobotModel(config, model, data, ee_id, ee_mesh, cloud, lo, hi, q0,
                            tip_point(ee_mesh, config.approach_axis_ee), np.zeros(7), urdf, tuple(package_dirs),
                            mass, com, _arm_points(model, collision, config.ee_links, urdf))
+        robot.tool_mesh = tool
         robot.link_meshes = _link_meshes(model, collision, config.ee_links, urdf) + (
             (ee_id, config.ee_frame, ee_mesh),)
         robot.T_base_home = robot.fk(q0)  # fk needs the assembled model
@@ -326,8 +331,22 @@ def _geometry_mesh(geom, urdf: str) -> trimesh.Trimesh:
     raise ValueError(f"{urdf}: collision geometry {geom.name!r} of type {kind} is not supported for the end-effector")
 
 
-def _ee_mesh(model, data, collision, ee_id: int, ee_links, urdf: str) -> trimesh.Trimesh:
-    """Union of the collision geometry of `ee_links`, expressed in the ee frame."""
+def _tool_mesh(config: RobotConfig) -> trimesh.Trimesh | None:
+    """robot.ee_mesh (validated as an object's mesh file) placed in the ee frame by ee_mesh_pose."""
+    if not config.ee_mesh:
+        return None
+    try:
+        mesh = load_mesh_file(config.ee_mesh)
+    except ValueError as exc:
+        raise ValueError(f"robot.ee_mesh: {exc}") from None
+    mesh.apply_transform(se3.as_matrix(se3.pose_from_xyz_rpy(np.asarray(config.ee_mesh_pose, dtype=np.float64))))
+    return mesh
+
+
+def _ee_mesh(model, data, collision, ee_id: int, ee_links, urdf: str, tool: trimesh.Trimesh | None = None
+             ) -> trimesh.Trimesh:
+    """Union of the collision geometry of `ee_links` and the tool (in the ee frame already),
+    expressed in the ee frame."""
     import manifold3d
     import pinocchio as pin
 
@@ -342,11 +361,14 @@ def _ee_mesh(model, data, collision, ee_id: int, ee_links, urdf: str) -> trimesh
             continue
         m = _geometry_mesh(g, urdf)
         m.apply_transform((T_ee_base * cdata.oMg[i]).homogeneous)
-        parts.append(manifold3d.Manifold(manifold3d.Mesh(
-            vert_properties=np.asarray(m.vertices, dtype=np.float32), tri_verts=np.asarray(m.faces, dtype=np.uint32)
-        )))
+        parts.append(m)
+    if tool is not None:
+        parts.append(tool)
     if not parts:
-        raise ValueError(f"robot.ee_links {list(ee_links)} carry no collision geometry in {urdf}")
+        raise ValueError(f"robot.ee_links {list(ee_links)} carry no collision geometry in {urdf} (and no "
+                         f"robot.ee_mesh is given)")
+    parts = [manifold3d.Manifold(manifold3d.Mesh(vert_properties=np.asarray(m.vertices, dtype=np.float32),
+                                                 tri_verts=np.asarray(m.faces, dtype=np.uint32))) for m in parts]
     union = manifold3d.Manifold.batch_boolean(parts, manifold3d.OpType.Add)
     out = union.to_mesh()
     mesh = trimesh.Trimesh(np.asarray(out.vert_properties[:, :3], dtype=np.float64), np.asarray(out.tri_verts))

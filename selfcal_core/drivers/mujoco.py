@@ -116,6 +116,11 @@ def build_scene(robot: RobotModel, env: Environment, T_world_base: np.ndarray, c
     ee = spec.body(robot.config.ee_frame)
     if ee is None:
         raise ValueError(f"robot.ee_frame {robot.config.ee_frame!r} is not a body of {robot.urdf_path}")
+    if robot.tool_mesh is not None:  # robot.ee_mesh, on the ee body (MuJoCo collides with its convex hull)
+        spec.add_mesh(name="tool", uservert=np.asarray(robot.tool_mesh.vertices, dtype=np.float32).ravel().tolist(),
+                      userface=np.asarray(robot.tool_mesh.faces, dtype=np.int32).ravel().tolist())
+        ee.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname="tool", contype=_HAND_BIT, conaffinity=_ENV_BIT,
+                    friction=[config.friction, 0.005, 0.0001], solref=[config.solref_timeconst, 1.0])
     ee.add_site(name="ft", pos=[0, 0, 0])
     ee.add_site(name="tip", pos=list(robot.tip_ee))
     spec.add_sensor(name="ft_force", type=mujoco.mjtSensor.mjSENS_FORCE, objtype=mujoco.mjtObj.mjOBJ_SITE,
@@ -171,7 +176,8 @@ class MujocoArm:
         self._sens_t = m.sensor_adr[m.sensor("ft_torque").id]
         env_body = m.body("environment").id
         self._env_geoms = set(np.nonzero(m.geom_bodyid == env_body)[0].tolist())
-        hand_bodies = [m.body(b).id for b in robot.config.ee_links]
+        tool_body = [robot.config.ee_frame] if robot.tool_mesh is not None else []
+        hand_bodies = [m.body(b).id for b in [*robot.config.ee_links, *tool_body]]
         self._hand_geoms = set(np.nonzero(np.isin(m.geom_bodyid, hand_bodies))[0].tolist())
         self.rng = np.random.default_rng(seed)
         # a constant sensor offset, as real F/T sensors have: the tare must remove it

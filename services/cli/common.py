@@ -114,6 +114,11 @@ def add_run_args(p, driver_default: str) -> None:
                         + f" (default {driver_default})")
     p.add_argument("--robot", choices=sorted(ROBOT_PRESETS), help="the arm's built-in model (its robot.* keys; default "
                                                             "the config's, or fr3 with --driver franka)")
+    p.add_argument("--ee-mesh", metavar="FILE", help="a tool on the hand (a probe): a closed mesh file in metres "
+                                                      "(robot.ee_mesh), at --ee-pose in --ee-link")
+    p.add_argument("--ee-link", metavar="LINK", help="the link the tool is fixed to (robot.ee_frame)")
+    p.add_argument("--ee-pose", nargs=6, metavar=("X", "Y", "Z", "ROLL", "PITCH", "YAW"),
+                   help="the tool's pose in that link, m and rad (robot.ee_mesh_pose)")
     p.add_argument("--robot-ip", metavar="IP", help="a real arm's address (the Franka's FCI)")
     p.add_argument("--dry-run", action="store_true", help="a real arm: connect and check it, plan and show each "
                                                           "action, never move")
@@ -143,7 +148,10 @@ def out_dir(args) -> str:
 
 
 def _floats(values, n: int, name: str) -> np.ndarray:
-    v = np.asarray(values, dtype=np.float64)
+    try:
+        v = np.asarray(values, dtype=np.float64)
+    except ValueError:
+        v = np.full(0, np.nan)
     if v.shape != (n,) or not np.all(np.isfinite(v)):
         raise UsageError(f"{name} needs {n} finite numbers, got {' '.join(map(str, values))}")
     return v
@@ -169,6 +177,12 @@ def make_spec(args, overrides: dict, run_id: str, out: str) -> RunSpec:
     if info.contact_source != "wrench":  # the arm has no wrist sensor
         preset["contact.source"] = info.contact_source
     overrides = {**preset, **overrides}
+    if args.ee_mesh is not None:
+        overrides["robot.ee_mesh"] = os.path.abspath(args.ee_mesh)  # the services may start elsewhere
+    if args.ee_link is not None:
+        overrides["robot.ee_frame"] = args.ee_link
+    if args.ee_pose is not None:
+        overrides["robot.ee_mesh_pose"] = [float(v) for v in _floats(args.ee_pose, 6, "--ee-pose")]
     if info.simulated and (args.robot_ip or args.dry_run):
         raise UsageError(f"--robot-ip and --dry-run are for a real arm, not --driver {args.driver}")
     if not info.simulated:

@@ -97,6 +97,21 @@ def ur5_config(**overrides):
     return load_config(None, {**ROBOT_PRESETS["ur5"], **overrides})
 
 
+def _calibrate_the_table(cfg, seed=1):
+    """result.json's dict of a kinematic calibration of the table from a guess drawn in the
+    config's initial-error box (as `selfcal calibrate --seed 1` draws it)."""
+    from selfcal_core.calibrate import prepare, run_calibration
+    from selfcal_core.drivers import DriverContext, make_driver
+
+    env = load_environment([("table", se3.IDENTITY)])
+    robot = RobotModel.load(cfg.robot)
+    T_true = BUILTIN_OBJECTS["table"].default_T_world_base
+    e = np.array([cfg.initial_error_trans] * 3 + [cfg.initial_error_rot] * 3)
+    T_guess = se3.compose(T_true, se3.pose_from_xyz_rpy(np.random.default_rng(seed).uniform(-1.0, 1.0, 6) * e))
+    driver = make_driver("kinematic", DriverContext(robot, env, cfg, seed, T_true))
+    return run_calibration(prepare(cfg, env, robot, T_guess), driver, T_guess, seed, T_true)
+
+
 def test_the_ur5_preset_has_its_gripper_as_the_hand_and_points_it_down_at_home():
     robot = RobotModel.load(ur5_config().robot)
     assert robot.nq == 6 and urdf_root_link(robot.config) == "world"
@@ -128,20 +143,56 @@ def test_an_end_effector_link_the_urdf_lacks_is_refused_with_its_links():
 def test_the_ur5_converges_on_the_table_under_exact_touches():
     """The whole loop with another arm: the UR5 and its gripper, exact touches (the kinematic
     driver), M = 3000 on a 4 mm SDF, from 3 cm and 0.03 rad off."""
-    from selfcal_core.calibrate import prepare, run_calibration
-    from selfcal_core.drivers import DriverContext, make_driver
-
     cfg = ur5_config(**{"filter.particles": 3000, "sdf.resolution": 0.004, "max_actions": 20,
                         "initial_error_trans": 0.03, "initial_error_rot": 0.03})
-    env = load_environment([("table", se3.IDENTITY)])
-    robot = RobotModel.load(cfg.robot)
-    T_true = BUILTIN_OBJECTS["table"].default_T_world_base
-    T_guess = se3.compose(T_true, se3.pose_from_xyz_rpy(np.random.default_rng(1).uniform(-0.03, 0.03, 6)))
-    driver = make_driver("kinematic", DriverContext(robot, env, cfg, 1, T_true))
-    result = run_calibration(prepare(cfg, env, robot, T_guess), driver, T_guess, 1, T_true)
+    result = _calibrate_the_table(cfg)
     assert result["converged"] and result["validation"]["passed"]
     assert result["translation_error_m"] < 0.01 and result["rotation_error_rad"] < 0.02
     assert result["contacts_per_action"] > 3
+
+
+def probe_file(tmp_path):
+    """A 12 cm rod of 8 mm radius with a 1 cm ball at its end, along +z from the origin."""
+    rod = trimesh.creation.cylinder(radius=0.008, height=0.12, sections=24)
+    rod.apply_translation([0.0, 0.0, 0.06])
+    ball = trimesh.creation.icosphere(subdivisions=2, radius=0.01)
+    ball.apply_translation([0.0, 0.0, 0.12])
+    path = tmp_path / "probe.stl"
+    trimesh.boolean.union([rod, ball], engine="manifold").export(path)
+    return str(path)
+
+
+def probe_config(tmp_path, **overrides):
+    """The Panda's hand without its fingers, the probe 5 cm out of it along the hand's z."""
+    return load_config(None, {"robot.ee_links": ["panda_hand"], "robot.ee_mesh": probe_file(tmp_path),
+                              "robot.ee_mesh_pose": [0.0, 0.0, 0.05, 0.0, 0.0, 0.0], **overrides})
+
+
+def test_a_probe_from_a_mesh_file_joins_the_hand_and_leads_it(tmp_path):
+    robot = RobotModel.load(probe_config(tmp_path).robot)
+    np.testing.assert_allclose(robot.tip_ee, [0.0, 0.0, 0.18], atol=1e-3)  # the ball's far end
+    assert robot.ee_mesh.is_watertight and robot.tool_mesh is not None
+    on_probe = robot.cloud.points[:, 2] > 0.07  # beyond the hand's body
+    assert on_probe.sum() >= 10 and np.all(np.hypot(*robot.cloud.points[on_probe, :2].T) <= 0.0101)
+    bad = tmp_path / "open.stl"
+    trimesh.Trimesh([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0]], [[0, 1, 2]]).export(bad)
+    with pytest.raises(ValueError, match=r"robot.ee_mesh: mesh file .*open.stl"):
+        RobotModel.load(probe_config(tmp_path, **{"robot.ee_mesh": str(bad)}).robot)
+    with pytest.raises(ValueError, match=r"robot.ee_mesh: mesh file .*nope.stl' does not exist"):
+        RobotModel.load(probe_config(tmp_path, **{"robot.ee_mesh": str(tmp_path / "nope.stl")}).robot)
+    with pytest.raises(ConfigError, match=r"robot.ee_mesh_pose = \(0.0, 0.05\)"):
+        RobotConfig(ee_mesh_pose=(0.0, 0.05))
+
+
+@pytest.mark.slow
+def test_a_probe_end_effector_converges_on_the_table_under_exact_touches(tmp_path):
+    """The loop with a hand given as a mesh (the kinematic driver touches with the same surface):
+    M = 3000 on a 4 mm SDF, from a box of +-3 cm and 0.03 rad."""
+    cfg = probe_config(tmp_path, **{"filter.particles": 3000, "sdf.resolution": 0.004, "max_actions": 20,
+                                    "initial_error_trans": 0.03, "initial_error_rot": 0.03})
+    result = _calibrate_the_table(cfg)
+    assert result["converged"] and result["validation"]["passed"]
+    assert result["translation_error_m"] < 0.01 and result["rotation_error_rad"] < 0.02
 
 
 @pytest.mark.parametrize("name", list(BUILTIN_OBJECTS))
