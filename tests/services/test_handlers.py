@@ -178,8 +178,9 @@ def _loose_run(driver_around=Recorded, **overrides):
 def test_validation_touches_after_convergence_never_reach_the_filter():
     """Loose criteria converge within a few actions; then come validation touches: the same in
     process and through the handlers, away from the places touched, judged on the final estimate
-    (the filter's, refined: the result's)."""
-    setup, driver, T_guess, T_true, result = _loose_run(**{"refine.enabled": True})
+    (the filter's, refined: the result's; the few actions leave a direction weak, which would
+    leave the estimate unrefined, so any weakness passes here)."""
+    setup, driver, T_guess, T_true, result = _loose_run(**{"refine.enabled": True, "quality.max_weakness": 1e9})
     assert result["refinement"] is not None and result["validation"]["estimate"] == "refined"
     assert result["converged"] and result["actions"] < 12
     v = result["validation"]
