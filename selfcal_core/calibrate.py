@@ -696,12 +696,13 @@ def assess_run(cfg: CalibrationConfig, env: Environment, cloud, history: list[Ac
         return None
     exact = FilterModel(None, cloud, cfg.filter, "cpu", env=env)
     T, refinement = history[-1].estimate, None
+    observed = observability(exact, T, history, cfg.filter.sigma_p, cfg.quality)
     # a direction the contacts barely constrain is the particles' to hold, not the fit's: it
     # would wander there as far as its bounds (a 3-action run: 1.5 cm off -> 3.3 cm)
-    if cfg.refine.enabled and observability(exact, T, history, cfg.filter.sigma_p, cfg.quality).excited:
+    if cfg.refine.enabled and observed.excited:
         refinement = refine_pose(exact, T, history, cfg.refine)
-        T = refinement.T_world_base
-    out = assess(exact, T, history[-1].covariance, history, cfg.filter.sigma_p, cfg.quality, refinement)
+        T, observed = refinement.T_world_base, None  # (the observability at the refined pose, then)
+    out = assess(exact, T, history[-1].covariance, history, cfg.filter.sigma_p, cfg.quality, refinement, observed)
     if T_world_base_true is not None:
         out = dataclasses.replace(out, truth_residuals=residuals(exact, T_world_base_true, history, cfg.quality))
     if refinement is not None and validation is not None:

@@ -212,10 +212,11 @@ class Assessment:
 
 
 def assess(distance_model, T_world_base: np.ndarray, covariance: np.ndarray, records, sigma_p: float,
-           config: QualityConfig, refinement=None) -> Assessment:
+           config: QualityConfig, refinement=None, observed: Observability | None = None) -> Assessment:
     """The Assessment of the estimate T_world_base (7,) with its covariance (6, 6), from the
     run's ActionRecords (those with T_base_ee and contact). distance_model: a FilterModel in
-    exact mode."""
+    exact mode. observed: the observability at T_world_base, where the caller has it already."""
+    if observed is None:
+        observed = observability(distance_model, T_world_base, records, sigma_p, config)
     return Assessment(np.asarray(T_world_base, dtype=np.float64), np.asarray(covariance, dtype=np.float64),
-                      residuals(distance_model, T_world_base, records, config),
-                      observability(distance_model, T_world_base, records, sigma_p, config), refinement)
+                      residuals(distance_model, T_world_base, records, config), observed, refinement)

@@ -83,6 +83,8 @@ def build_scene(robot: RobotModel, env: Environment, T_world_base: np.ndarray, c
     spec.option.impratio = config.impratio
 
     arm_joints = [robot.model.names[i] for i in range(1, robot.model.njoints)]
+    # every geom that touches the object: the robot's links, the tool, the object's parts
+    friction, solref = [config.friction, 0.005, 0.0001], [config.solref_timeconst, 1.0]
     ee_links = set(robot.config.ee_links)
     root = None
     for body in spec.bodies:
@@ -102,8 +104,7 @@ def build_scene(robot: RobotModel, env: Environment, T_world_base: np.ndarray, c
         for g in body.geoms:
             g.contype = _HAND_BIT if hand else _ARM_BIT
             g.conaffinity = _ENV_BIT | (_ARM_BIT if hand else 0)
-            g.friction = [config.friction, 0.005, 0.0001]
-            g.solref = [config.solref_timeconst, 1.0]
+            g.friction, g.solref = friction, solref
             if body.name in ("panda_link0", "panda_link1", "panda_link5", "panda_link6", "panda_link7") or (
                     not hand and body.parent.name in ee_links):
                 # the base and the links next to the wrist touch the hand only through the
@@ -120,7 +121,7 @@ def build_scene(robot: RobotModel, env: Environment, T_world_base: np.ndarray, c
         spec.add_mesh(name="tool", uservert=np.asarray(robot.tool_mesh.vertices, dtype=np.float32).ravel().tolist(),
                       userface=np.asarray(robot.tool_mesh.faces, dtype=np.int32).ravel().tolist())
         ee.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname="tool", contype=_HAND_BIT, conaffinity=_ENV_BIT,
-                    friction=[config.friction, 0.005, 0.0001], solref=[config.solref_timeconst, 1.0])
+                    friction=friction, solref=solref)
     ee.add_site(name="ft", pos=[0, 0, 0])
     ee.add_site(name="tip", pos=list(robot.tip_ee))
     spec.add_sensor(name="ft_force", type=mujoco.mjtSensor.mjSENS_FORCE, objtype=mujoco.mjtObj.mjOBJ_SITE,
@@ -140,7 +141,7 @@ def build_scene(robot: RobotModel, env: Environment, T_world_base: np.ndarray, c
         spec.add_mesh(name=f"env_part{i}", uservert=np.asarray(part.vertices, dtype=np.float32).ravel().tolist(),
                       userface=np.asarray(part.faces, dtype=np.int32).ravel().tolist())
         objects.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"env_part{i}", contype=_ENV_BIT, conaffinity=0,
-                         friction=[config.friction, 0.005, 0.0001], solref=[config.solref_timeconst, 1.0],
+                         friction=friction, solref=solref,
                          rgba=[0.6, 0.45, 0.3, 1.0])
     world.add_light(pos=[0, 0, 3], dir=[0, 0, -1], diffuse=[0.8, 0.8, 0.8])
     try:

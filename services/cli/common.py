@@ -148,12 +148,13 @@ def out_dir(args) -> str:
 
 
 def _floats(values, n: int, name: str) -> np.ndarray:
+    wrong = UsageError(f"{name} needs {n} finite numbers, got {' '.join(map(str, values))}")
     try:
         v = np.asarray(values, dtype=np.float64)
-    except ValueError:
-        v = np.full(0, np.nan)
+    except ValueError:  # a word among them
+        raise wrong from None
     if v.shape != (n,) or not np.all(np.isfinite(v)):
-        raise UsageError(f"{name} needs {n} finite numbers, got {' '.join(map(str, values))}")
+        raise wrong
     return v
 
 
