@@ -233,7 +233,8 @@ class Planner:
 
     def _ik(self, T_base_ee, q_seed):
         # fewer restarts than the driver: a candidate that needs many is not worth planning
-        return self.setup.robot.ik(T_base_ee, q_seed, restarts=2)
+        q = self.setup.robot.ik(T_base_ee, q_seed, restarts=2)
+        return None if q is None or self.setup.robot.self_violation(q) else q
 
     def handle(self, T_world_base_estimate: np.ndarray, covariance: np.ndarray | None = None,
                away_from: np.ndarray | None = None, min_distance: float = 0.0,
@@ -280,7 +281,7 @@ class Planner:
         T_to = command_start(cmd, robot.tip_ee)
         via = hop_via(command_start(before, robot.tip_ee), before.n_base, T_to, cmd.n_base)
         qs = hop_joint_path(robot, route_before[-1], via, T_to, route[-1])
-        if qs is None:
+        if qs is None or robot.self_violation(qs):
             return cmd
         home_first = (travel_time(robot, route_before, 0.0, mj.transit_speed, mj.near_speed)
                       + travel_time(robot, route, cmd.slow_distance, mj.transit_speed, mj.near_speed))
@@ -332,7 +333,7 @@ class Planner:
 
         def transit_path(way, q_start):  # what the driver will move along
             qs = transit_joint_path(s.robot, way, q_start)
-            return None if qs is None else (qs, s.robot.fk(qs))
+            return None if qs is None or s.robot.self_violation(qs) else (qs, s.robot.fk(qs))
 
         def feasible(i, slide_world):
             self.choice.planned.append(i)
@@ -691,7 +692,8 @@ def assess_run(cfg: CalibrationConfig, env: Environment, cloud, history: list[Ac
     refine.enabled -- and its quality (quality.assess), from its action records; None before
     the first update. cloud: the hand's EndEffectorCloud, the one the filter used. With the truth
     (a simulation), the contacts' residuals there too: which touches were not of the object.
-    The validation touches, when given, are judged again at a refinement."""
+    The validation touches, when given, are judged again at a refinement; one that fails the
+    touches its filter's estimate passed is rejected (the estimate stays the filter's)."""
     if not history or history[-1].covariance is None:
         return None
     exact = FilterModel(None, cloud, cfg.filter, "cpu", env=env)
@@ -699,14 +701,24 @@ def assess_run(cfg: CalibrationConfig, env: Environment, cloud, history: list[Ac
     observed = observability(exact, T, history, cfg.filter.sigma_p, cfg.quality)
     # a direction the contacts barely constrain is the particles' to hold, not the fit's: it
     # would wander there as far as its bounds (a 3-action run: 1.5 cm off -> 3.3 cm)
+    judged = None
     if cfg.refine.enabled and observed.excited:
         refinement = refine_pose(exact, T, history, cfg.refine)
-        T, observed = refinement.T_world_base, None  # (the observability at the refined pose, then)
+        judged = None if validation is None else validation.judged_at(exact, refinement.T_world_base, "refined")
+        if judged is not None and validation.passed and not judged.passed:
+            # the touches are data the fit never saw: where they contradict it and not the
+            # filter, the fit went where the run's contacts leave the pose free
+            refinement = dataclasses.replace(refinement, rejected=(
+                f"it predicts the validation touches {100 * judged.max_abs_error:.2f} cm off, the filter's estimate "
+                f"{100 * validation.max_abs_error:.2f} cm (tolerance {100 * validation.tolerance:.2f} cm)"))
+            judged = None
+        else:
+            T, observed = refinement.T_world_base, None  # (the observability at the refined pose, then)
     out = assess(exact, T, history[-1].covariance, history, cfg.filter.sigma_p, cfg.quality, refinement, observed)
     if T_world_base_true is not None:
         out = dataclasses.replace(out, truth_residuals=residuals(exact, T_world_base_true, history, cfg.quality))
-    if refinement is not None and validation is not None:
-        out = dataclasses.replace(out, validation=validation.judged_at(exact, T, "refined"))
+    if judged is not None:
+        out = dataclasses.replace(out, validation=judged)
     return out
 
 

@@ -71,12 +71,16 @@ class RobotConfig:
     q_home: tuple[float, ...] = (0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785)
     approach_axis_ee: tuple[float, float, float] = (0.0, 0.0, 1.0)  # the fingers point along +z of panda_hand
     ee_points: int = 600  # L
+    # m the hand keeps from the arm's own links in every planned posture (robot.SelfCollision)
+    self_clearance: float = 0.01
     ee_points_seed: int = 0
     cluster_size: int = 16  # points per bounding-sphere cluster of P^e (kernel culling)
 
     def __post_init__(self):
         _check(isinstance(self.ee_points, int) and self.ee_points >= 8, "robot.ee_points", self.ee_points,
                "an integer >= 8")
+        _check(math.isfinite(self.self_clearance) and 0.0 <= self.self_clearance <= 0.1, "robot.self_clearance",
+               self.self_clearance, "0 to 0.1 m")
         _check(isinstance(self.cluster_size, int) and self.cluster_size >= 1, "robot.cluster_size",
                self.cluster_size, "an integer >= 1")
         _check(len(self.ee_mesh_pose) == 6 and all(math.isfinite(float(v)) for v in self.ee_mesh_pose),

@@ -179,7 +179,7 @@ class Assessment:
     covariance: np.ndarray  # (6, 6), m and rad, the particles' tangent covariance at the end
     residuals: Residuals
     observability: Observability
-    refinement: object = None  # refine.Refinement, when the estimate was refined
+    refinement: object = None  # refine.Refinement, when one was made (T_world_base unless rejected)
     # the same contacts at the true pose, where there is one (simulation): for the statistics only
     truth_residuals: Residuals | None = None
     # the run's validation touches judged at T_world_base where that is a refinement (the checks
@@ -206,7 +206,7 @@ class Assessment:
 
     def to_json(self) -> dict:
         return {"axes": list(AXES), "std": self.std.tolist(), "covariance": self.covariance.tolist(),
-                "refined": self.refinement is not None,
+                "refined": self.refinement is not None and not self.refinement.rejected,
                 "residuals": self.residuals.to_json(), "observability": self.observability.to_json(),
                 "trusted": self.trusted, "warnings": self.warnings}
 

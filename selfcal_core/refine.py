@@ -31,6 +31,7 @@ class Refinement:
     contacts: int
     free_events: int
     at_bound: bool  # the fit stopped at the max_shift box: the start was far, or the data pull apart
+    rejected: str = ""  # why the run reports the filter's estimate instead (calibrate.assess_run)
 
     def to_json(self) -> dict:
         return {"estimate": {"xyz": self.T_world_base[:3].tolist(), "quat_xyzw": self.T_world_base[3:].tolist()},
@@ -38,7 +39,7 @@ class Refinement:
                                     "quat_xyzw": self.T_world_base_start[3:].tolist()},
                 "shift": self.shift.tolist(), "rms_before_m": self.rms_before, "rms_after_m": self.rms_after,
                 "iterations": self.iterations, "contacts": self.contacts, "free_events": self.free_events,
-                "at_bound": self.at_bound}
+                "at_bound": self.at_bound, "rejected": self.rejected}
 
 
 def refine_pose(distance_model, T_world_base: np.ndarray, records, config: RefineConfig) -> Refinement:

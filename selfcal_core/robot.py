@@ -22,7 +22,7 @@ IK_STALL = 10  # iterations over which an IK seed must gain 1% (RobotModel.ik)
 # its stop, which joint torques read as a touch, and more than the skill's joint_limit_stop
 IK_LIMIT_MARGIN = 0.05
 
-__all__ = ["EndEffectorCloud", "RobotModel", "default_panda_urdf", "fr3_urdf", "resolve_urdf", "sample_even_points", "tip_point",
+__all__ = ["EndEffectorCloud", "RobotModel", "SelfCollision", "default_panda_urdf", "fr3_urdf", "resolve_urdf", "sample_even_points", "tip_point",
            "ur5_urdf", "urdf_root_link"]
 
 
@@ -125,6 +125,7 @@ class RobotModel:
     # effector as ee_mesh in the ee frame
     link_meshes: tuple = ()
     tool_mesh: trimesh.Trimesh | None = None  # robot.ee_mesh placed in the ee frame, when given
+    self_collision: "SelfCollision | None" = None  # the hand against the arm's own links
     _rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
 
     @property
@@ -170,6 +171,8 @@ class RobotModel:
                            tip_point(ee_mesh, config.approach_axis_ee), np.zeros(7), urdf, tuple(package_dirs),
                            mass, com, _arm_points(model, collision, config.ee_links, urdf))
         robot.tool_mesh = tool
+        robot.self_collision = SelfCollision(model, collision, config.ee_links, ee_id, tool, q0,
+                                             config.self_clearance, urdf)
         robot.link_meshes = _link_meshes(model, collision, config.ee_links, urdf) + (
             (ee_id, config.ee_frame, ee_mesh),)
         robot.T_base_home = robot.fk(q0)  # fk needs the assembled model
@@ -209,6 +212,12 @@ class RobotModel:
         pin.forwardKinematics(self.model, self.data, np.asarray(q, dtype=np.float64))
         out = [pts @ self.data.oMi[j].rotation.T + self.data.oMi[j].translation for j, pts in self.arm_points]
         return np.concatenate(out) if out else np.zeros((0, 3))
+
+    def self_violation(self, path: np.ndarray) -> tuple[int, tuple[str, str, float]] | None:
+        """(index, (hand link, arm link, distance m)) of the first posture of a joint path (K, nq)
+        or posture (nq,) where the hand comes nearer its own arm than robot.self_clearance, or
+        None (also for a model built without collision geometry)."""
+        return None if self.self_collision is None else self.self_collision.first_violation(path)
 
     def ik(
         self,
@@ -280,6 +289,101 @@ def _payload(full, q_ref, ee_frame: str, ee_links, urdf: str) -> tuple[float, np
         mass += m
         moment += m * (T_ee_link.rotation @ c_link + T_ee_link.translation)
     return mass, (moment / mass if mass > 0 else np.zeros(3))
+
+
+class SelfCollision:
+    """The hand against the arm's own links, as MuJoCo collides them: the convex hull of each
+    collision geometry (ee_links' and the tool's for the hand) in a pinocchio geometry model,
+    distances by coal's GJK (~0.1 ms a posture). Checked are the (hand link, arm link) pairs of
+    links on different joints whose hulls are apart at q_neutral; those that already touch there
+    (a link and the one it hangs from, a hull wider than its link) are `overlapping`, as an SRDF
+    disables them. Each
+    pair must keep `clearance` (m), or half of what it keeps at q_neutral where that is less:
+    the planner plans no posture closer, the driver refuses a path through one."""
+
+    def __init__(self, model, collision, ee_links, ee_id: int, tool: trimesh.Trimesh | None,
+                 q_neutral: np.ndarray, clearance: float, urdf: str):
+        import pinocchio as pin
+
+        self.model, self.geometry = model, pin.GeometryModel()
+        links: list[str] = []  # per geometry object: the link, the ee frame's name for the tool
+        hand: list[bool] = []
+        for g in collision.geometryObjects:
+            try:
+                mesh = _geometry_mesh(g, urdf)
+            except ValueError:
+                continue  # an unsupported shape only weakens the check
+            self.geometry.addGeometryObject(pin.GeometryObject(g.name, g.parentJoint, g.parentFrame, g.placement,
+                                                               _convex(mesh)))
+            links.append(model.frames[g.parentFrame].name)
+            hand.append(links[-1] in ee_links)
+        if tool is not None:
+            ee = model.frames[ee_id]
+            self.geometry.addGeometryObject(pin.GeometryObject("tool", ee.parentJoint, ee_id, ee.placement,
+                                                               _convex(tool)))
+            links.append(ee.name)
+            hand.append(True)
+        objects = self.geometry.geometryObjects
+        for i in range(len(links)):
+            for j in range(len(links)):  # (links on one joint move as one body)
+                if hand[i] and not hand[j] and objects[i].parentJoint != objects[j].parentJoint:
+                    self.geometry.addCollisionPair(pin.CollisionPair(i, j))
+        self.data, self._geometry_data = model.createData(), pin.GeometryData(self.geometry)
+        at_home = self.distances(q_neutral)
+        link_pairs = [(links[p.first], links[p.second]) for p in self.geometry.collisionPairs]
+        apart: dict[tuple[str, str], float] = {}
+        for pair, d in zip(link_pairs, at_home):
+            apart[pair] = min(apart.get(pair, np.inf), float(d))
+        self.overlapping = tuple(sorted(pair for pair, d in apart.items() if d <= 0.0))
+        self.pairs = tuple(sorted(pair for pair, d in apart.items() if d > 0.0))
+        for k in reversed(range(len(link_pairs))):
+            if link_pairs[k] in self.overlapping:
+                self.geometry.removeCollisionPair(self.geometry.collisionPairs[k])
+        self._geometry_data = pin.GeometryData(self.geometry)
+        self._link_pairs = [(links[p.first], links[p.second]) for p in self.geometry.collisionPairs]
+        self.required = np.array([min(clearance, 0.5 * apart[pair]) for pair in self._link_pairs])
+
+    def distances(self, q: np.ndarray) -> np.ndarray:
+        """(pairs,) m, the hulls' distance (negative: penetration) of each checked geometry pair
+        at q (nq,), rad."""
+        import pinocchio as pin
+
+        pin.computeDistances(self.model, self.data, self.geometry, self._geometry_data, np.asarray(q, dtype=np.float64))
+        return np.array([r.min_distance for r in self._geometry_data.distanceResults])
+
+    def violation(self, q: np.ndarray) -> tuple[str, str, float] | None:
+        """(hand link, arm link, distance m) of the pair nearest to breaking its clearance at q
+        (nq,), rad, where one does; else None."""
+        if not self._link_pairs:
+            return None
+        short = self.distances(q) - self.required
+        k = int(np.argmin(short))
+        return None if short[k] >= 0.0 else (*self._link_pairs[k], float(short[k] + self.required[k]))
+
+    def first_violation(self, path: np.ndarray) -> tuple[int, tuple[str, str, float]] | None:
+        """(index, violation) of the first posture of the joint path (K, nq) that breaks a
+        clearance, or None."""
+        for k, q in enumerate(np.asarray(path, dtype=np.float64).reshape(-1, self.model.nq)):
+            v = self.violation(q)
+            if v is not None:
+                return k, v
+        return None
+
+
+def _convex(mesh: trimesh.Trimesh):
+    """coal's convex shape of the mesh's hull. (coal's own hull of a mesh's vertices keeps the
+    mesh's triangles for its support search, which then stops short on a concave mesh: 17 cm for
+    a penetration of 1.5 cm, UR5 forearm against the gripper.)"""
+    import coal
+
+    hull = mesh.convex_hull
+    bvh = coal.BVHModelOBBRSS()
+    bvh.beginModel(len(hull.faces), len(hull.vertices))
+    bvh.addVertices(np.asarray(hull.vertices, dtype=np.float64))
+    bvh.addTriangles(np.asarray(hull.faces, dtype=np.int64))
+    bvh.endModel()
+    bvh.buildConvexRepresentation(False)
+    return bvh.convex
 
 
 def _arm_points(model, collision, ee_links, urdf: str, per_link: int = 80) -> tuple:

@@ -69,11 +69,16 @@ class Validation:
     def passed(self) -> bool:
         return self.conclusive > 0 and not self.failed()
 
-    def to_json(self) -> dict:
+    @property
+    def max_abs_error(self) -> float | None:
+        """m, the largest prediction error of a touch that made contact."""
         errs = [abs(c.error) for c in self.checks if c.error is not None]
+        return max(errs) if errs else None
+
+    def to_json(self) -> dict:
         return {"passed": self.passed, "tolerance_m": self.tolerance, "planned": self.planned,
                 "conclusive": self.conclusive,
-                "max_abs_error_m": max(errs) if errs else None, "checks": [c.to_json() for c in self.checks],
+                "max_abs_error_m": self.max_abs_error, "checks": [c.to_json() for c in self.checks],
                 "earlier_failed": [c.to_json() for c in self.earlier], "estimate": self.estimate}
 
     def judged_at(self, distance_model, T_world_base: np.ndarray, estimate: str) -> "Validation":

@@ -105,13 +105,16 @@ def build_scene(robot: RobotModel, env: Environment, T_world_base: np.ndarray, c
             g.contype = _HAND_BIT if hand else _ARM_BIT
             g.conaffinity = _ENV_BIT | (_ARM_BIT if hand else 0)
             g.friction, g.solref = friction, solref
-            if body.name in ("panda_link0", "panda_link1", "panda_link5", "panda_link6", "panda_link7") or (
-                    not hand and body.parent.name in ee_links):
-                # the base and the links next to the wrist touch the hand only through the
-                # kinematic chain; their hulls overlap it at some postures
-                g.contype, g.conaffinity = 0, _ENV_BIT
     if root is None:
         raise ValueError(f"{robot.urdf_path}: no root link attached to the world")
+    # the hand touches exactly the links the planner keeps it from (RobotModel.self_collision)
+    checked = set(robot.self_collision.pairs)
+    hand_links = ee_links | ({robot.config.ee_frame} if robot.tool_mesh is not None else set())
+    arm_links = [b.name for b in spec.bodies if b.name != "world" and b.name not in hand_links and b.geoms]
+    for hand_link in hand_links:
+        for link in arm_links:
+            if (hand_link, link) not in checked:
+                spec.add_exclude(bodyname1=hand_link, bodyname2=link)
     root.pos = np.asarray(T_world_base[:3], dtype=np.float64)
     root.quat = _wxyz(T_world_base[3:])
     ee = spec.body(robot.config.ee_frame)
@@ -120,7 +123,7 @@ def build_scene(robot: RobotModel, env: Environment, T_world_base: np.ndarray, c
     if robot.tool_mesh is not None:  # robot.ee_mesh, on the ee body (MuJoCo collides with its convex hull)
         spec.add_mesh(name="tool", uservert=np.asarray(robot.tool_mesh.vertices, dtype=np.float32).ravel().tolist(),
                       userface=np.asarray(robot.tool_mesh.faces, dtype=np.int32).ravel().tolist())
-        ee.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname="tool", contype=_HAND_BIT, conaffinity=_ENV_BIT,
+        ee.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname="tool", contype=_HAND_BIT, conaffinity=_ENV_BIT | _ARM_BIT,
                     friction=friction, solref=solref)
     ee.add_site(name="ft", pos=[0, 0, 0])
     ee.add_site(name="tip", pos=list(robot.tip_ee))

@@ -363,6 +363,10 @@ class TouchSlideSkill:
         if q_contact is None:
             return det.finish(Outcome.refused("contact pose unreachable along the approach"))
         way_in, slow, way_out = self._way_in(cmd, transit)
+        hit = robot.self_violation(np.concatenate([way_in, q_contact[None]]))
+        if hit is not None:
+            hand, link, gap = hit[1]
+            return det.finish(Outcome.refused(f"the arm would hit itself: {hand} {100 * gap:.1f} cm from {link}"))
         self._parked = None  # (from here on the arm leaves where it waited)
         far, near = self._split(way_in, slow)
         outcome, way_back, interrupted = Outcome.touched(), None, False

@@ -47,6 +47,8 @@ def quality_lines(result: dict) -> list[str]:
         if v.get("earlier_failed"):
             lines.append(f"validation: {len(v['earlier_failed'])} failed checks of earlier estimates (actions "
                          f"{', '.join(str(c['action']) for c in v['earlier_failed'])}); the run went on after each")
+    if (result.get("refinement") or {}).get("rejected"):
+        lines.append(f"note: the refinement was rejected, the estimate is the filter's: {result['refinement']['rejected']}")
     lines += [f"WARNING: {w}" for w in q["warnings"]]
     return lines
 

@@ -142,3 +142,35 @@ def test_only_a_run_whose_contacts_constrain_every_direction_is_refined():
     three = assess_run(CalibrationConfig(), env, cloud, faces)
     assert three.observability.excited and three.refinement is not None
     assert np.linalg.norm(three.T_world_base[:3] - T_TRUE[:3]) < 2e-4
+
+
+def test_a_refinement_the_validation_touches_contradict_is_rejected():
+    """The validation touches never enter the fit: where they sit where the filter's estimate
+    predicts them and 8 mm off the refined pose, the run reports the filter's estimate and says
+    why; where they agree with the refined pose, they are judged there."""
+    from selfcal_core.calibrate import assess_run
+    from selfcal_core.config import CalibrationConfig
+    from selfcal_core.validate import Check, Validation
+
+    mesh = trimesh.creation.box(extents=2 * HALF)
+    mesh.apply_translation(CENTER)
+    env, cloud = Environment(mesh, "box"), EndEffectorCloud.from_points(np.zeros((1, 3)))
+    rng = np.random.default_rng(3)
+    start = se3.compose(T_TRUE, se3.pose_from_xyz_rpy([0.0, 0.0, 0.008, 0.0, 0.0, 0.0]))
+    records = _records(rng)
+    records[-1].estimate, records[-1].covariance = start, np.eye(6) * 1e-6
+
+    def touches(T_world_base):  # three touches of the top face, as the arm at T_world_base makes them
+        p = se3.transform_points(se3.inverse(T_world_base), _face_points(rng, 3, 2, 1))
+        return [Check(10 + k, np.zeros(3), "touched", 0.0, 1, k, np.concatenate([p[k], [0.0, 0.0, 0.0, 1.0]]))
+                for k in range(3)]
+
+    as_filter = Validation(touches(start))
+    kept = assess_run(CalibrationConfig(), env, cloud, records, validation=as_filter)
+    assert kept.refinement is not None and "0.80 cm off" in kept.refinement.rejected
+    np.testing.assert_array_equal(kept.T_world_base, start)
+    assert kept.validation is None and not kept.to_json()["refined"]  # the checks stand as the filter's
+    as_truth = Validation(touches(T_TRUE), estimate="filter")
+    moved = assess_run(CalibrationConfig(), env, cloud, records, validation=as_truth)
+    assert not moved.refinement.rejected and np.linalg.norm(moved.T_world_base[:3] - T_TRUE[:3]) < 2e-4
+    assert moved.validation.estimate == "refined" and moved.validation.passed

@@ -62,6 +62,42 @@ def test_scene_collides_with_the_exact_parts_and_the_arm_rests_free(driver, env)
     assert driver.detector.force < 1.0  # the hand's weight is compensated
 
 
+@pytest.mark.parametrize("preset", ["panda", "ur5"])
+def test_the_hand_hits_its_own_arm_in_mujoco_where_the_planner_sees_it(preset, env):
+    """RobotModel.self_collision is what MuJoCo collides: over 300 random postures, the hand's
+    hulls penetrate an arm link's in the simulation exactly where the planner's model says so
+    (the UR5's gripper reaches its forearm; coal's own hull of the forearm missed that by 17 cm)."""
+    import mujoco
+
+    from selfcal_core.config import ROBOT_PRESETS, load_config
+    from selfcal_core.drivers.mujoco import build_scene
+
+    cfg = load_config(None, {} if preset == "panda" else ROBOT_PRESETS[preset])
+    arm = RobotModel.load(cfg.robot)
+    model, joints = build_scene(arm, env, se3.pose([0.0, 0.0, -5.0], [0, 0, 0, 1]), cfg.mujoco, cfg.sdf)  # far below
+    data = mujoco.MjData(model)
+    qadr = [model.jnt_qposadr[model.joint(n).id] for n in joints]
+    rng = np.random.default_rng(0)
+    checked, disagree, hits = 0, [], []
+    for _ in range(300):
+        q = rng.uniform(arm.q_lower, arm.q_upper)
+        data.qpos[qadr] = q
+        mujoco.mj_forward(model, data)
+        depth = min([c.dist for c in data.contact[:data.ncon]] + [1.0])  # (no object within 4 m)
+        ours = arm.self_collision.distances(q).min()
+        if min(abs(depth), abs(ours)) < 1e-4:
+            continue  # grazing: either may call it
+        checked += 1
+        if (depth < 0) != (ours < 0):
+            disagree.append((q, depth, ours))
+        if depth < 0:
+            hits.append(q)
+    assert checked > 290 and len(hits) >= 20 and not disagree
+    # a path from home through such a posture: flagged there, with the pair that hits
+    index, (hand, link, gap) = arm.self_violation(np.stack([arm.q_neutral, hits[0]]))
+    assert index == 1 and gap < 0 and hand in cfg.robot.ee_links and (hand, link) in arm.self_collision.pairs
+
+
 def test_joint_damping_is_linear_as_the_link_side_torques_assume(driver):
     """The sensors' link-side torques subtract joint_damping * dq; MuJoCo >= 4.1 takes a joint's
     damping as polynomial coefficients, and [d, d, d] made d (dq + dq^2 + dq^3): 2.7 N of phantom
