@@ -385,6 +385,7 @@ def plan_slide(
     transit_path_of: Callable[[list[np.ndarray], np.ndarray], tuple[np.ndarray, np.ndarray] | None] | None = None,
     hand_points_ee: np.ndarray | None = None,
     least_clearance_of: Callable[[np.ndarray, np.ndarray | None], np.ndarray] | None = None,
+    arm_first_of: Callable[[np.ndarray, np.ndarray, np.ndarray, float], bool] | None = None,
 ) -> tuple[SlideCommand | None, str]:
     """The candidate as a sliding action under the estimate T_world_base, or (None, reason).
 
@@ -405,7 +406,9 @@ def plan_slide(
     approach starts where it first comes within `slow_clearance` by that measure (at most
     actions.standoff from r): nearer once the estimate is sure of the face, the rest of the way
     in at transit speed. hand_points_ee (P, 3): the hand's shape, for the point a tilted hand
-    leads with (without it the hand is not tilted)."""
+    leads with (without it the hand is not tilted). arm_first_of(q_contact, T_base_ee at r, n,
+    standoff) -> whether, under a pose the estimate's uncertainty allows, the arm would meet the
+    object before the hand along the approach (the candidate is then not planned)."""
     T_base_world = se3.inverse(T_world_base)
     r = se3.transform_points(T_base_world, r_world)
     n = se3.quat_rotate(T_base_world[3:], n_world)
@@ -446,6 +449,9 @@ def plan_slide(
         if arm_clearance_of is not None and min(arm_clearance_of(q_start), arm_clearance_of(q_contact)) < (
                 config.clearance + margin):
             reason = "arm blocked"
+            continue
+        if arm_first_of is not None and arm_first_of(q_contact, ee_pose_for_tip(r, q, lead), n, standoff):
+            reason = "the arm may touch first"
             continue
         # slide: shorten it before anything the hand would run into (a wall, a board above)
         steps = np.arange(1, int(config.max_slide / 0.01) + 1) * 0.01

@@ -331,6 +331,24 @@ class Planner:
             arm = np.stack([s.model.field_samples(spread, p).min(axis=1) for p in pts], axis=1)  # (13, K)
             return np.minimum(hand, least_clearance(arm))
 
+        def arm_first(q_contact, T_contact, n, standoff):
+            # under each pose of the spread: where along the approach line (1 cm steps from the
+            # start to the overshoot's end) the hand first meets the object, and whether an arm
+            # point (those at the contact posture, carried along the line) meets it there or
+            # before. (Under a pose where the hand misses, the arm going on past an edge is what
+            # any miss risks: not counted, or early actions find none to plan.)
+            if s.sdf is None or covariance is None:
+                return False
+            travel = np.arange(-standoff, s.config.actions.overshoot + 1e-9, 0.01)  # m past r
+            G = np.repeat(T_contact[None], len(travel), axis=0)
+            G[:, :3] -= travel[:, None] * n
+            hand = s.model.distances(spread, G)  # (13, S)
+            pts = (s.robot.arm_points_base(q_contact)[None] - travel[:, None, None] * n).reshape(-1, 3)
+            arm = s.model.field_samples(spread, pts).reshape(len(spread), len(travel), -1).min(axis=2)
+            touched = hand <= 0.0
+            first = np.where(touched.any(axis=1), np.argmax(touched, axis=1), -1)
+            return bool(np.any((arm <= 0.0) & (np.arange(len(travel))[None] <= first[:, None])))
+
         def transit_path(way, q_start):  # what the driver will move along
             qs = transit_joint_path(s.robot, way, q_start)
             return None if qs is None or s.robot.self_violation(qs) else (qs, s.robot.fk(qs))
@@ -340,7 +358,7 @@ class Planner:
             plan, _ = plan_slide(self.action, c.r[i], c.n[i], slide_world, est, self._ik, clearance, s.robot.tip_ee,
                                  s.robot.config.approach_axis_ee, s.config.actions, s.robot.T_base_home, margin,
                                  arm_clearance, s.config.actions.slow_clearance, transit_path, self.hand_points,
-                                 least)
+                                 least, arm_first)
             if plan is not None and self.parked is not None:
                 plan = self._hop(plan, clearance, arm_clearance, least, s.config.actions.clearance + margin)
             return plan

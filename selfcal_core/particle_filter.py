@@ -437,6 +437,12 @@ class WeightedSet:
         return out
 
 
+def _spread(covariance: np.ndarray) -> np.ndarray:
+    """(2,) the mean 1-sigma of the translation (m) and the rotation (rad) of a (6, 6) covariance."""
+    std = np.sqrt(np.maximum(np.diag(np.asarray(covariance, dtype=np.float64)), 0.0))
+    return np.array([std[:3].mean(), std[3:].mean()])
+
+
 class ParticleFilter:
     """M hypotheses of T_world_base. Same seed and device => the same particles."""
 
@@ -446,6 +452,7 @@ class ParticleFilter:
         self.rng = np.random.default_rng(seed)
         self.particles: wp.array | None = None
         self.estimate: np.ndarray | None = None  # the last step's, or the initial guess: the weights' anchor
+        self.spread = np.full(2, np.inf)  # (m, rad) the particles' mean 1-sigma of translation, rotation
         self.iteration = 0
         m = model.config.particles
         # Regularized-PF kernel bandwidth (Musso et al. 2001) for d = 6: h = A M^(-1/(d+4)).
@@ -459,6 +466,7 @@ class ParticleFilter:
         u = self.rng.uniform(-1.0, 1.0, size=(m, 6)) * np.array([half_width_trans] * 3 + [half_width_rot] * 3)
         self.set_particles(se3.compose(np.asarray(T_world_base_guess), se3.pose_from_xyz_rpy(u)))
         self.estimate = np.asarray(T_world_base_guess, dtype=np.float64)
+        self.spread = np.array([half_width_trans, half_width_rot]) / np.sqrt(3.0)
         self.iteration = 0
 
     def initialize_gaussian(self, T_world_base_guess: np.ndarray, covariance: np.ndarray) -> None:
@@ -467,6 +475,7 @@ class ParticleFilter:
         u = self.rng.multivariate_normal(np.zeros(6), np.asarray(covariance, dtype=np.float64), size=m)
         self.set_particles(se3.compose(np.asarray(T_world_base_guess), se3.pose_from_xyz_rpy(u)))
         self.estimate = np.asarray(T_world_base_guess, dtype=np.float64)
+        self.spread = _spread(covariance)
         self.iteration = 0
 
     def set_particles(self, T_world_base: np.ndarray) -> None:
@@ -508,6 +517,9 @@ class ParticleFilter:
             plan.set_events(T_base_ee, contact)
         else:
             logl.zero_()
+        if cfg.motion_noise == "spread":
+            sigma_trans = min(sigma_trans, self.bandwidth * self.spread[0] * max(1.0, sigma_trans / cfg.sigma_trans0))
+            sigma_rot = min(sigma_rot, self.bandwidth * self.spread[1] * max(1.0, sigma_rot / cfg.sigma_rot0))
         particles = self._perturb(self.particles, sigma_trans, sigma_rot, buffers)
         remaining, stages, anchor = 1.0, 0, self.estimate
         while True:
@@ -529,4 +541,5 @@ class ParticleFilter:
         estimate = ws.mean()
         self.particles, self.estimate = ws.resample(self.rng), estimate
         covariance = ws.covariance(estimate)
+        self.spread = _spread(covariance)
         return StepResult(estimate, covariance, ws.ess, ws.lam * ws.lmax, stages)

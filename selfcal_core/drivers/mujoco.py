@@ -193,6 +193,7 @@ class MujocoArm:
         self.max_true_force_n = 0.0  # over the run
         self.action_true_force_n = 0.0  # over the action under way
         self._arm_force_n = 0.0  # on the arm's other links at the last step
+        self._arm_link = ""  # the link of those that took the most of it
         self._jacp = np.zeros((3, m.nv))
         self._jacr = np.zeros((3, m.nv))
         self._contact_force = np.zeros(6)
@@ -244,22 +245,24 @@ class MujocoArm:
         d = self.data
         d.ctrl[self._act] = np.clip(tau, self._ctrl_lo, self._ctrl_hi)
         mujoco.mj_step(self.model, d)
-        hand_f, self._arm_force_n = self._true_contact_forces()
+        hand_f, self._arm_force_n, self._arm_link = self._true_contact_forces()
         self.action_true_force_n = max(self.action_true_force_n, hand_f + self._arm_force_n)
         self.max_true_force_n = max(self.max_true_force_n, self.action_true_force_n)
         return self._sample()
 
     def collision(self) -> str | None:
         if self._arm_force_n > self.config.arm_collision_force:
-            return f"arm collision ({self._arm_force_n:.1f} N on the arm's links)"
+            return f"arm collision ({self._arm_force_n:.1f} N on the arm's links, most on {self._arm_link})"
         return None
 
-    def _true_contact_forces(self) -> tuple[float, float]:
+    def _true_contact_forces(self) -> tuple[float, float, str]:
         """Summed contact force magnitudes between the environment and (the hand, the arm's
-        other links), N: ground truth, for the reflex and the statistics only."""
+        other links), N, and the arm link with the largest: ground truth, for the reflex and the
+        statistics only."""
         import mujoco
 
-        hand = arm = 0.0
+        hand = arm = most = 0.0
+        link = ""
         for i in range(self.data.ncon):
             c = self.data.contact[i]
             g1, g2 = c.geom1 in self._env_geoms, c.geom2 in self._env_geoms
@@ -267,11 +270,14 @@ class MujocoArm:
                 continue
             mujoco.mj_contactForce(self.model, self.data, i, self._contact_force)
             f = float(np.linalg.norm(self._contact_force[:3]))
-            if (c.geom2 if g1 else c.geom1) in self._hand_geoms:
+            geom = c.geom2 if g1 else c.geom1
+            if geom in self._hand_geoms:
                 hand += f
             else:
                 arm += f
-        return hand, arm
+                if f > most:
+                    most, link = f, self.model.body(int(self.model.geom_bodyid[geom])).name
+        return hand, arm, link
 
     def _sample(self) -> RobotState:
         d, cfg = self.data, self.config

@@ -325,3 +325,60 @@ def test_the_approach_posture_follows_the_line_from_the_start_and_never_jumps_br
     flipped = lambda T, seed: None if seed is None else robot.ik(T, seed, restarts=0) + np.where(  # noqa: E731
         np.linalg.norm(T[:3] - T_start[:3]) > 0.05, 1.0, 0.0)
     assert approach_posture(flipped, T_start, T_contact, robot.q_neutral) is None
+
+
+@pytest.mark.slow
+def test_a_touch_whose_arm_would_meet_an_uncertain_table_first_is_not_planned():
+    """The UR5 touches the table's side just below its top edge, the wrist over the top. Sure of
+    the table, the planner plans such a touch; unsure of its height by 3 cm it does not ("the arm
+    may touch first"): in MuJoCo, with the table 9 cm higher (3 sigma), that command ends in the
+    arm's collision reflex before the hand touches anything."""
+    from selfcal_core import calibrate
+    from selfcal_core.calibrate import Planner, prepare
+    from selfcal_core.config import ROBOT_PRESETS, load_config
+    from selfcal_core.drivers.mujoco import MujocoTouchDriver
+    from selfcal_core.environment import load_environment
+    from selfcal_core.objects import BUILTIN_OBJECTS
+    from selfcal_core.robot import RobotModel
+    from selfcal_core.types import OutcomeKind
+
+    cfg = load_config(None, {**ROBOT_PRESETS["ur5"], "filter.particles": 1000, "sdf.resolution": 0.004})
+    env = load_environment([("table", se3.IDENTITY)])
+    robot = RobotModel.load(cfg.robot)
+    T = BUILTIN_OBJECTS["table"].default_T_world_base
+    setup = prepare(cfg, env, robot, T)
+    c = setup.candidates
+    sure, unsure = np.eye(6) * 1e-6, np.diag([1e-6, 1e-6, 0.03**2, 1e-6, 1e-6, 1e-6])
+    reasons = []
+    plan_slide = calibrate.plan_slide
+
+    def plan(i, covariance):
+        only = np.zeros(len(c.r), dtype=bool)
+        only[i] = True
+        reasons.clear()
+        try:
+            return Planner(setup, 1).handle(T, covariance, only=only, tries=1, fallback=False)[1]
+        except RuntimeError:
+            return None
+
+    def recording(*args, **kwargs):
+        out = plan_slide(*args, **kwargs)
+        reasons.append(out[1])
+        return out
+
+    calibrate.plan_slide = recording
+    try:
+        found = None
+        for i in np.nonzero((np.abs(c.n[:, 2]) < 0.1) & (c.r[:, 2] > 0.70))[0]:
+            cmd = plan(i, sure)
+            if cmd is not None and plan(i, unsure) is None and "the arm may touch first" in reasons:
+                found = cmd
+                break
+    finally:
+        calibrate.plan_slide = plan_slide
+    assert found is not None
+    raised = se3.compose(se3.pose([0.0, 0.0, -0.09], [0, 0, 0, 1]), T)  # the base 9 cm lower: the table higher
+    driver = MujocoTouchDriver(robot, env, raised, cfg.mujoco, cfg.contact, cfg.sdf, seed=1)
+    events = driver.execute(found)
+    assert events.outcome.kind == OutcomeKind.ABORTED and "arm collision" in events.outcome.reason
+    assert events.contact.sum() == 0

@@ -147,6 +147,7 @@ def test_reused_buffers_give_what_fresh_ones_do(box_model_parts, device):
         fresh = ParticleFilter(model, seed=0)
         fresh.set_particles(pf.particles_numpy())
         fresh.estimate, fresh.rng.bit_generator.state = pf.estimate.copy(), pf.rng.bit_generator.state
+        fresh.spread = pf.spread.copy()
         got, want = pf.step(G, contact, 1e-3, 1e-3), fresh.step(G, contact, 1e-3, 1e-3)
         np.testing.assert_array_equal(got.estimate, want.estimate)
         np.testing.assert_array_equal(got.covariance, want.covariance)
@@ -168,3 +169,23 @@ def test_a_stored_prior_starts_the_particles_from_its_gaussian(box_model_parts, 
     v = se3.relative_6vec(X0, pf.particles_numpy())
     assert np.all(np.abs(v.mean(axis=0)) < 4 * np.sqrt(np.diag(P) / 20000))
     np.testing.assert_allclose(np.cov(v.T), P, atol=0.05 * np.abs(P).max())
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_spread_motion_noise_keeps_what_nothing_observes_where_fixed_noise_walks_it(box_model_parts, device):
+    """Five steps that observe nothing (no events): sigma_t = 2 mm adds its variance every step
+    ("fixed", the paper's): a 1 mm spread walks to sqrt(1 + 5 * 4) = 4.6 mm, over theta. "spread"
+    adds at most the bandwidth's share of the particles' own, (1 + h^2)^5 = 1.8 in variance."""
+    grid, cloud = box_model_parts
+    X0 = se3.pose_from_xyz_rpy([0.1, -0.2, 0.3, 0.2, -0.1, 1.0])
+    std = {}
+    for noise in ("fixed", "spread"):
+        pf = ParticleFilter(FilterModel(grid, cloud, FilterConfig(particles=20000, motion_noise=noise), device), seed=2)
+        pf.initialize_gaussian(X0, np.eye(6) * 1e-6)
+        for _ in range(5):
+            res = pf.step(np.zeros((0, 7)), np.zeros(0, dtype=int), 0.002, 0.002)
+        std[noise] = np.sqrt(np.diag(res.covariance))
+        np.testing.assert_allclose(pf.spread, [std[noise][:3].mean(), std[noise][3:].mean()])
+    h2 = pf.bandwidth**2
+    np.testing.assert_allclose(std["fixed"], np.sqrt(1e-6 + 5 * 0.002**2), rtol=0.05)
+    np.testing.assert_allclose(std["spread"], 1e-3 * np.sqrt((1 + h2) ** 5), rtol=0.05)
