@@ -3,6 +3,7 @@ by 2 cm and 0.02 rad (a random direction of each), then calibrate again with `--
 result.json. Prints one row per seed: the actions and the error of both runs.
 
     python benchmarks/recalibrate.py [--object table] [--seeds 5] [--driver kinematic] [--particles 30000]
+                                     [--set KEY=VALUE ...]
 """
 
 from __future__ import annotations
@@ -21,8 +22,9 @@ from selfcal_core.objects import BUILTIN_OBJECTS
 
 
 def calibrate(out: str, args, *extra: str) -> dict:
+    sets = [x for kv in args.set for x in ("--set", kv)]
     cmd = [sys.executable, "-m", "services.cli", "calibrate", "--object", args.object, "--driver", args.driver,
-           "--particles", str(args.particles), "--out", out, "--quiet", *extra]
+           "--particles", str(args.particles), "--out", out, "--quiet", *sets, *extra]
     p = subprocess.run(cmd, capture_output=True, text=True)
     if not os.path.exists(os.path.join(out, "result.json")):
         raise SystemExit(f"{' '.join(cmd)} failed: {p.stdout[-2000:]} {p.stderr[-2000:]}")
@@ -37,6 +39,7 @@ def main() -> int:
     p.add_argument("--particles", type=int, default=30000)
     p.add_argument("--shift", nargs=2, type=float, default=[0.02, 0.02], metavar=("TRANS", "ROT"))
     p.add_argument("--out", default=None)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a config key, for both runs")
     args = p.parse_args()
     root = args.out or tempfile.mkdtemp(prefix="selfcal-recalibrate-")
     T_true = BUILTIN_OBJECTS[args.object].default_T_world_base
