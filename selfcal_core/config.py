@@ -121,11 +121,6 @@ class FilterConfig:
     sigma_rot0: float = 0.002
     sigma_scale_min: float = 0.05  # sigma_t never drops below 5% of sigma_0 (keeps particles diverse)
     sigma_scale_max: float = 4.0
-    # "fixed": the motion model's noise is sigma_t (the paper's); "shrink": Liu and West's kernel
-    # shrinkage instead (kernels.shrink_particles), each axis' spread kept, except where the
-    # verifier widened sigma_t: a static pose needs diversity after resampling, not a random
-    # walk that keeps the spread of directions an action does not observe above theta
-    motion_noise: str = "fixed"
     # A contact event whose lower bound on d exceeds this gets its bound's likelihood instead of
     # the exact one: weight <= exp(-far^2/(2 sigma_P^2)) = e^-32 at 4 cm, i.e. already dead.
     far_contact: float = 0.04
@@ -143,8 +138,6 @@ class FilterConfig:
         _positive(self, "sigma_p", "delta_p", "epsilon", "sigma_trans0", "sigma_rot0", "sigma_scale_min",
                   "sigma_scale_max", "far_contact")
         _check(self.epsilon < 1, "filter.epsilon", self.epsilon, "< 1")
-        _check(self.motion_noise in ("fixed", "shrink"), "filter.motion_noise", self.motion_noise,
-               '"fixed" or "shrink"')
         _check(self.sigma_scale_min <= 1 <= self.sigma_scale_max, "filter.sigma_scale_min/max",
                (self.sigma_scale_min, self.sigma_scale_max), "min <= 1 <= max")
         _check(isinstance(self.threads, int) and self.threads >= 0, "filter.threads", self.threads, "an integer >= 0")

@@ -1,7 +1,6 @@
 """Warp kernels of the particle filter's hot path and of the SDF build.
 
-Stages, one kernel each: `perturb_particles` (motion model), `shrink_particles` (its alternative
-that keeps the spread, filter.motion_noise = "shrink"), `event_distances` (d^{m,j} of
+Stages, one kernel each: `perturb_particles` (motion model), `event_distances` (d^{m,j} of
 Eq. hypo_dist, exact over all L points, with the point that attains it), `point_distances` (Phi~
 at one given point of the hand per event: the derivatives of d^{m,j} by finite differences of
 poses, where only the nearest point moves the minimum), `field_samples` (Phi~ at any points: the
@@ -51,7 +50,6 @@ __all__ = [
     "event_log_likelihood",
     "field_samples",
     "perturb_particles",
-    "shrink_particles",
     "point_distances",
     "points_signed_distance",
     "moment_sums",
@@ -635,42 +633,6 @@ def perturb_particles(
     dt = wp.vec3(wp.randn(state), wp.randn(state), wp.randn(state)) * sigma_trans
     dw = wp.vec3(wp.randn(state), wp.randn(state), wp.randn(state)) * sigma_rot
     out[m] = particles[m] * wp.transform(dt, quat_from_rotvec(dw))
-
-
-@wp.func
-def quat_from_rpy(e: wp.vec3) -> wp.quat:
-    """R = Rz(yaw) Ry(pitch) Rx(roll), as se3.quat_from_rpy."""
-    cr = wp.cos(0.5 * e[0])
-    sr = wp.sin(0.5 * e[0])
-    cp = wp.cos(0.5 * e[1])
-    sp = wp.sin(0.5 * e[1])
-    cy = wp.cos(0.5 * e[2])
-    sy = wp.sin(0.5 * e[2])
-    return wp.quat(sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy,
-                   cr * cp * cy + sr * sp * sy)
-
-
-@wp.kernel
-def shrink_particles(
-    particles: wp.array(dtype=wp.transform),
-    seed: int,
-    T_mean: wp.transform,  # the particles' weighted mean
-    shrink: float,  # a = sqrt(1 - h^2)
-    scale_trans: wp.vec3,  # h times the 1-sigma of x, y, z (m)
-    scale_rot: wp.vec3,  # h times the 1-sigma of roll, pitch, yaw (rad)
-    out: wp.array(dtype=wp.transform),
-):
-    """Liu and West's (2001) kernel shrinkage, per axis of the 6-vector v of mean^-1 X:
-    v <- a v + h sigma z, z ~ N(0, I). The mean and each axis' variance stay what they were
-    (a^2 + h^2 = 1): the particles regain diversity after resampling without a random walk."""
-    m = wp.tid()
-    state = wp.rand_init(seed, m)
-    rel = wp.transform_inverse(T_mean) * particles[m]
-    t = shrink * wp.transform_get_translation(rel) + wp.cw_mul(
-        wp.vec3(wp.randn(state), wp.randn(state), wp.randn(state)), scale_trans)
-    e = shrink * rpy_from_quat(wp.transform_get_rotation(rel)) + wp.cw_mul(
-        wp.vec3(wp.randn(state), wp.randn(state), wp.randn(state)), scale_rot)
-    out[m] = T_mean * wp.transform(t, quat_from_rpy(e))
 
 
 @wp.kernel

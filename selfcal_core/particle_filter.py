@@ -326,8 +326,6 @@ class StepBuffers:
         self.weight_cdf = _Packed(kernels.weight_cdf, c, [None, self.lmax, one, self.offsets, ch, self.cdf], d)
         self.resample = _Packed(kernels.systematic_resample, m, [None, self.cdf, one, None], d)
         self.perturb = _Packed(kernels.perturb_particles, m, [None, 0, 0.0, 0.0, None], d)
-        self.shrink = _Packed(kernels.shrink_particles, m, [None, 0, wp.transform_identity(), 0.0, wp.vec3(),
-                                                            wp.vec3(), None], d)
 
     def other(self, particles: wp.array) -> wp.array:
         """The array of the pair that is not `particles` (an output that cannot alias the input)."""
@@ -439,11 +437,6 @@ class WeightedSet:
         return out
 
 
-def _std(covariance: np.ndarray) -> np.ndarray:
-    """(6,) the 1-sigma per axis of a (6, 6) covariance."""
-    return np.sqrt(np.maximum(np.diag(np.asarray(covariance, dtype=np.float64)), 0.0))
-
-
 class ParticleFilter:
     """M hypotheses of T_world_base. Same seed and device => the same particles."""
 
@@ -453,7 +446,6 @@ class ParticleFilter:
         self.rng = np.random.default_rng(seed)
         self.particles: wp.array | None = None
         self.estimate: np.ndarray | None = None  # the last step's, or the initial guess: the weights' anchor
-        self.std = np.full(6, np.inf)  # (6,) the particles' 1-sigma per axis of the 6-vector (m, rad)
         self.iteration = 0
         m = model.config.particles
         # Regularized-PF kernel bandwidth (Musso et al. 2001) for d = 6: h = A M^(-1/(d+4)).
@@ -467,7 +459,6 @@ class ParticleFilter:
         u = self.rng.uniform(-1.0, 1.0, size=(m, 6)) * np.array([half_width_trans] * 3 + [half_width_rot] * 3)
         self.set_particles(se3.compose(np.asarray(T_world_base_guess), se3.pose_from_xyz_rpy(u)))
         self.estimate = np.asarray(T_world_base_guess, dtype=np.float64)
-        self.std = np.array([half_width_trans] * 3 + [half_width_rot] * 3) / np.sqrt(3.0)
         self.iteration = 0
 
     def initialize_gaussian(self, T_world_base_guess: np.ndarray, covariance: np.ndarray) -> None:
@@ -476,7 +467,6 @@ class ParticleFilter:
         u = self.rng.multivariate_normal(np.zeros(6), np.asarray(covariance, dtype=np.float64), size=m)
         self.set_particles(se3.compose(np.asarray(T_world_base_guess), se3.pose_from_xyz_rpy(u)))
         self.estimate = np.asarray(T_world_base_guess, dtype=np.float64)
-        self.std = _std(covariance)
         self.iteration = 0
 
     def set_particles(self, T_world_base: np.ndarray) -> None:
@@ -518,16 +508,7 @@ class ParticleFilter:
             plan.set_events(T_base_ee, contact)
         else:
             logl.zero_()
-        widened = sigma_trans > cfg.sigma_trans0 or sigma_rot > cfg.sigma_rot0  # (the verifier's alpha)
-        if cfg.motion_noise == "shrink" and not widened and np.all(np.isfinite(self.std)):
-            particles = buffers.other(self.particles)
-            h = self.bandwidth
-            buffers.shrink(particles=self.particles, seed=int(self.rng.integers(0, 2**31 - 1)),
-                           T_mean=_wp_transform(self.estimate), shrink=float(np.sqrt(1.0 - h * h)),
-                           scale_trans=wp.vec3(*(h * self.std[:3])), scale_rot=wp.vec3(*(h * self.std[3:])),
-                           out=particles)
-        else:
-            particles = self._perturb(self.particles, sigma_trans, sigma_rot, buffers)
+        particles = self._perturb(self.particles, sigma_trans, sigma_rot, buffers)
         remaining, stages, anchor = 1.0, 0, self.estimate
         while True:
             stages += 1
@@ -548,5 +529,4 @@ class ParticleFilter:
         estimate = ws.mean()
         self.particles, self.estimate = ws.resample(self.rng), estimate
         covariance = ws.covariance(estimate)
-        self.std = _std(covariance)
         return StepResult(estimate, covariance, ws.ess, ws.lam * ws.lmax, stages)

@@ -147,7 +147,6 @@ def test_reused_buffers_give_what_fresh_ones_do(box_model_parts, device):
         fresh = ParticleFilter(model, seed=0)
         fresh.set_particles(pf.particles_numpy())
         fresh.estimate, fresh.rng.bit_generator.state = pf.estimate.copy(), pf.rng.bit_generator.state
-        fresh.std = pf.std.copy()
         got, want = pf.step(G, contact, 1e-3, 1e-3), fresh.step(G, contact, 1e-3, 1e-3)
         np.testing.assert_array_equal(got.estimate, want.estimate)
         np.testing.assert_array_equal(got.covariance, want.covariance)
@@ -169,29 +168,3 @@ def test_a_stored_prior_starts_the_particles_from_its_gaussian(box_model_parts, 
     v = se3.relative_6vec(X0, pf.particles_numpy())
     assert np.all(np.abs(v.mean(axis=0)) < 4 * np.sqrt(np.diag(P) / 20000))
     np.testing.assert_allclose(np.cov(v.T), P, atol=0.05 * np.abs(P).max())
-
-
-@pytest.mark.parametrize("device", DEVICES)
-def test_shrinkage_keeps_what_nothing_observes_where_fixed_noise_walks_it(box_model_parts, device):
-    """Five steps that observe nothing (no events): sigma_t = 2 mm adds its variance every step
-    ("fixed", the paper's): a 1 mm / 1 mrad spread walks to sqrt(1 + 5 * 4) = 4.6, over theta.
-    Liu and West's shrinkage ("shrink") keeps the mean and each axis' own spread (here 1 mm
-    across, 4 mm along z, 2 mrad in pitch); a sigma_t the verifier widened still widens."""
-    grid, cloud = box_model_parts
-    X0 = se3.pose_from_xyz_rpy([0.1, -0.2, 0.3, 0.2, -0.1, 1.0])
-    P = np.diag([1e-6, 1e-6, 16e-6, 1e-6, 4e-6, 1e-6])
-    got = {}
-    for noise, sigma in (("fixed", 0.002), ("shrink", 0.002), ("shrink", 0.003)):
-        pf = ParticleFilter(FilterModel(grid, cloud, FilterConfig(particles=20000, motion_noise=noise), device), seed=2)
-        pf.initialize_gaussian(X0, P)
-        for _ in range(5):
-            res = pf.step(np.zeros((0, 7)), np.zeros(0, dtype=int), sigma, sigma)
-        np.testing.assert_allclose(pf.std, np.sqrt(np.diag(res.covariance)))
-        got[noise, sigma] = res
-    np.testing.assert_allclose(np.sqrt(np.diag(got["fixed", 0.002].covariance)), np.sqrt(np.diag(P) + 5 * 0.002**2),
-                               rtol=0.05)
-    kept = got["shrink", 0.002]
-    np.testing.assert_allclose(np.sqrt(np.diag(kept.covariance)), np.sqrt(np.diag(P)), rtol=0.05)
-    assert np.all(np.abs(se3.relative_6vec(X0, kept.estimate)) < 4 * np.sqrt(np.diag(P) / 20000) + 1e-6)
-    widened = np.sqrt(np.diag(got["shrink", 0.003].covariance))  # sigma_t x1.5: the paper's noise again
-    np.testing.assert_allclose(widened, np.sqrt(np.diag(P) + 5 * 0.003**2), rtol=0.05)

@@ -244,9 +244,6 @@ def test_config_file_errors(tmp_path):
     p.write_text("[convergence]\nbeta = 1.5\n")
     with pytest.raises(ConfigError, match="convergence.beta = 1.5"):
         load_config(str(p))
-    p.write_text('[filter]\nmotion_noise = "walk"\n')
-    with pytest.raises(ConfigError, match=r"filter.motion_noise = 'walk'.*\"fixed\" or \"shrink\""):
-        load_config(str(p))
     p.write_text("[robot]\nself_clearance = -0.01\n")
     with pytest.raises(ConfigError, match=r"robot.self_clearance = -0.01.*0 to 0.1 m"):
         load_config(str(p))
