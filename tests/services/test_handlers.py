@@ -177,11 +177,14 @@ def _loose_run(driver_around=Recorded, **overrides):
 
 def test_validation_touches_after_convergence_never_reach_the_filter():
     """Loose criteria converge within a few actions; then come validation touches: the same in
-    process and through the handlers, away from the places touched, judged on the final estimate
-    (the filter's, refined: the result's; the few actions leave a direction weak, which would
-    leave the estimate unrefined, so any weakness passes here)."""
+    process and through the handlers, away from the places touched, judged on the final estimate.
+    The few actions leave a direction weak (which would leave the estimate unrefined, so any
+    weakness passes here): the fit wanders along it, its pose fails the touches the filter's
+    estimate passes, and the result keeps the filter's estimate, the refinement rejected."""
     setup, driver, T_guess, T_true, result = _loose_run(**{"refine.enabled": True, "quality.max_weakness": 1e9})
-    assert result["refinement"] is not None and result["validation"]["estimate"] == "refined"
+    assert "predicts the validation touches" in result["refinement"]["rejected"]
+    assert result["validation"]["estimate"] == "filter" and not result["quality"]["refined"]
+    assert result["estimate"] == result["refinement"]["filter_estimate"]
     assert result["converged"] and result["actions"] < 12
     v = result["validation"]
     assert [c["action"] for c in v["checks"]] == [result["actions"] + 1, result["actions"] + 2]
@@ -202,12 +205,12 @@ def test_validation_touches_after_convergence_never_reach_the_filter():
     assert stop == "converged" and len(records) == result["actions"] and len(cmds) == len(driver.commands)
     got = codec.decode_validation(res)  # the planner's: judged at the filter's estimate
     assert [c.action for c in got.checks] == [c["action"] for c in v["checks"]]
+    np.testing.assert_allclose([c.error for c in got.checks], [c["error_m"] for c in v["checks"]], atol=1e-9)
+    assert got.passed and v["passed"] and res.actions == result["actions"]
+    # at the rejected refinement the same touches fail
     exact = FilterModel(None, setup.model.cloud, setup.config.filter, "cpu", env=setup.env)
-    refined = got.judged_at(exact, result_estimate(result), "refined")
-    np.testing.assert_allclose([c.error for c in refined.checks], [c["error_m"] for c in v["checks"]], atol=1e-9)
-    # the refinement moved the surface the checks are measured against
-    assert max(abs(a.error - b.error) for a, b in zip(got.checks, refined.checks)) > 1e-5
-    assert refined.passed == v["passed"] and res.actions == result["actions"]
+    at_fit = se3.pose(result["refinement"]["estimate"]["xyz"], result["refinement"]["estimate"]["quat_xyzw"])
+    assert not got.judged_at(exact, at_fit, "refined").passed
 
 
 class FirstCheckEnds(Recorded):
