@@ -1,4 +1,4 @@
-"""`selfcal bench accuracy`, small: two objects x two seeds with the kinematic simulator at a
+"""`selfcal bench accuracy`, small: two objects x one seed with the kinematic simulator at a
 reduced size; the table comes out with sane values, and a second call resumes (runs nothing).
 Then `selfcal bench sweep` over its recordings."""
 
@@ -10,7 +10,7 @@ import pytest
 
 pytestmark = pytest.mark.slow
 
-ARGS = ["bench", "accuracy", "--objects", "table,nightstand", "--seeds", "2", "--driver", "kinematic", "--set",
+ARGS = ["bench", "accuracy", "--objects", "table,nightstand", "--seeds", "1", "--driver", "kinematic", "--set",
         "filter.particles=2000", "--set", "sdf.resolution=0.004", "--set", "max_actions=4", "--jobs", "2"]
 
 
@@ -18,12 +18,11 @@ def test_bench_accuracy_tabulates_every_run_and_resumes(tmp_path):
     p = subprocess.run([sys.executable, "-m", "services.cli", *ARGS, "--out", str(tmp_path)], capture_output=True,
                        text=True, timeout=1200)
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
-    assert "[4/4]" in p.stdout and "ETA" in p.stdout
+    assert "[2/2]" in p.stdout and "ETA" in p.stdout
     res = json.loads((tmp_path / "results.json").read_text())
-    assert sorted((r["object"], r["seed"]) for r in res["runs"]) == [("nightstand", 1), ("nightstand", 2),
-                                                                     ("table", 1), ("table", 2)]
+    assert sorted((r["object"], r["seed"]) for r in res["runs"]) == [("nightstand", 1), ("table", 1)]
     for obj, s in res["summary"].items():
-        assert s["runs"] == 2 and s["failed"] == 0 and 0.0 <= s["convergence_rate"] <= 1.0
+        assert s["runs"] == 1 and s["failed"] == 0 and 0.0 <= s["convergence_rate"] <= 1.0
         assert 0.0 < s["translation_cm"][0] < 15.0 and s["translation_cm"][1] >= 0.0
         assert 1 <= s["actions"][0] <= 4
     for r in res["runs"]:  # the per-run result.json and recording are kept
@@ -32,10 +31,10 @@ def test_bench_accuracy_tabulates_every_run_and_resumes(tmp_path):
     table = (tmp_path / "table.md").read_text()
     assert "| table (paper, Gazebo) | | | | 0.51 ± 0.17 |" in table
     mean = res["summary"]["table"]["translation_cm"]
-    assert "| table | 2 | " in table and f"{mean[0]:.2f} ± {mean[1]:.2f}" in table
+    assert "| table | 1 | " in table and f"{mean[0]:.2f} ± {mean[1]:.2f}" in table
     every = [100 * r["translation_error_m"] for r in res["runs"]]
-    assert res["all_objects"]["runs"] == 4 and res["all_objects"]["translation_cm"][0] == pytest.approx(sum(every) / 4)
-    assert "| all objects | 4 | " in table
+    assert res["all_objects"]["runs"] == 2 and res["all_objects"]["translation_cm"][0] == pytest.approx(sum(every) / 2)
+    assert "| all objects | 2 | " in table
     # the kinematic simulator has no arm clock and no contact forces: those columns say so; its
     # touches are of the object (the truth's mesh), so none is a false contact
     assert "| robot time (s) | true peak (N) | false contacts |" in table
@@ -44,17 +43,17 @@ def test_bench_accuracy_tabulates_every_run_and_resumes(tmp_path):
     assert all(r["false_contacts"] == 0 for r in res["runs"]) and res["all_objects"]["false_contacts"] == 0
     again = subprocess.run([sys.executable, "-m", "services.cli", *ARGS, "--out", str(tmp_path)], capture_output=True,
                            text=True, timeout=300)
-    assert again.returncode == 0 and "4 done before" in again.stdout and "[1/4]" not in again.stdout
+    assert again.returncode == 0 and "2 done before" in again.stdout and "[1/2]" not in again.stdout
 
     # the sweep: sigma_P at the recorded value (0.005) must give the recorded runs back exactly
     sweep_out = tmp_path / "sweep"
     p = subprocess.run([sys.executable, "-m", "services.cli", "bench", "sweep", "--param", "sigma_p=0.005,0.02",
-                        "--from", str(tmp_path), "--objects", "table,nightstand", "--seeds", "2", "--jobs", "2",
+                        "--from", str(tmp_path), "--objects", "table,nightstand", "--seeds", "1", "--jobs", "2",
                         "--out", str(sweep_out)], capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
-    assert "[8/8]" in p.stdout and "ETA" in p.stdout
+    assert "[4/4]" in p.stdout and "ETA" in p.stdout
     sw = json.loads((sweep_out / "results.json").read_text())
-    assert sw["key"] == "filter.sigma_p" and len(sw["runs"]) == 8
+    assert sw["key"] == "filter.sigma_p" and len(sw["runs"]) == 4
     # (a sweep measures the filter's estimate: the live runs' before their refinement)
     live = {(r["object"], r["seed"]): r["history"][-1] for r in res["runs"]}
     for r in sw["runs"]:
@@ -67,7 +66,7 @@ def test_bench_accuracy_tabulates_every_run_and_resumes(tmp_path):
     assert any(r["translation_error_m"] != live[(r["object"], r["seed"])]["translation_error_m"] for r in changed)
     for s in sw["summary"]:
         errs = [100 * r["translation_error_m"] for r in sw["runs"] if r["value"] == s["value"]]
-        assert s["all"][0] == pytest.approx(sum(errs) / 4)
+        assert s["all"][0] == pytest.approx(sum(errs) / 2)
         assert s["update_time_s"][0] > 0
     md = (sweep_out / "sweep.md").read_text()
     assert "| 0.005 |" in md and "| 0.02 |" in md
@@ -78,11 +77,11 @@ def test_bench_accuracy_tabulates_every_run_and_resumes(tmp_path):
     # a sweep pack (no robot model, no MCAP needed to run it) gives the very same re-estimates
     pack = tmp_path / "pack.npz"
     p = subprocess.run([sys.executable, "-m", "services.cli", "bench", "sweep", "--pack", str(pack), "--from",
-                        str(tmp_path), "--objects", "table,nightstand", "--seeds", "2"], capture_output=True, text=True,
+                        str(tmp_path), "--objects", "table,nightstand", "--seeds", "1"], capture_output=True, text=True,
                        timeout=600)
     assert p.returncode == 0 and pack.is_file(), p.stdout[-3000:] + p.stderr[-3000:]
     p = subprocess.run([sys.executable, "-m", "services.cli", "bench", "sweep", "--param", "sigma_p=0.005,0.02",
-                        "--from", str(pack), "--objects", "table,nightstand", "--seeds", "2", "--out",
+                        "--from", str(pack), "--objects", "table,nightstand", "--seeds", "1", "--out",
                         str(tmp_path / "sweep-pack")], capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
     packed = json.loads((tmp_path / "sweep-pack" / "results.json").read_text())

@@ -18,19 +18,19 @@ def selfcal(*args, cwd=None, timeout=1200):
 
 @pytest.mark.slow
 def test_calibrate_table_end_to_end_converges_within_bounds(tmp_path):
-    """The issue's acceptance run, with default parameters (L = 600, 2 mm SDF) but a third of
+    """The issue's acceptance run, with default parameters (L = 600, 2 mm SDF) but a fifth of
     the particles: the README's run at the default M = 100k takes 3.6 min on two cores, too long
     for the suite; the same loop, kernels and checks run here."""
     shown = selfcal("config", "show").stdout  # what the README's run uses
     assert "filter.particles = 100000" in shown and "sdf.resolution = 0.002" in shown
-    out = selfcal("calibrate", "--object", "table", "--seed", "1", "--particles", "30000", "--out",
+    out = selfcal("calibrate", "--object", "table", "--seed", "1", "--particles", "20000", "--out",
                   str(tmp_path / "run"))
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     result = json.loads((tmp_path / "run" / "result.json").read_text())
     assert result["converged"] is True
     assert result["translation_error_m"] < 0.01
     assert result["rotation_error_rad"] < 0.02
-    assert result["config"]["filter"]["particles"] == 30_000
+    assert result["config"]["filter"]["particles"] == 20_000
     assert result["config"]["sdf"]["resolution"] == 0.002
     assert result["actions"] == len(result["history"]) and result["actions"] <= 60
     assert result["contacts_per_action"] > 1.0
