@@ -337,8 +337,6 @@ class Planner:
             # point (those at the contact posture, carried along the line) meets it there or
             # before. (Under a pose where the hand misses, the arm going on past an edge is what
             # any miss risks: not counted, or early actions find none to plan.)
-            if s.sdf is None or covariance is None:
-                return False
             travel = np.arange(-standoff, s.config.actions.overshoot + 1e-9, 0.01)  # m past r
             G = np.repeat(T_contact[None], len(travel), axis=0)
             G[:, :3] -= travel[:, None] * n
@@ -358,7 +356,7 @@ class Planner:
             plan, _ = plan_slide(self.action, c.r[i], c.n[i], slide_world, est, self._ik, clearance, s.robot.tip_ee,
                                  s.robot.config.approach_axis_ee, s.config.actions, s.robot.T_base_home, margin,
                                  arm_clearance, s.config.actions.slow_clearance, transit_path, self.hand_points,
-                                 least, arm_first)
+                                 least, None if arm_clearance is None or covariance is None else arm_first)
             if plan is not None and self.parked is not None:
                 plan = self._hop(plan, clearance, arm_clearance, least, s.config.actions.clearance + margin)
             return plan

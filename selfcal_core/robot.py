@@ -297,9 +297,9 @@ class SelfCollision:
     distances by coal's GJK (~0.1 ms a posture). Checked are the (hand link, arm link) pairs of
     links on different joints whose hulls are apart at q_neutral; those that already touch there
     (a link and the one it hangs from, a hull wider than its link) are `overlapping`, as an SRDF
-    disables them. Each
-    pair must keep `clearance` (m), or half of what it keeps at q_neutral where that is less:
-    the planner plans no posture closer, the driver refuses a path through one."""
+    disables them. Each pair must keep `clearance` (m), or half of what it keeps at q_neutral
+    where that is less: the planner plans no posture closer, the driver refuses a path through
+    one."""
 
     def __init__(self, model, collision, ee_links, ee_id: int, tool: trimesh.Trimesh | None,
                  q_neutral: np.ndarray, clearance: float, urdf: str):
