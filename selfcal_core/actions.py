@@ -155,26 +155,27 @@ def hand_quat(approach_axis_ee: np.ndarray, n: np.ndarray, slide: np.ndarray, ya
     z = -n / np.linalg.norm(n)
     x = slide - (slide @ z) * z
     x /= np.linalg.norm(x)
-    c, s = np.cos(yaw), np.sin(yaw)
-    x = c * x + s * np.cross(z, x)
-    R = np.stack([x, np.cross(z, x), z], axis=1)
-    q_world_target = se3.from_matrix(np.block([[R, np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]]))[3:]
+    x = np.cos(yaw) * x + np.sin(yaw) * np.cross(z, x)
+    M = np.eye(4)
+    M[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+    q_world_target = se3.from_matrix(M)[3:]
     # map the configured approach axis onto the hand's z
     a = np.asarray(approach_axis_ee, dtype=np.float64)
     a /= np.linalg.norm(a)
-    zq = np.array([0.0, 0.0, 1.0])
-    axis = np.cross(a, zq)
+    axis = np.array([a[1], -a[0], 0.0])  # a x z
     if np.linalg.norm(axis) < 1e-9:
-        q_align = np.array([0, 0, 0, 1.0]) if a @ zq > 0 else np.array([1.0, 0, 0, 0])
+        q_align = np.array([0, 0, 0, 1.0]) if a[2] > 0 else np.array([1.0, 0, 0, 0])
     else:
-        q_align = se3.so3_exp(axis / np.linalg.norm(axis) * np.arccos(np.clip(a @ zq, -1, 1)))
+        q_align = se3.so3_exp(axis / np.linalg.norm(axis) * np.arccos(np.clip(a[2], -1, 1)))
     return se3.quat_multiply(q_world_target, q_align)
 
 
 def ee_pose_for_tip(p_tip_base: np.ndarray, quat_base_ee: np.ndarray, tip_ee: np.ndarray) -> np.ndarray:
-    """T_base_ee putting the hand's tip at p_tip_base with orientation quat_base_ee."""
-    return np.concatenate([p_tip_base - se3.quat_rotate(quat_base_ee, tip_ee), quat_base_ee])
-
+    """T_base_ee (..., 7) putting the hand's tip at p_tip_base (..., 3) with orientation
+    quat_base_ee (4,)."""
+    p = np.asarray(p_tip_base, dtype=np.float64)
+    return np.concatenate([p - se3.quat_rotate(quat_base_ee, tip_ee),
+                           np.broadcast_to(np.asarray(quat_base_ee, dtype=np.float64), p.shape[:-1] + (4,))], axis=-1)
 
 
 def transit_waypoints(T_base_home: np.ndarray, T_base_start: np.ndarray, n_base: np.ndarray,
@@ -356,15 +357,15 @@ def least_clearance(gaps: np.ndarray) -> np.ndarray:
     return np.minimum(gaps[0] - np.sqrt(np.sum(half * half, axis=0)), gaps.min(axis=0))
 
 
-def _in_base_column(T_base_ee: np.ndarray, points_ee: np.ndarray, config: ActionConfig) -> bool:
-    """Whether the hand (points_ee (P, 3) at the poses (K, 7)) enters the robot's own base and
-    shoulder: a vertical column of actions.base_keepout_radius about the base's z axis, up to
-    actions.base_keepout_height above it. Joint torques would read such a self-collision as a
-    touch of the object."""
+def _in_base_column(T_base_ee: np.ndarray, points_ee: np.ndarray, config: ActionConfig) -> np.ndarray:
+    """(K,) bool: whether the hand (points_ee (P, 3) at each of the poses (K, 7)) enters the
+    robot's own base and shoulder: a vertical column of actions.base_keepout_radius about the
+    base's z axis, up to actions.base_keepout_height above it. Joint torques would read such a
+    self-collision as a touch of the object."""
     pts = se3.transform_points(T_base_ee[:, None, :], np.asarray(points_ee, dtype=np.float64).reshape(1, -1, 3))
     inside = (np.hypot(pts[..., 0], pts[..., 1]) < config.base_keepout_radius) & (
         pts[..., 2] < config.base_keepout_height)
-    return bool(np.any(inside))
+    return inside.any(axis=1)
 
 
 def plan_slide(
@@ -391,9 +392,9 @@ def plan_slide(
 
     ik(T_base_ee, q_seed) -> q or None; clearance_of(T_base_ee (K, 7)) -> (K,) distances from
     the hand to the object under the estimate (m). `margin` (m) is added to the clearance of the
-    start and the transit: what the estimate's own uncertainty may hide. arm_clearance_of(q) ->
-    distance (m) from the arm's other links to the object: the start and the contact must leave
-    the arm clear (reaching under a table top, the forearm would hit its edge).
+    start and the transit: what the estimate's own uncertainty may hide. arm_clearance_of(qs (K,
+    nq)) -> (K,) distances (m) from the arm's other links to the object: the start and the
+    contact must leave the arm clear (reaching under a table top, the forearm would hit its edge).
 
     With T_base_home, the transit from home to the start must be clear too, along one of
     `transit_routes`: the hand's poses on the way, or with transit_path_of(waypoints, q_start) ->
@@ -419,20 +420,33 @@ def plan_slide(
     # shelf's boards neither the hand 12 cm above a board nor the wrist stacked on it fit.
     away = r - (r @ n) * n
     tilts = (0.0, HAND_TILT) if np.linalg.norm(away) > 0.05 and hand_points_ee is not None else (0.0,)
-    tried = set()
-    for tilt, standoff, yaw in itertools.product(tilts, (config.standoff, 0.5 * config.standoff),
-                                                 (0.0, np.pi, 0.5 * np.pi, -0.5 * np.pi)):
+    yaws = (0.0, np.pi, 0.5 * np.pi, -0.5 * np.pi)
+    hands = {}  # (tilt, yaw) -> (orientation, the point the hand leads with)
+    for tilt, yaw in itertools.product(tilts, yaws):
         facing = n - np.tan(tilt) * away / max(np.linalg.norm(away), 1e-9)
         q = hand_quat(approach_axis_ee, facing / np.linalg.norm(facing), d, yaw)
         lead = tip_ee if tilt == 0.0 else hand_points_ee[np.argmax(-se3.quat_rotate(q, hand_points_ee) @ n)]
-        # approach: hand clear of the object along the way down, until its lead is 5 mm above r
-        path = [ee_pose_for_tip(r + s * n, q, lead) for s in (standoff, 0.5 * standoff, 0.03, 0.005)]
-        gaps = clearance_of(np.stack(path))
+        hands[tilt, yaw] = q, lead
+    tries = list(itertools.product(tilts, (config.standoff, 0.5 * config.standoff), yaws))
+    # approach: hand clear of the object along the way down, until its lead is 5 mm above r (the
+    # lines of all tries in one query: most candidates fail, and each query costs)
+    lines = np.stack([ee_pose_for_tip(r + np.array([s, 0.5 * s, 0.03, 0.005])[:, None] * n, *hands[t, y])
+                      for t, s, y in tries]).reshape(-1, 7)
+    approach_gaps = clearance_of(lines).reshape(len(tries), 4)
+    in_base = _in_base_column(lines, tip_ee if hand_points_ee is None else hand_points_ee, config)
+    reaches = {}  # (tilt, yaw) -> a posture at the contact, or None: solved once for both standoffs
+    tried = set()
+    for (tilt, standoff, yaw), gaps, base in zip(tries, approach_gaps, in_base.reshape(len(tries), 4).any(axis=1)):
+        q, lead = hands[tilt, yaw]
         if gaps[0] < config.clearance + margin or np.any(gaps[1:] < 0.002):
             reason = "approach blocked"
             continue
-        if _in_base_column(np.stack(path), tip_ee if hand_points_ee is None else hand_points_ee, config):
+        if base:
             reason = "the hand would hit the robot's own base"
+            continue
+        if (tilt, yaw) not in reaches:
+            reaches[tilt, yaw] = ik(ee_pose_for_tip(r, q, lead), None)
+        if reaches[tilt, yaw] is None:
             continue
         if least_clearance_of is not None:  # (then: only the last part of a line already checked)
             standoff = _approach_start(r, n, q, lead, standoff, least_clearance_of, slow_clearance)
@@ -440,13 +454,13 @@ def plan_slide(
                 continue
             tried.add((tilt, standoff, yaw))
         start = ee_pose_for_tip(r + standoff * n, q, lead)
-        q_start = ik(start, None)
+        q_start = ik(start, reaches[tilt, yaw])
         if q_start is None:
             continue
         q_contact = approach_posture(ik, start, ee_pose_for_tip(r, q, lead), q_start)
         if q_contact is None:
             continue
-        if arm_clearance_of is not None and min(arm_clearance_of(q_start), arm_clearance_of(q_contact)) < (
+        if arm_clearance_of is not None and arm_clearance_of(np.stack([q_start, q_contact])).min() < (
                 config.clearance + margin):
             reason = "arm blocked"
             continue
@@ -455,7 +469,7 @@ def plan_slide(
             continue
         # slide: shorten it before anything the hand would run into (a wall, a board above)
         steps = np.arange(1, int(config.max_slide / 0.01) + 1) * 0.01
-        slide_gaps = clearance_of(np.stack([ee_pose_for_tip(r + s * d + 0.005 * n, q, lead) for s in steps]))
+        slide_gaps = clearance_of(ee_pose_for_tip(r + steps[:, None] * d + 0.005 * n, q, lead))
         blocked = np.nonzero(slide_gaps < 0.002)[0]
         length = config.max_slide if len(blocked) == 0 else steps[blocked[0]] - 0.01
         if length < 0.02:
@@ -484,7 +498,7 @@ def _approach_start(r, n, q, lead, standoff, least_clearance_of, slow_clearance)
     if standoff <= MIN_STANDOFF:
         return standoff
     s = np.arange(standoff, MIN_STANDOFF - 1e-9, -0.005)
-    least = least_clearance_of(np.stack([ee_pose_for_tip(r + k * n, q, lead) for k in s]), None)
+    least = least_clearance_of(ee_pose_for_tip(r + s[:, None] * n, q, lead), None)
     close = np.nonzero(least < slow_clearance)[0]
     last = (close[0] if len(close) else len(s)) - 1  # the last one before the first too close
     return float(s[max(last, 0)])
@@ -508,7 +522,7 @@ def _transit_route(T_base_home, start, n, q_start, clearance_of, clearance, slow
             qs, poses = planned
         gaps = clearance_of(poses)
         if qs is not None and arm_clearance_of is not None:
-            gaps = np.minimum(gaps, [arm_clearance_of(q) for q in qs])
+            gaps = np.minimum(gaps, arm_clearance_of(qs))
         # the arm is at home now, so home is free whatever the estimate says: where a poor estimate
         # puts the object over it, the way out must only not go deeper than that
         if np.any(gaps < min(clearance, gaps[0])):

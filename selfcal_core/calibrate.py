@@ -290,7 +290,7 @@ class Planner:
         poses = robot.fk(qs)
         gaps = clearance_of(poses)
         if arm_clearance_of is not None:
-            gaps = np.minimum(gaps, [arm_clearance_of(q) for q in qs])
+            gaps = np.minimum(gaps, arm_clearance_of(qs))
         if np.any(gaps < min(clearance, gaps[0])):  # (it starts near the object: only not deeper than there)
             return cmd
         slow = slow_stretch(poses, least_of(poses, qs), s.config.actions.slow_clearance)
@@ -318,18 +318,20 @@ class Planner:
         # the poses the uncertainty allows, for where the arm may move fast (actions.least_clearance)
         spread = est[None] if covariance is None else spread_poses(est, covariance)
 
+        def arm_field(poses, qs):  # (len(poses), K): each posture's least field value under each pose
+            pts = np.stack([s.robot.arm_points_base(q) for q in qs])  # (K, P, 3); one query for all
+            return s.model.field_samples(poses, pts.reshape(-1, 3)).reshape(-1, *pts.shape[:2]).min(axis=2)
+
         arm_clearance = None
         if s.sdf is not None:  # (with the exact mesh distances of sdf.exact the arm is not checked)
-            def arm_clearance(q):
-                return float(s.model.field_samples(est, s.robot.arm_points_base(q)).min())
+            def arm_clearance(qs):
+                return arm_field(est, qs)[0]
 
         def least(G, qs=None):
             hand = least_clearance(s.model.distances(spread, G))
             if qs is None or s.sdf is None:
                 return hand
-            pts = [s.robot.arm_points_base(q) for q in qs]
-            arm = np.stack([s.model.field_samples(spread, p).min(axis=1) for p in pts], axis=1)  # (13, K)
-            return np.minimum(hand, least_clearance(arm))
+            return np.minimum(hand, least_clearance(arm_field(spread, qs)))
 
         def arm_first(q_contact, T_contact, n, standoff):
             # under each pose of the spread: where along the approach line (1 cm steps from the

@@ -190,9 +190,9 @@ def test_plan_slide_tilts_the_hand_away_from_the_base_when_it_cannot_face_the_su
         upright["q"] = T[3:]
         return np.zeros(7)
 
-    def arm_clearance_of(q):  # blocked while the approach axis (ee z) points straight down
+    def arm_clearance_of(qs):  # blocked while the approach axis (ee z) points straight down
         z = se3.quat_rotate(upright["q"], np.array([0, 0, 1.0]))
-        return -1.0 if z[2] < -0.99 else 1.0
+        return np.full(len(qs), -1.0 if z[2] < -0.99 else 1.0)
 
     plan, reason = plan_slide(1, np.array([0.5, 0.0, 0.3]), np.array([0, 0, 1.0]), np.array([0, 1.0, 0]),
                               se3.IDENTITY, ik, lambda T: np.full(len(np.atleast_2d(T)), 1.0), tip,
