@@ -22,12 +22,12 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from selfcal_core import se3  # noqa: E402
 from selfcal_core.calibrate import reach_radius, sdf_region  # noqa: E402
 from selfcal_core.config import CalibrationConfig  # noqa: E402
-from selfcal_core.environment import build_sdf, load_environment  # noqa: E402
-from selfcal_core.objects import BUILTIN_OBJECTS, builtin_object  # noqa: E402
+from selfcal_core.environment import build_sdf  # noqa: E402
+from selfcal_core.objects import BUILTIN_OBJECTS  # noqa: E402
 from selfcal_core.robot import RobotModel  # noqa: E402
+from selfcal_core.scene import load_scene  # noqa: E402
 
 
 def main() -> None:
@@ -43,8 +43,9 @@ def main() -> None:
     print("| object | nodes | dense float32 MB | sparse MB | stored bricks | build s |")
     print("|---|--:|--:|--:|--:|--:|")
     for name in a.objects.split(","):
-        env = load_environment([(name, se3.IDENTITY)])
-        region = sdf_region(config, reach, builtin_object(name).default_T_world_base)
+        scene = load_scene(name)
+        env = scene.env
+        region = sdf_region(config, reach, scene.T_world_base_default)
         with tempfile.TemporaryDirectory() as cache:
             t = time.perf_counter()
             grid = build_sdf(env, dataclasses.replace(config.sdf, cache_dir=cache), a.device, region)

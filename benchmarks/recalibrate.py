@@ -18,7 +18,7 @@ import tempfile
 import numpy as np
 
 from selfcal_core import se3
-from selfcal_core.objects import BUILTIN_OBJECTS
+from selfcal_core.scene import load_scene
 
 
 def calibrate(out: str, args, *extra: str) -> dict:
@@ -42,7 +42,7 @@ def main() -> int:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a config key, for both runs")
     args = p.parse_args()
     root = args.out or tempfile.mkdtemp(prefix="selfcal-recalibrate-")
-    T_true = BUILTIN_OBJECTS[args.object].default_T_world_base
+    T_true = load_scene(args.object).T_world_base_default
     print(f"| seed | first run: actions, error | bumped by | with --prior: actions, converged, error |")
     print("|---|---|---|---|")
     rows = []

@@ -19,10 +19,10 @@ import numpy as np
 from selfcal_core import se3
 from selfcal_core.calibrate import event_poses, pose_errors
 from selfcal_core.config import from_dict
-from selfcal_core.environment import load_environment
 from selfcal_core.particle_filter import FilterModel
 from selfcal_core.refine import refine_pose
 from selfcal_core.robot import RobotModel
+from selfcal_core.scene import load_scene
 from services.wire import codec
 from services.wire.mcap import read_recording
 
@@ -34,7 +34,7 @@ def refine_recording(path: str, overrides: dict) -> dict | None:
         return None
     cfg = from_dict(rec.config).replace(**overrides)
     robot = RobotModel.load(cfg.robot)
-    env = load_environment([(rec.info.object, se3.IDENTITY)])
+    env = load_scene(rec.info.object).env
     records = []
     for k in sorted(rec.events):
         ev = codec.decode_events(rec.events[k], robot.nq)

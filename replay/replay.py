@@ -68,8 +68,7 @@ def replay(rec: Recording, overrides: dict | None = None, device: str | None = N
     """Re-run estimator and verifier over the recorded events, in action order, until the stop
     rule holds or the recording ends. Where the live run's checks sent it back to its actions, an
     identical replay goes on with it; one that differs stops where its own rule holds."""
-    from selfcal_core.environment import load_environment
-    from selfcal_core import se3
+    from selfcal_core.scene import load_scene
 
     overrides = dict(overrides or {})
     if device is not None:
@@ -80,7 +79,7 @@ def replay(rec: Recording, overrides: dict | None = None, device: str | None = N
         raise ValueError(str(exc)) from None
     T_guess = codec.decode_pose(rec.info.T_world_base_guess)
     T_true = rec.T_world_base_true
-    env = load_environment([(rec.info.object, se3.IDENTITY)])
+    env = load_scene(rec.info.object).env
     t0 = time.perf_counter()
     setup = prepare(config, env, None, T_guess)
     loop = EstimationLoop(setup, T_guess, int(rec.info.seed), T_true)

@@ -88,8 +88,8 @@ def assess_recording(rec: Recording):
     as the launcher assessed it live; None before the first estimate."""
     from selfcal_core.calibrate import assess_run
     from selfcal_core.config import from_dict
-    from selfcal_core.environment import load_environment
     from selfcal_core.robot import RobotModel
+    from selfcal_core.scene import load_scene
     from services.wire.follower import RunFollower
 
     cfg = from_dict(rec.config)
@@ -102,7 +102,7 @@ def assess_recording(rec: Recording):
             for topic, msgs in (("contact/events", rec.events), ("estimator/estimate", rec.estimates),
                                 ("verifier/verdict", rec.verdicts)):
                 follower.on(topic, msgs[k], 0.0)
-    return assess_run(cfg, load_environment([(rec.info.object, se3.IDENTITY)]), robot.cloud, follower.records,
+    return assess_run(cfg, load_scene(rec.info.object).env, robot.cloud, follower.records,
                       rec.T_world_base_true, codec.decode_validation(rec.result) if rec.result is not None else None)
 
 

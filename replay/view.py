@@ -226,12 +226,12 @@ class RunView:
 def view_recording(recording, rec, robot=None) -> int:
     """Log a recorded run (replay.Recording) into `rec`; returns the number of actions shown."""
     from selfcal_core.config import from_dict
-    from selfcal_core.environment import load_environment
     from selfcal_core.robot import RobotModel
+    from selfcal_core.scene import load_scene
 
     config = from_dict(recording.config)
     robot = robot or RobotModel.load(config.robot)
-    env = load_environment([(recording.info.object, se3.IDENTITY)])
+    env = load_scene(recording.info.object).env
     view = RunView(rec, robot, env, recording.T_world_base_true)
     T_prev = codec.decode_pose(recording.info.T_world_base_guess)
     view.prior(T_prev)

@@ -104,9 +104,10 @@ def _to_manifold(mesh: trimesh.Trimesh, what: str):
     return m
 
 
-def load_environment(parts: list[tuple[str, np.ndarray]]) -> Environment:
-    """parts: (built-in object name or mesh file path, T_world_object (7,)). Several parts are
-    unioned so that touching or overlapping objects still give one consistent SDF."""
+def load_environment(parts: list[tuple[str | trimesh.Trimesh, np.ndarray]]) -> Environment:
+    """parts: (built-in object name, mesh file path, or a convex closed mesh in the object frame
+    (a box, a cylinder: scene.py's), T_world_object (7,)). Several parts are unioned so that
+    touching or overlapping objects still give one consistent SDF."""
     from .objects import BUILTIN_OBJECTS, manifold_to_trimesh
 
     if not parts:
@@ -117,7 +118,11 @@ def load_environment(parts: list[tuple[str, np.ndarray]]) -> Environment:
         if T_world_obj.shape != (7,) or not np.all(np.isfinite(T_world_obj)):
             raise ValueError(f"pose of {src!r} must be 7 finite numbers (xyz, quat xyzw), got {T_world_obj!r}")
         M = se3.as_matrix(T_world_obj)
-        if src in BUILTIN_OBJECTS:
+        if isinstance(src, trimesh.Trimesh):
+            mesh = src.copy()
+            convex.append([src.copy().apply_transform(M)])
+            src = "convex part"
+        elif src in BUILTIN_OBJECTS:
             mesh = BUILTIN_OBJECTS[src].mesh()
             convex.append([p.apply_transform(M) for p in BUILTIN_OBJECTS[src].convex_parts()])
         else:

@@ -340,18 +340,17 @@ PACK_POINTS = (60, 100, 600, 1000, 2000)
 
 
 def write_pack(source: str, objects: list[str], seeds: int, path: str, say) -> None:
-    from selfcal_core import se3
     from selfcal_core.calibrate import reach_radius
     from selfcal_core.config import from_dict
-    from selfcal_core.environment import load_environment
     from selfcal_core.robot import RobotModel
+    from selfcal_core.scene import load_scene
 
     from ..wire import codec
     from ..wire.mcap import read_recording
 
     arrays, runs, robots = {}, [], {}
     for o in objects:
-        env = load_environment([(o, se3.IDENTITY)])
+        env = load_scene(o).env
         arrays[f"mesh/{o}/vertices"], arrays[f"mesh/{o}/faces"] = env.mesh.vertices, env.mesh.faces
         for s in range(1, seeds + 1):
             mcap = os.path.join(source, f"{o}-s{s}", "run.mcap")

@@ -99,7 +99,9 @@ def add_run_args(p, driver_default: str) -> None:
     p.add_argument("--config", help="TOML file with [filter], [sdf], [convergence], [actions], [sim], [mujoco], "
                                     "[contact], [robot] (`selfcal config show` lists every key)")
     p.add_argument("--object", default="table", help="built-in object (table, shelf, nightstand, winerack, "
-                                                     "beanbag) or a mesh file (STL/OBJ/PLY/GLB) in metres")
+                                                     "beanbag), the built-in workcell (a table with a box and a "
+                                                     "post on it), a mesh file (STL/OBJ/PLY/GLB) in metres, or a "
+                                                     "scene file (.toml) placing several")
     p.add_argument("--true-pose", nargs=6, metavar=("X", "Y", "Z", "ROLL", "PITCH", "YAW"), type=float,
                    help="T_world_base of the simulated robot (m, rad); default: the object's placement")
     p.add_argument("--initial-error", nargs=2, metavar=("TRANS", "ROT"), type=float,
@@ -164,9 +166,8 @@ def make_spec(args, overrides: dict, run_id: str, out: str) -> RunSpec:
     from selfcal_core import se3
     from selfcal_core.calibrate import reach_radius
     from selfcal_core.config import ConfigError, load_config
-    from selfcal_core.environment import load_environment
-    from selfcal_core.objects import BUILTIN_OBJECTS
     from selfcal_core.robot import RobotModel
+    from selfcal_core.scene import load_scene
 
     from selfcal_core.drivers import driver_info
 
@@ -216,18 +217,20 @@ def make_spec(args, overrides: dict, run_id: str, out: str) -> RunSpec:
             config = config.replace(prior_covariance=list(P))
     except ConfigError as exc:
         raise UsageError(str(exc)) from None
-    builtin = args.object in BUILTIN_OBJECTS
-    if not builtin and not os.path.splitext(args.object)[1]:
-        raise UsageError(f"--object {args.object!r}: not a built-in object ({', '.join(BUILTIN_OBJECTS)}) "
-                         f"nor a mesh file")
+    try:
+        scene = load_scene(args.object)
+    except ValueError as exc:
+        raise UsageError(f"--object: {exc}") from None
+    env = scene.env
     if not info.simulated:
         T_true = None
     elif args.true_pose is not None:
         T_true = se3.pose_from_xyz_rpy(_floats(args.true_pose, 6, "--true-pose"))
-    elif builtin:
-        T_true = BUILTIN_OBJECTS[args.object].default_T_world_base
+    elif scene.T_world_base_default is not None:
+        T_true = scene.T_world_base_default
     else:
-        raise UsageError(f"--object {args.object}: a mesh file needs --true-pose (where the robot's base is)")
+        raise UsageError(f"--object {args.object}: a mesh file needs --true-pose (where the robot's base is), or a "
+                         f"scene file with robot_base")
     rng = np.random.default_rng(args.seed)
     if T_prior is not None:
         T_guess = T_prior
@@ -242,7 +245,6 @@ def make_spec(args, overrides: dict, run_id: str, out: str) -> RunSpec:
     from selfcal_core.resources import check_memory
 
     check_memory(config, resolve_device(config.device))  # here, before any service starts
-    env = load_environment([(args.object, se3.IDENTITY)])  # ValueError names the file
     reach = reach_radius(RobotModel.load(config.robot))
     import trimesh
 

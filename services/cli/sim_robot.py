@@ -14,7 +14,8 @@ __all__ = ["add_parser", "run"]
 def add_parser(sub) -> None:
     p = sub.add_parser("sim-robot", help="a simulated Franka FR3 (franky-sim) on 127.0.0.1 with the object in its "
                                          "scene, for --driver franka --robot-ip 127.0.0.1")
-    p.add_argument("--object", default="table", help="built-in object or a mesh file (m)")
+    p.add_argument("--object", default="table", help="built-in object or scene, a mesh file (m) or a scene file "
+                                                     "(.toml)")
     p.add_argument("--true-pose", nargs=6, metavar=("X", "Y", "Z", "ROLL", "PITCH", "YAW"), type=float,
                    help="T_world_base of the simulated robot (m, rad); default: the object's placement")
     p.add_argument("--truth", metavar="FILE", help="keep the true peak contact force of the arm against anything "
@@ -27,20 +28,24 @@ def run(args) -> int:
 
     from selfcal_core import se3
     from selfcal_core.config import SdfConfig
-    from selfcal_core.environment import load_environment
-    from selfcal_core.objects import BUILTIN_OBJECTS
+    from selfcal_core.scene import load_scene
 
     from ..sim_robot import SimRobot
 
     if args.true_pose is not None:
         if not np.all(np.isfinite(args.true_pose)):
             raise UsageError(f"--true-pose {args.true_pose}: expected 6 finite numbers")
+    try:
+        scene = load_scene(args.object)
+    except ValueError as exc:
+        raise UsageError(f"--object: {exc}") from None
+    env = scene.env
+    if args.true_pose is not None:
         T_true = se3.pose_from_xyz_rpy(np.asarray(args.true_pose, dtype=np.float64))
-    elif args.object in BUILTIN_OBJECTS:
-        T_true = BUILTIN_OBJECTS[args.object].default_T_world_base
+    elif scene.T_world_base_default is not None:
+        T_true = scene.T_world_base_default
     else:
         raise UsageError(f"--object {args.object}: a mesh file needs --true-pose (where the robot's base is)")
-    env = load_environment([(args.object, se3.IDENTITY)])
     try:
         sim = SimRobot(env, T_true, SdfConfig(), truth_path=args.truth, fault=args.fault)
     except OSError as exc:  # the protocol's ports taken: another simulator or robot server runs here

@@ -12,7 +12,6 @@ import subprocess
 
 import numpy as np
 
-from selfcal_core import se3
 from selfcal_core.config import CalibrationConfig, from_dict
 
 __all__ = ["RunSpec", "UsageError"]
@@ -48,9 +47,9 @@ class RunSpec:
         return from_dict(self.config)
 
     def environment(self):
-        from selfcal_core.environment import load_environment
+        from selfcal_core.scene import load_scene
 
-        return load_environment([(self.object, se3.IDENTITY)])
+        return load_scene(self.object).env
 
     def setup(self):
         """The run's fixed data (selfcal_core.calibrate.Setup): SDF, candidates, filter model."""

@@ -97,18 +97,29 @@ def ur5_config(**overrides):
     return load_config(None, {**ROBOT_PRESETS["ur5"], **overrides})
 
 
-def _calibrate_the_table(cfg, seed=1):
-    """result.json's dict of a kinematic calibration of the table from a guess drawn in the
-    config's initial-error box (as `selfcal calibrate --seed 1` draws it)."""
+def _calibrate_the_table(cfg, seed=1, source="table", touched=None):
+    """result.json's dict of a kinematic calibration of the table (or another built-in object or
+    scene) from a guess drawn in the config's initial-error box (as `selfcal calibrate --seed 1`
+    draws it). touched: a list that gets the world point of every contact."""
     from selfcal_core.calibrate import prepare, run_calibration
     from selfcal_core.drivers import DriverContext, make_driver
+    from selfcal_core.scene import load_scene
 
-    env = load_environment([("table", se3.IDENTITY)])
+    scene = load_scene(source)
+    env, T_true = scene.env, scene.T_world_base_default
     robot = RobotModel.load(cfg.robot)
-    T_true = BUILTIN_OBJECTS["table"].default_T_world_base
     e = np.array([cfg.initial_error_trans] * 3 + [cfg.initial_error_rot] * 3)
     T_guess = se3.compose(T_true, se3.pose_from_xyz_rpy(np.random.default_rng(seed).uniform(-1.0, 1.0, 6) * e))
     driver = make_driver("kinematic", DriverContext(robot, env, cfg, seed, T_true))
+    if touched is not None:
+        execute = driver.execute
+
+        def recorded(cmd):
+            events = execute(cmd)
+            tips = se3.transform_points(robot.fk(events.q[events.contact.astype(bool)]), robot.tip_ee)
+            touched.extend(se3.transform_points(T_true, tips))
+            return events
+        driver.execute = recorded
     return run_calibration(prepare(cfg, env, robot, T_guess), driver, T_guess, seed, T_true)
 
 
@@ -149,6 +160,19 @@ def test_the_ur5_converges_on_the_table_under_exact_touches():
     assert result["converged"] and result["validation"]["passed"]
     assert result["translation_error_m"] < 0.01 and result["rotation_error_rad"] < 0.02
     assert result["contacts_per_action"] > 3
+
+
+@pytest.mark.slow
+def test_the_panda_converges_in_the_workcell_under_exact_touches():
+    """The built-in workcell (the table with a box and a post on it) as one environment: M = 3000
+    on a 4 mm SDF, from a box of +-3 cm and 0.03 rad; some touches land on the box or the post."""
+    cfg = load_config(None, {"filter.particles": 3000, "sdf.resolution": 0.004, "max_actions": 20,
+                             "initial_error_trans": 0.03, "initial_error_rot": 0.03})
+    touched = []
+    result = _calibrate_the_table(cfg, source="workcell", touched=touched)
+    assert result["converged"] and result["validation"]["passed"]
+    assert result["translation_error_m"] < 0.01 and result["rotation_error_rad"] < 0.02
+    assert max(p[2] for p in touched) > 0.77  # above the table's top (0.75 m): on the box or the post
 
 
 def probe_file(tmp_path):

@@ -68,6 +68,8 @@ CASES = [
     (["calibrate", "--object", "{dir}/broken.obj", "--true-pose", *PAIRS], "broken.obj"),
     (["calibrate", "--object", "{dir}/millimetres.stl", "--true-pose", *PAIRS], "selfcal reads metres"),
     (["calibrate", "--object", "{dir}/desk.stl"], "needs --true-pose"),
+    (["calibrate", "--object", "{dir}/cell.toml"], "a scene file with robot_base"),
+    (["calibrate", "--object", "{dir}/bad_cell.toml"], "bad_cell.toml': object 1: no pose"),
     (["calibrate", "--rerun", "bogus"], "expected save:PATH, spawn or connect:ADDR"),
     (["calibrate", "--render", "{dir}/frames"], "--render needs --driver mujoco"),
     (["calibrate", "--out", "/proc/selfcal-nope/run"], "/proc/selfcal-nope"),
@@ -118,6 +120,8 @@ def answers(tmp_path_factory):
 
     d = tmp_path_factory.mktemp("bad")
     (d / "bad.toml").write_text("[filter\nparticles = 3")
+    (d / "cell.toml").write_text('[[object]]\nbox = [0.5, 0.5, 0.5]\npose = [0, 0, 0.25, 0, 0, 0]\n')
+    (d / "bad_cell.toml").write_text('[[object]]\nmesh = "table"\n')
     (d / "spec.json").write_text("not json")
     (d / "old_result.json").write_text(json.dumps({"estimate": {"xyz": [0, 0, 0], "quat_xyzw": [0, 0, 0, 1]}}))
     (d / "three.mcap").write_bytes(b"\x89MC")
