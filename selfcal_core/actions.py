@@ -436,6 +436,15 @@ def plan_slide(
     in_base = _in_base_column(lines, tip_ee if hand_points_ee is None else hand_points_ee, config)
     reaches = {}  # (tilt, yaw) -> a posture at the contact, or None: solved once for both standoffs
     tried = set()
+
+    def arm_blocked(q_start, q_contact, T_contact, standoff) -> str | None:
+        if arm_clearance_of is not None and arm_clearance_of(np.stack([q_start, q_contact])).min() < (
+                config.clearance + margin):
+            return "arm blocked"
+        if arm_first_of is not None and arm_first_of(q_contact, T_contact, n, standoff):
+            return "the arm may touch first"
+        return None
+
     for (tilt, standoff, yaw), gaps, base in zip(tries, approach_gaps, in_base.reshape(len(tries), 4).any(axis=1)):
         q, lead = hands[tilt, yaw]
         if gaps[0] < config.clearance + margin or np.any(gaps[1:] < 0.002):
@@ -457,15 +466,12 @@ def plan_slide(
         q_start = ik(start, reaches[tilt, yaw])
         if q_start is None:
             continue
-        q_contact = approach_posture(ik, start, ee_pose_for_tip(r, q, lead), q_start)
+        T_contact = ee_pose_for_tip(r, q, lead)
+        q_contact = approach_posture(ik, start, T_contact, q_start)
         if q_contact is None:
             continue
-        if arm_clearance_of is not None and arm_clearance_of(np.stack([q_start, q_contact])).min() < (
-                config.clearance + margin):
-            reason = "arm blocked"
-            continue
-        if arm_first_of is not None and arm_first_of(q_contact, ee_pose_for_tip(r, q, lead), n, standoff):
-            reason = "the arm may touch first"
+        if (why := arm_blocked(q_start, q_contact, T_contact, standoff)) is not None:
+            reason = why
             continue
         # slide: shorten it before anything the hand would run into (a wall, a board above)
         steps = np.arange(1, int(config.max_slide / 0.01) + 1) * 0.01
@@ -486,7 +492,16 @@ def plan_slide(
             if route is None:
                 reason = "transit blocked"
                 continue
-            via, slow = route
+            via, slow, q_end = route
+            if q_end is not None and np.max(np.abs(q_end - q_start)) > 1e-6:
+                # the driver approaches from where the transit ends: for a redundant arm (the
+                # xArm 7) another posture than q_start
+                q_contact = approach_posture(ik, start, T_contact, q_end)
+                why = "contact unreachable from the transit's end" if q_contact is None else arm_blocked(
+                    q_end, q_contact, T_contact, standoff)
+                if why is not None:
+                    reason = why
+                    continue
         return SlideCommand(action, r, n, d, q, standoff, config.overshoot, float(length),
                             config.event_spacing, q_start, slow, via, None if tilt == 0.0 else lead), "ok"
     return None, reason
@@ -504,10 +519,11 @@ def _approach_start(r, n, q, lead, standoff, least_clearance_of, slow_clearance)
     return float(s[max(last, 0)])
 
 
-def _transit_route(T_base_home, start, n, q_start, clearance_of, clearance, slow_clearance,
-                   arm_clearance_of, transit_path_of, least_clearance_of=None) -> tuple[np.ndarray, float] | None:
-    """(via points, slow distance) of the first of `transit_routes` that keeps the hand (and the
-    arm, given the driver's joint path) `clearance` away from the object, or None. The slow
+def _transit_route(T_base_home, start, n, q_start, clearance_of, clearance, slow_clearance, arm_clearance_of,
+                   transit_path_of, least_clearance_of=None) -> tuple[np.ndarray, float, np.ndarray | None] | None:
+    """(via points, slow distance, the joint path's last posture or None without transit_path_of)
+    of the first of `transit_routes` that keeps the hand (and the arm, given the driver's joint
+    path) `clearance` away from the object, or None. The slow
     part: from where the least clearance (`least_clearance_of`, else the clearance under the
     estimate) first falls under `slow_clearance`, and at least TRANSIT_SETTLE."""
     for via in transit_routes(start, n):
@@ -528,7 +544,7 @@ def _transit_route(T_base_home, start, n, q_start, clearance_of, clearance, slow
         if np.any(gaps < min(clearance, gaps[0])):
             continue
         least = gaps if least_clearance_of is None else least_clearance_of(poses, qs)
-        return via, slow_stretch(poses, least, slow_clearance)
+        return via, slow_stretch(poses, least, slow_clearance), None if qs is None else qs[-1]
     return None
 
 

@@ -54,7 +54,8 @@ def _positive(obj, *names: str) -> None:
 class RobotConfig:
     section = "robot"
     # a path; empty: the Franka Panda of example-robot-data; "fr3": the built-in FR3; "ur5": the
-    # UR5 with its gripper of example-robot-data (ROBOT_PRESETS has the keys that go with each)
+    # UR5 with its gripper, "xarm7": the xArm 7 of example-robot-data (robot.EXAMPLE_ROBOTS;
+    # ROBOT_PRESETS has the keys that go with each)
     urdf: str = ""
     package_dirs: tuple[str, ...] = ()
     ee_frame: str = "panda_hand"
@@ -63,9 +64,9 @@ class RobotConfig:
     locked_joints: Mapping[str, float] = field(
         default_factory=lambda: MappingProxyType({"panda_finger_joint1": 0.0, "panda_finger_joint2": 0.0})
     )
-    # a tool on the hand (a probe, an open gripper): a closed mesh file in metres, placed in
-    # ee_frame by ee_mesh_pose (x y z roll pitch yaw, m and rad); it joins ee_links' geometry
-    # as the hand (with no ee_links, it is the hand)
+    # a tool on the hand (a probe, an open gripper): a closed mesh file in metres, or "probe"
+    # (a 12 cm stylus with a 1 cm ball), placed in ee_frame by ee_mesh_pose (x y z roll pitch
+    # yaw, m and rad); it joins ee_links' geometry as the hand (with no ee_links, it is the hand)
     ee_mesh: str = ""
     ee_mesh_pose: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     q_home: tuple[float, ...] = (0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785)
@@ -498,6 +499,12 @@ ROBOT_PRESETS = {
     "ur5": {"robot.urdf": "ur5", "robot.ee_frame": "tool0", "robot.ee_links": ["wrist_3_link", "tool0"],
             "robot.locked_joints": {}, "robot.q_home": [0.114, -1.858, 1.767, -1.48, -1.571, -1.457],
             "mujoco.joint_stiffness": [600.0, 600.0, 600.0, 150.0, 150.0, 100.0]},
+    # the xArm 7 with the built-in probe on its flange (link_eef), which leads along +z; at home it
+    # points down at (0.35, 0.15, 0.45) m. Gains follow its effort limits (50 N m to 20 N m).
+    "xarm7": {"robot.urdf": "xarm7", "robot.ee_frame": "link_eef", "robot.ee_links": ["link7"],
+              "robot.locked_joints": {}, "robot.ee_mesh": "probe",
+              "robot.q_home": [0.401, -0.27, 0.003, 1.408, 0.001, 1.678, 0.404],
+              "mujoco.joint_stiffness": [400.0, 400.0, 300.0, 300.0, 150.0, 100.0, 50.0]},
 }
 
 

@@ -22,8 +22,8 @@ IK_STALL = 10  # iterations over which an IK seed must gain 1% (RobotModel.ik)
 # its stop, which joint torques read as a touch, and more than the skill's joint_limit_stop
 IK_LIMIT_MARGIN = 0.05
 
-__all__ = ["EndEffectorCloud", "RobotModel", "SelfCollision", "default_panda_urdf", "fr3_urdf", "resolve_urdf", "sample_even_points", "tip_point",
-           "ur5_urdf", "urdf_root_link"]
+__all__ = ["EXAMPLE_ROBOTS", "EndEffectorCloud", "RobotModel", "SelfCollision", "example_robot_urdf", "fr3_urdf",
+           "resolve_urdf", "sample_even_points", "tip_point", "urdf_root_link", "urdf_text"]
 
 
 def _example_robot_data_share() -> str:
@@ -38,10 +38,18 @@ def _example_robot_data_share() -> str:
     )
 
 
-def default_panda_urdf() -> tuple[str, str]:
-    """(urdf path, package dir) of the Franka Panda shipped by example-robot-data."""
+# robot.urdf's built-in names for URDFs of example-robot-data (robots/...)
+EXAMPLE_ROBOTS = {
+    "": "panda_description/urdf/panda.urdf",  # the Franka Panda, the default
+    "ur5": "ur_description/urdf/ur5_gripper.urdf",  # with its two-finger gripper (tool0's boxes)
+    "xarm7": "xarm_description/urdf/xarm7.urdf",  # the UFactory xArm 7, no hand: a tool from robot.ee_mesh
+}
+
+
+def example_robot_urdf(name: str) -> tuple[str, str]:
+    """(urdf path, package dir) of EXAMPLE_ROBOTS[name], shipped by example-robot-data."""
     share = _example_robot_data_share()
-    return os.path.join(share, "example-robot-data", "robots", "panda_description", "urdf", "panda.urdf"), share
+    return os.path.join(share, "example-robot-data", "robots", EXAMPLE_ROBOTS[name]), share
 
 
 def fr3_urdf() -> str:
@@ -50,26 +58,42 @@ def fr3_urdf() -> str:
     return os.path.join(os.path.dirname(__file__), "assets", "fr3", "fr3.urdf")
 
 
-def ur5_urdf() -> tuple[str, str]:
-    """(urdf path, package dir) of the UR5 with its two-finger gripper (the `tool0` link's boxes)
-    shipped by example-robot-data."""
-    share = _example_robot_data_share()
-    return os.path.join(share, "example-robot-data", "robots", "ur_description", "urdf", "ur5_gripper.urdf"), share
-
-
 def resolve_urdf(config: RobotConfig) -> tuple[str, list[str]]:
-    """(URDF path, package dirs) of robot.urdf: "fr3", "ur5", a file, or empty for the Panda."""
+    """(URDF path, package dirs) of robot.urdf: "fr3", a name of EXAMPLE_ROBOTS ("" the Panda),
+    or a file."""
     if config.urdf == "fr3":
         return fr3_urdf(), [os.path.dirname(os.path.dirname(fr3_urdf())), *config.package_dirs]
-    if config.urdf == "ur5":
-        urdf, share = ur5_urdf()
+    if config.urdf in EXAMPLE_ROBOTS:
+        urdf, share = example_robot_urdf(config.urdf)
         return urdf, [share, *config.package_dirs]
-    if config.urdf:
-        if not os.path.isfile(config.urdf):
-            raise FileNotFoundError(f"robot.urdf: no such file {config.urdf!r}")
-        return config.urdf, list(config.package_dirs)
-    urdf, share = default_panda_urdf()
-    return urdf, [share, *config.package_dirs]
+    if not os.path.isfile(config.urdf):
+        raise FileNotFoundError(f"robot.urdf: no such file {config.urdf!r}")
+    return config.urdf, list(config.package_dirs)
+
+
+def urdf_text(path: str) -> str:
+    """The URDF at `path` as selfcal models it: a continuous joint becomes a revolute one within
+    its <limit> (within +-2 pi where it gives none), so that every joint has one angle (pinocchio
+    would give it cos and sin: nq != nv) and the planner keeps the cable-wound wrist from turning
+    without end; relative mesh paths become absolute, so that the text loads from anywhere."""
+    import xml.etree.ElementTree as ET
+
+    root = ET.parse(path).getroot()
+    for joint in root.iter("joint"):
+        if joint.get("type") == "continuous":
+            joint.set("type", "revolute")
+            limit = joint.find("limit")
+            if limit is None:
+                limit = ET.SubElement(joint, "limit", effort="0", velocity="0")
+            if limit.get("lower") is None or limit.get("upper") is None:
+                limit.set("lower", repr(-2.0 * np.pi))
+                limit.set("upper", repr(2.0 * np.pi))
+    here = os.path.dirname(os.path.abspath(path))
+    for mesh in root.iter("mesh"):
+        name = mesh.get("filename", "")
+        if name and "://" not in name and not os.path.isabs(name):
+            mesh.set("filename", os.path.join(here, name))
+    return ET.tostring(root, encoding="unicode")
 
 
 def urdf_root_link(config: RobotConfig) -> str:
@@ -138,9 +162,14 @@ class RobotModel:
 
         urdf, package_dirs = resolve_urdf(config)
         try:
-            full, collision, _ = pin.buildModelsFromUrdf(urdf, package_dirs=package_dirs)
+            text = urdf_text(urdf)
+            full = pin.buildModelFromXML(text)
+            collision = pin.buildGeomFromUrdfString(full, text, pin.GeometryType.COLLISION, package_dirs=package_dirs)
         except Exception as exc:  # pinocchio raises plain exceptions with long messages
             raise ValueError(f"robot.urdf {urdf!r} could not be loaded: {exc}") from exc
+        if full.nq != full.nv:
+            raise ValueError(f"robot.urdf {urdf!r}: {full.nq} joint coordinates for {full.nv} velocities; selfcal "
+                             f"models arms of revolute and prismatic joints (no floating or planar joint)")
         names = list(full.names)
         for joint in config.locked_joints:
             if joint not in names:
@@ -435,12 +464,23 @@ def _geometry_mesh(geom, urdf: str) -> trimesh.Trimesh:
     raise ValueError(f"{urdf}: collision geometry {geom.name!r} of type {kind} is not supported for the end-effector")
 
 
+def builtin_probe() -> trimesh.Trimesh:
+    """robot.ee_mesh "probe": a 12 cm rod of 8 mm radius with a 1 cm ball at its end, along +z
+    from the origin (a touch probe's stylus)."""
+    rod = trimesh.creation.cylinder(radius=0.008, height=0.12, sections=32)
+    rod.apply_translation([0.0, 0.0, 0.06])
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=0.01)
+    ball.apply_translation([0.0, 0.0, 0.12])
+    return trimesh.boolean.union([rod, ball], engine="manifold")
+
+
 def _tool_mesh(config: RobotConfig) -> trimesh.Trimesh | None:
-    """robot.ee_mesh (validated as an object's mesh file) placed in the ee frame by ee_mesh_pose."""
+    """robot.ee_mesh (validated as an object's mesh file, or "probe": builtin_probe) placed in
+    the ee frame by ee_mesh_pose."""
     if not config.ee_mesh:
         return None
     try:
-        mesh = load_mesh_file(config.ee_mesh)
+        mesh = builtin_probe() if config.ee_mesh == "probe" else load_mesh_file(config.ee_mesh)
     except ValueError as exc:
         raise ValueError(f"robot.ee_mesh: {exc}") from None
     mesh.apply_transform(se3.as_matrix(se3.pose_from_xyz_rpy(np.asarray(config.ee_mesh_pose, dtype=np.float64))))

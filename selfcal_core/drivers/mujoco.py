@@ -33,7 +33,7 @@ import numpy as np
 from .. import se3
 from ..config import ContactConfig, MujocoConfig, SdfConfig
 from ..environment import Environment, collision_parts
-from ..robot import RobotModel
+from ..robot import RobotModel, urdf_text
 from ..types import RobotState
 from .skill import TorqueImpedance, TouchSlideSkill
 
@@ -56,7 +56,7 @@ def build_scene(robot: RobotModel, env: Environment, T_world_base: np.ndarray, c
 
     if not robot.urdf_path:
         raise ValueError("the robot model has no URDF path to build the simulation from")
-    text = open(robot.urdf_path).read()
+    text = urdf_text(robot.urdf_path)
     # package:// URIs resolved against the package dirs; the mimic (finger coupling) is dropped
     def resolve(m):
         rel = m.group(1)

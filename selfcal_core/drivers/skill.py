@@ -441,8 +441,12 @@ class TouchSlideSkill:
         steps = int(np.ceil(cmd.max_slide / cfg.slide_speed / self.arm.timestep))
         for k in range(1, steps + 1):
             step(k / steps * cmd.max_slide)
-            if (self.detector.lost or (self._tip() - p_touch) @ n_c < -_MAX_DROP
-                    or self.detector.force > cfg.slide_stop_force or self._at_limit(self.arm.q()) is not None):
+            why = ("contact lost" if self.detector.lost else
+                   "the hand sank past the touch" if (self._tip() - p_touch) @ n_c < -_MAX_DROP else
+                   "pushed against something" if self.detector.force > cfg.slide_stop_force else
+                   f"joint {limit} near its limit" if (limit := self._at_limit(self.arm.q())) is not None else None)
+            if why is not None:
+                log.debug("action %d: the slide ended after %.3f m: %s", cmd.action, k / steps * cmd.max_slide, why)
                 return
 
     def _retract(self, n: np.ndarray, T_start: np.ndarray, way_in: np.ndarray, way_back: np.ndarray | None,

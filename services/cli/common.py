@@ -116,8 +116,9 @@ def add_run_args(p, driver_default: str) -> None:
                         + f" (default {driver_default})")
     p.add_argument("--robot", choices=sorted(ROBOT_PRESETS), help="the arm's built-in model (its robot.* keys; default "
                                                             "the config's, or fr3 with --driver franka)")
-    p.add_argument("--ee-mesh", metavar="FILE", help="a tool on the hand (a probe): a closed mesh file in metres "
-                                                      "(robot.ee_mesh), at --ee-pose in --ee-link")
+    p.add_argument("--ee-mesh", metavar="FILE", help="a tool on the hand (a probe): a closed mesh file in metres, "
+                                                      "or 'probe' (a 12 cm stylus, 1 cm ball; robot.ee_mesh), at "
+                                                      "--ee-pose in --ee-link")
     p.add_argument("--ee-link", metavar="LINK", help="the link the tool is fixed to (robot.ee_frame)")
     p.add_argument("--ee-pose", nargs=6, metavar=("X", "Y", "Z", "ROLL", "PITCH", "YAW"),
                    help="the tool's pose in that link, m and rad (robot.ee_mesh_pose)")
@@ -180,7 +181,8 @@ def make_spec(args, overrides: dict, run_id: str, out: str) -> RunSpec:
         preset["contact.source"] = info.contact_source
     overrides = {**preset, **overrides}
     if args.ee_mesh is not None:
-        overrides["robot.ee_mesh"] = os.path.abspath(args.ee_mesh)  # the services may start elsewhere
+        # a file's path absolute: the services may start elsewhere
+        overrides["robot.ee_mesh"] = args.ee_mesh if args.ee_mesh == "probe" else os.path.abspath(args.ee_mesh)
     if args.ee_link is not None:
         overrides["robot.ee_frame"] = args.ee_link
     if args.ee_pose is not None:

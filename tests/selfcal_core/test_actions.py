@@ -382,3 +382,29 @@ def test_a_touch_whose_arm_would_meet_an_uncertain_table_first_is_not_planned():
     events = driver.execute(found)
     assert events.outcome.kind == OutcomeKind.ABORTED and "arm collision" in events.outcome.reason
     assert events.contact.sum() == 0
+
+
+
+def test_the_approach_is_checked_from_where_the_transit_ends():
+    """A redundant arm (the xArm 7) may end its transit in another posture than the planner's IK
+    solution at the start, and the driver approaches from there: where the approach cannot be
+    followed from that posture, the candidate is not planned."""
+    def ik(T, seed):  # from the posture marked 9 no line can be followed
+        return None if seed is not None and seed[0] == 9.0 else np.zeros(7)
+
+    def transit_path_of(end):
+        def path(way, q_start):
+            qs = np.stack([np.zeros(7), end])
+            return qs, np.stack([way[0], way[-1]])
+        return path
+
+    def plan(end):
+        return plan_slide(1, np.array([0.5, 0.0, 0.3]), np.array([0, 0, 1.0]), np.array([0, 1.0, 0]), se3.IDENTITY, ik,
+                          lambda T: np.full(len(np.atleast_2d(T)), 1.0), np.zeros(3), np.array([0, 0, 1.0]),
+                          ActionConfig(), T_base_home=se3.pose([0.3, 0.0, 0.5], [1.0, 0, 0, 0]),
+                          transit_path_of=transit_path_of(end))
+
+    assert plan(np.zeros(7))[1] == "ok"  # it ends where the planner solved the start
+    elsewhere = np.zeros(7)
+    elsewhere[0] = 9.0
+    assert plan(elsewhere) == (None, "contact unreachable from the transit's end")

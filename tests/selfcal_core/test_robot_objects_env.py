@@ -143,6 +143,50 @@ def test_the_ur5_preset_has_its_gripper_as_the_hand_and_points_it_down_at_home()
     np.testing.assert_allclose(se3.as_matrix(robot.fk(q)), se3.as_matrix(top), atol=1e-4)
 
 
+def test_the_xarm7_preset_carries_the_probe_on_its_flange_and_points_it_down_at_home():
+    robot = RobotModel.load(load_config(None, ROBOT_PRESETS["xarm7"]).robot)
+    assert robot.nq == 7 and robot.tool_mesh is not None
+    np.testing.assert_allclose(robot.tip_ee, [0.0, 0.0, 0.13], atol=1e-3)  # the ball's far end, 13 cm out
+    tip_home = se3.transform_points(robot.T_base_home, robot.tip_ee)
+    np.testing.assert_allclose(tip_home, [0.35, 0.15, 0.45], atol=2e-3)
+    np.testing.assert_allclose(se3.as_matrix(robot.T_base_home)[:3, 2], [0.0, 0.0, -1.0], atol=2e-3)
+
+
+def test_a_continuous_joint_is_one_angle_within_its_limits_and_a_floating_one_is_refused(tmp_path):
+    """URDF's continuous joints (Kinova's wrists) get one coordinate, not cos and sin, within
+    their <limit> or +-2 pi; relative mesh paths resolve against the file, from anywhere."""
+    from selfcal_core.robot import urdf_text
+
+    trimesh.creation.box(extents=(0.05, 0.05, 0.2)).export(tmp_path / "link.stl")
+    (tmp_path / "sub").mkdir()
+    joint = '<joint name="j{k}" type="{kind}"><parent link="l{p}"/><child link="l{k}"/>' \
+            '<origin xyz="0 0 0.2"/><axis xyz="0 0 1"/>{limit}</joint>'
+    link = '<link name="l{k}"><collision><geometry><mesh filename="../link.stl"/></geometry></collision>' \
+           '<inertial><mass value="1"/><inertia ixx="0.01" iyy="0.01" izz="0.01" ixy="0" ixz="0" iyz="0"/></inertial></link>'
+
+    def arm(kinds):
+        body = link.format(k=0) + "".join(
+            link.format(k=k + 1) + joint.format(k=k + 1, p=k, kind=kind, limit=limit)
+            for k, (kind, limit) in enumerate(kinds))
+        path = tmp_path / "sub" / f"arm{len(kinds)}.urdf"
+        path.write_text(f'<robot name="arm">{body}</robot>')
+        return str(path)
+
+    path = arm([("continuous", ""), ("continuous", '<limit lower="-3" upper="3" effort="10" velocity="1"/>'),
+                ("revolute", '<limit lower="-1" upper="1" effort="10" velocity="1"/>')])
+    assert 'type="continuous"' not in urdf_text(path) and str(tmp_path / "sub" / "../link.stl") in urdf_text(path)
+    cfg = load_config(None, {"robot.urdf": path, "robot.ee_frame": "l3", "robot.ee_links": ["l3"],
+                             "robot.locked_joints": {}, "robot.q_home": [0.0, 0.0, 0.0]})
+    robot = RobotModel.load(cfg.robot)
+    assert robot.nq == robot.model.nv == 3
+    np.testing.assert_allclose(robot.model.lowerPositionLimit, [-2 * np.pi, -3.0, -1.0])
+    np.testing.assert_allclose(robot.model.upperPositionLimit, [2 * np.pi, 3.0, 1.0])
+    floating = arm([("floating", ""), ("revolute", '<limit lower="-1" upper="1" effort="10" velocity="1"/>')])
+    with pytest.raises(ValueError, match=r"arm2.urdf'.*8 joint coordinates for 7 velocities.*no floating"):
+        RobotModel.load(load_config(None, {"robot.urdf": floating, "robot.ee_frame": "l2", "robot.ee_links": ["l2"],
+                                           "robot.locked_joints": {}, "robot.q_home": []}).robot)
+
+
 def test_an_end_effector_link_the_urdf_lacks_is_refused_with_its_links():
     # the UR5's URDF with the Panda's hand links (robot.urdf alone, without the preset's keys)
     with pytest.raises(ValueError, match=r"robot.ee_links: 'panda_hand' is not a link of .*ur5_gripper.urdf "
@@ -160,6 +204,17 @@ def test_the_ur5_converges_on_the_table_under_exact_touches():
     assert result["converged"] and result["validation"]["passed"]
     assert result["translation_error_m"] < 0.01 and result["rotation_error_rad"] < 0.02
     assert result["contacts_per_action"] > 3
+
+
+@pytest.mark.slow
+def test_the_xarm7_with_its_probe_converges_on_the_table_under_exact_touches():
+    """A seven-joint arm whose hand is a tool mesh (the built-in probe): M = 3000 on a 4 mm SDF,
+    from a box of +-3 cm and 0.03 rad."""
+    cfg = load_config(None, {**ROBOT_PRESETS["xarm7"], "filter.particles": 3000, "sdf.resolution": 0.004,
+                             "max_actions": 20, "initial_error_trans": 0.03, "initial_error_rot": 0.03})
+    result = _calibrate_the_table(cfg)
+    assert result["converged"] and result["validation"]["passed"]
+    assert result["translation_error_m"] < 0.01 and result["rotation_error_rad"] < 0.02
 
 
 @pytest.mark.slow

@@ -62,11 +62,12 @@ def test_scene_collides_with_the_exact_parts_and_the_arm_rests_free(driver, env)
     assert driver.detector.force < 1.0  # the hand's weight is compensated
 
 
-@pytest.mark.parametrize("preset", ["panda", "ur5"])
+@pytest.mark.parametrize("preset", ["panda", "ur5", "xarm7"])
 def test_the_hand_hits_its_own_arm_in_mujoco_where_the_planner_sees_it(preset, env):
     """RobotModel.self_collision is what MuJoCo collides: over 300 random postures, the hand's
     hulls penetrate an arm link's in the simulation exactly where the planner's model says so
-    (the UR5's gripper reaches its forearm; coal's own hull of the forearm missed that by 17 cm)."""
+    (the UR5's gripper reaches its forearm; coal's own hull of the forearm missed that by 17 cm;
+    the xArm's hand is its last link and the probe on its flange)."""
     import mujoco
 
     from selfcal_core.config import ROBOT_PRESETS, load_config
@@ -92,10 +93,11 @@ def test_the_hand_hits_its_own_arm_in_mujoco_where_the_planner_sees_it(preset, e
             disagree.append((q, depth, ours))
         if depth < 0:
             hits.append(q)
-    assert checked > 290 and len(hits) >= 20 and not disagree
+    assert checked > 290 and len(hits) >= 10 and not disagree
     # a path from home through such a posture: flagged there, with the pair that hits
     index, (hand, link, gap) = arm.self_violation(np.stack([arm.q_neutral, hits[0]]))
-    assert index == 1 and gap < 0 and hand in cfg.robot.ee_links and (hand, link) in arm.self_collision.pairs
+    assert index == 1 and gap < 0 and (hand, link) in arm.self_collision.pairs
+    assert hand in (*cfg.robot.ee_links, cfg.robot.ee_frame)
 
 
 def test_joint_damping_is_linear_as_the_link_side_torques_assume(driver):
