@@ -500,8 +500,9 @@ ROBOT_PRESETS = {
             "robot.locked_joints": {}, "robot.q_home": [0.114, -1.858, 1.767, -1.48, -1.571, -1.457],
             "mujoco.joint_stiffness": [600.0, 600.0, 600.0, 150.0, 150.0, 100.0]},
     # the xArm 7 with the built-in probe on its flange (link_eef), which leads along +z; at home it
-    # points down at (0.35, 0.15, 0.45) m. Gains follow its effort limits (50 N m to 20 N m).
-    "xarm7": {"robot.urdf": "xarm7", "robot.ee_frame": "link_eef", "robot.ee_links": ["link7"],
+    # points down at (0.35, 0.15, 0.45) m. The probe alone is the hand: the wrist sensor on the
+    # flange does not feel link7, an arm link. Gains follow its effort limits (50 N m to 20 N m).
+    "xarm7": {"robot.urdf": "xarm7", "robot.ee_frame": "link_eef", "robot.ee_links": [],
               "robot.locked_joints": {}, "robot.ee_mesh": "probe",
               "robot.q_home": [0.401, -0.27, 0.003, 1.408, 0.001, 1.678, 0.404],
               "mujoco.joint_stiffness": [400.0, 400.0, 300.0, 300.0, 150.0, 100.0, 50.0]},

@@ -93,11 +93,29 @@ def test_the_hand_hits_its_own_arm_in_mujoco_where_the_planner_sees_it(preset, e
             disagree.append((q, depth, ours))
         if depth < 0:
             hits.append(q)
-    assert checked > 290 and len(hits) >= 10 and not disagree
+    assert checked > 290 and len(hits) >= 5 and not disagree
     # a path from home through such a posture: flagged there, with the pair that hits
     index, (hand, link, gap) = arm.self_violation(np.stack([arm.q_neutral, hits[0]]))
     assert index == 1 and gap < 0 and (hand, link) in arm.self_collision.pairs
     assert hand in (*cfg.robot.ee_links, cfg.robot.ee_frame)
+
+
+@pytest.mark.parametrize("preset, hand, above", [
+    ("panda", {"panda_hand", "panda_leftfinger", "panda_rightfinger"}, "panda_link7"),
+    ("ur5", {"tool0"}, "wrist_3_link"),  # the gripper's boxes; the wrist link is an ee link above the sensor
+    ("xarm7", {"link_eef"}, "link7"),  # the probe
+])
+def test_the_hand_is_what_the_wrist_sensor_feels(preset, hand, above, env):
+    """Contacts count as the hand's (not the arm reflex's) only on the ee body and what hangs
+    from it: the F/T sensor there does not feel a link above it, on a real arm or in MuJoCo."""
+    from selfcal_core.config import ROBOT_PRESETS, load_config
+
+    cfg = load_config(None, {} if preset == "panda" else ROBOT_PRESETS[preset])
+    arm = MujocoTouchDriver(RobotModel.load(cfg.robot), env, T_TRUE, cfg.mujoco, cfg.contact, cfg.sdf).arm
+    m = arm.model
+    bodies = {m.body(int(m.geom_bodyid[g])).name for g in arm._hand_geoms}
+    assert bodies == hand
+    assert any(m.body(int(b)).name == above for b in m.geom_bodyid)  # a link with geometry, not the hand's
 
 
 def test_joint_damping_is_linear_as_the_link_side_torques_assume(driver):
