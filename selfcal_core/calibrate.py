@@ -221,6 +221,9 @@ class Planner:
         self.setup = setup
         self.selector = ActionSelector(setup.candidates, setup.config.actions,
                                        np.random.default_rng(seed + setup.config.actions.seed_offset))
+        # its own IK restarts: two planners of one run (in process, as a service) plan alike
+        # whatever else used the robot model before
+        self._ik_rng = np.random.default_rng((seed, setup.config.actions.seed_offset, 1))
         self.action = 0
         self.hand_points = setup.robot.cloud.points.astype(np.float64)  # where a tilted hand leads
         self.reach_centre, self.reach_about_centre = reach_sphere(setup.robot)
@@ -233,7 +236,7 @@ class Planner:
 
     def _ik(self, T_base_ee, q_seed):
         # fewer restarts than the driver: a candidate that needs many is not worth planning
-        q = self.setup.robot.ik(T_base_ee, q_seed, restarts=2)
+        q = self.setup.robot.ik(T_base_ee, q_seed, restarts=2, rng=self._ik_rng)
         return None if q is None or self.setup.robot.self_violation(q) else q
 
     def handle(self, T_world_base_estimate: np.ndarray, covariance: np.ndarray | None = None,

@@ -255,9 +255,11 @@ class RobotModel:
         restarts: int = 6,
         iters: int = 80,
         tol: float = 1e-5,
+        rng: np.random.Generator | None = None,
     ) -> np.ndarray | None:
         """Joint angles reaching T_base_ee within tol (m and rad), or None. Damped least squares
-        clamped IK_LIMIT_MARGIN inside the joint limits, from q_seed, then from random restarts.
+        clamped IK_LIMIT_MARGIN inside the joint limits, from q_seed, then from random restarts
+        (drawn from rng, else the model's own generator, which every caller shares).
         A seed whose error shrank by less than 1% over the last IK_STALL iterations is given up:
         it is stuck at a joint limit or the pose is out of reach, and the planner asks for many
         such poses."""
@@ -265,7 +267,7 @@ class RobotModel:
 
         target = pin.XYZQUATToSE3(np.asarray(T_base_ee, dtype=np.float64))
         seeds = [self.q_neutral if q_seed is None else np.asarray(q_seed, dtype=np.float64)]
-        seeds += [self._rng.uniform(self.q_lower, self.q_upper) for _ in range(restarts)]
+        seeds += [(rng or self._rng).uniform(self.q_lower, self.q_upper) for _ in range(restarts)]
         damping = 1e-4 * np.eye(6)
         lower, upper = self.q_lower + IK_LIMIT_MARGIN, self.q_upper - IK_LIMIT_MARGIN
         for q in seeds:
