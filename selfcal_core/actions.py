@@ -437,12 +437,16 @@ def plan_slide(
     reaches = {}  # (tilt, yaw) -> a posture at the contact, or None: solved once for both standoffs
     tried = set()
 
-    def arm_blocked(q_start, q_contact, T_contact, standoff) -> str | None:
+    def unfit(q_start, q_contact, T_contact, T_far, standoff) -> str | None:
         if arm_clearance_of is not None and arm_clearance_of(np.stack([q_start, q_contact])).min() < (
                 config.clearance + margin):
             return "arm blocked"
         if arm_first_of is not None and arm_first_of(q_contact, T_contact, n, standoff):
             return "the arm may touch first"
+        # where the object is not met yet (an estimate centimetres off) the approach goes on to
+        # the overshoot's end: the arm must follow it that far inside its joint limits
+        if approach_posture(ik, T_contact, T_far, q_contact) is None:
+            return "a joint limit before the overshoot's end"
         return None
 
     for (tilt, standoff, yaw), gaps, base in zip(tries, approach_gaps, in_base.reshape(len(tries), 4).any(axis=1)):
@@ -466,11 +470,11 @@ def plan_slide(
         q_start = ik(start, reaches[tilt, yaw])
         if q_start is None:
             continue
-        T_contact = ee_pose_for_tip(r, q, lead)
+        T_contact, T_far = ee_pose_for_tip(r, q, lead), ee_pose_for_tip(r - config.overshoot * n, q, lead)
         q_contact = approach_posture(ik, start, T_contact, q_start)
         if q_contact is None:
             continue
-        if (why := arm_blocked(q_start, q_contact, T_contact, standoff)) is not None:
+        if (why := unfit(q_start, q_contact, T_contact, T_far, standoff)) is not None:
             reason = why
             continue
         # slide: shorten it before anything the hand would run into (a wall, a board above)
@@ -497,8 +501,8 @@ def plan_slide(
                 # the driver approaches from where the transit ends: for a redundant arm (the
                 # xArm 7) another posture than q_start
                 q_contact = approach_posture(ik, start, T_contact, q_end)
-                why = "contact unreachable from the transit's end" if q_contact is None else arm_blocked(
-                    q_end, q_contact, T_contact, standoff)
+                why = "contact unreachable from the transit's end" if q_contact is None else unfit(
+                    q_end, q_contact, T_contact, T_far, standoff)
                 if why is not None:
                     reason = why
                     continue

@@ -408,3 +408,19 @@ def test_the_approach_is_checked_from_where_the_transit_ends():
     elsewhere = np.zeros(7)
     elsewhere[0] = 9.0
     assert plan(elsewhere) == (None, "contact unreachable from the transit's end")
+
+
+def test_no_touch_is_planned_whose_approach_cannot_go_on_to_the_overshoots_end():
+    """Where the object is not where the estimate has it, the approach goes on past the contact
+    to the overshoot's end: an arm that would reach a joint limit on the way is not sent there
+    (the MuJoCo Panda aborted such an approach at joint 3's limit)."""
+    def ik(depth):
+        return lambda T, seed: None if T[2] < 0.3 - depth else np.zeros(7)
+
+    def plan(depth):
+        return plan_slide(1, np.array([0.5, 0.0, 0.3]), np.array([0, 0, 1.0]), np.array([0, 1.0, 0]), se3.IDENTITY,
+                          ik(depth), lambda T: np.full(len(np.atleast_2d(T)), 1.0), np.zeros(3),
+                          np.array([0, 0, 1.0]), ActionConfig())
+
+    assert plan(ActionConfig().overshoot + 0.01)[1] == "ok"
+    assert plan(0.5 * ActionConfig().overshoot) == (None, "a joint limit before the overshoot's end")
