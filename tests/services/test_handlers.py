@@ -342,24 +342,42 @@ def test_after_a_touch_the_planner_hops_from_its_start_to_a_nearby_one(run):
     cov = np.diag([0.002] * 3 + [0.002] * 3) ** 2
     c = setup.candidates
 
-    def next_to(planner, first_cand):
+    def next_to(planner, first_cand, k=None):
         near = (np.linalg.norm(c.r - c.r[first_cand], axis=1) < 0.15) & (c.n @ c.n[first_cand] > 0.99)
         near[first_cand] = False
-        return planner.handle(T_true, cov, only=near)
+        if k is not None:  # that one alone
+            near &= np.arange(len(near)) == k
+        return planner.handle(T_true, cov, only=near, fallback=False)
 
-    planner = Planner(setup, SEED, hops=True)
-    cand, first = planner.handle(T_true, cov)
-    planner.ended(Outcome.touched())
-    _, hop = next_to(planner, cand)
+    def after_a_touch():
+        planner = Planner(setup, SEED, hops=True)
+        cand, first = planner.handle(T_true, cov)
+        planner.ended(Outcome.touched())
+        return planner, cand, first
+
+    # a nearby place whose hop is clear and pays (not every one's is: the way between two starts
+    # passes the arm near the object)
+    _, cand, _ = after_a_touch()
+    hop = None
+    for k in np.argsort(np.linalg.norm(c.r - c.r[cand], axis=1))[1:40]:
+        planner, cand, first = after_a_touch()
+        try:
+            _, cmd = next_to(planner, cand, k)
+        except RuntimeError:  # not on the face, too far, or not plannable
+            continue
+        if cmd.hop_from:
+            hop, place = cmd, int(k)
+            break
+    assert hop is not None
     assert hop.hop_from == first.action == hop.action - 1
     tip = setup.robot.tip_ee
     np.testing.assert_allclose(hop.hop_via_base, hop_via(command_start(first, tip), first.n_base,
                                                          command_start(hop, tip), hop.n_base))
     assert 0 < hop.hop_slow_distance <= 0.1
     planner.ended(Outcome.aborted("force limit"))
-    _, after_abort = next_to(planner, cand)
+    _, after_abort = next_to(planner, cand, place)
     assert after_abort.hop_from == 0 and after_abort.hop_via_base is None
-    assert next_to(Planner(setup, SEED), cand)[1].hop_from == 0  # a driver that does not park
+    assert next_to(Planner(setup, SEED), cand, place)[1].hop_from == 0  # a driver that does not park
     planner = Planner(dataclasses.replace(setup, config=setup.config.replace(**{"mujoco.park_timeout": 0.0})), SEED,
                       hops=True)
     cand, _ = planner.handle(T_true, cov)
