@@ -54,8 +54,8 @@ def _positive(obj, *names: str) -> None:
 class RobotConfig:
     section = "robot"
     # a path; empty: the Franka Panda of example-robot-data; "fr3": the built-in FR3; "ur5": the
-    # UR5 with its gripper, "xarm7": the xArm 7 of example-robot-data (robot.EXAMPLE_ROBOTS;
-    # ROBOT_PRESETS has the keys that go with each)
+    # UR5 with its gripper, "xarm7", "kinova": the xArm 7 and the Kinova Jaco 2 of
+    # example-robot-data (robot.EXAMPLE_ROBOTS; ROBOT_PRESETS has the keys that go with each)
     urdf: str = ""
     package_dirs: tuple[str, ...] = ()
     ee_frame: str = "panda_hand"
@@ -506,6 +506,16 @@ ROBOT_PRESETS = {
               "robot.locked_joints": {}, "robot.ee_mesh": "probe",
               "robot.q_home": [0.401, -0.27, 0.003, 1.408, 0.001, 1.678, 0.404],
               "mujoco.joint_stiffness": [400.0, 400.0, 300.0, 300.0, 150.0, 100.0, 50.0]},
+    # the Kinova Jaco 2 (j2s6s200) with its two fingers open (fixed joints in its URDF): the hand
+    # is link_6 (the wrist's housing and the fingers' base) and the fingers, leading along -z of
+    # link_6; at home they point down at (0.35, 0.15, 0.45) m. Gains follow its effort limits
+    # (80 N m at the shoulder, 20 N m at the wrists).
+    "kinova": {"robot.urdf": "kinova", "robot.ee_frame": "j2s6s200_link_6",
+               "robot.ee_links": ["j2s6s200_link_6", "j2s6s200_link_finger_1", "j2s6s200_link_finger_tip_1",
+                                  "j2s6s200_link_finger_2", "j2s6s200_link_finger_tip_2"],
+               "robot.locked_joints": {}, "robot.approach_axis_ee": [0.0, 0.0, -1.0],
+               "robot.q_home": [1.146, 2.968, 4.42, 3.142, 4.831, 1.146],
+               "mujoco.joint_stiffness": [300.0, 500.0, 300.0, 150.0, 150.0, 100.0]},
 }
 
 

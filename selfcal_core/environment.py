@@ -180,9 +180,10 @@ def _decompose(env: Environment, path: str) -> list[trimesh.Trimesh]:
     return hulls
 
 
-def cache_dir(config: SdfConfig) -> str:
-    """Where the SDF and segmentation caches live."""
-    if config.cache_dir:
+def cache_dir(config: SdfConfig | None = None) -> str:
+    """Where the SDF, segmentation and converted-mesh caches live (sdf.cache_dir, else the
+    user's cache folder)."""
+    if config is not None and config.cache_dir:
         return config.cache_dir
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return os.path.join(base, "selfcal")

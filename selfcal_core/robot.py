@@ -5,6 +5,8 @@ Gamma(q) is T_base_ee: the pose of the end-effector body frame X^e in the base f
 
 from __future__ import annotations
 
+import hashlib
+import logging
 import os
 import sys
 from dataclasses import dataclass, field
@@ -15,7 +17,9 @@ import trimesh
 from . import se3
 from .cloud import EndEffectorCloud
 from .config import RobotConfig
-from .environment import load_mesh_file
+from .environment import cache_dir, from_cache, load_mesh_file
+
+log = logging.getLogger(__name__)
 
 IK_STALL = 10  # iterations over which an IK seed must gain 1% (RobotModel.ik)
 # rad an IK solution keeps from every joint limit: a plan at the limit drives the joint against
@@ -23,7 +27,7 @@ IK_STALL = 10  # iterations over which an IK seed must gain 1% (RobotModel.ik)
 IK_LIMIT_MARGIN = 0.05
 
 __all__ = ["EXAMPLE_ROBOTS", "EndEffectorCloud", "RobotModel", "SelfCollision", "example_robot_urdf", "fr3_urdf",
-           "resolve_urdf", "sample_even_points", "tip_point", "urdf_root_link", "urdf_text"]
+           "readable_mesh", "resolve_urdf", "sample_even_points", "tip_point", "urdf_root_link", "urdf_text"]
 
 
 def _example_robot_data_share() -> str:
@@ -43,6 +47,7 @@ EXAMPLE_ROBOTS = {
     "": "panda_description/urdf/panda.urdf",  # the Franka Panda, the default
     "ur5": "ur_description/urdf/ur5_gripper.urdf",  # with its two-finger gripper (tool0's boxes)
     "xarm7": "xarm_description/urdf/xarm7.urdf",  # the UFactory xArm 7, no hand: a tool from robot.ee_mesh
+    "kinova": "kinova_description/robots/kinova.urdf",  # a Kinova Jaco 2 (6 joints), its two fingers open
 }
 
 
@@ -71,11 +76,13 @@ def resolve_urdf(config: RobotConfig) -> tuple[str, list[str]]:
     return config.urdf, list(config.package_dirs)
 
 
-def urdf_text(path: str) -> str:
+def urdf_text(path: str, package_dirs=()) -> str:
     """The URDF at `path` as selfcal models it: a continuous joint becomes a revolute one within
     its <limit> (within +-2 pi where it gives none), so that every joint has one angle (pinocchio
     would give it cos and sin: nq != nv) and the planner keeps the cable-wound wrist from turning
-    without end; relative mesh paths become absolute, so that the text loads from anywhere."""
+    without end; mesh paths become absolute (package:// URIs resolved against `package_dirs`),
+    so that the text loads from anywhere, and a Collada mesh becomes its STL (readable_mesh), so
+    that pinocchio, trimesh and MuJoCo all read the same triangles."""
     import xml.etree.ElementTree as ET
 
     root = ET.parse(path).getroot()
@@ -91,9 +98,66 @@ def urdf_text(path: str) -> str:
     here = os.path.dirname(os.path.abspath(path))
     for mesh in root.iter("mesh"):
         name = mesh.get("filename", "")
-        if name and "://" not in name and not os.path.isabs(name):
-            mesh.set("filename", os.path.join(here, name))
+        if name.startswith("package://"):
+            found = [os.path.join(d, name[len("package://"):]) for d in package_dirs]
+            name = next((f for f in found if os.path.isfile(f)), name)
+        elif name and "://" not in name and not os.path.isabs(name):
+            name = os.path.join(here, name)
+        if os.path.isfile(name):
+            name = readable_mesh(name)
+        mesh.set("filename", name)
     return ET.tostring(root, encoding="unicode")
+
+
+def readable_mesh(path: str) -> str:
+    """`path`, or for a Collada mesh (.dae) the path of its STL in the cache: example-robot-data's
+    Kinova ships Collada, which pinocchio reads through assimp but MuJoCo and trimesh do not. The
+    STL holds the triangles as assimp reads them (coal's mesh loader, pinocchio's own) scaled by
+    the file's <unit meter=...>, as RViz shows them (assimp itself drops the unit; the up axis is
+    ignored, as RViz and pinocchio do), made once per file content."""
+    if not path.lower().endswith(".dae"):
+        return path
+    with open(path, "rb") as f:
+        digest = hashlib.sha256(f.read()).hexdigest()[:16]
+    stem = os.path.splitext(os.path.basename(path))[0]
+    out = os.path.join(cache_dir(), "meshes", f"{stem}-{digest}.stl")
+
+    def convert() -> str:
+        import coal
+
+        metres = _collada_unit(path)  # first: a broken file gets this short message, not assimp's
+        try:
+            bvh = coal.MeshLoader().load(path, np.ones(3))
+        except Exception as exc:  # coal raises plain exceptions
+            raise ValueError(f"mesh {path!r} could not be read: {exc}") from None
+        tris = [bvh.tri_indices(i) for i in range(bvh.num_tris)]
+        faces = np.array([[t[0], t[1], t[2]] for t in tris], dtype=np.int64).reshape(-1, 3)
+        mesh = trimesh.Trimesh(np.asarray(bvh.vertices(), dtype=np.float64) * metres, faces, process=False)
+        os.makedirs(os.path.dirname(out), exist_ok=True)
+        tmp = out + f".tmp{os.getpid()}.stl"
+        mesh.export(tmp)
+        os.replace(tmp, out)  # atomic: a reader never sees half a file
+        return out
+
+    return from_cache(out, lambda: out, convert)
+
+
+def _collada_unit(path: str) -> float:
+    """Metres per unit of a Collada file (its <asset><unit meter=...>, 1 where it gives none)."""
+    import xml.etree.ElementTree as ET
+
+    try:
+        root = ET.parse(path).getroot()
+    except ET.ParseError as exc:
+        raise ValueError(f"mesh {path!r} is not a Collada (XML) file: {exc}") from None
+    unit = next((e for e in root.iter() if e.tag.rsplit("}", 1)[-1] == "unit"), None)
+    try:
+        meter = float(unit.get("meter", "1")) if unit is not None else 1.0
+    except ValueError:
+        meter = float("nan")
+    if not (np.isfinite(meter) and meter > 0):
+        raise ValueError(f"mesh {path!r}: <unit meter={unit.get('meter')!r}> is not a positive number")
+    return meter
 
 
 def urdf_root_link(config: RobotConfig) -> str:
@@ -162,7 +226,7 @@ class RobotModel:
 
         urdf, package_dirs = resolve_urdf(config)
         try:
-            text = urdf_text(urdf)
+            text = urdf_text(urdf, package_dirs)
             full = pin.buildModelFromXML(text)
             collision = pin.buildGeomFromUrdfString(full, text, pin.GeometryType.COLLISION, package_dirs=package_dirs)
         except Exception as exc:  # pinocchio raises plain exceptions with long messages
@@ -489,6 +553,21 @@ def _tool_mesh(config: RobotConfig) -> trimesh.Trimesh | None:
     return mesh
 
 
+def _closed_pieces(mesh: trimesh.Trimesh, what: str) -> trimesh.Trimesh:
+    """`mesh` without its open fragments: some exported meshes carry stray triangles (the
+    Kinova's hand has four of a few hundredths of a mm^2) beside the closed shells, and only
+    what encloses a volume can join the hand's union. Refused when no piece is closed."""
+    if mesh.is_watertight:
+        return mesh
+    pieces = mesh.split(only_watertight=False)
+    closed = [p for p in pieces if p.is_watertight]
+    if not closed:
+        raise ValueError(f"{what} is not a closed surface (no piece of it encloses a volume)")
+    open_area = mesh.area - sum(p.area for p in closed)
+    log.info("%s: %d open pieces (%.2g mm^2) left out of the hand", what, len(pieces) - len(closed), open_area * 1e6)
+    return trimesh.util.concatenate(closed)
+
+
 def _ee_mesh(model, data, collision, ee_id: int, ee_links, urdf: str, tool: trimesh.Trimesh | None = None
              ) -> trimesh.Trimesh:
     """Union of the collision geometry of `ee_links` and the tool (in the ee frame already),
@@ -505,7 +584,7 @@ def _ee_mesh(model, data, collision, ee_id: int, ee_links, urdf: str, tool: trim
     for i, g in enumerate(collision.geometryObjects):
         if model.frames[g.parentFrame].name not in ee_links:
             continue
-        m = _geometry_mesh(g, urdf)
+        m = _closed_pieces(_geometry_mesh(g, urdf), f"{urdf}: collision geometry {g.name!r}")
         m.apply_transform((T_ee_base * cdata.oMg[i]).homogeneous)
         parts.append(m)
     if tool is not None:
@@ -517,7 +596,10 @@ def _ee_mesh(model, data, collision, ee_id: int, ee_links, urdf: str, tool: trim
                                                  tri_verts=np.asarray(m.faces, dtype=np.uint32))) for m in parts]
     union = manifold3d.Manifold.batch_boolean(parts, manifold3d.OpType.Add)
     out = union.to_mesh()
-    mesh = trimesh.Trimesh(np.asarray(out.vert_properties[:, :3], dtype=np.float64), np.asarray(out.tri_verts))
+    # unprocessed: shells that touch along an edge share no vertex there, and merging them would
+    # make that edge non-manifold
+    mesh = trimesh.Trimesh(np.asarray(out.vert_properties[:, :3], dtype=np.float64), np.asarray(out.tri_verts),
+                           process=False)
     if mesh.is_empty or not mesh.is_watertight:
         raise ValueError(f"the end-effector union of {list(ee_links)} in {urdf} is not a closed surface")
     return mesh

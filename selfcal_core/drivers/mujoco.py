@@ -56,16 +56,8 @@ def build_scene(robot: RobotModel, env: Environment, T_world_base: np.ndarray, c
 
     if not robot.urdf_path:
         raise ValueError("the robot model has no URDF path to build the simulation from")
-    text = urdf_text(robot.urdf_path)
-    # package:// URIs resolved against the package dirs; the mimic (finger coupling) is dropped
-    def resolve(m):
-        rel = m.group(1)
-        for d in robot.package_dirs:
-            if os.path.isfile(os.path.join(d, rel)):
-                return f'filename="{os.path.join(d, rel)}"'
-        return f'filename="{rel}"'
-
-    text = re.sub(r'filename="package://([^"]+)"', resolve, text)
+    text = urdf_text(robot.urdf_path, robot.package_dirs)
+    # the mimic (finger coupling) is dropped: the fingers are welded
     text = re.sub(r"<mimic[^>]*/>", "", text)
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "robot.urdf")

@@ -1,3 +1,5 @@
+import os
+
 import numpy as np
 import pytest
 import trimesh
@@ -187,6 +189,68 @@ def test_a_continuous_joint_is_one_angle_within_its_limits_and_a_floating_one_is
                                            "robot.locked_joints": {}, "robot.q_home": []}).robot)
 
 
+# a 4 x 2 x 1 box in centimetres, as a Collada file gives it (the Kinova's meshes are Collada)
+COLLADA_BOX = """<?xml version="1.0" encoding="utf-8"?>
+<COLLADA xmlns="http://www.collada.org/2005/11/COLLADASchema" version="1.4.1">
+  <asset><unit name="centimeter" meter="0.01"/><up_axis>Z_UP</up_axis></asset>
+  <library_geometries><geometry id="box"><mesh>
+    <source id="pos"><float_array id="pos-array" count="24">0 0 0 4 0 0 4 2 0 0 2 0 0 0 1 4 0 1 4 2 1 0 2 1</float_array>
+      <technique_common><accessor source="#pos-array" count="8" stride="3">
+        <param name="X" type="float"/><param name="Y" type="float"/><param name="Z" type="float"/>
+      </accessor></technique_common></source>
+    <vertices id="vtx"><input semantic="POSITION" source="#pos"/></vertices>
+    <triangles count="12"><input semantic="VERTEX" source="#vtx" offset="0"/>
+      <p>0 2 1 0 3 2 4 5 6 4 6 7 0 1 5 0 5 4 1 2 6 1 6 5 2 3 7 2 7 6 3 0 4 3 4 7</p></triangles>
+  </mesh></geometry></library_geometries>
+  <library_visual_scenes><visual_scene id="scene"><node id="n"><instance_geometry url="#box"/></node>
+  </visual_scene></library_visual_scenes>
+  <scene><instance_visual_scene url="#scene"/></scene>
+</COLLADA>
+"""
+
+
+def test_a_collada_mesh_is_read_as_its_stl_in_metres_by_every_reader(tmp_path, monkeypatch):
+    """A package:// Collada mesh becomes one cached STL in metres (its <unit>), which pinocchio,
+    trimesh and MuJoCo then read alike; a broken one is refused naming the file."""
+    from selfcal_core.robot import readable_mesh, urdf_text
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    (tmp_path / "pkg" / "meshes").mkdir(parents=True)
+    (tmp_path / "pkg" / "meshes" / "box.dae").write_text(COLLADA_BOX)
+    urdf = tmp_path / "box.urdf"
+    urdf.write_text(
+        '<robot name="box"><link name="base"/><link name="hand"><collision><geometry>'
+        '<mesh filename="package://pkg/meshes/box.dae"/></geometry></collision><inertial><mass value="1"/>'
+        '<inertia ixx="0.01" iyy="0.01" izz="0.01" ixy="0" ixz="0" iyz="0"/></inertial></link>'
+        '<joint name="j1" type="revolute"><parent link="base"/><child link="hand"/><axis xyz="0 0 1"/>'
+        '<limit lower="-1" upper="1" effort="10" velocity="1"/></joint></robot>')
+    text = urdf_text(str(urdf), [str(tmp_path)])
+    stl = readable_mesh(str(tmp_path / "pkg" / "meshes" / "box.dae"))
+    assert stl.endswith(".stl") and stl.startswith(str(tmp_path / "cache")) and f'filename="{stl}"' in text
+    made = os.stat(stl).st_mtime_ns
+    assert readable_mesh(str(tmp_path / "pkg" / "meshes" / "box.dae")) == stl and os.stat(stl).st_mtime_ns == made
+    np.testing.assert_allclose(trimesh.load(stl, force="mesh").bounds, [[0, 0, 0], [0.04, 0.02, 0.01]], atol=1e-7)
+    robot = RobotModel.load(load_config(None, {"robot.urdf": str(urdf), "robot.package_dirs": [str(tmp_path)],
+                                               "robot.ee_frame": "hand", "robot.ee_links": ["hand"],
+                                               "robot.locked_joints": {}, "robot.q_home": [0.0]}).robot)
+    np.testing.assert_allclose(robot.ee_mesh.bounds, [[0, 0, 0], [0.04, 0.02, 0.01]], atol=1e-7)
+    (tmp_path / "pkg" / "meshes" / "bad.dae").write_text("<COLLADA><asset>")
+    with pytest.raises(ValueError, match=r"bad.dae' is not a Collada \(XML\) file"):
+        readable_mesh(str(tmp_path / "pkg" / "meshes" / "bad.dae"))
+
+
+def test_the_kinova_preset_has_its_open_fingers_as_the_hand_and_points_them_down_at_home():
+    robot = RobotModel.load(load_config(None, ROBOT_PRESETS["kinova"]).robot)
+    assert robot.nq == 6 and robot.ee_mesh.is_watertight
+    pts = robot.cloud.points
+    # the open fingers lead along -z of link_6, 7 to 11 cm either side of the wrist's axis
+    assert robot.tip_ee[2] < -0.15 and (pts[:, 1] > 0.07).sum() > 20 and (pts[:, 1] < -0.07).sum() > 20
+    tip_home = se3.transform_points(robot.T_base_home, robot.tip_ee)
+    np.testing.assert_allclose(tip_home, [0.35, 0.15, 0.45], atol=2e-3)
+    np.testing.assert_allclose(se3.as_matrix(robot.T_base_home)[:3, 2], [0.0, 0.0, 1.0], atol=2e-3)
+    assert robot.self_collision.violation(robot.q_neutral) is None
+
+
 def test_an_end_effector_link_the_urdf_lacks_is_refused_with_its_links():
     # the UR5's URDF with the Panda's hand links (robot.urdf alone, without the preset's keys)
     with pytest.raises(ValueError, match=r"robot.ee_links: 'panda_hand' is not a link of .*ur5_gripper.urdf "
@@ -211,6 +275,17 @@ def test_the_xarm7_with_its_probe_converges_on_the_table_under_exact_touches():
     """A seven-joint arm whose hand is a tool mesh (the built-in probe): M = 3000 on a 4 mm SDF,
     from a box of +-3 cm and 0.03 rad."""
     cfg = load_config(None, {**ROBOT_PRESETS["xarm7"], "filter.particles": 3000, "sdf.resolution": 0.004,
+                             "max_actions": 20, "initial_error_trans": 0.03, "initial_error_rot": 0.03})
+    result = _calibrate_the_table(cfg)
+    assert result["converged"] and result["validation"]["passed"]
+    assert result["translation_error_m"] < 0.01 and result["rotation_error_rad"] < 0.02
+
+
+@pytest.mark.slow
+def test_the_kinova_with_its_open_fingers_converges_on_the_table_under_exact_touches():
+    """A third arm, its meshes Collada and its hand open fingers 21 cm apart: M = 3000 on a 4 mm
+    SDF, from a box of +-3 cm and 0.03 rad."""
+    cfg = load_config(None, {**ROBOT_PRESETS["kinova"], "filter.particles": 3000, "sdf.resolution": 0.004,
                              "max_actions": 20, "initial_error_trans": 0.03, "initial_error_rot": 0.03})
     result = _calibrate_the_table(cfg)
     assert result["converged"] and result["validation"]["passed"]

@@ -62,7 +62,7 @@ def test_scene_collides_with_the_exact_parts_and_the_arm_rests_free(driver, env)
     assert driver.detector.force < 1.0  # the hand's weight is compensated
 
 
-@pytest.mark.parametrize("preset", ["panda", "ur5", "xarm7"])
+@pytest.mark.parametrize("preset", ["panda", "ur5", "xarm7", "kinova"])
 def test_the_hand_hits_its_own_arm_in_mujoco_where_the_planner_sees_it(preset, env):
     """RobotModel.self_collision is what MuJoCo collides: over 300 random postures, the hand's
     hulls penetrate an arm link's in the simulation exactly where the planner's model says so
@@ -104,6 +104,8 @@ def test_the_hand_hits_its_own_arm_in_mujoco_where_the_planner_sees_it(preset, e
     ("panda", {"panda_hand", "panda_leftfinger", "panda_rightfinger"}, "panda_link7"),
     ("ur5", {"tool0"}, "wrist_3_link"),  # the gripper's boxes; the wrist link is an ee link above the sensor
     ("xarm7", {"link_eef"}, "link7"),  # the probe
+    ("kinova", {"j2s6s200_link_6", "j2s6s200_link_finger_1", "j2s6s200_link_finger_tip_1",
+                "j2s6s200_link_finger_2", "j2s6s200_link_finger_tip_2"}, "j2s6s200_link_5"),  # its meshes Collada
 ])
 def test_the_hand_is_what_the_wrist_sensor_feels(preset, hand, above, env):
     """Contacts count as the hand's (not the arm reflex's) only on the ee body and what hangs
