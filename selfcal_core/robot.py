@@ -142,6 +142,21 @@ def readable_mesh(path: str) -> str:
     return from_cache(out, lambda: out, convert)
 
 
+def _links_hanging_from(model, frame: str) -> set[str]:
+    """Names of the links (body frames) of a pinocchio model at or below `frame`."""
+    import pinocchio as pin
+
+    top = model.getFrameId(frame)
+    out = set()
+    for i, f in enumerate(model.frames):
+        j = i
+        while j not in (0, top):
+            j = model.frames[j].parentFrame
+        if j == top and f.type == pin.FrameType.BODY:
+            out.add(f.name)
+    return out
+
+
 def _collada_unit(path: str) -> float:
     """Metres per unit of a Collada file (its <asset><unit meter=...>, 1 where it gives none)."""
     import xml.etree.ElementTree as ET
@@ -214,6 +229,8 @@ class RobotModel:
     link_meshes: tuple = ()
     tool_mesh: trimesh.Trimesh | None = None  # robot.ee_mesh placed in the ee frame, when given
     self_collision: "SelfCollision | None" = None  # the hand against the arm's own links
+    # the links a wrist sensor at ee_frame feels: ee_frame's link and those hanging from it
+    sensed_links: frozenset = frozenset()
     _rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
 
     @property
@@ -249,6 +266,16 @@ class RobotModel:
         for link in config.ee_links:
             if link not in links:
                 raise ValueError(f"robot.ee_links: {link!r} is not a link of {urdf} (links: {links})")
+        sensed = _links_hanging_from(full, config.ee_frame)
+        for link in config.ee_links:
+            if link not in sensed:
+                raise ValueError(f"robot.ee_links: {link!r} does not hang from robot.ee_frame {config.ee_frame!r}, "
+                                 f"so a wrist sensor there would not feel a touch on it (links from "
+                                 f"{config.ee_frame!r} on: {sorted(sensed)})")
+        shaped = {full.frames[g.parentFrame].name for g in collision.geometryObjects}
+        for link in sorted((sensed & shaped) - set(config.ee_links)):
+            log.warning("robot.ee_links leaves out %r, which hangs from robot.ee_frame %r: the wrist sensor feels "
+                        "a touch on it, the filter does not model one", link, config.ee_frame)
         data = model.createData()
         ee_id = model.getFrameId(config.ee_frame)
         tool = _tool_mesh(config)
@@ -264,6 +291,7 @@ class RobotModel:
                            tip_point(ee_mesh, config.approach_axis_ee), np.zeros(7), urdf, tuple(package_dirs),
                            mass, com, _arm_points(model, collision, config.ee_links, urdf))
         robot.tool_mesh = tool
+        robot.sensed_links = frozenset(sensed)
         robot.self_collision = SelfCollision(model, collision, config.ee_links, ee_id, tool, q0,
                                              config.self_clearance, urdf)
         robot.link_meshes = _link_meshes(model, collision, config.ee_links, urdf) + (

@@ -172,11 +172,10 @@ class MujocoArm:
         self._sens_t = m.sensor_adr[m.sensor("ft_torque").id]
         env_body = m.body("environment").id
         self._env_geoms = set(np.nonzero(m.geom_bodyid == env_body)[0].tolist())
-        # the hand as the wrist sensor feels it: the ee body and what hangs from it. A contact on
-        # an end-effector link above the sensor (the UR5's wrist_3_link) loads the arm's joints
-        # only, and it is the arm's reflex that must stop it, as on a real arm
-        ee = m.body(robot.config.ee_frame).id
-        below = [b for b in range(m.nbody) if self._hangs_from(b, ee)]
+        # the hand as the wrist sensor feels it (RobotModel.sensed_links: the ee body and what
+        # hangs from it). A contact on any other link loads the arm's joints only, and it is the
+        # arm's reflex that must stop it, as on a real arm
+        below = [b for b in range(m.nbody) if m.body(b).name in robot.sensed_links]
         self._hand_geoms = set(np.nonzero(np.isin(m.geom_bodyid, below))[0].tolist())
         self.rng = np.random.default_rng(seed)
         # a constant sensor offset, as real F/T sensors have: the tare must remove it
@@ -249,11 +248,6 @@ class MujocoArm:
         if self._arm_force_n > self.config.arm_collision_force:
             return f"arm collision ({self._arm_force_n:.1f} N on the arm's links, most on {self._arm_link})"
         return None
-
-    def _hangs_from(self, body: int, ancestor: int) -> bool:
-        while body > 0 and body != ancestor:
-            body = int(self.model.body_parentid[body])
-        return body == ancestor
 
     def _true_contact_forces(self) -> tuple[float, float, str]:
         """Summed contact force magnitudes between the environment and (the hand, the arm's

@@ -128,13 +128,14 @@ def _calibrate_the_table(cfg, seed=1, source="table", touched=None):
 def test_the_ur5_preset_has_its_gripper_as_the_hand_and_points_it_down_at_home():
     robot = RobotModel.load(ur5_config().robot)
     assert robot.nq == 6 and urdf_root_link(robot.config) == "world"
-    # the two fingers (5 cm boxes, 6 cm out along tool0's z) lead; the wrist link is behind them
+    # the two fingers (5 cm boxes, 6 cm out along tool0's z) lead; the wrist's last link, above
+    # tool0's flange, is the arm's
     np.testing.assert_allclose(robot.tip_ee, [0.0, 0.0, 0.06], atol=1e-6)
     assert robot.ee_mesh.is_watertight
     pts = robot.cloud.points
     fingers = pts[:, 2] > 0.0125
     assert fingers.any() and np.all(np.abs(np.abs(pts[fingers, 0]) - 0.03) <= 0.0025 + 1e-6)
-    assert (pts[:, 2] < 0.0).sum() > 100  # the wrist
+    assert "wrist_3_link" not in robot.sensed_links and "wrist_3_link" in [n for _, n, _ in robot.link_meshes]
     R = se3.as_matrix(robot.T_base_home)[:3, :3]
     np.testing.assert_allclose(robot.T_base_home[:3], [0.35, 0.15, 0.45], atol=1e-3)
     np.testing.assert_allclose(R[:, 2], [0.0, 0.0, -1.0], atol=1e-3)
@@ -256,6 +257,19 @@ def test_an_end_effector_link_the_urdf_lacks_is_refused_with_its_links():
     with pytest.raises(ValueError, match=r"robot.ee_links: 'panda_hand' is not a link of .*ur5_gripper.urdf "
                                          r"\(links: .*'tool0'"):
         RobotModel.load(ur5_config(**{"robot.ee_links": ["panda_hand"]}).robot)
+
+
+def test_an_end_effector_link_above_the_ee_frame_is_refused_and_one_left_out_below_is_warned(caplog):
+    """The hand is what a wrist sensor at robot.ee_frame feels: a link above it cannot be part of
+    it (the filter would explain touches the sensor never reports); a shaped link below it left
+    out of robot.ee_links is felt but not modelled."""
+    with pytest.raises(ValueError, match=r"robot.ee_links: 'wrist_3_link' does not hang from robot.ee_frame "
+                                         r"'tool0'.*links from 'tool0' on: \['tool0'\]"):
+        RobotModel.load(ur5_config(**{"robot.ee_links": ["wrist_3_link", "tool0"]}).robot)
+    with caplog.at_level("WARNING", logger="selfcal_core.robot"):
+        robot = RobotModel.load(load_config(None, {"robot.ee_links": ["panda_hand", "panda_leftfinger"]}).robot)
+    assert "leaves out 'panda_rightfinger'" in caplog.text and "panda_leftfinger" not in caplog.text
+    assert robot.sensed_links == {"panda_hand", "panda_hand_tcp", "panda_leftfinger", "panda_rightfinger"}
 
 
 @pytest.mark.slow
