@@ -527,9 +527,9 @@ def _transit_route(T_base_home, start, n, q_start, clearance_of, clearance, slow
                    transit_path_of, least_clearance_of=None) -> tuple[np.ndarray, float, np.ndarray | None] | None:
     """(via points, slow distance, the joint path's last posture or None without transit_path_of)
     of the first of `transit_routes` that keeps the hand (and the arm, given the driver's joint
-    path) `clearance` away from the object, or None. The slow
-    part: from where the least clearance (`least_clearance_of`, else the clearance under the
-    estimate) first falls under `slow_clearance`, and at least TRANSIT_SETTLE."""
+    path) `clearance` away from the object, or None. The slow part: from where the least
+    clearance (`least_clearance_of`, else the clearance under the estimate) first falls under
+    `slow_clearance`, and at least TRANSIT_SETTLE."""
     for via in transit_routes(start, n):
         way = transit_waypoints(T_base_home, start, n, via)
         qs = None

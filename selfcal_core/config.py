@@ -493,11 +493,14 @@ ROBOT_PRESETS = {
     "fr3": {"robot.urdf": "fr3", "robot.ee_frame": "fr3_hand",
             "robot.ee_links": ["fr3_hand", "fr3_leftfinger", "fr3_rightfinger"],
             "robot.locked_joints": {"fr3_finger_joint1": 0.0, "fr3_finger_joint2": 0.0}},
-    # the gripper is rigid boxes on tool0 (fingers along +z), and it is the hand: the wrist's
-    # last link above it is the arm's, as a sensor on tool0's flange feels it; at home tool0
-    # points down at (0.35, 0.15, 0.45) m. Simulated joint gains follow its effort limits (150 N m
-    # shoulder and elbow, 28 N m wrists).
-    "ur5": {"robot.urdf": "ur5", "robot.ee_frame": "tool0", "robot.ee_links": ["tool0"],
+    # the gripper is rigid boxes on tool0 (fingers along tool0's z, wrist_3_link's y), and the
+    # wrist's last link moves with it a few centimetres behind: the hand is both, felt by a
+    # sensor at wrist_3_link (a flange sensor on tool0 would leave that link to the arm, and the
+    # planner then finds no touch where it stays clear). At home tool0 points down at (0.35, 0.15,
+    # 0.45) m, the finger tips 6 cm below it. Simulated joint gains follow its effort limits
+    # (150 N m shoulder and elbow, 28 N m wrists).
+    "ur5": {"robot.urdf": "ur5", "robot.ee_frame": "wrist_3_link",
+            "robot.ee_links": ["wrist_3_link", "ee_link", "tool0"], "robot.approach_axis_ee": [0.0, 1.0, 0.0],
             "robot.locked_joints": {}, "robot.q_home": [0.114, -1.858, 1.767, -1.48, -1.571, -1.457],
             "mujoco.joint_stiffness": [600.0, 600.0, 600.0, 150.0, 150.0, 100.0]},
     # the xArm 7 with the built-in probe on its flange (link_eef), which leads along +z; at home it

@@ -208,7 +208,10 @@ class Assessment:
         return {"axes": list(AXES), "std": self.std.tolist(), "covariance": self.covariance.tolist(),
                 "refined": self.refinement is not None and not self.refinement.rejected,
                 "residuals": self.residuals.to_json(), "observability": self.observability.to_json(),
-                "trusted": self.trusted, "warnings": self.warnings}
+                "trusted": self.trusted, "warnings": self.warnings,
+                # in simulation: the contacts' residuals at the true pose, where the simulated
+                # hand's touches stand off the model the filter has of it
+                **({"truth_residuals": self.truth_residuals.to_json()} if self.truth_residuals is not None else {})}
 
 
 def assess(distance_model, T_world_base: np.ndarray, covariance: np.ndarray, records, sigma_p: float,

@@ -95,18 +95,18 @@ def _load_scene_file(path: str, name: str | None) -> Scene:
     if not isinstance(objects, list) or not objects:
         raise ValueError(f"scene file {path!r} places no objects: expected [[object]] tables, each with one of "
                          f"{', '.join(_SHAPES)} and a pose")
+    label = values.get("name", name or os.path.splitext(os.path.basename(path))[0])
+    if not isinstance(label, str) or not label:
+        raise ValueError(f"scene file {path!r}: name = {label!r}, expected a non-empty string")
     here = os.path.dirname(os.path.abspath(path))
     parts = [_part(entry, f"scene file {path!r}: object {k + 1}", here) for k, entry in enumerate(objects)]
     base = None
     if "robot_base" in values:
         base = se3.pose_from_xyz_rpy(_six(values["robot_base"], f"scene file {path!r}: robot_base"))
-    try:
+    try:  # last: the union of the meshes is the costly step
         env = load_environment(parts)
     except ValueError as exc:  # a mesh file's (it names the file)
         raise ValueError(f"scene file {path!r}: {exc}") from None
-    label = values.get("name", name or os.path.splitext(os.path.basename(path))[0])
-    if not isinstance(label, str) or not label:
-        raise ValueError(f"scene file {path!r}: name = {label!r}, expected a non-empty string")
     return Scene(dataclasses.replace(env, name=label), base)
 
 

@@ -128,17 +128,17 @@ def _calibrate_the_table(cfg, seed=1, source="table", touched=None):
 def test_the_ur5_preset_has_its_gripper_as_the_hand_and_points_it_down_at_home():
     robot = RobotModel.load(ur5_config().robot)
     assert robot.nq == 6 and urdf_root_link(robot.config) == "world"
-    # the two fingers (5 cm boxes, 6 cm out along tool0's z) lead; the wrist's last link, above
-    # tool0's flange, is the arm's
-    np.testing.assert_allclose(robot.tip_ee, [0.0, 0.0, 0.06], atol=1e-6)
-    assert robot.ee_mesh.is_watertight
+    # the two fingers (5 cm boxes, 6 cm out along tool0's z: wrist_3_link's y) lead; the wrist's
+    # last link, behind them, is part of the hand its sensor feels
+    np.testing.assert_allclose(robot.tip_ee, [0.0, 0.0823 + 0.06, 0.0], atol=1e-6)
+    assert robot.ee_mesh.is_watertight and robot.sensed_links == {"wrist_3_link", "ee_link", "tool0"}
     pts = robot.cloud.points
-    fingers = pts[:, 2] > 0.0125
+    fingers = pts[:, 1] > 0.0823 + 0.0125
     assert fingers.any() and np.all(np.abs(np.abs(pts[fingers, 0]) - 0.03) <= 0.0025 + 1e-6)
-    assert "wrist_3_link" not in robot.sensed_links and "wrist_3_link" in [n for _, n, _ in robot.link_meshes]
-    R = se3.as_matrix(robot.T_base_home)[:3, :3]
-    np.testing.assert_allclose(robot.T_base_home[:3], [0.35, 0.15, 0.45], atol=1e-3)
-    np.testing.assert_allclose(R[:, 2], [0.0, 0.0, -1.0], atol=1e-3)
+    assert (pts[:, 1] < 0.07).sum() > 100  # the wrist
+    M_home = se3.as_matrix(robot.T_base_home)
+    np.testing.assert_allclose(M_home[:3, 3] + 0.0823 * M_home[:3, 1], [0.35, 0.15, 0.45], atol=1e-3)  # tool0
+    np.testing.assert_allclose(M_home[:3, 1], [0.0, 0.0, -1.0], atol=1e-3)
     # the middle of the table's top (its default placement: z = 0 in the base frame) within reach
     top = se3.compose(se3.pose([0.6, 0.3, 0.1], [0, 0, 0, 1]), se3.pose_from_xyz_rpy([0, 0, 0, np.pi, 0, 0]))
     q = robot.ik(top, robot.q_neutral)
@@ -265,7 +265,7 @@ def test_an_end_effector_link_above_the_ee_frame_is_refused_and_one_left_out_bel
     out of robot.ee_links is felt but not modelled."""
     with pytest.raises(ValueError, match=r"robot.ee_links: 'wrist_3_link' does not hang from robot.ee_frame "
                                          r"'tool0'.*links from 'tool0' on: \['tool0'\]"):
-        RobotModel.load(ur5_config(**{"robot.ee_links": ["wrist_3_link", "tool0"]}).robot)
+        RobotModel.load(ur5_config(**{"robot.ee_frame": "tool0", "robot.ee_links": ["wrist_3_link", "tool0"]}).robot)
     with caplog.at_level("WARNING", logger="selfcal_core.robot"):
         robot = RobotModel.load(load_config(None, {"robot.ee_links": ["panda_hand", "panda_leftfinger"]}).robot)
     assert "leaves out 'panda_rightfinger'" in caplog.text and "panda_leftfinger" not in caplog.text

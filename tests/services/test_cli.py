@@ -45,6 +45,8 @@ def test_calibrate_table_end_to_end_converges_within_bounds(tmp_path):
     assert max(result["std"][:3]) < 0.005 and max(result["std"][3:]) < 0.01
     q = result["quality"]
     assert q["trusted"] and q["residuals"]["rms_m"] < 0.002 and not q["observability"]["insufficient_excitation"]
+    # exact touches: at the true pose the model explains every contact
+    assert q["truth_residuals"]["contacts"] == q["residuals"]["contacts"] and q["truth_residuals"]["rms_m"] < 0.001
     assert "1-sigma x" in out.stdout and "residuals of" in out.stdout
     # then three validation touches, not counted among the actions, each within the tolerance
     v = result["validation"]
@@ -64,9 +66,11 @@ def test_the_ur5_touches_the_table_under_mujoco_where_its_model_says(tmp_path):
                   "sdf.resolution=0.004", "--out", str(tmp_path / "run"))
     assert out.returncode == 3, out.stdout[-3000:] + out.stderr[-3000:]  # out of actions, as asked
     result = json.loads((tmp_path / "run" / "result.json").read_text())
-    assert result["config"]["robot"]["ee_frame"] == "tool0" and len(result["config"]["robot"]["q_home"]) == 6
+    assert result["config"]["robot"]["ee_frame"] == "wrist_3_link" and len(result["config"]["robot"]["q_home"]) == 6
     assert [h["status"] for h in result["history"]] == ["touched", "touched"]
     assert all(h["contacts"] >= 5 for h in result["history"]) and result["false_contacts"] == 0
+    truth = result["quality"]["truth_residuals"]
+    assert truth["contacts"] == sum(h["contacts"] for h in result["history"]) and truth["rms_m"] < 0.002
     assert result["max_true_contact_force_n"] < result["config"]["contact"]["force_limit"]
     assert not result["quality"]["refined"] and "refinement" not in result
     assert "insufficient excitation" in out.stdout

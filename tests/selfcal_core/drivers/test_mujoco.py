@@ -102,7 +102,7 @@ def test_the_hand_hits_its_own_arm_in_mujoco_where_the_planner_sees_it(preset, e
 
 @pytest.mark.parametrize("preset, hand, above", [
     ("panda", {"panda_hand", "panda_leftfinger", "panda_rightfinger"}, "panda_link7"),
-    ("ur5", {"tool0"}, "wrist_3_link"),  # the gripper's boxes; the wrist's last link is above the sensor
+    ("ur5", {"wrist_3_link", "ee_link", "tool0"}, "wrist_2_link"),  # the gripper's boxes and the wrist's last link
     ("xarm7", {"link_eef"}, "link7"),  # the probe
     ("kinova", {"j2s6s200_link_6", "j2s6s200_link_finger_1", "j2s6s200_link_finger_tip_1",
                 "j2s6s200_link_finger_2", "j2s6s200_link_finger_tip_2"}, "j2s6s200_link_5"),  # its meshes Collada
