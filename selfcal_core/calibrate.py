@@ -252,7 +252,7 @@ class Planner:
         self.choice = Choice(self.action, np.zeros(len(self.setup.candidates.r), dtype=bool), None, [])
 
         def plan_under(T, n):
-            return self._plan(T, covariance, n, away_from, min_distance, across, only)
+            return self._plan(T, covariance, n, away_from, min_distance, across, only, spread_about=T_world_base_estimate)
         if not fallback:
             planned = plan_under(np.asarray(T_world_base_estimate), tries)
         else:
@@ -303,7 +303,12 @@ class Planner:
 
     def _plan(self, est: np.ndarray, covariance: np.ndarray | None, max_tries: int, away_from: np.ndarray | None = None,
               min_distance: float = 0.0, across: np.ndarray | None = None,
-              only: np.ndarray | None = None) -> tuple[int, SlideCommand]:
+              only: np.ndarray | None = None, spread_about: np.ndarray | None = None) -> tuple[int, SlideCommand]:
+        """Plan under the pose est; the spread its uncertainty allows (where the way goes slowly,
+        where an arm link may meet the object first) is about spread_about, the filter's
+        estimate, even when est is a pose drawn from it: the truth may lie anywhere in the
+        filter's spread, and a spread about a drawn pose 1-2 sigma off left the UR5's upper arm
+        to meet the table at transit speed (benchmarks/ACCURACY.md)."""
         s, c = self.setup, self.setup.candidates
 
         def clearance(G):
@@ -319,7 +324,8 @@ class Planner:
             uncertainty = float(std[:3].max() + 0.5 * std[3:].max())
         margin = min(0.01, uncertainty)
         # the poses the uncertainty allows, for where the arm may move fast (actions.least_clearance)
-        spread = est[None] if covariance is None else spread_poses(est, covariance)
+        about = est if spread_about is None else np.asarray(spread_about, dtype=np.float64)
+        spread = est[None] if covariance is None else spread_poses(about, covariance)
 
         def arm_field(poses, qs):  # (len(poses), K): each posture's least field value under each pose
             pts = np.stack([s.robot.arm_points_base(q) for q in qs])  # (K, P, 3); one query for all

@@ -307,6 +307,43 @@ def test_planning_falls_back_to_poses_drawn_from_the_spread():
         plan_with_fallback(lambda T, tries: plan_under(mean, tries), mean, cov, np.random.default_rng(0))
 
 
+def test_a_plan_under_a_drawn_pose_keeps_the_spread_about_the_estimate(monkeypatch):
+    """Where nothing is feasible under the estimate and the planner plans under a pose drawn
+    from its spread, the poses that decide where the way goes slowly and whether an arm link
+    meets the object first stay those about the estimate: about the drawn pose (1-2 sigma off)
+    they left the UR5's upper arm to hit the table at 33.9 N, fast (benchmarks/ACCURACY.md)."""
+    from selfcal_core import calibrate
+    from selfcal_core.calibrate import Planner, prepare
+    from selfcal_core.config import load_config
+    from selfcal_core.environment import load_environment
+    from selfcal_core.objects import BUILTIN_OBJECTS
+    from selfcal_core.robot import RobotModel
+
+    cfg = load_config(None, {"filter.particles": 1000, "sdf.resolution": 0.004})
+    T = BUILTIN_OBJECTS["table"].default_T_world_base
+    setup = prepare(cfg, load_environment([("table", se3.IDENTITY)]), RobotModel.load(cfg.robot), T)
+    cov = np.diag([0.03, 0.03, 0.03, 0.03, 0.03, 0.03]) ** 2
+    planner = Planner(setup, 1)
+    spread_about, planned_under = [], []
+    spread_poses, plan = calibrate.spread_poses, planner._plan
+
+    def recording_spread(T_world_base, covariance):
+        spread_about.append(np.array(T_world_base))
+        return spread_poses(T_world_base, covariance)
+
+    def nothing_under_the_estimate(est, *args, **kwargs):
+        planned_under.append(np.array(est))
+        if np.allclose(est, T):
+            raise RuntimeError("no feasible contact candidate found")
+        return plan(est, *args, **kwargs)
+
+    monkeypatch.setattr(calibrate, "spread_poses", recording_spread)
+    monkeypatch.setattr(planner, "_plan", nothing_under_the_estimate)
+    planner.handle(T, cov, tries=50)
+    assert len(planned_under) >= 2 and not np.allclose(planned_under[-1], T)  # planned under a drawn pose
+    assert spread_about and all(np.allclose(p, T) for p in spread_about)
+
+
 def test_the_approach_posture_follows_the_line_from_the_start_and_never_jumps_branches():
     """The contact posture is reached from the start posture along the approach's line; where
     only another IK branch reaches it (a solver that jumps), there is none, rather than a posture
