@@ -307,21 +307,15 @@ def test_planning_falls_back_to_poses_drawn_from_the_spread():
         plan_with_fallback(lambda T, tries: plan_under(mean, tries), mean, cov, np.random.default_rng(0))
 
 
-def test_a_plan_under_a_drawn_pose_keeps_the_spread_about_the_estimate(monkeypatch):
+def test_a_plan_under_a_drawn_pose_keeps_the_spread_about_the_estimate(monkeypatch, ur5_at_the_table):
     """Where nothing is feasible under the estimate and the planner plans under a pose drawn
     from its spread, the poses that decide where the way goes slowly and whether an arm link
     meets the object first stay those about the estimate: about the drawn pose (1-2 sigma off)
     they left the UR5's upper arm to hit the table at 33.9 N, fast (benchmarks/ACCURACY.md)."""
     from selfcal_core import calibrate
-    from selfcal_core.calibrate import Planner, prepare
-    from selfcal_core.config import load_config
-    from selfcal_core.environment import load_environment
-    from selfcal_core.objects import BUILTIN_OBJECTS
-    from selfcal_core.robot import RobotModel
+    from selfcal_core.calibrate import Planner
 
-    cfg = load_config(None, {"filter.particles": 1000, "sdf.resolution": 0.004})
-    T = BUILTIN_OBJECTS["table"].default_T_world_base
-    setup = prepare(cfg, load_environment([("table", se3.IDENTITY)]), RobotModel.load(cfg.robot), T)
+    _, setup, T = ur5_at_the_table
     cov = np.diag([0.03, 0.03, 0.03, 0.03, 0.03, 0.03]) ** 2
     planner = Planner(setup, 1)
     spread_about, planned_under = [], []
@@ -364,26 +358,33 @@ def test_the_approach_posture_follows_the_line_from_the_start_and_never_jumps_br
     assert approach_posture(flipped, T_start, T_contact, robot.q_neutral) is None
 
 
+@pytest.fixture(scope="module")
+def ur5_at_the_table():
+    """(config, Setup, T_world_base) of the UR5 at the table, M = 1000 on a 4 mm SDF."""
+    from selfcal_core.calibrate import prepare
+    from selfcal_core.config import ROBOT_PRESETS, load_config
+    from selfcal_core.environment import load_environment
+    from selfcal_core.objects import BUILTIN_OBJECTS
+    from selfcal_core.robot import RobotModel
+
+    cfg = load_config(None, {**ROBOT_PRESETS["ur5"], "filter.particles": 1000, "sdf.resolution": 0.004})
+    T = BUILTIN_OBJECTS["table"].default_T_world_base
+    return cfg, prepare(cfg, load_environment([("table", se3.IDENTITY)]), RobotModel.load(cfg.robot), T), T
+
+
 @pytest.mark.slow
-def test_a_touch_whose_arm_would_meet_an_uncertain_table_first_is_not_planned():
+def test_a_touch_whose_arm_would_meet_an_uncertain_table_first_is_not_planned(ur5_at_the_table):
     """The UR5 touches the table's side just below its top edge, the wrist over the top. Sure of
     the table, the planner plans such a touch; unsure of its height by 3 cm it does not ("the arm
     may touch first"): in MuJoCo, with the table 9 cm higher (3 sigma), that command ends in the
     arm's collision reflex before the hand touches anything."""
     from selfcal_core import calibrate
-    from selfcal_core.calibrate import Planner, prepare
-    from selfcal_core.config import ROBOT_PRESETS, load_config
+    from selfcal_core.calibrate import Planner
     from selfcal_core.drivers.mujoco import MujocoTouchDriver
-    from selfcal_core.environment import load_environment
-    from selfcal_core.objects import BUILTIN_OBJECTS
-    from selfcal_core.robot import RobotModel
     from selfcal_core.types import OutcomeKind
 
-    cfg = load_config(None, {**ROBOT_PRESETS["ur5"], "filter.particles": 1000, "sdf.resolution": 0.004})
-    env = load_environment([("table", se3.IDENTITY)])
-    robot = RobotModel.load(cfg.robot)
-    T = BUILTIN_OBJECTS["table"].default_T_world_base
-    setup = prepare(cfg, env, robot, T)
+    cfg, setup, T = ur5_at_the_table
+    env, robot = setup.env, setup.robot
     c = setup.candidates
     sure, unsure = np.eye(6) * 1e-6, np.diag([1e-6, 1e-6, 0.03**2, 1e-6, 1e-6, 1e-6])
     reasons = []
