@@ -181,8 +181,8 @@ def _decompose(env: Environment, path: str) -> list[trimesh.Trimesh]:
 
 
 def cache_dir(config: SdfConfig | None = None) -> str:
-    """Where the SDF, segmentation and converted-mesh caches live (sdf.cache_dir, else the
-    user's cache folder)."""
+    """Where the SDF and segmentation caches live: sdf.cache_dir, else the user's cache folder
+    (without a config, as for the robot's converted meshes, always the latter)."""
     if config is not None and config.cache_dir:
         return config.cache_dir
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")

@@ -81,8 +81,8 @@ def urdf_text(path: str, package_dirs=()) -> str:
     its <limit> (within +-2 pi where it gives none), so that every joint has one angle (pinocchio
     would give it cos and sin: nq != nv) and the planner keeps the cable-wound wrist from turning
     without end; mesh paths become absolute (package:// URIs resolved against `package_dirs`),
-    so that the text loads from anywhere, and a Collada mesh becomes its STL (readable_mesh), so
-    that pinocchio, trimesh and MuJoCo all read the same triangles."""
+    so that the text loads from anywhere, and a Collada collision mesh becomes its STL
+    (readable_mesh), so that pinocchio, trimesh and MuJoCo all read the same triangles."""
     import xml.etree.ElementTree as ET
 
     root = ET.parse(path).getroot()
@@ -96,6 +96,7 @@ def urdf_text(path: str, package_dirs=()) -> str:
                 limit.set("lower", repr(-2.0 * np.pi))
                 limit.set("upper", repr(2.0 * np.pi))
     here = os.path.dirname(os.path.abspath(path))
+    collision = {id(m) for c in root.iter("collision") for m in c.iter("mesh")}
     for mesh in root.iter("mesh"):
         name = mesh.get("filename", "")
         if name.startswith("package://"):
@@ -103,7 +104,7 @@ def urdf_text(path: str, package_dirs=()) -> str:
             name = next((f for f in found if os.path.isfile(f)), name)
         elif name and "://" not in name and not os.path.isabs(name):
             name = os.path.join(here, name)
-        if os.path.isfile(name):
+        if id(mesh) in collision and os.path.isfile(name):  # (visual meshes: no reader here needs them)
             name = readable_mesh(name)
         mesh.set("filename", name)
     return ET.tostring(root, encoding="unicode")
