@@ -303,7 +303,7 @@ class Planner:
 
     def _plan(self, est: np.ndarray, covariance: np.ndarray | None, max_tries: int, away_from: np.ndarray | None = None,
               min_distance: float = 0.0, across: np.ndarray | None = None,
-              only: np.ndarray | None = None, spread_about: np.ndarray | None = None) -> tuple[int, SlideCommand]:
+              only: np.ndarray | None = None, *, spread_about: np.ndarray) -> tuple[int, SlideCommand]:
         """Plan under the pose est; the spread its uncertainty allows (where the way goes slowly,
         where an arm link may meet the object first) is about spread_about, the filter's
         estimate, even when est is a pose drawn from it: the truth may lie anywhere in the
@@ -324,8 +324,8 @@ class Planner:
             uncertainty = float(std[:3].max() + 0.5 * std[3:].max())
         margin = min(0.01, uncertainty)
         # the poses the uncertainty allows, for where the arm may move fast (actions.least_clearance)
-        about = est if spread_about is None else np.asarray(spread_about, dtype=np.float64)
-        spread = est[None] if covariance is None else spread_poses(about, covariance)
+        spread = est[None] if covariance is None else spread_poses(np.asarray(spread_about, dtype=np.float64),
+                                                                   covariance)
 
         def arm_field(poses, qs):  # (len(poses), K): each posture's least field value under each pose
             pts = np.stack([s.robot.arm_points_base(q) for q in qs])  # (K, P, 3); one query for all

@@ -143,21 +143,6 @@ def readable_mesh(path: str) -> str:
     return from_cache(out, lambda: out, convert)
 
 
-def _links_hanging_from(model, frame: str) -> set[str]:
-    """Names of the links (body frames) of a pinocchio model at or below `frame`."""
-    import pinocchio as pin
-
-    top = model.getFrameId(frame)
-    out = set()
-    for i, f in enumerate(model.frames):
-        j = i
-        while j not in (0, top):
-            j = model.frames[j].parentFrame
-        if j == top and f.type == pin.FrameType.BODY:
-            out.add(f.name)
-    return out
-
-
 def _collada_unit(path: str) -> float:
     """Metres per unit of a Collada file (its <asset><unit meter=...>, 1 where it gives none)."""
     import xml.etree.ElementTree as ET
@@ -174,6 +159,21 @@ def _collada_unit(path: str) -> float:
     if not (np.isfinite(meter) and meter > 0):
         raise ValueError(f"mesh {path!r}: <unit meter={unit.get('meter')!r}> is not a positive number")
     return meter
+
+
+def _links_hanging_from(model, frame: str) -> set[str]:
+    """Names of the links (body frames) of a pinocchio model at or below `frame`."""
+    import pinocchio as pin
+
+    top = model.getFrameId(frame)
+    out = set()
+    for i, f in enumerate(model.frames):
+        j = i
+        while j not in (0, top):
+            j = model.frames[j].parentFrame
+        if j == top and f.type == pin.FrameType.BODY:
+            out.add(f.name)
+    return out
 
 
 def urdf_root_link(config: RobotConfig) -> str:
