@@ -31,15 +31,18 @@ BATCH = 100  # samples a robot/state message carries (0.1 s at 1 kHz; the contac
 def run(node, spec) -> int:
     streams = driver_info(spec.driver).streams_samples
     robot = RobotModel.load(spec.calibration_config.robot)
+    # held: the start-up's samples (the tare) wait for the first command, which comes once every
+    # service of the run is up; sent before, they were lost to a recorder that was still starting
     current = {"action": 0, "phase": "idle", "seq": 0, "samples": 0, "links_at": float("-inf"), "last": 0,
-               "ended": time.monotonic()}
+               "ended": time.monotonic(), "held": True}
     batch = []  # samples of current's action and phase not sent yet
 
     def send():
-        if batch:
-            node.publish("robot/state", codec.encode_states(batch, current["seq"], current["action"], current["phase"]))
-            current["seq"] += len(batch)
-            batch.clear()
+        while batch and not current["held"]:
+            part = batch[:BATCH]
+            node.publish("robot/state", codec.encode_states(part, current["seq"], current["action"], current["phase"]))
+            current["seq"] += len(part)
+            del batch[:BATCH]
 
     def status(msg):
         send()
@@ -61,7 +64,6 @@ def run(node, spec) -> int:
 
     # on SIGINT/SIGTERM an action under way is cut short: the arm stops and goes home
     driver = spec.make_driver(robot, on_sample=on_sample if streams else None, should_stop=node.stopped.is_set)
-    send()  # the start-up's samples (the tare)
 
     def on_command(msg):
         if msg.action <= current["last"]:  # sent again: the planner missed the acceptance
@@ -74,6 +76,7 @@ def run(node, spec) -> int:
             log.error("driver: refused command %d: %s", msg.action, exc)
             status(pb.ActionStatus(action=msg.action, state=pb.ActionStatus.REFUSED, reason=f"refused: bad command: {exc}"))
             return
+        current["held"] = False
         send()
         current.update(action=cmd.action, phase="idle", samples=0, last=cmd.action)
         status(pb.ActionStatus(action=cmd.action, state=pb.ActionStatus.ACCEPTED))
@@ -117,6 +120,7 @@ def run(node, spec) -> int:
     try:
         node.spin(idle=idle)
     finally:
+        current["held"] = False  # a run that never began: its start-up's samples are still the record's
         homeward()
         driver.close()
         send()

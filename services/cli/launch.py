@@ -68,10 +68,11 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
         zargs = [f for e in args.connect for f in ("--connect", e)] + ["--mode", args.mode]
     else:  # this launcher is the children's meeting point (--listen, or a free loopback port)
         args.listen = args.listen or [f"tcp/127.0.0.1:{free_port()}"]
-        zargs = ["--connect", args.listen[0]]
-        # a router: it forwards between two of its peers that gossip has not linked yet (seen on a
-        # busy machine: a recorder that never heard the contact service, the estimator, the verifier)
-        args.mode = args.mode or "router"
+        # its clients: every route goes through this router from the start, declared in order (a
+        # subscription before its service's liveliness token). Peers linking to each other by
+        # gossip mid-run switched routes under way: a recorder lost the first 0.3 s of a stream
+        zargs = ["--connect", args.listen[0], "--mode", "client"]
+        args.mode = "router"
     if args.zenoh_config:
         zargs += ["--zenoh-config", args.zenoh_config]
     if args.zenoh_credentials:
@@ -267,6 +268,9 @@ def run(args) -> int:
     bad = [r for r in roles if r not in topics.SERVICES]
     if bad:
         raise UsageError(f"--role {args.role}: unknown {', '.join(bad)}; expected some of {', '.join(topics.SERVICES)}")
+    if not args.connect and args.mode not in (None, "router"):
+        raise UsageError(f"--mode {args.mode} without --connect: this launcher is its services' router "
+                         "(give --connect ENDPOINT to meet elsewhere)")
     out = out_dir(args)
     spec = make_spec(args, overrides(args), args.run_id or os.path.basename(out.rstrip("/")), out)
     say = sayer(args.quiet)

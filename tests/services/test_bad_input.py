@@ -84,6 +84,7 @@ CASES = [
     (["launch", "--zenoh-config", "{dir}/missing.json5", "--out", "{dir}/l1"], "--zenoh-config"),
     (["launch", "--zenoh-credentials", "{dir}/missing.txt", "--out", "{dir}/l2"], "--zenoh-credentials"),
     (["launch", "--mode", "satellite"], "argument --mode: invalid choice"),
+    (["launch", "--mode", "peer", "--out", "{dir}/l3"], "--mode peer without --connect: this launcher is its"),
     (["service", "nope", "--spec", "{dir}/spec.json"], "unknown service 'nope'"),
     (["service", "estimator", "--spec", "{dir}/spec.json"], "not a run spec"),
     (["service", "estimator", "--spec", "{dir}/none.json"], "not a run spec"),
