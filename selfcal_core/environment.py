@@ -21,7 +21,7 @@ from .config import SdfConfig
 from .sdf import BRICK, SdfGrid
 
 __all__ = ["Environment", "SdfGrid", "build_sdf", "collision_parts", "from_cache", "load_environment",
-           "load_mesh_file", "save_cache"]
+           "load_mesh_file", "save_cache", "to_manifold"]
 
 log = logging.getLogger(__name__)
 
@@ -93,7 +93,7 @@ def load_mesh_file(path: str) -> trimesh.Trimesh:
     return mesh
 
 
-def _to_manifold(mesh: trimesh.Trimesh, what: str):
+def to_manifold(mesh: trimesh.Trimesh, what: str):
     import manifold3d
 
     m = manifold3d.Manifold(manifold3d.Mesh(
@@ -137,7 +137,7 @@ def load_environment(parts: list[tuple[str | trimesh.Trimesh, np.ndarray]]) -> E
         return Environment(meshes[0], names[0], known)
     import manifold3d
 
-    union = manifold3d.Manifold.batch_boolean([_to_manifold(m, n) for m, n in zip(meshes, names)],
+    union = manifold3d.Manifold.batch_boolean([to_manifold(m, n) for m, n in zip(meshes, names)],
                                               manifold3d.OpType.Add)
     return Environment(manifold_to_trimesh(union), "+".join(names), known)
 

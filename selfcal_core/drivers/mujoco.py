@@ -14,7 +14,8 @@ Scene choices (measured with MuJoCo 4.0.1):
   collision): hand/link7 contacts are not filtered by MuJoCo's parent rule and would load the
   sensor. The environment collides through exact convex parts (or a CoACD decomposition of a
   user mesh): MuJoCo would otherwise take a mesh's convex hull, and the table would have no
-  space under it.
+  space under it. A hand mesh whose hull stands off it by more than convex.PIECE_TOLERANCE
+  meets the environment through its convex pieces (the arm still meets its hull).
 - 1 ms steps, implicitfast integration, elliptic friction cones. Sliding with the default
   contact stiffness chatters at ~90 Hz; friction 0.3, a softer solref (`mujoco.solref_timeconst`
   0.04 s: normal-force std 0.56 N while sliding, 6.3 N at 0.02 s) and the detector's 30 ms
@@ -29,9 +30,11 @@ import re
 import tempfile
 
 import numpy as np
+import trimesh
 
 from .. import se3
 from ..config import ContactConfig, MujocoConfig, SdfConfig
+from ..convex import convex_pieces
 from ..environment import Environment, collision_parts
 from ..robot import RobotModel, urdf_text
 from ..types import RobotState
@@ -78,6 +81,7 @@ def build_scene(robot: RobotModel, env: Environment, T_world_base: np.ndarray, c
     # every geom that touches the object: the robot's links, the tool, the object's parts
     friction, solref = [config.friction, 0.005, 0.0001], [config.solref_timeconst, 1.0]
     ee_links = set(robot.config.ee_links)
+    pieces: dict[str, list[str]] = {}  # a hand mesh -> the names of its convex pieces' meshes
     root = None
     for body in spec.bodies:
         if body.name == "world":
@@ -97,6 +101,10 @@ def build_scene(robot: RobotModel, env: Environment, T_world_base: np.ndarray, c
             g.contype = _HAND_BIT if hand else _ARM_BIT
             g.conaffinity = _ENV_BIT | (_ARM_BIT if hand else 0)
             g.friction, g.solref = friction, solref
+        if hand:
+            for g in list(body.geoms):
+                if g.type == mujoco.mjtGeom.mjGEOM_MESH:
+                    _touch_by_pieces(spec, body, g, _mesh_pieces(spec, g.meshname, pieces), friction, solref)
     if root is None:
         raise ValueError(f"{robot.urdf_path}: no root link attached to the world")
     # the hand touches exactly the links the planner keeps it from (RobotModel.self_collision)
@@ -112,11 +120,11 @@ def build_scene(robot: RobotModel, env: Environment, T_world_base: np.ndarray, c
     ee = spec.body(robot.config.ee_frame)
     if ee is None:
         raise ValueError(f"robot.ee_frame {robot.config.ee_frame!r} is not a body of {robot.urdf_path}")
-    if robot.tool_mesh is not None:  # robot.ee_mesh, on the ee body (MuJoCo collides with its convex hull)
-        spec.add_mesh(name="tool", uservert=np.asarray(robot.tool_mesh.vertices, dtype=np.float32).ravel().tolist(),
-                      userface=np.asarray(robot.tool_mesh.faces, dtype=np.int32).ravel().tolist())
-        ee.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname="tool", contype=_HAND_BIT, conaffinity=_ENV_BIT | _ARM_BIT,
-                    friction=friction, solref=solref)
+    if robot.tool_mesh is not None:  # robot.ee_mesh, on the ee body
+        _add_mesh(spec, "tool", robot.tool_mesh)
+        tool = ee.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname="tool", contype=_HAND_BIT,
+                           conaffinity=_ENV_BIT | _ARM_BIT, friction=friction, solref=solref)
+        _touch_by_pieces(spec, ee, tool, _mesh_pieces(spec, "tool", pieces, robot.tool_mesh), friction, solref)
     ee.add_site(name="ft", pos=[0, 0, 0])
     ee.add_site(name="tip", pos=list(robot.tip_ee))
     spec.add_sensor(name="ft_force", type=mujoco.mjtSensor.mjSENS_FORCE, objtype=mujoco.mjtObj.mjOBJ_SITE,
@@ -133,8 +141,7 @@ def build_scene(robot: RobotModel, env: Environment, T_world_base: np.ndarray, c
     world = spec.worldbody
     objects = world.add_body(name="environment")
     for i, part in enumerate(collision_parts(env, sdf_config)):
-        spec.add_mesh(name=f"env_part{i}", uservert=np.asarray(part.vertices, dtype=np.float32).ravel().tolist(),
-                      userface=np.asarray(part.faces, dtype=np.int32).ravel().tolist())
+        _add_mesh(spec, f"env_part{i}", part)
         objects.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"env_part{i}", contype=_ENV_BIT, conaffinity=0,
                          friction=friction, solref=solref,
                          rgba=[0.6, 0.45, 0.3, 1.0])
@@ -144,6 +151,39 @@ def build_scene(robot: RobotModel, env: Environment, T_world_base: np.ndarray, c
     except Exception as exc:
         raise ValueError(f"the MuJoCo scene did not compile: {exc}") from None
     return model, arm_joints
+
+
+def _add_mesh(spec, name: str, mesh) -> None:
+    spec.add_mesh(name=name, uservert=np.asarray(mesh.vertices, dtype=np.float32).ravel().tolist(),
+                  userface=np.asarray(mesh.faces, dtype=np.int32).ravel().tolist())
+
+
+def _mesh_pieces(spec, name: str, done: dict[str, list[str]], mesh=None) -> list[str]:
+    """The names of the meshes of the convex pieces of mesh asset `name` (its file's triangles
+    scaled, or `mesh`), added once; [] where its hull is within PIECE_TOLERANCE of it."""
+    if name not in done:
+        if mesh is None:
+            asset = spec.mesh(name)
+            mesh = trimesh.load(asset.file, force="mesh")
+            mesh.apply_scale(np.asarray(asset.scale, dtype=np.float64))
+        parts = convex_pieces(mesh, f"the hand's mesh {name!r}")
+        done[name] = [] if len(parts) == 1 else [f"{name}_piece{i}" for i in range(len(parts))]
+        for piece_name, part in zip(done[name], parts):
+            _add_mesh(spec, piece_name, part)
+    return done[name]
+
+
+def _touch_by_pieces(spec, body, geom, piece_meshes: list[str], friction, solref) -> None:
+    """The environment touches a concave hand geom's convex pieces (MuJoCo would collide it as its
+    hull); the arm still meets its hull, which is what RobotModel.self_collision checks."""
+    import mujoco
+
+    if not piece_meshes:
+        return
+    geom.conaffinity = _ARM_BIT
+    for name in piece_meshes:
+        body.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname=name, pos=list(geom.pos), quat=list(geom.quat),
+                      contype=_HAND_BIT, conaffinity=_ENV_BIT, friction=friction, solref=solref, group=geom.group)
 
 
 class MujocoArm:

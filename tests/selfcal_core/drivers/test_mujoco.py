@@ -6,6 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+import trimesh
 
 from selfcal_core import se3
 from selfcal_core.actions import hand_quat
@@ -98,6 +99,49 @@ def test_the_hand_hits_its_own_arm_in_mujoco_where_the_planner_sees_it(preset, e
     index, (hand, link, gap) = arm.self_violation(np.stack([arm.q_neutral, hits[0]]))
     assert index == 1 and gap < 0 and (hand, link) in arm.self_collision.pairs
     assert hand in (*cfg.robot.ee_links, cfg.robot.ee_frame)
+
+
+def test_the_kinova_hand_touches_the_object_with_convex_pieces_inside_its_hull(env, tmp_path):
+    """MuJoCo collides a mesh as its hull, which stands up to 11 mm off the Kinova's hand: the
+    object meets the hand's convex pieces instead (placed where the hand is, also where its
+    collision mesh has an origin of its own: inside its hull, as wide), the arm still its hull
+    (RobotModel.self_collision's)."""
+    import re
+
+    import mujoco
+
+    from selfcal_core.config import ROBOT_PRESETS, load_config
+    from selfcal_core.drivers.mujoco import build_scene
+    from selfcal_core.robot import resolve_urdf, urdf_text
+
+    cfg = load_config(None, ROBOT_PRESETS["kinova"])
+    text = urdf_text(*resolve_urdf(cfg.robot))  # mesh paths absolute: it loads from anywhere
+    origin = '<origin xyz="0.01 -0.02 0.03" rpy="0.3 -0.2 0.1"/>'
+    text, n = re.subn(r'(<link name="j2s6s200_link_6">.*?<collision>)', r"\1" + origin, text, count=1, flags=re.S)
+    assert n == 1
+    (tmp_path / "kinova.urdf").write_text(text)
+    cfg = load_config(None, {**ROBOT_PRESETS["kinova"], "robot.urdf": str(tmp_path / "kinova.urdf")})
+    arm = RobotModel.load(cfg.robot)
+    model, _ = build_scene(arm, env, se3.pose([0.0, 0.0, -5.0], [0, 0, 0, 1]), cfg.mujoco, cfg.sdf)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+
+    def world_vertices(g):
+        m = model.geom_dataid[g]
+        v = model.mesh_vert[model.mesh_vertadr[m]:model.mesh_vertadr[m] + model.mesh_vertnum[m]]
+        return v @ data.geom_xmat[g].reshape(3, 3).T + data.geom_xpos[g]
+
+    hand = model.body("j2s6s200_link_6").id
+    geoms = [g for g in range(model.ngeom) if model.geom_bodyid[g] == hand]
+    env_bit, arm_bit = 1, 2
+    (hull,) = [g for g in geoms if not model.geom_conaffinity[g] & env_bit]  # the arm's to meet
+    pieces = [g for g in geoms if model.geom_conaffinity[g] == env_bit]  # the object's
+    assert model.geom_conaffinity[hull] == arm_bit and len(pieces) >= 10
+    outer = trimesh.Trimesh(world_vertices(hull)).convex_hull
+    inner = np.concatenate([world_vertices(g) for g in pieces])
+    assert trimesh.proximity.signed_distance(outer, inner).min() >= -1e-4  # none outside the hull
+    assert np.allclose(inner.min(axis=0), outer.bounds[0], atol=1e-3)
+    assert np.allclose(inner.max(axis=0), outer.bounds[1], atol=1e-3)
 
 
 @pytest.mark.parametrize("preset, hand, above", [
