@@ -8,6 +8,7 @@ chains the estimator and the verifier. `run_calibration` (one process), the Zeno
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import logging
 import time
@@ -362,13 +363,17 @@ class Planner:
             qs = transit_joint_path(s.robot, way, q_start)
             return None if qs is None or s.robot.self_violation(qs) else (qs, s.robot.fk(qs))
 
+        why: collections.Counter = collections.Counter()  # what made the candidates checked infeasible
+
         def feasible(i, slide_world):
             self.choice.planned.append(i)
-            plan, _ = plan_slide(self.action, c.r[i], c.n[i], slide_world, est, self._ik, clearance, s.robot.tip_ee,
+            plan, reason = plan_slide(self.action, c.r[i], c.n[i], slide_world, est, self._ik, clearance, s.robot.tip_ee,
                                  s.robot.config.approach_axis_ee, s.config.actions, s.robot.T_base_home, margin,
                                  arm_clearance, s.config.actions.slow_clearance, transit_path, self.hand_points,
                                  least, None if arm_clearance is None or covariance is None else arm_first)
-            if plan is not None and self.parked is not None:
+            if plan is None:
+                why[reason] += 1
+            elif self.parked is not None:
                 plan = self._hop(plan, clearance, arm_clearance, least, s.config.actions.clearance + margin)
             return plan
 
@@ -392,7 +397,12 @@ class Planner:
             # the hand hits it on the way (benchmarks/DECISIONS.md)
             allowed &= c.n[:, 2] > -0.5
         self.choice.allowed, self.choice.score = allowed, score  # under the last pose planned from
-        return self.selector.select(feasible, allowed=allowed, score=score, max_tries=max_tries)
+        try:
+            return self.selector.select(feasible, allowed=allowed, score=score, max_tries=max_tries)
+        except RuntimeError as exc:
+            tally = ", ".join(f"{n} {reason}" for reason, n in why.most_common())
+            raise RuntimeError(f"{exc} of {int(allowed.sum())} within reach" + (f" ({tally})" if tally else "")
+                               ) from None
 
 
 UNDERSIDE_UNCERTAINTY = 0.02  # m: no touch from below (world normal z < -0.5) while the estimate is less sure

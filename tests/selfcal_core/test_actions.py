@@ -375,10 +375,9 @@ def ur5_at_the_table():
 @pytest.mark.slow
 def test_a_touch_whose_arm_would_meet_an_uncertain_table_first_is_not_planned(ur5_at_the_table):
     """The UR5 touches the table's side just below its top edge, the wrist over the top. Sure of
-    the table, the planner plans such a touch; unsure of its height by 3 cm it does not ("the arm
-    may touch first"): in MuJoCo, with the table 9 cm higher (3 sigma), that command ends in the
-    arm's collision reflex before the hand touches anything."""
-    from selfcal_core import calibrate
+    the table, the planner plans such a touch; unsure of its height by 3 cm it does not, and says
+    why ("the arm may touch first"): in MuJoCo, with the table 9 cm higher (3 sigma), that command
+    ends in the arm's collision reflex before the hand touches anything."""
     from selfcal_core.calibrate import Planner
     from selfcal_core.drivers.mujoco import MujocoTouchDriver
     from selfcal_core.types import OutcomeKind
@@ -387,33 +386,23 @@ def test_a_touch_whose_arm_would_meet_an_uncertain_table_first_is_not_planned(ur
     env, robot = setup.env, setup.robot
     c = setup.candidates
     sure, unsure = np.eye(6) * 1e-6, np.diag([1e-6, 1e-6, 0.03**2, 1e-6, 1e-6, 1e-6])
-    reasons = []
-    plan_slide = calibrate.plan_slide
 
-    def plan(i, covariance):
+    def plan(i, covariance):  # (command or None, why none)
         only = np.zeros(len(c.r), dtype=bool)
         only[i] = True
-        reasons.clear()
         try:
-            return Planner(setup, 1).handle(T, covariance, only=only, tries=1, fallback=False)[1]
-        except RuntimeError:
-            return None
+            return Planner(setup, 1).handle(T, covariance, only=only, tries=1, fallback=False)[1], ""
+        except RuntimeError as exc:
+            return None, str(exc)
 
-    def recording(*args, **kwargs):
-        out = plan_slide(*args, **kwargs)
-        reasons.append(out[1])
-        return out
-
-    calibrate.plan_slide = recording
-    try:
-        found = None
-        for i in np.nonzero((np.abs(c.n[:, 2]) < 0.1) & (c.r[:, 2] > 0.70))[0]:
-            cmd = plan(i, sure)
-            if cmd is not None and plan(i, unsure) is None and "the arm may touch first" in reasons:
+    found = None
+    for i in np.nonzero((np.abs(c.n[:, 2]) < 0.1) & (c.r[:, 2] > 0.70))[0]:
+        cmd, _ = plan(i, sure)
+        if cmd is not None:
+            none, why = plan(i, unsure)
+            if none is None and why.endswith("checking 1 of 1 within reach (1 the arm may touch first)"):
                 found = cmd
                 break
-    finally:
-        calibrate.plan_slide = plan_slide
     assert found is not None
     raised = se3.compose(se3.pose([0.0, 0.0, -0.09], [0, 0, 0, 1]), T)  # the base 9 cm lower: the table higher
     driver = MujocoTouchDriver(robot, env, raised, cfg.mujoco, cfg.contact, cfg.sdf, seed=1)
