@@ -138,6 +138,19 @@ class _Abort(Exception):
     pass
 
 
+CORNER_COS = 0.5  # a joint path turning by more than 60 degrees comes to rest there
+
+
+def path_corners(path: np.ndarray) -> list[int]:
+    """Indices of the inner points of a joint path (K, nq) where its direction turns by more than
+    acos(CORNER_COS) (repeated points skipped)."""
+    d = np.diff(np.asarray(path, dtype=np.float64), axis=0)
+    moving = np.nonzero(np.linalg.norm(d, axis=1) > 1e-9)[0]
+    u = d[moving] / np.linalg.norm(d[moving], axis=1)[:, None]
+    turns = np.nonzero(np.sum(u[:-1] * u[1:], axis=1) < CORNER_COS)[0]
+    return [int(moving[k + 1]) for k in turns]
+
+
 class TouchSlideSkill:
     """Executes SlideCommands (base frame) on an arm; `execute(cmd)` returns the action's
     ContactEvents as the contact detector made them from the raw stream. `on_sample(state,
@@ -281,12 +294,26 @@ class TouchSlideSkill:
         return path[:k + 1], path[k:]
 
     def _move_joints(self, path: np.ndarray, speed: float, phase: str, stop_on_contact: bool) -> int | None:
-        """Track a joint path (joint impedance), timed so that the tip moves at about `speed`;
-        then settle. Returns None, or the last path point it passed when it stopped on a contact: then
-        it holds the measured pose, so that the target does not keep pushing into the object."""
-        dt = self.arm.timestep
+        """Track a joint path (joint impedance), timed so that the tip moves at about `speed`,
+        coming to rest at each corner (`path_corners`: the way home and out again turns back
+        there; at speed, the Kinova's wrist reversing read 8 N at its sensor, a touch 45 cm from
+        the table); then settle. Returns None, or the last path point it passed when it stopped on
+        a contact: then it holds the measured pose, so that the target does not keep pushing into
+        the object."""
         if len(path) < 2:  # nothing to move along (all of a transit slow, or all fast)
             return None
+        ends = [0, *path_corners(path), len(path) - 1]
+        for a, b in zip(ends[:-1], ends[1:]):
+            stopped = self._move_joints_smoothly(path[a:b + 1], speed, phase, stop_on_contact, a)
+            if stopped is not None:
+                return stopped
+        return None
+
+    def _move_joints_smoothly(self, path: np.ndarray, speed: float, phase: str, stop_on_contact: bool,
+                              first: int) -> int | None:
+        """_move_joints along a path without corners from rest to rest; `first`: the index of its
+        first point in the path _move_joints was given, which its indices count in."""
+        dt = self.arm.timestep
         t_knots = np.concatenate([[0.0], np.cumsum(joint_travel(self.robot, path) / speed)])
         total = max(t_knots[-1], 0.05)
         steps = int(np.ceil(total / dt))
@@ -296,16 +323,16 @@ class TouchSlideSkill:
             t = s * t_knots[-1]
             i = min(int(np.searchsorted(t_knots, t, side="right")) - 1, len(path) - 2)
             f = 0.0 if t_knots[i + 1] == t_knots[i] else (t - t_knots[i]) / (t_knots[i + 1] - t_knots[i])
-            self._passed = i
+            self._passed = first + i
             if self._step_joints((1 - f) * path[i] + f * path[i + 1], phase) and stop_on_contact:
                 self._stop(phase)
-                return i
+                return first + i
         for _ in range(int(_SETTLE_MAX / dt)):
             if np.max(np.abs(self.arm.q() - path[-1])) < 1e-3 and np.max(np.abs(self.arm.dq())) < 0.01:
                 break
             if self._step_joints(path[-1], phase) and stop_on_contact:
                 self._stop(phase)
-                return len(path) - 1
+                return first + len(path) - 1
         return None
 
     def _stop(self, phase: str) -> None:

@@ -144,6 +144,38 @@ def test_the_kinova_hand_touches_the_object_with_convex_pieces_inside_its_hull(e
     assert np.allclose(inner.max(axis=0), outer.bounds[1], atol=1e-3)
 
 
+def test_a_transit_that_turns_back_comes_to_rest_there_and_reads_no_touch(env):
+    """The way from an action's start home and out again turns back at home: tracked through
+    that corner at transit speed, the Kinova's wrist reversing read 7.7 N at its sensor (a touch
+    on the way, at 8 N, 45 cm from the table). The arm comes to rest at corners."""
+    from selfcal_core.config import ROBOT_PRESETS, load_config
+    from selfcal_core.drivers.skill import path_corners
+
+    path = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [2.0, 0.0], [2.0, 1.0], [2.5, 1.5], [1.0, 0.0]])
+    assert path_corners(path) == [3, 5]  # a right angle (the repeated point skipped), a reversal; not 45 degrees
+
+    cfg = load_config(None, ROBOT_PRESETS["kinova"])
+    arm = RobotModel.load(cfg.robot)
+    driver = MujocoTouchDriver(arm, env, se3.pose([0.0, 0.0, -5.0], [0, 0, 0, 1]), cfg.mujoco, cfg.contact, cfg.sdf,
+                               seed=1)
+    away = np.array([1.418, 1.792, 3.662, 0.15, 2.529, 4.475])  # an action's start (seed 1's fifth)
+    out = np.linspace(arm.q_neutral, away, 40)
+    driver._move_joints(out, cfg.mujoco.transit_speed, "transit", False)
+    driver._hold(0.5, "tare")
+    forces = []
+    advance = driver._advance
+
+    def measured(state, phase):
+        touching = advance(state, phase)
+        forces.append(driver.detector.force)
+        return touching
+
+    driver._advance = measured
+    assert driver._move_joints(np.concatenate([out[::-1], out[1:]]), cfg.mujoco.transit_speed, "transit", True) is None
+    assert max(forces) < 0.25 * cfg.contact.transit_threshold
+    assert np.allclose(driver.arm.q(), away, atol=2e-3)
+
+
 @pytest.mark.parametrize("preset, hand, above", [
     ("panda", {"panda_hand", "panda_leftfinger", "panda_rightfinger"}, "panda_link7"),
     ("ur5", {"wrist_3_link", "ee_link", "tool0"}, "wrist_2_link"),  # the gripper's boxes and the wrist's last link
