@@ -155,11 +155,19 @@ class Estimator:
         else:
             self.pf.initialize(T_world_base_guess, cfg.initial_error_trans, cfg.initial_error_rot)
         self.estimate = np.asarray(T_world_base_guess, dtype=np.float64)
-        self.covariance = se3.tangent_covariance(self.pf.particles_numpy())
+        self._draws = np.random.default_rng(seed)  # which particles `drawn` holds
+        particles = self.pf.particles_numpy()
+        self.covariance = se3.tangent_covariance(particles)
+        self.drawn = self._draw(particles)
         self.sigma_scale = 1.0
         self.sigma_scales = {0: 1.0}  # the verdicts' sigma_t scale by action
         self.previous = 0  # the action of the last update
         self.observed: list[tuple[np.ndarray, np.ndarray]] = []  # (Gamma(q_j), c_j) per action
+
+    def _draw(self, particles: np.ndarray) -> np.ndarray:
+        """(FALLBACK_POSES, 7) of the particles (K, 7) after an update, where a planner that finds
+        nothing under their mean plans instead: poses the posterior holds."""
+        return particles[self._draws.choice(len(particles), min(FALLBACK_POSES, len(particles)), replace=False)]
 
     def take_verdict(self, action: int, sigma_scale: float) -> None:
         self.sigma_scales[action] = sigma_scale
@@ -180,13 +188,14 @@ class Estimator:
         G = np.asarray(T_base_ee, dtype=np.float64).reshape(-1, 7)
         res = self.pf.step(G, contact, f.sigma_trans0 * self.sigma_scale, f.sigma_rot0 * self.sigma_scale)
         self.estimate, self.covariance = res.estimate, res.covariance
+        self.drawn = self._draw(self.pf.particles_numpy())
         self.observed.append((G, np.asarray(contact)))
         window = self.setup.config.convergence.consistency_actions
         recent = self.observed[-window:] if window else self.observed
         G_all = np.concatenate([g for g, _ in recent])
         c_all = np.concatenate([c for _, c in recent])
         d_e = self.setup.model.distances(res.estimate, G_all)[0] if len(c_all) else np.zeros(0)
-        return Update(action, res, d_e, c_all, self.sigma_scale, time.perf_counter() - t0)
+        return Update(action, res, d_e, c_all, self.sigma_scale, time.perf_counter() - t0, self.drawn)
 
 
 class Verifier:
@@ -243,12 +252,13 @@ class Planner:
     def handle(self, T_world_base_estimate: np.ndarray, covariance: np.ndarray | None = None,
                away_from: np.ndarray | None = None, min_distance: float = 0.0,
                across: np.ndarray | None = None, only: np.ndarray | None = None,
-               tries: int = 400, fallback: bool = True) -> tuple[int, SlideCommand]:
+               tries: int = 400, fallback: bool = True, drawn: np.ndarray | None = None) -> tuple[int, SlideCommand]:
         """The next action from the estimate and its particles' covariance (6, 6) (m, rad); with
         away_from (K, 3), only at candidates at least min_distance (m) from those world points;
         with across (N, 3), only where the normal is at least 45 deg from each of those; with
         only (D,) bool, only at those candidates. At most `tries` candidates are planned; with
-        fallback, then under poses drawn from the covariance (plan_with_fallback)."""
+        fallback, then under `drawn` (K, 7), poses drawn from the particles, or without them
+        under poses drawn from the covariance (plan_with_fallback)."""
         self.action += 1
         self.choice = Choice(self.action, np.zeros(len(self.setup.candidates.r), dtype=bool), None, [])
 
@@ -258,7 +268,7 @@ class Planner:
             planned = plan_under(np.asarray(T_world_base_estimate), tries)
         else:
             planned = plan_with_fallback(plan_under, np.asarray(T_world_base_estimate), covariance, self.selector.rng,
-                                         tries)
+                                         tries, drawn)
         self._last = planned[1]
         return planned
 
@@ -406,18 +416,20 @@ class Planner:
 
 
 UNDERSIDE_UNCERTAINTY = 0.02  # m: no touch from below (world normal z < -0.5) while the estimate is less sure
-FALLBACK_POSES = 8  # poses drawn from the estimate's spread when nothing is feasible under its mean
+FALLBACK_POSES = 8  # poses drawn from the particles, where nothing is feasible under their mean
 FALLBACK_TRIES = 100  # candidates checked under each
 
 
 def plan_with_fallback(plan_under: Callable[[np.ndarray, int], tuple[int, SlideCommand]], T_world_base: np.ndarray,
-                       covariance: np.ndarray | None, rng: np.random.Generator, tries: int = 400
-                       ) -> tuple[int, SlideCommand]:
-    """plan_under(T_world_base, max_tries) under the estimate, else under poses drawn from
-    N(estimate, covariance) in its tangent space (x, y, z, roll, pitch, yaw). The mean of a
-    spread posterior can be a pose under which no candidate is reachable and clear, while poses
-    the particles hold are as plausible and leave some (benchmarks/DECISIONS.md); the driver
-    guards the way under any of them.
+                       covariance: np.ndarray | None, rng: np.random.Generator, tries: int = 400,
+                       drawn: np.ndarray | None = None) -> tuple[int, SlideCommand]:
+    """plan_under(T_world_base, max_tries) under the estimate, else under the poses `drawn` (K, 7)
+    from the particles, or without them under FALLBACK_POSES drawn from N(estimate, covariance)
+    in its tangent space (x, y, z, roll, pitch, yaw). The mean of a spread posterior can be a
+    pose under which no candidate is reachable and clear, while poses the particles hold are as
+    plausible and leave some (benchmarks/DECISIONS.md): after the UR5's first touch from 17 cm
+    off, the mean put its fingers 2 cm into the table (benchmarks/ACCURACY.md), a Gaussian about
+    it as often. The driver guards the way under any of them.
     Raises RuntimeError when none of them has a feasible candidate either."""
     try:
         return plan_under(T_world_base, tries)
@@ -425,21 +437,24 @@ def plan_with_fallback(plan_under: Callable[[np.ndarray, int], tuple[int, SlideC
         if covariance is None:
             raise
         first = exc
-    for k in range(FALLBACK_POSES):
-        T = se3.compose(T_world_base, se3.pose_from_xyz_rpy(rng.multivariate_normal(np.zeros(6), covariance)))
+    if drawn is None or not len(drawn):
+        drawn = [se3.compose(T_world_base, se3.pose_from_xyz_rpy(rng.multivariate_normal(np.zeros(6), covariance)))
+                 for _ in range(FALLBACK_POSES)]
+    for k, T in enumerate(drawn):
         try:
             plan = plan_under(T, FALLBACK_TRIES)
         except RuntimeError:
             continue
         log.info("%s under the estimate; planned under pose %d drawn from its spread", first, k + 1)
         return plan
-    raise RuntimeError(f"{first} under the estimate, nor under {FALLBACK_POSES} poses drawn from its spread")
+    raise RuntimeError(f"{first} under the estimate, nor under {len(drawn)} poses drawn from its spread")
 
 
 @dataclass
 class Update:
     """One estimator update as the Estimate message reports it: the step, d^{E,j} and c_j of the
-    consistency window, the sigma_t scale the step used, its wall time (s)."""
+    consistency window, the sigma_t scale the step used, its wall time (s), and poses drawn from
+    its particles (K, 7) (`Estimator.drawn`)."""
 
     action: int
     result: StepResult
@@ -447,6 +462,7 @@ class Update:
     consistency_contact: np.ndarray
     sigma_scale: float
     update_time_s: float
+    drawn: np.ndarray
 
 
 def make_record(action: int, candidate: int, outcome: Outcome, contact: np.ndarray, estimate: np.ndarray, ess: float,
@@ -556,13 +572,16 @@ class RunControl:
         self._exact: FilterModel | None = None
         self._interior: np.ndarray | None = None  # (D,) bool: where a check may touch
 
-    def next(self, T_world_base: np.ndarray, covariance: np.ndarray | None) -> tuple[int, SlideCommand] | None:
+    def next(self, T_world_base: np.ndarray, covariance: np.ndarray | None,
+             drawn: np.ndarray | None = None) -> tuple[int, SlideCommand] | None:
+        """The next action or check under the estimate, its covariance and poses drawn from its
+        particles (Estimator.drawn), or None once the run stops."""
         if self.stop_reason is None and self.actions >= self.max_actions:
             self.stop_reason = STOP_MAX_ACTIONS
         if self.stop_reason is not None:
             return self._next_check(T_world_base, covariance)
         try:
-            cand, cmd = self.planner.handle(T_world_base, covariance)
+            cand, cmd = self.planner.handle(T_world_base, covariance, drawn=drawn)
         except RuntimeError as exc:
             log.warning("stopping: %s", exc)
             self.stop_reason = f"planner: {exc}"
@@ -697,7 +716,7 @@ def run_calibration(
     estimator = loop.estimator
     while True:
         ta = time.perf_counter()
-        planned = control.next(estimator.estimate, estimator.covariance)
+        planned = control.next(estimator.estimate, estimator.covariance, estimator.drawn)
         if planned is None:
             break
         cand, cmd = planned

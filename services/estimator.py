@@ -38,7 +38,8 @@ class EstimatorHandler:
         e = self.estimator
         self.latest = pb.Estimate(action=0, T_world_base=codec.encode_pose(e.estimate),
                                   variance=np.diag(e.covariance), covariance=e.covariance.ravel(),
-                                  particles=setup.config.filter.particles)
+                                  particles=setup.config.filter.particles,
+                                  drawn=[codec.encode_pose(T) for T in e.drawn])
         self._pending: list[tuple[float, object]] = []  # (arrival time, ContactEvents)
         self._last_action = 0  # the newest action taken in
         self.contacts = ContactHistory(setup.robot.tip_ee)

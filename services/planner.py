@@ -41,6 +41,7 @@ class PlannerHandler:
         self.control = RunControl(Planner(setup, seed, hops), setup.config.max_actions, setup.config.validation)
         self.T = None
         self.covariance = None
+        self.drawn = None  # (K, 7) poses drawn from the particles (Estimate.drawn)
         self._candidate = -1
 
     def start(self, prior: pb.Estimate) -> pb.SlideCommand | None:
@@ -60,10 +61,11 @@ class PlannerHandler:
     def _next(self, estimate: pb.Estimate) -> pb.SlideCommand | None:
         self.T = codec.checked_pose(estimate.T_world_base, "Estimate.T_world_base")
         self.covariance = np.asarray(estimate.covariance).reshape(6, 6)
+        self.drawn = codec.drawn_poses(estimate)
         return self._plan()
 
     def _plan(self) -> pb.SlideCommand | None:
-        planned = self.control.next(self.T, self.covariance)
+        planned = self.control.next(self.T, self.covariance, self.drawn)
         if planned is None:
             return None
         self._candidate, cmd = planned

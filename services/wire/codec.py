@@ -19,7 +19,7 @@ from .proto import selfcal_v1_pb2 as pb
 __all__ = [
     "BASE_FRAME", "CLOUD_POINTS", "action_end", "action_stats", "checked_pose", "cloud_fields", "cloud_message",
     "decode_command", "decode_events", "decode_point_cloud", "decode_pose", "decode_states", "decode_update",
-    "decode_validation", "decode_verdict", "encode_check", "encode_command", "encode_events", "encode_pose",
+    "decode_validation", "decode_verdict", "drawn_poses", "encode_check", "encode_command", "encode_events", "encode_pose",
     "encode_states", "encode_update", "encode_verdict", "frame_transform", "particle_cloud", "point_cloud", "stamp",
     "transform",
 ]
@@ -194,7 +194,7 @@ def encode_update(u: Update, config: CalibrationConfig) -> pb.Estimate:
                        sigma_rot=f.sigma_rot0 * u.sigma_scale, particles=f.particles, ess=res.ess, stages=res.stages,
                        consistency_distance=u.consistency_distance,
                        consistency_contact=np.asarray(u.consistency_contact).astype(bool),
-                       update_time_s=u.update_time_s)
+                       update_time_s=u.update_time_s, drawn=[encode_pose(T) for T in u.drawn])
 
 
 def decode_update(m: pb.Estimate, config: CalibrationConfig) -> Update:
@@ -207,7 +207,12 @@ def decode_update(m: pb.Estimate, config: CalibrationConfig) -> Update:
     if not (np.isfinite(m.ess) and m.ess >= 0 and m.stages >= 1):
         raise ValueError(f"Estimate.ess = {m.ess!r}, stages = {m.stages}: expected ess >= 0 and stages >= 1")
     res = StepResult(checked_pose(m.T_world_base, "Estimate.T_world_base"), cov.reshape(6, 6), m.ess, 0.0, m.stages)
-    return Update(m.action, res, d, c, m.sigma_trans / config.filter.sigma_trans0, m.update_time_s)
+    return Update(m.action, res, d, c, m.sigma_trans / config.filter.sigma_trans0, m.update_time_s, drawn_poses(m))
+
+
+def drawn_poses(m: pb.Estimate) -> np.ndarray:
+    """(K, 7) the poses an Estimate's `drawn` holds, each checked."""
+    return np.array([checked_pose(p, f"Estimate.drawn[{i}]") for i, p in enumerate(m.drawn)]).reshape(-1, 7)
 
 
 def encode_verdict(action: int, v: Verdict) -> pb.Verdict:

@@ -305,6 +305,28 @@ def test_planning_falls_back_to_poses_drawn_from_the_spread():
         plan_with_fallback(plan_under, mean, None, np.random.default_rng(0))
     with pytest.raises(RuntimeError, match=f"nor under {FALLBACK_POSES} poses"):
         plan_with_fallback(lambda T, tries: plan_under(mean, tries), mean, cov, np.random.default_rng(0))
+    # poses the particles hold, where given, instead of the Gaussian's: in their order
+    drawn = np.stack([se3.compose(mean, se3.pose([dx, 0.0, 0.0], [0, 0, 0, 1])) for dx in (0.01, 0.03, 0.05)])
+    seen.clear()
+    i, T = plan_with_fallback(plan_under, mean, cov, np.random.default_rng(0), drawn=drawn)
+    assert np.array_equal([t for t, _ in seen[1:]], drawn[:2]) and np.array_equal(T, drawn[1])
+
+
+def test_the_poses_drawn_for_the_fallback_are_the_filters_particles():
+    from selfcal_core.calibrate import FALLBACK_POSES, Estimator, prepare
+    from selfcal_core.config import load_config
+    from selfcal_core.environment import load_environment
+    from selfcal_core.objects import BUILTIN_OBJECTS
+
+    cfg = load_config(None, {"filter.particles": 500, "sdf.resolution": 0.004})
+    T = BUILTIN_OBJECTS["table"].default_T_world_base
+    estimator = Estimator(prepare(cfg, load_environment([("table", se3.IDENTITY)]), None, T), T, 0)
+    for _ in range(2):  # the prior's, then an update's (a miss far above the table)
+        particles = estimator.pf.particles_numpy()
+        assert estimator.drawn.shape == (FALLBACK_POSES, 7)
+        assert all(np.any(np.all(particles == p, axis=1)) for p in estimator.drawn)
+        assert len(np.unique(estimator.drawn, axis=0)) > 1
+        estimator.update(1, np.tile(se3.pose([0.5, 0.0, 1.5], [0, 0, 0, 1]), (3, 1)), np.zeros(3, dtype=np.int32))
 
 
 def test_a_plan_under_a_drawn_pose_keeps_the_spread_about_the_estimate(monkeypatch, ur5_at_the_table):

@@ -70,6 +70,22 @@ def test_codec_round_trips():
     v = Verdict(5, True, False, True, 2, 0.49, False, rng.normal(size=6))
     v2 = codec.decode_verdict(pb.Verdict.FromString(codec.encode_verdict(5, v).SerializeToString()))
     assert v2.consecutive == 2 and np.array_equal(v2.std, v.std) and not v2.stable
+    # an estimate, with the poses drawn from its particles for the planner's fallback
+    from selfcal_core.calibrate import Update
+    from selfcal_core.config import CalibrationConfig
+    from selfcal_core.particle_filter import StepResult
+
+    drawn = np.stack([se3.pose_from_xyz_rpy(rng.normal(size=6)) for _ in range(3)])
+    u = Update(6, StepResult(drawn[0], np.diag(rng.uniform(size=6)), 812.5, 0.0, 2), rng.normal(size=4),
+               np.array([1, 0, 1, 1], dtype=np.int32), 1.5, 0.25, drawn)
+    cfg = CalibrationConfig()
+    msg = pb.Estimate.FromString(codec.encode_update(u, cfg).SerializeToString())
+    u2 = codec.decode_update(msg, cfg)
+    assert np.array_equal(u2.drawn, drawn) and np.array_equal(u2.result.covariance, u.result.covariance)
+    assert (u2.action, u2.result.ess, u2.result.stages, u2.sigma_scale) == (6, 812.5, 2, 1.5)
+    msg.drawn[1].qw = 2.0
+    with pytest.raises(ValueError, match=r"Estimate.drawn\[1\] .*expected a finite pose with a unit quaternion"):
+        codec.decode_update(msg, cfg)
 
 
 def test_an_actions_end_carries_the_drivers_stats_and_gives_them_back():
