@@ -312,15 +312,11 @@ def test_planning_falls_back_to_poses_drawn_from_the_spread():
     assert np.array_equal([t for t, _ in seen[1:]], drawn[:2]) and np.array_equal(T, drawn[1])
 
 
-def test_the_poses_drawn_for_the_fallback_are_the_filters_particles():
-    from selfcal_core.calibrate import FALLBACK_POSES, Estimator, prepare
-    from selfcal_core.config import load_config
-    from selfcal_core.environment import load_environment
-    from selfcal_core.objects import BUILTIN_OBJECTS
+def test_the_poses_drawn_for_the_fallback_are_the_filters_particles(ur5_at_the_table):
+    from selfcal_core.calibrate import FALLBACK_POSES, Estimator
 
-    cfg = load_config(None, {"filter.particles": 500, "sdf.resolution": 0.004})
-    T = BUILTIN_OBJECTS["table"].default_T_world_base
-    estimator = Estimator(prepare(cfg, load_environment([("table", se3.IDENTITY)]), None, T), T, 0)
+    _, setup, T = ur5_at_the_table
+    estimator = Estimator(setup, T, 0)
     for _ in range(2):  # the prior's, then an update's (a miss far above the table)
         particles = estimator.pf.particles_numpy()
         assert estimator.drawn.shape == (FALLBACK_POSES, 7)
