@@ -19,8 +19,8 @@ import numpy as np
 
 from . import se3
 from .actions import (ActionSelector, Candidates, command_route, command_start, hop_joint_path, hop_via,
-                      interior_candidates, least_clearance, make_candidates, plan_slide, slow_stretch, spread_poses,
-                      transit_joint_path, travel_time)
+                      interior_candidates, joint_travel, least_clearance, make_candidates, plan_slide, slow_stretch,
+                      spread_poses, transit_joint_path, travel_time)
 from .config import CalibrationConfig, ValidationConfig
 from .convergence import ConvergenceMonitor
 from .environment import Environment, SdfGrid, build_sdf
@@ -29,7 +29,7 @@ from .quality import FALSE_CONTACT_M, Assessment, assess, observability, residua
 from .refine import refine_pose
 from .resources import check_memory
 from .robot import RobotModel
-from .types import ActionRecord, ContactEvents, Outcome, OutcomeKind, SlideCommand, Verdict
+from .types import COMMAND_LIMITS, ActionRecord, ContactEvents, Outcome, OutcomeKind, SlideCommand, Verdict
 from .validate import Check, Validation, check_error, first_contact
 
 __all__ = [
@@ -262,8 +262,16 @@ class Planner:
         self.action += 1
         self.choice = Choice(self.action, np.zeros(len(self.setup.candidates.r), dtype=bool), None, [])
 
-        def plan_under(T, n):
-            return self._plan(T, covariance, n, away_from, min_distance, across, only, spread_about=T_world_base_estimate)
+        def plan_under(T, n, drawn_pose=False):
+            i, cmd = self._plan(T, covariance, n, away_from, min_distance, across, only,
+                                spread_about=T_world_base_estimate)
+            if drawn_pose:  # under a pose only some particles hold: the way there at near speed throughout
+                # (the UR5's upper arm met the table at 45.8 N at transit speed, 17 cm off, seed 1)
+                route = command_route(self.setup.robot, cmd)
+                slow = min(COMMAND_LIMITS["slow_distance"][1], float(joint_travel(self.setup.robot, route).sum()))
+                cmd = dataclasses.replace(cmd, slow_distance=max(cmd.slow_distance, slow), hop_from=0,
+                                          hop_via_base=None)
+            return i, cmd
         if not fallback:
             planned = plan_under(np.asarray(T_world_base_estimate), tries)
         else:
@@ -420,10 +428,11 @@ FALLBACK_POSES = 8  # poses drawn from the particles, where nothing is feasible 
 FALLBACK_TRIES = 100  # candidates checked under each
 
 
-def plan_with_fallback(plan_under: Callable[[np.ndarray, int], tuple[int, SlideCommand]], T_world_base: np.ndarray,
+def plan_with_fallback(plan_under: Callable[[np.ndarray, int, bool], tuple[int, SlideCommand]], T_world_base: np.ndarray,
                        covariance: np.ndarray | None, rng: np.random.Generator, tries: int = 400,
                        drawn: np.ndarray | None = None) -> tuple[int, SlideCommand]:
-    """plan_under(T_world_base, max_tries) under the estimate, else under the poses `drawn` (K, 7)
+    """plan_under(T_world_base, max_tries, False) under the estimate, else plan_under(T, FALLBACK_TRIES,
+    True) under the poses `drawn` (K, 7)
     from the particles, or without them under FALLBACK_POSES drawn from N(estimate, covariance)
     in its tangent space (x, y, z, roll, pitch, yaw). The mean of a spread posterior can be a
     pose under which no candidate is reachable and clear, while poses the particles hold are as
@@ -432,7 +441,7 @@ def plan_with_fallback(plan_under: Callable[[np.ndarray, int], tuple[int, SlideC
     it as often. The driver guards the way under any of them.
     Raises RuntimeError when none of them has a feasible candidate either."""
     try:
-        return plan_under(T_world_base, tries)
+        return plan_under(T_world_base, tries, False)
     except RuntimeError as exc:
         if covariance is None:
             raise
@@ -442,7 +451,7 @@ def plan_with_fallback(plan_under: Callable[[np.ndarray, int], tuple[int, SlideC
                  for _ in range(FALLBACK_POSES)]
     for k, T in enumerate(drawn):
         try:
-            plan = plan_under(T, FALLBACK_TRIES)
+            plan = plan_under(T, FALLBACK_TRIES, True)
         except RuntimeError:
             continue
         log.info("%s under the estimate; planned under pose %d drawn from its spread", first, k + 1)

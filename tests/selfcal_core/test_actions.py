@@ -291,7 +291,8 @@ def test_planning_falls_back_to_poses_drawn_from_the_spread():
     cov = np.diag([0.05, 0.05, 0.05, 0.1, 0.1, 0.1]) ** 2
     seen = []
 
-    def plan_under(T, tries):  # feasible only where the base is 2 cm further along x
+    def plan_under(T, tries, drawn_pose):  # feasible only where the base is 2 cm further along x
+        assert drawn_pose == bool(seen)  # the estimate first, then the drawn poses
         seen.append((T, tries))
         if T[0] < mean[0] + 0.02:
             raise RuntimeError("no feasible contact candidate found")
@@ -301,10 +302,13 @@ def test_planning_falls_back_to_poses_drawn_from_the_spread():
     assert i == 7 and T[0] >= mean[0] + 0.02 and seen[0][0] is mean and seen[0][1] == 400
     offsets = se3.relative_6vec(mean, np.stack([t for t, _ in seen[1:]]))
     assert 1 <= len(offsets) <= FALLBACK_POSES and np.all(np.abs(offsets[:, 3:]) < 0.5)  # drawn near the mean
+    seen.clear()
     with pytest.raises(RuntimeError, match="no feasible"):
         plan_with_fallback(plan_under, mean, None, np.random.default_rng(0))
+    seen.clear()
     with pytest.raises(RuntimeError, match=f"nor under {FALLBACK_POSES} poses"):
-        plan_with_fallback(lambda T, tries: plan_under(mean, tries), mean, cov, np.random.default_rng(0))
+        plan_with_fallback(lambda T, tries, drawn_pose: plan_under(mean, tries, drawn_pose), mean, cov,
+                           np.random.default_rng(0))
     # poses the particles hold, where given, instead of the Gaussian's: in their order
     drawn = np.stack([se3.compose(mean, se3.pose([dx, 0.0, 0.0], [0, 0, 0, 1])) for dx in (0.01, 0.03, 0.05)])
     seen.clear()
@@ -329,8 +333,10 @@ def test_a_plan_under_a_drawn_pose_keeps_the_spread_about_the_estimate(monkeypat
     """Where nothing is feasible under the estimate and the planner plans under a pose drawn
     from its spread, the poses that decide where the way goes slowly and whether an arm link
     meets the object first stay those about the estimate: about the drawn pose (1-2 sigma off)
-    they left the UR5's upper arm to hit the table at 33.9 N, fast (benchmarks/ACCURACY.md)."""
+    they left the UR5's upper arm to hit the table at 33.9 N, fast (benchmarks/ACCURACY.md). And
+    the way goes slowly throughout: under a drawn particle the upper arm still hit it at 45.8 N."""
     from selfcal_core import calibrate
+    from selfcal_core.actions import command_route, joint_travel
     from selfcal_core.calibrate import Planner
 
     _, setup, T = ur5_at_the_table
@@ -351,9 +357,12 @@ def test_a_plan_under_a_drawn_pose_keeps_the_spread_about_the_estimate(monkeypat
 
     monkeypatch.setattr(calibrate, "spread_poses", recording_spread)
     monkeypatch.setattr(planner, "_plan", nothing_under_the_estimate)
-    planner.handle(T, cov, tries=50)
+    _, cmd = planner.handle(T, cov, tries=50)
     assert len(planned_under) >= 2 and not np.allclose(planned_under[-1], T)  # planned under a drawn pose
     assert spread_about and all(np.allclose(p, T) for p in spread_about)
+    # and all the way there at near speed, from home (no hop)
+    route = command_route(setup.robot, cmd)
+    assert cmd.hop_from == 0 and cmd.slow_distance >= joint_travel(setup.robot, route).sum() > 0.3
 
 
 def test_the_approach_posture_follows_the_line_from_the_start_and_never_jumps_branches():
