@@ -262,11 +262,12 @@ class Planner:
         self.action += 1
         self.choice = Choice(self.action, np.zeros(len(self.setup.candidates.r), dtype=bool), None, [])
 
-        def plan_under(T, n, drawn_pose=False):
+        def plan_under(T, n, among=None):
             i, cmd = self._plan(T, covariance, n, away_from, min_distance, across, only,
-                                spread_about=T_world_base_estimate)
-            if drawn_pose:  # under a pose only some particles hold: the way there at near speed throughout
-                # (the UR5's upper arm met the table at 45.8 N at transit speed, 17 cm off, seed 1)
+                                spread_about=T_world_base_estimate, arm_among=among)
+            if among is not None:  # under one of poses the particles hold: the way there at near
+                # speed throughout, the arm clear under all of them (the UR5's upper arm, planned
+                # under one particle 17 cm off, met the table at 45.8 N, at transit and at near speed)
                 route = command_route(self.setup.robot, cmd)
                 slow = min(COMMAND_LIMITS["slow_distance"][1], float(joint_travel(self.setup.robot, route).sum()))
                 cmd = dataclasses.replace(cmd, slow_distance=max(cmd.slow_distance, slow), hop_from=0,
@@ -322,12 +323,14 @@ class Planner:
 
     def _plan(self, est: np.ndarray, covariance: np.ndarray | None, max_tries: int, away_from: np.ndarray | None = None,
               min_distance: float = 0.0, across: np.ndarray | None = None,
-              only: np.ndarray | None = None, *, spread_about: np.ndarray) -> tuple[int, SlideCommand]:
+              only: np.ndarray | None = None, *, spread_about: np.ndarray,
+              arm_among: np.ndarray | None = None) -> tuple[int, SlideCommand]:
         """Plan under the pose est; the spread its uncertainty allows (where the way goes slowly,
         where an arm link may meet the object first) is about spread_about, the filter's
         estimate, even when est is a pose drawn from it: the truth may lie anywhere in the
         filter's spread, and a spread about a drawn pose 1-2 sigma off left the UR5's upper arm
-        to meet the table at transit speed (benchmarks/ACCURACY.md)."""
+        to meet the table at transit speed (benchmarks/ACCURACY.md). With arm_among (K, 7), the
+        arm's links keep their clearance under each of those poses too."""
         s, c = self.setup, self.setup.candidates
 
         def clearance(G):
@@ -351,9 +354,10 @@ class Planner:
             return s.model.field_samples(poses, pts.reshape(-1, 3)).reshape(-1, *pts.shape[:2]).min(axis=2)
 
         arm_clearance = None
+        arm_poses = est[None] if arm_among is None else np.concatenate([est[None], arm_among])
         if s.sdf is not None:  # (with the exact mesh distances of sdf.exact the arm is not checked)
             def arm_clearance(qs):
-                return arm_field(est, qs)[0]
+                return arm_field(arm_poses, qs).min(axis=0)
 
         def least(G, qs=None):
             hand = least_clearance(s.model.distances(spread, G))
@@ -428,30 +432,32 @@ FALLBACK_POSES = 8  # poses drawn from the particles, where nothing is feasible 
 FALLBACK_TRIES = 100  # candidates checked under each
 
 
-def plan_with_fallback(plan_under: Callable[[np.ndarray, int, bool], tuple[int, SlideCommand]], T_world_base: np.ndarray,
+def plan_with_fallback(plan_under: Callable[[np.ndarray, int, np.ndarray | None], tuple[int, SlideCommand]],
+                       T_world_base: np.ndarray,
                        covariance: np.ndarray | None, rng: np.random.Generator, tries: int = 400,
                        drawn: np.ndarray | None = None) -> tuple[int, SlideCommand]:
-    """plan_under(T_world_base, max_tries, False) under the estimate, else plan_under(T, FALLBACK_TRIES,
-    True) under the poses `drawn` (K, 7)
-    from the particles, or without them under FALLBACK_POSES drawn from N(estimate, covariance)
-    in its tangent space (x, y, z, roll, pitch, yaw). The mean of a spread posterior can be a
-    pose under which no candidate is reachable and clear, while poses the particles hold are as
-    plausible and leave some (benchmarks/DECISIONS.md): after the UR5's first touch from 17 cm
-    off, the mean put its fingers 2 cm into the table (benchmarks/ACCURACY.md), a Gaussian about
-    it as often. The driver guards the way under any of them.
+    """plan_under(T_world_base, max_tries, None) under the estimate, else plan_under(T,
+    FALLBACK_TRIES, drawn) under each pose T of `drawn` (K, 7), poses drawn from the particles,
+    or without them FALLBACK_POSES drawn from N(estimate, covariance) in its tangent space (x, y,
+    z, roll, pitch, yaw). The mean of a spread posterior can be a pose under which no candidate
+    is reachable and clear, while poses the particles hold are as plausible and leave some
+    (benchmarks/DECISIONS.md): after the UR5's first touch from 17 cm off, the mean put its
+    fingers 2 cm into the table (benchmarks/ACCURACY.md). plan_under keeps the way safe under all
+    of `drawn`, and the driver guards it.
     Raises RuntimeError when none of them has a feasible candidate either."""
     try:
-        return plan_under(T_world_base, tries, False)
+        return plan_under(T_world_base, tries, None)
     except RuntimeError as exc:
         if covariance is None:
             raise
         first = exc
     if drawn is None or not len(drawn):
-        drawn = [se3.compose(T_world_base, se3.pose_from_xyz_rpy(rng.multivariate_normal(np.zeros(6), covariance)))
-                 for _ in range(FALLBACK_POSES)]
+        drawn = np.stack([se3.compose(T_world_base, se3.pose_from_xyz_rpy(rng.multivariate_normal(np.zeros(6),
+                                                                                                  covariance)))
+                          for _ in range(FALLBACK_POSES)])
     for k, T in enumerate(drawn):
         try:
-            plan = plan_under(T, FALLBACK_TRIES, True)
+            plan = plan_under(T, FALLBACK_TRIES, drawn)
         except RuntimeError:
             continue
         log.info("%s under the estimate; planned under pose %d drawn from its spread", first, k + 1)

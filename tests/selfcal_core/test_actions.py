@@ -291,8 +291,9 @@ def test_planning_falls_back_to_poses_drawn_from_the_spread():
     cov = np.diag([0.05, 0.05, 0.05, 0.1, 0.1, 0.1]) ** 2
     seen = []
 
-    def plan_under(T, tries, drawn_pose):  # feasible only where the base is 2 cm further along x
-        assert drawn_pose == bool(seen)  # the estimate first, then the drawn poses
+    def plan_under(T, tries, among):  # feasible only where the base is 2 cm further along x
+        assert (among is not None) == bool(seen)  # the estimate first, then each drawn pose, among them all
+        assert among is None or any(np.array_equal(T, p) for p in among)
         seen.append((T, tries))
         if T[0] < mean[0] + 0.02:
             raise RuntimeError("no feasible contact candidate found")
@@ -307,8 +308,8 @@ def test_planning_falls_back_to_poses_drawn_from_the_spread():
         plan_with_fallback(plan_under, mean, None, np.random.default_rng(0))
     seen.clear()
     with pytest.raises(RuntimeError, match=f"nor under {FALLBACK_POSES} poses"):
-        plan_with_fallback(lambda T, tries, drawn_pose: plan_under(mean, tries, drawn_pose), mean, cov,
-                           np.random.default_rng(0))
+        plan_with_fallback(lambda T, tries, among: plan_under(mean, tries, None if among is None else [mean]),
+                           mean, cov, np.random.default_rng(0))
     # poses the particles hold, where given, instead of the Gaussian's: in their order
     drawn = np.stack([se3.compose(mean, se3.pose([dx, 0.0, 0.0], [0, 0, 0, 1])) for dx in (0.01, 0.03, 0.05)])
     seen.clear()
@@ -357,12 +358,18 @@ def test_a_plan_under_a_drawn_pose_keeps_the_spread_about_the_estimate(monkeypat
 
     monkeypatch.setattr(calibrate, "spread_poses", recording_spread)
     monkeypatch.setattr(planner, "_plan", nothing_under_the_estimate)
-    _, cmd = planner.handle(T, cov, tries=50)
-    assert len(planned_under) >= 2 and not np.allclose(planned_under[-1], T)  # planned under a drawn pose
+    # the particles drawn: one 1 cm off the estimate, the rest with the table 6 to 12 cm nearer
+    drawn = np.stack([se3.compose(T, se3.pose(d, [0, 0, 0, 1]))
+                      for d in ([0.01, 0, 0], [0.06, 0, 0], [0, 0.08, 0], [0, -0.10, -0.06], [-0.12, 0, 0])])
+    _, cmd = planner.handle(T, cov, tries=50, drawn=drawn)
+    assert len(planned_under) >= 2 and any(np.allclose(planned_under[-1], p) for p in drawn)  # under a drawn pose
     assert spread_about and all(np.allclose(p, T) for p in spread_about)
-    # and all the way there at near speed, from home (no hop)
+    # all the way there at near speed, from home (no hop), and the arm clear under every drawn pose
     route = command_route(setup.robot, cmd)
     assert cmd.hop_from == 0 and cmd.slow_distance >= joint_travel(setup.robot, route).sum() > 0.3
+    arm = np.stack([setup.robot.arm_points_base(q) for q in route])
+    gap = setup.model.field_samples(drawn, arm.reshape(-1, 3)).reshape(len(drawn), -1).min(axis=1)
+    assert np.all(gap >= setup.config.actions.clearance)
 
 
 def test_the_approach_posture_follows_the_line_from_the_start_and_never_jumps_branches():
