@@ -265,7 +265,7 @@ class Planner:
         def plan_under(T, n, among=None):
             i, cmd = self._plan(T, covariance, n, away_from, min_distance, across, only,
                                 spread_about=T_world_base_estimate, arm_among=among)
-            if among is not None:  # under one of poses the particles hold: the way there at near
+            if among is not None:  # under one of the poses the particles hold: the way there at near
                 # speed throughout, the arm clear under all of them (the UR5's upper arm, planned
                 # under one particle 17 cm off, met the table at 45.8 N, at transit and at near speed)
                 route = command_route(self.setup.robot, cmd)

@@ -32,7 +32,7 @@ def run(node, spec) -> int:
     streams = driver_info(spec.driver).streams_samples
     robot = RobotModel.load(spec.calibration_config.robot)
     # held: the start-up's samples (the tare) wait for the first command, which comes once every
-    # service of the run is up; sent before, they were lost to a recorder that was still starting
+    # service of the run is up; sent at once, a recorder still starting would miss them
     current = {"action": 0, "phase": "idle", "seq": 0, "samples": 0, "links_at": float("-inf"), "last": 0,
                "ended": time.monotonic(), "held": True}
     batch = []  # samples of current's action and phase not sent yet

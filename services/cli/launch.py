@@ -70,7 +70,7 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
         args.listen = args.listen or [f"tcp/127.0.0.1:{free_port()}"]
         # its clients: every route goes through this router from the start, declared in order (a
         # subscription before its service's liveliness token). Peers linking to each other by
-        # gossip mid-run switched routes under way: a recorder lost the first 0.3 s of a stream
+        # gossip mid-run switched routes under way: a recorder lost the start of robot/state
         zargs = ["--connect", args.listen[0], "--mode", "client"]
         args.mode = "router"
     if args.zenoh_config:
