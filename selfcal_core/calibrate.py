@@ -460,7 +460,8 @@ def plan_with_fallback(plan_under: Callable[[np.ndarray, int, np.ndarray | None]
             plan = plan_under(T, FALLBACK_TRIES, drawn)
         except RuntimeError:
             continue
-        log.info("%s under the estimate; planned under pose %d drawn from its spread", first, k + 1)
+        log.warning("%s under the estimate; planned under pose %d of %d drawn from its spread",
+                    first, k + 1, len(drawn))
         return plan
     raise RuntimeError(f"{first} under the estimate, nor under {len(drawn)} poses drawn from its spread")
 
