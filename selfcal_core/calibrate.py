@@ -389,10 +389,11 @@ class Planner:
 
         def feasible(i, slide_world):
             self.choice.planned.append(i)
-            plan, reason = plan_slide(self.action, c.r[i], c.n[i], slide_world, est, self._ik, clearance, s.robot.tip_ee,
-                                 s.robot.config.approach_axis_ee, s.config.actions, s.robot.T_base_home, margin,
-                                 arm_clearance, s.config.actions.slow_clearance, transit_path, self.hand_points,
-                                 least, None if arm_clearance is None or covariance is None else arm_first)
+            plan, reason = plan_slide(self.action, c.r[i], c.n[i], slide_world, est, self._ik, clearance,
+                                      s.robot.tip_ee, s.robot.config.approach_axis_ee, s.config.actions,
+                                      s.robot.T_base_home, margin, arm_clearance, s.config.actions.slow_clearance,
+                                      transit_path, self.hand_points, least,
+                                      None if arm_clearance is None or covariance is None else arm_first)
             if plan is None:
                 why[reason] += 1
             elif self.parked is not None:

@@ -1,10 +1,11 @@
 """Convex pieces of a closed mesh, for a physics engine that collides convex shapes only (MuJoCo
-takes a mesh geom's convex hull: the Kinova's hand hull stands up to 10.7 mm off its mesh, its
-fingers' 3.5-4.1 mm, and the simulated touches were biased by that much).
+takes a mesh geom's convex hull: the Kinova's hand hull stands up to 11.2 mm off its mesh, its
+fingers' 3.6-4.2 mm, and the simulated touches were biased by millimetres).
 
 The pieces come from halving the mesh by axis-aligned planes until each piece's hull bulges no
-more than `tolerance` beyond the piece (manifold3d's exact split, so the pieces tile the mesh). CoACD does better with fewer pieces but took 22-28 s a Kinova finger and did not end
-on its 44,000-face hand in 15 minutes; this takes seconds, and is cached per mesh content."""
+more than `tolerance` beyond the piece (manifold3d's exact split, so the pieces tile the mesh).
+CoACD does better with fewer pieces but took 22-28 s a Kinova finger and did not end on its
+44,000-face hand in 15 minutes; this takes seconds, and is cached per mesh content."""
 
 from __future__ import annotations
 
@@ -108,4 +109,3 @@ def _best_halves(m, lo: np.ndarray, size: np.ndarray, tolerance: float) -> list:
             if best is None or volume < best[0]:
                 best = (volume, halves)
     return best[1]
-

@@ -19,9 +19,9 @@ from .proto import selfcal_v1_pb2 as pb
 __all__ = [
     "BASE_FRAME", "CLOUD_POINTS", "action_end", "action_stats", "checked_pose", "cloud_fields", "cloud_message",
     "decode_command", "decode_events", "decode_point_cloud", "decode_pose", "decode_states", "decode_update",
-    "decode_validation", "decode_verdict", "drawn_poses", "encode_check", "encode_command", "encode_events", "encode_pose",
-    "encode_states", "encode_update", "encode_verdict", "frame_transform", "particle_cloud", "point_cloud", "stamp",
-    "transform",
+    "decode_validation", "decode_verdict", "drawn_poses", "encode_check", "encode_command", "encode_events",
+    "encode_pose", "encode_states", "encode_update", "encode_verdict", "frame_transform", "particle_cloud",
+    "point_cloud", "stamp", "transform",
 ]
 
 CLOUD_POINTS = 2000  # particles sent to viewers per update
