@@ -292,10 +292,14 @@ def hop_joint_path(robot, q_from: np.ndarray, via_base: np.ndarray, T_base_to: n
 
 
 def joint_travel(robot, path: np.ndarray) -> np.ndarray:
-    """(K - 1,) m each step of a joint path counts as when the driver times it: the hand's travel,
-    or the joints' at 0.2 m of lever where the hand barely moves (a wrist turning in place)."""
-    tips = np.stack([robot.fk_rotation_translation(q)[1] for q in path])
-    return np.maximum(np.linalg.norm(np.diff(tips, axis=0), axis=1), np.max(np.abs(np.diff(path, axis=0)), axis=1) * 0.2)
+    """(K - 1,) m each step of a joint path counts as when the driver times it: the farthest any
+    point of the arm or the hand moves (`RobotModel.body_points_base`), or the joints' travel at
+    0.2 m of lever where nothing moves far (a wrist turning in place). The impact of a link is
+    what its own speed gives: along the UR5's transits the arm's fastest point moved up to 1.6x
+    as fast as the finger tips."""
+    pts = np.stack([robot.body_points_base(q) for q in path])  # (K, P, 3)
+    return np.maximum(np.linalg.norm(np.diff(pts, axis=0), axis=2).max(axis=1),
+                      np.max(np.abs(np.diff(path, axis=0)), axis=1) * 0.2)
 
 
 def slow_stretch(poses: np.ndarray, least: np.ndarray, slow_clearance: float) -> float:

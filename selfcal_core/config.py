@@ -329,7 +329,9 @@ class MujocoConfig:
     nullspace_stiffness: float = 10.0  # N m/rad towards the planned joint posture
     # joint impedance for free-space moves (Franka's joint impedance example gains)
     joint_stiffness: tuple[float, ...] = (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0)  # N m/rad
-    transit_speed: float = 0.25  # m/s in free space
+    # m/s in free space. A joint move's speeds bound its fastest point, the arm's links and hand
+    # alike, from rest to rest (skill.rest_to_rest)
+    transit_speed: float = 0.25
     # m/s where the transit comes near the estimated object (actions.slow_clearance), where an
     # error of the estimate makes its collisions: the hand hitting a face at 0.05 m/s peaked at
     # 32.6 N (true contact force; the wrist read 30.8 N and aborted)

@@ -335,6 +335,12 @@ class RobotModel:
         out = [pts @ self.data.oMi[j].rotation.T + self.data.oMi[j].translation for j, pts in self.arm_points]
         return np.concatenate(out) if out else np.zeros((0, 3))
 
+    def body_points_base(self, q: np.ndarray) -> np.ndarray:
+        """(P + L, 3) the arm's surface samples (arm_points_base) and the hand's cloud at q, base
+        frame, m: every part of the arm that may meet the object."""
+        R, p = self.fk_rotation_translation(q)
+        return np.concatenate([self.arm_points_base(q), self.cloud.points @ R.T + p])
+
     def self_violation(self, path: np.ndarray) -> tuple[int, tuple[str, str, float]] | None:
         """(index, (hand link, arm link, distance m)) of the first posture of a joint path (K, nq)
         or posture (nq,) where the hand comes nearer its own arm than robot.self_clearance, or

@@ -139,6 +139,28 @@ class _Abort(Exception):
 
 
 CORNER_COS = 0.5  # a joint path turning by more than 60 degrees comes to rest there
+RAMP_TIME = 0.5  # s a move from rest takes to reach its speed, and to stop from it
+
+
+def rest_to_rest(length: float, speed: float, dt: float, ramp: float = RAMP_TIME) -> np.ndarray:
+    """(K,) m along a way of `length` m at each step dt (s) of a move from rest to rest that never
+    goes faster than `speed` (m/s): a half-cosine ramp of `ramp` s up to it, `speed`, the same
+    ramp down; a way too short to reach it ramps up and down at the same peak acceleration. The
+    last is `length`. A speed is a bound, not an average: an impact's force goes with the speed
+    it comes at (a cosine from rest to rest peaks at pi/2 times its average)."""
+    if length <= 0.0:
+        return np.zeros(max(1, int(np.ceil(0.05 / dt))))
+    if length < speed * ramp:
+        ramp = float(np.sqrt(length * ramp / speed))
+    v = min(speed, length / ramp)
+    total = length / v + ramp
+    t = np.arange(1, int(np.ceil(total / dt)) + 1) * (total / np.ceil(total / dt))
+
+    def up(t):  # m covered t s after rest, ramping
+        return 0.5 * v * (t - ramp / np.pi * np.sin(np.pi * t / ramp))
+
+    u = np.where(t < ramp, up(np.minimum(t, ramp)), 0.5 * v * ramp + v * (t - ramp))
+    return np.where(t > total - ramp, length - up(np.clip(total - t, 0.0, ramp)), u)
 
 
 def path_corners(path: np.ndarray) -> list[int]:
@@ -294,10 +316,11 @@ class TouchSlideSkill:
         return path[:k + 1], path[k:]
 
     def _move_joints(self, path: np.ndarray, speed: float, phase: str, stop_on_contact: bool) -> int | None:
-        """Track a joint path (joint impedance), timed so that the tip moves at about `speed`,
-        coming to rest at each corner (`path_corners`: the way home and out again turns back
-        there; at speed, the Kinova's wrist reversing read 8 N at its sensor, a touch 45 cm from
-        the table); then settle. Returns None, or the last path point it passed when it stopped on
+        """Track a joint path (joint impedance), timed so that no point of the arm or the hand
+        moves faster than `speed` (`joint_travel`, `rest_to_rest`), coming to rest at each
+        corner (`path_corners`: the way home and out again turns back there; at speed, the
+        Kinova's wrist reversing read 8 N at its sensor, a touch 45 cm from the table); then
+        settle. Returns None, or the last path point it passed when it stopped on
         a contact: then it holds the measured pose, so that the target does not keep pushing into
         the object."""
         if len(path) < 2:  # nothing to move along (all of a transit slow, or all fast)
@@ -313,21 +336,16 @@ class TouchSlideSkill:
                               first: int) -> int | None:
         """_move_joints along a path without corners from rest to rest; `first`: the index of its
         first point in the path _move_joints was given, which its indices count in."""
-        dt = self.arm.timestep
-        t_knots = np.concatenate([[0.0], np.cumsum(joint_travel(self.robot, path) / speed)])
-        total = max(t_knots[-1], 0.05)
-        steps = int(np.ceil(total / dt))
+        knots = np.concatenate([[0.0], np.cumsum(joint_travel(self.robot, path))])  # m along it
         self.detector.set_phase(phase)
-        for k in range(1, steps + 1):
-            s = 0.5 - 0.5 * np.cos(np.pi * k / steps)  # smooth start and stop
-            t = s * t_knots[-1]
-            i = min(int(np.searchsorted(t_knots, t, side="right")) - 1, len(path) - 2)
-            f = 0.0 if t_knots[i + 1] == t_knots[i] else (t - t_knots[i]) / (t_knots[i + 1] - t_knots[i])
+        for u in rest_to_rest(float(knots[-1]), speed, self.arm.timestep):
+            i = min(int(np.searchsorted(knots, u, side="right")) - 1, len(path) - 2)
+            f = 0.0 if knots[i + 1] == knots[i] else min(1.0, (u - knots[i]) / (knots[i + 1] - knots[i]))
             self._passed = first + i
             if self._step_joints((1 - f) * path[i] + f * path[i + 1], phase) and stop_on_contact:
                 self._stop(phase)
                 return first + i
-        for _ in range(int(_SETTLE_MAX / dt)):
+        for _ in range(int(_SETTLE_MAX / self.arm.timestep)):
             if np.max(np.abs(self.arm.q() - path[-1])) < 1e-3 and np.max(np.abs(self.arm.dq())) < 0.01:
                 break
             if self._step_joints(path[-1], phase) and stop_on_contact:
@@ -344,15 +362,19 @@ class TouchSlideSkill:
     def _move_cartesian(self, T_from: np.ndarray, T_to: np.ndarray, q_posture: np.ndarray, speed: float,
                         phase: str, stop_on_contact: bool, guard: float | None = None, smooth: bool = False) -> bool:
         """Tip target along the straight line between two base-frame hand poses of the same
-        orientation (Cartesian impedance), at a constant speed, or with `smooth` at that speed on
-        average from rest to rest. Returns True if it stopped on a contact, or where the
-        (low-pass filtered) force exceeded `guard` (N)."""
+        orientation (Cartesian impedance), at a constant speed, or with `smooth` from rest to rest
+        (`rest_to_rest`). Returns True if it stopped on a contact, or where the (low-pass
+        filtered) force exceeded `guard` (N)."""
         tip = self.robot.tip_ee
         (p0, R), (p1, _) = self.arm.to_control(T_from, tip), self.arm.to_control(T_to, tip)
-        steps = int(np.ceil(max(float(np.linalg.norm(p1 - p0)) / speed, 0.05) / self.arm.timestep))
+        length = float(np.linalg.norm(p1 - p0))
+        if smooth:
+            along = rest_to_rest(length, speed, self.arm.timestep) / max(length, 1e-12)
+        else:
+            steps = int(np.ceil(max(length / speed, 0.05) / self.arm.timestep))
+            along = np.arange(1, steps + 1) / steps
         self.detector.set_phase(phase)
-        for k in range(1, steps + 1):
-            s = 0.5 - 0.5 * np.cos(np.pi * k / steps) if smooth else k / steps
+        for s in along:
             contact = self._step((1 - s) * p0 + s * p1, R, q_posture, phase)
             if (contact and stop_on_contact) or (guard is not None and self.detector.force > guard):
                 return True

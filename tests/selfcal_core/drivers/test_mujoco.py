@@ -176,6 +176,41 @@ def test_a_transit_that_turns_back_comes_to_rest_there_and_reads_no_touch(env):
     assert np.allclose(driver.arm.q(), away, atol=2e-3)
 
 
+def test_a_link_driven_into_the_table_meets_it_no_faster_than_the_speed_asked(env):
+    """A joint path is timed by the fastest point of the whole arm, and its speed is a bound:
+    timed by the finger tips' average speed, the UR5's wrist_2_link, swung down into the table
+    top by the shoulder with the hand turned up, moved at up to 0.22 m/s where 0.1 m/s was asked
+    and met the table at 39.4 N true (the arm's reflex fires at 20 N: a link's impact is over
+    before it acts)."""
+    from selfcal_core.config import ROBOT_PRESETS, load_config
+    from selfcal_core.drivers.skill import _Abort
+
+    cfg = load_config(None, ROBOT_PRESETS["ur5"])
+    arm = RobotModel.load(cfg.robot)
+    # the base in front of the table's front face, its top 30 cm above the base
+    driver = MujocoTouchDriver(arm, env, se3.pose([-0.7, 0.0, 0.45], [0, 0, 0, 1]), cfg.mujoco, cfg.contact,
+                               cfg.sdf, seed=1)
+    hand_up = arm.q_neutral + np.array([0.0, 0.0, 0.0, 2.0, 0.0, 0.0])
+    driver._move_joints(np.linspace(arm.q_neutral, hand_up, 20), cfg.mujoco.transit_speed, "transit", False)
+    driver._hold(0.5, "tare")
+    driver.arm.begin_action()
+    qs, advance = [], driver._advance
+
+    def recorded(state, phase):
+        qs.append(state.q.copy())
+        return advance(state, phase)
+
+    driver._advance = recorded
+    speed = 0.1
+    with pytest.raises(_Abort, match="arm collision .* wrist_2_link"):
+        driver._move_joints(np.linspace(hand_up, hand_up + np.array([0.0, 0.7, 0, 0, 0, 0]), 60), speed, "transit",
+                            True)
+    pts = np.stack([arm.body_points_base(q) for q in qs[::5]])  # (encoder noise averages out over 5 ms)
+    fastest = np.linalg.norm(np.diff(pts, axis=0), axis=2).max(axis=1) / (5 * driver.arm.timestep)
+    assert fastest.max() < 1.2 * speed  # (the joint impedance lags the ramp up, then overshoots it by 13%)
+    assert driver.arm.action_true_force_n < cfg.contact.force_limit
+
+
 @pytest.mark.parametrize("preset, hand, above", [
     ("panda", {"panda_hand", "panda_leftfinger", "panda_rightfinger"}, "panda_link7"),
     ("ur5", {"wrist_3_link", "ee_link", "tool0"}, "wrist_2_link"),  # the gripper's boxes and the wrist's last link
