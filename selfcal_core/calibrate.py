@@ -19,7 +19,7 @@ import numpy as np
 
 from . import se3
 from .actions import (ActionSelector, Candidates, command_route, command_start, hop_joint_path, hop_via,
-                      interior_candidates, joint_travel, least_clearance, make_candidates, plan_slide, slow_stretch,
+                      interior_candidates, least_clearance, make_candidates, plan_slide, slow_stretch,
                       spread_poses, transit_joint_path, travel_time)
 from .config import CalibrationConfig, ValidationConfig
 from .convergence import ConvergenceMonitor
@@ -29,7 +29,7 @@ from .quality import FALSE_CONTACT_M, Assessment, assess, observability, residua
 from .refine import refine_pose
 from .resources import check_memory
 from .robot import RobotModel
-from .types import COMMAND_LIMITS, ActionRecord, ContactEvents, Outcome, OutcomeKind, SlideCommand, Verdict
+from .types import ActionRecord, ContactEvents, Outcome, OutcomeKind, SlideCommand, Verdict
 from .validate import Check, Validation, check_error, first_contact
 
 __all__ = [
@@ -265,13 +265,8 @@ class Planner:
         def plan_under(T, n, among=None):
             i, cmd = self._plan(T, covariance, n, away_from, min_distance, across, only,
                                 spread_about=T_world_base_estimate, arm_among=among)
-            if among is not None:  # under one of the poses the particles hold: the way there at near
-                # speed throughout, the arm clear under all of them (the UR5's upper arm, planned
-                # under one particle 17 cm off, met the table at 45.8 N, at transit and at near speed)
-                route = command_route(self.setup.robot, cmd)
-                slow = min(COMMAND_LIMITS["slow_distance"][1], float(joint_travel(self.setup.robot, route).sum()))
-                cmd = dataclasses.replace(cmd, slow_distance=max(cmd.slow_distance, slow), hop_from=0,
-                                          hop_via_base=None)
+            if among is not None:  # under one of the poses the particles hold: from home
+                cmd = dataclasses.replace(cmd, hop_from=0, hop_via_base=None)
             return i, cmd
         if not fallback:
             planned = plan_under(np.asarray(T_world_base_estimate), tries)
@@ -321,6 +316,22 @@ class Planner:
             return cmd
         return dataclasses.replace(cmd, hop_from=before.action, hop_via_base=via, hop_slow_distance=slow)
 
+    def _duration(self, cmd: SlideCommand) -> float:
+        """s of robot time the driver will take for cmd to the end of its slide, what
+        mujoco.max_action_time limits, at most: its way in from home (from the start the arm
+        waits at, home first: a hop is planned only where it is quicker, and where the arm
+        cannot follow it the driver goes home first), its approach to the overshoot's end, its
+        slide."""
+        robot, mj = self.setup.robot, self.setup.config.mujoco
+        route = command_route(robot, cmd)
+        if route is None:
+            return 0.0  # (the driver refuses it at once)
+        way_in = travel_time(robot, route, cmd.slow_distance, mj.transit_speed, mj.near_speed)
+        if self.parked is not None:
+            way_in += travel_time(robot, self.parked[1], 0.0, mj.transit_speed, mj.near_speed)
+        return (way_in + (cmd.standoff + cmd.overshoot) / mj.approach_speed + cmd.max_slide / mj.slide_speed
+                + 2 * self.setup.config.contact.tare_time)
+
     def _plan(self, est: np.ndarray, covariance: np.ndarray | None, max_tries: int, away_from: np.ndarray | None = None,
               min_distance: float = 0.0, across: np.ndarray | None = None,
               only: np.ndarray | None = None, *, spread_about: np.ndarray,
@@ -330,7 +341,10 @@ class Planner:
         estimate, even when est is a pose drawn from it: the truth may lie anywhere in the
         filter's spread, and a spread about a drawn pose 1-2 sigma off left the UR5's upper arm
         to meet the table at transit speed (benchmarks/ACCURACY.md). With arm_among (K, 7), the
-        arm's links keep their clearance under each of those poses too."""
+        arm's links keep their clearance under each of those poses too, and the way goes slowly
+        where any of them brings the hand or the arm near (the UR5's upper arm, planned under one
+        particle 17 cm off with the arm checked under it alone, met the table at 45.8 N). A plan
+        whose action would outlast mujoco.max_action_time is not made."""
         s, c = self.setup, self.setup.candidates
 
         def clearance(G):
@@ -361,9 +375,14 @@ class Planner:
 
         def least(G, qs=None):
             hand = least_clearance(s.model.distances(spread, G))
+            if arm_among is not None:
+                hand = np.minimum(hand, s.model.distances(arm_among, G).min(axis=0))
             if qs is None or s.sdf is None:
                 return hand
-            return np.minimum(hand, least_clearance(arm_field(spread, qs)))
+            arm = least_clearance(arm_field(spread, qs))
+            if arm_among is not None:
+                arm = np.minimum(arm, arm_field(arm_among, qs).min(axis=0))
+            return np.minimum(hand, arm)
 
         def arm_first(q_contact, T_contact, n, standoff):
             # under each pose of the spread: where along the approach line (1 cm steps from the
@@ -396,8 +415,12 @@ class Planner:
                                       None if arm_clearance is None or covariance is None else arm_first)
             if plan is None:
                 why[reason] += 1
-            elif self.parked is not None:
+                return None
+            if self.parked is not None:
                 plan = self._hop(plan, clearance, arm_clearance, least, s.config.actions.clearance + margin)
+            if self._duration(plan) > s.config.mujoco.max_action_time:
+                why["slower than mujoco.max_action_time"] += 1
+                return None
             return plan
 
         # candidates beyond the arm's reach from the estimated base are not worth an IK solve

@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -334,10 +336,12 @@ def test_a_plan_under_a_drawn_pose_keeps_the_spread_about_the_estimate(monkeypat
     """Where nothing is feasible under the estimate and the planner plans under a pose drawn
     from its spread, the poses that decide where the way goes slowly and whether an arm link
     meets the object first stay those about the estimate: about the drawn pose (1-2 sigma off)
-    they left the UR5's upper arm to hit the table at 33.9 N, fast (benchmarks/ACCURACY.md). And
-    the way goes slowly throughout: under a drawn particle the upper arm still hit it at 45.8 N."""
+    they left the UR5's upper arm to hit the table at 33.9 N, fast (benchmarks/ACCURACY.md). The
+    arm stays clear under every drawn pose (under a drawn particle, with the arm checked under
+    it alone, the upper arm hit the table at 45.8 N), and the way goes slowly from where any of
+    them brings the hand or the arm within actions.slow_clearance."""
     from selfcal_core import calibrate
-    from selfcal_core.actions import command_route, joint_travel
+    from selfcal_core.actions import command_route
     from selfcal_core.calibrate import Planner
 
     _, setup, T = ur5_at_the_table
@@ -364,12 +368,40 @@ def test_a_plan_under_a_drawn_pose_keeps_the_spread_about_the_estimate(monkeypat
     _, cmd = planner.handle(T, cov, tries=50, drawn=drawn)
     assert len(planned_under) >= 2 and any(np.allclose(planned_under[-1], p) for p in drawn)  # under a drawn pose
     assert spread_about and all(np.allclose(p, T) for p in spread_about)
-    # all the way there at near speed, from home (no hop), and the arm clear under every drawn pose
+    # from home (no hop), the arm clear under every drawn pose
     route = command_route(setup.robot, cmd)
-    assert cmd.hop_from == 0 and cmd.slow_distance >= joint_travel(setup.robot, route).sum() > 0.3
-    arm = np.stack([setup.robot.arm_points_base(q) for q in route])
-    gap = setup.model.field_samples(drawn, arm.reshape(-1, 3)).reshape(len(drawn), -1).min(axis=1)
-    assert np.all(gap >= setup.config.actions.clearance)
+    assert cmd.hop_from == 0
+    arm = np.stack([setup.robot.arm_points_base(q) for q in route])  # (K, P, 3)
+    arm_gaps = setup.model.field_samples(drawn, arm.reshape(-1, 3)).reshape(len(drawn), *arm.shape[:2]).min(axis=2)
+    assert np.all(arm_gaps >= setup.config.actions.clearance)
+    # slowly from the first place where a pose of the spread about the estimate or a drawn one
+    # puts the hand or the arm near, to the start
+    hands = setup.robot.fk(route)
+    spread = spread_poses(T, cov)
+    spread_arm = setup.model.field_samples(spread, arm.reshape(-1, 3)).reshape(len(spread), *arm.shape[:2]).min(axis=2)
+    gaps = np.minimum.reduce([least_clearance(setup.model.distances(spread, hands)), least_clearance(spread_arm),
+                              setup.model.distances(drawn, hands).min(axis=0), arm_gaps.min(axis=0)])
+    near = np.nonzero(gaps < setup.config.actions.slow_clearance)[0]
+    hand_travel = np.linalg.norm(np.diff(hands[near[0]:, :3], axis=0), axis=1).sum() if len(near) else 0.0
+    assert cmd.slow_distance >= hand_travel - 1e-9
+
+
+def test_an_action_that_would_outlast_the_drivers_time_limit_is_not_planned(ur5_at_the_table):
+    """The driver aborts an action that takes longer than mujoco.max_action_time: the planner
+    does not plan one (its estimate: the way in, the approach to the overshoot's end, the slide)."""
+    from selfcal_core.calibrate import Planner
+
+    cfg, setup, T = ur5_at_the_table
+    cov = np.diag([0.005] * 3 + [0.005] * 3) ** 2
+    i, cmd = Planner(setup, 1).handle(T, cov, fallback=False)
+    planner = Planner(setup, 1)
+    took = planner._duration(cmd)
+    mj = cfg.mujoco
+    assert took > (cmd.standoff + cmd.overshoot) / mj.approach_speed + cmd.max_slide / mj.slide_speed
+    short = dataclasses.replace(cfg, mujoco=dataclasses.replace(mj, max_action_time=0.9 * took))
+    with pytest.raises(RuntimeError, match="slower than mujoco.max_action_time"):
+        Planner(dataclasses.replace(setup, config=short), 1).handle(T, cov, tries=1, only=np.arange(len(
+            setup.candidates.r)) == i, fallback=False)
 
 
 def test_the_approach_posture_follows_the_line_from_the_start_and_never_jumps_branches():
