@@ -619,7 +619,7 @@ class RunControl:
         if self.stop_reason is None and self.actions >= self.max_actions:
             self.stop_reason = STOP_MAX_ACTIONS
         if self.stop_reason is not None:
-            return self._next_check(T_world_base, covariance)
+            return self._next_check(T_world_base, covariance, drawn)
         try:
             cand, cmd = self.planner.handle(T_world_base, covariance, drawn=drawn)
         except RuntimeError as exc:
@@ -634,7 +634,7 @@ class RunControl:
         self.converged, self.stop_reason = True, "verify"
         self.rule.ungate()  # the checks report; there is no run to go back to
 
-    def _next_check(self, T_world_base: np.ndarray, covariance: np.ndarray | None):
+    def _next_check(self, T_world_base: np.ndarray, covariance: np.ndarray | None, drawn: np.ndarray | None):
         vc = self.validation_config
         if not self.converged or vc is None or vc.touches == 0:
             return None
@@ -645,7 +645,7 @@ class RunControl:
             self._interior = interior_candidates(s.env, s.candidates, _CHECK_MARGIN)
         if self.rule.gated and (failed := self.validation.failed()):
             c = failed[0]
-            return self._resume(T_world_base, covariance, f"validation touch {c.action} " + (
+            return self._resume(T_world_base, covariance, drawn, f"validation touch {c.action} " + (
                 "met nothing" if c.error is None else f"off by {c.error * 1e3:.1f} mm"))
         # an inconclusive touch (aborted or refused without a contact) is made up for, up to as
         # many again as were asked for
@@ -670,12 +670,14 @@ class RunControl:
             if self.rule.gated and not self.validation.conclusive:
                 # nothing can check this estimate: the paper's count stops the run instead
                 self.rule.ungate()
-                return self._resume(T_world_base, covariance, "no validation touch could be planned", failed=False)
+                return self._resume(T_world_base, covariance, drawn, "no validation touch could be planned",
+                                    failed=False)
             return None
         self._commanded.append(self.planner.setup.candidates.r[cand])
         return cand, dataclasses.replace(cmd, validation=True)
 
-    def _resume(self, T_world_base: np.ndarray, covariance: np.ndarray | None, why: str, failed: bool = True):
+    def _resume(self, T_world_base: np.ndarray, covariance: np.ndarray | None, drawn: np.ndarray | None, why: str,
+                failed: bool = True):
         """Back to the run's actions; after a failed check, C, S and V count again from none."""
         log.warning("validation: %s; the calibration goes on", why)
         if failed:
@@ -683,7 +685,7 @@ class RunControl:
             self.validation = None
             self.rule.resume()
         self.converged, self.stop_reason = False, None
-        return self.next(T_world_base, covariance)
+        return self.next(T_world_base, covariance, drawn)
 
     @property
     def report(self) -> Validation | None:

@@ -261,15 +261,27 @@ class FirstCheckMissed(FirstCheckEnds):
     outcome = Outcome.missed("no contact along the approach")
 
 
-def test_a_failed_check_sends_the_run_back_to_its_actions_and_later_checks_decide():
+def test_a_failed_check_sends_the_run_back_to_its_actions_and_later_checks_decide(monkeypatch):
     """With validation.check_after, a failed check does not end the run: it goes on with actions
     (the check never reaches the filter), C, S and V count again, and the next round's checks
-    end it. In process and through the handlers alike."""
+    end it. In process and through the handlers alike. The action after the failed check is
+    planned as any other, with the poses drawn from the particles for its fallback."""
+    from selfcal_core.calibrate import Planner
+
+    drawn_given, handle = {}, Planner.handle
+
+    def recording(self, *args, **kwargs):
+        planned = handle(self, *args, **kwargs)
+        drawn_given.setdefault(planned[1].action, kwargs.get("drawn"))
+        return planned
+
+    monkeypatch.setattr(Planner, "handle", recording)
     # the loose criteria stop centimetres off: a tolerance that passes such an estimate
     setup, driver, T_guess, T_true, result = _loose_run(FirstCheckMissed, **{
         "validation.check_after": 1, "validation.tolerance": 0.1, "max_actions": 20})
     v = result["validation"]
     first = next(c for c in driver.commands if c.validation).action
+    assert drawn_given[first + 1] is not None and drawn_given[first + 1].shape[1:] == (7,)
     assert [(c["action"], c["outcome"]) for c in v["earlier_failed"]] == [(first, "missed: no contact along the approach")]
     assert first not in [h["action"] for h in result["history"]]  # never in the filter
     assert max(h["action"] for h in result["history"]) > first  # the run went on with actions
