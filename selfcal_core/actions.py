@@ -398,7 +398,8 @@ def plan_slide(
     the hand to the object under the estimate (m). `margin` (m) is added to the clearance of the
     start and the transit: what the estimate's own uncertainty may hide. arm_clearance_of(qs (K,
     nq)) -> (K,) distances (m) from the arm's other links to the object: the start and the
-    contact must leave the arm clear (reaching under a table top, the forearm would hit its edge).
+    contact must leave the arm clear (reaching under a table top, the forearm would hit its edge),
+    and the slide ends before the arm would come nearer.
 
     With T_base_home, the transit from home to the start must be clear too, along one of
     `transit_routes`: the hand's poses on the way, or with transit_path_of(waypoints, q_start) ->
@@ -489,10 +490,24 @@ def plan_slide(
         if length < 0.02:
             reason = "slide blocked"
             continue
-        if ik(ee_pose_for_tip(r + length * d, q, lead), q_contact) is None:
+        q_end = ik(ee_pose_for_tip(r + length * d, q, lead), q_contact)
+        if q_end is None:
             length *= 0.5
-            if ik(ee_pose_for_tip(r + length * d, q, lead), q_contact) is None:
+            q_end = ik(ee_pose_for_tip(r + length * d, q, lead), q_contact)
+            if q_end is None:
                 continue
+        if arm_clearance_of is not None:
+            # and before where the arm's links would meet the object on the way (the UR5's
+            # wrist_2_link met the workcell's box mid-slide, under an estimate 3 mm off): the
+            # postures along it, between those at its two ends, every centimetre
+            along = np.linspace(0.0, 1.0, max(2, int(np.ceil(length / 0.01)) + 1))
+            gaps = arm_clearance_of((1 - along[:, None]) * q_contact + along[:, None] * q_end)
+            near = np.nonzero(gaps < config.clearance + margin)[0]
+            if len(near):
+                length = along[near[0]] * length - 0.01
+                if length < 0.02:
+                    reason = "arm blocked on the slide"
+                    continue
         via, slow = None, TRANSIT_BACKOFF
         if T_base_home is not None:
             route = _transit_route(T_base_home, start, n, q_start, clearance_of, config.clearance + margin,

@@ -213,6 +213,26 @@ def test_plan_slide_tilts_the_hand_away_from_the_base_when_it_cannot_face_the_su
     assert plan is None and reason == "arm blocked"
 
 
+def test_plan_slide_ends_the_slide_before_the_arm_would_meet_the_object():
+    """The hand slides along +y on a board top; something the arm's links would meet lies ahead
+    (here: wherever the posture has gone `wall` m along the slide). The slide ends a centimetre
+    before it, and where that leaves less than 2 cm, the candidate is not planned. (The UR5's
+    wrist_2_link met the workcell's box mid-slide, at 20 N, under an estimate 3 mm off.)"""
+    def ik(T, seed):  # a posture that is the hand's position
+        return np.concatenate([T[:3], np.zeros(4)])
+
+    def plan(wall):
+        arm = None if wall is None else (lambda qs: np.where(qs[:, 1] < wall, 1.0, -1.0))
+        return plan_slide(1, np.array([0.5, 0.0, 0.3]), np.array([0, 0, 1.0]), np.array([0, 1.0, 0]), se3.IDENTITY,
+                          ik, lambda T: np.full(len(np.atleast_2d(T)), 1.0), np.zeros(3), np.array([0, 0, 1.0]),
+                          ActionConfig(), arm_clearance_of=arm)
+
+    assert plan(None)[0].max_slide == pytest.approx(ActionConfig().max_slide)
+    cmd, reason = plan(0.05)
+    assert reason == "ok" and 0.03 <= cmd.max_slide < 0.05 - 0.009
+    assert plan(0.02) == (None, "arm blocked on the slide")
+
+
 def test_spread_poses_carry_the_covariance_and_the_least_clearance_is_its_ellipsoids_minimum():
     """The 12 poses about the estimate are +-3 standard deviations along axes that hold the
     covariance (sum v v^T / 18 = covariance). For a clearance linear in the pose error the least
