@@ -302,6 +302,20 @@ def joint_travel(robot, path: np.ndarray) -> np.ndarray:
                       np.max(np.abs(np.diff(path, axis=0)), axis=1) * 0.2)
 
 
+CORNER_COS = 0.5  # a joint path turning by more than 60 degrees comes to rest there
+RAMP_TIME = 0.5  # s a joint move from rest takes to reach its speed, and to stop from it
+
+
+def path_corners(path: np.ndarray) -> list[int]:
+    """Indices of the inner points of a joint path (K, nq) where its direction turns by more than
+    acos(CORNER_COS) (repeated points skipped)."""
+    d = np.diff(np.asarray(path, dtype=np.float64), axis=0)
+    moving = np.nonzero(np.linalg.norm(d, axis=1) > 1e-9)[0]
+    u = d[moving] / np.linalg.norm(d[moving], axis=1)[:, None]
+    turns = np.nonzero(np.sum(u[:-1] * u[1:], axis=1) < CORNER_COS)[0]
+    return [int(moving[k + 1]) for k in turns]
+
+
 def slow_stretch(poses: np.ndarray, least: np.ndarray, slow_clearance: float) -> float:
     """The hand travel (m) of a way through `poses` (K, 7) from where its least clearance (K,)
     first comes under slow_clearance to its end, at least TRANSIT_SETTLE."""
@@ -312,10 +326,17 @@ def slow_stretch(poses: np.ndarray, least: np.ndarray, slow_clearance: float) ->
 
 
 def travel_time(robot, path: np.ndarray, slow: float, fast_speed: float, slow_speed: float) -> float:
-    """s a joint path (K, nq) takes at fast_speed, its last `slow` m at slow_speed (`joint_travel`)."""
-    length = float(joint_travel(robot, path).sum())
-    slow = min(slow, length)
-    return (length - slow) / fast_speed + slow / slow_speed
+    """s a joint path (K, nq) takes as the driver moves it: at fast_speed, then at slow_speed from
+    where the hand has `slow` m left to go (its frame's origin, as skill._split), each stretch
+    timed by its fastest point (`joint_travel`), a RAMP_TIME more for each move from rest to rest
+    (`path_corners`)."""
+    steps = joint_travel(robot, path)
+    hand = np.stack([robot.fk_rotation_translation(q)[1] for q in path])
+    to_go = np.concatenate([np.cumsum(np.linalg.norm(np.diff(hand, axis=0), axis=1)[::-1])[::-1], [0.0]])
+    k = min(int(np.argmax(to_go <= slow)), len(path) - 2)
+    legs = [path[:k + 1], path[k:]]
+    ramps = sum(len(path_corners(leg)) + 1 for leg in legs if len(leg) >= 2) * RAMP_TIME
+    return float(steps[:k].sum() / fast_speed + steps[k:].sum() / slow_speed + ramps)
 
 
 def interpolate_poses(T_a: np.ndarray, T_b: np.ndarray, step: float, lever: float) -> np.ndarray:

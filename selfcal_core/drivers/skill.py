@@ -22,7 +22,8 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from ..actions import approach_posture, command_route, command_start, ee_pose_for_tip, hop_joint_path, joint_travel
+from ..actions import (RAMP_TIME, approach_posture, command_route, command_start, ee_pose_for_tip, hop_joint_path,
+                       joint_travel, path_corners)
 from ..config import ContactConfig, MujocoConfig
 from ..contact import PHASES, ContactDetector
 from ..robot import RobotModel
@@ -138,10 +139,6 @@ class _Abort(Exception):
     pass
 
 
-CORNER_COS = 0.5  # a joint path turning by more than 60 degrees comes to rest there
-RAMP_TIME = 0.5  # s a move from rest takes to reach its speed, and to stop from it
-
-
 def rest_to_rest(length: float, speed: float, dt: float, ramp: float = RAMP_TIME) -> np.ndarray:
     """(K,) m along a way of `length` m at each step dt (s) of a move from rest to rest that never
     goes faster than `speed` (m/s): a half-cosine ramp of `ramp` s up to it, `speed`, the same
@@ -161,16 +158,6 @@ def rest_to_rest(length: float, speed: float, dt: float, ramp: float = RAMP_TIME
 
     u = np.where(t < ramp, up(np.minimum(t, ramp)), 0.5 * v * ramp + v * (t - ramp))
     return np.where(t > total - ramp, length - up(np.clip(total - t, 0.0, ramp)), u)
-
-
-def path_corners(path: np.ndarray) -> list[int]:
-    """Indices of the inner points of a joint path (K, nq) where its direction turns by more than
-    acos(CORNER_COS) (repeated points skipped)."""
-    d = np.diff(np.asarray(path, dtype=np.float64), axis=0)
-    moving = np.nonzero(np.linalg.norm(d, axis=1) > 1e-9)[0]
-    u = d[moving] / np.linalg.norm(d[moving], axis=1)[:, None]
-    turns = np.nonzero(np.sum(u[:-1] * u[1:], axis=1) < CORNER_COS)[0]
-    return [int(moving[k + 1]) for k in turns]
 
 
 class TouchSlideSkill:

@@ -149,7 +149,7 @@ def test_a_transit_that_turns_back_comes_to_rest_there_and_reads_no_touch(env):
     that corner at transit speed, the Kinova's wrist reversing read 7.7 N at its sensor (a touch
     on the way, at 8 N, 45 cm from the table). The arm comes to rest at corners."""
     from selfcal_core.config import ROBOT_PRESETS, load_config
-    from selfcal_core.drivers.skill import path_corners
+    from selfcal_core.actions import path_corners
 
     path = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [2.0, 0.0], [2.0, 1.0], [2.5, 1.5], [1.0, 0.0]])
     assert path_corners(path) == [3, 5]  # a right angle (the repeated point skipped), a reversal; not 45 degrees
@@ -174,6 +174,23 @@ def test_a_transit_that_turns_back_comes_to_rest_there_and_reads_no_touch(env):
     assert driver._move_joints(np.concatenate([out[::-1], out[1:]]), cfg.mujoco.transit_speed, "transit", True) is None
     assert max(forces) < 0.25 * cfg.contact.transit_threshold
     assert np.allclose(driver.arm.q(), away, atol=2e-3)
+
+
+@pytest.mark.parametrize("slow", [0.3, 1.0])
+def test_the_planners_travel_time_is_the_transits_robot_time(robot, env, slow):
+    """What the planner reckons a transit takes (actions.travel_time: its fastest point's travel
+    at each speed, split where the hand has `slow` m to go, the ramps) is what the driver takes,
+    to the settling at each end: the planner refuses actions that would outlast
+    mujoco.max_action_time by it (timed by the hand's travel, it took the Kinova's 2.2 m slow
+    transits for 73 s; they were aborted at 120 s)."""
+    from selfcal_core.actions import command_route, travel_time
+
+    driver = make_driver(robot, env, park_timeout=0.0)
+    cmd = dataclasses.replace(command(robot, [-0.45, 0.0, 0.75], [0, 0, 1], [-1, 0, 0]), slow_distance=slow)
+    driver.execute(cmd)
+    took = driver.stats()["robot_time_by_phase_s"]["transit"]
+    reckoned = travel_time(robot, command_route(robot, cmd), slow, CFG.mujoco.transit_speed, CFG.mujoco.near_speed)
+    assert reckoned <= took < reckoned + 2.0
 
 
 def test_a_link_driven_into_the_table_meets_it_no_faster_than_the_speed_asked(env):

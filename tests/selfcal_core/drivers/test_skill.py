@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from selfcal_core.drivers.skill import RAMP_TIME, rest_to_rest
+from selfcal_core.actions import RAMP_TIME
+from selfcal_core.drivers.skill import rest_to_rest
 
 
 @pytest.mark.parametrize("length, speed", [(0.3, 0.25), (2.0, 0.03), (0.075, 0.25), (0.01, 0.25), (1e-4, 0.03)])
