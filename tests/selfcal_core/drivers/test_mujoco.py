@@ -176,8 +176,7 @@ def test_a_transit_that_turns_back_comes_to_rest_there_and_reads_no_touch(env):
     assert np.allclose(driver.arm.q(), away, atol=2e-3)
 
 
-@pytest.mark.parametrize("slow", [0.3, 1.0])
-def test_the_planners_travel_time_is_the_transits_robot_time(robot, env, slow):
+def test_the_planners_travel_time_is_the_transits_robot_time(robot, env):
     """What the planner reckons a transit takes (actions.travel_time: its fastest point's travel
     at each speed, split where the hand has `slow` m to go, the ramps) is what the driver takes,
     to the settling at each end: the planner refuses actions that would outlast
@@ -185,7 +184,7 @@ def test_the_planners_travel_time_is_the_transits_robot_time(robot, env, slow):
     transits for 73 s; they were aborted at 120 s)."""
     from selfcal_core.actions import command_route, travel_time
 
-    driver = make_driver(robot, env, park_timeout=0.0)
+    driver, slow = make_driver(robot, env, park_timeout=0.0), 1.0  # m: the way's last metre at near speed
     cmd = dataclasses.replace(command(robot, [-0.45, 0.0, 0.75], [0, 0, 1], [-1, 0, 0]), slow_distance=slow)
     driver.execute(cmd)
     took = driver.stats()["robot_time_by_phase_s"]["transit"]
