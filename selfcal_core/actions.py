@@ -325,15 +325,20 @@ def slow_stretch(poses: np.ndarray, least: np.ndarray, slow_clearance: float) ->
     return max(TRANSIT_SETTLE, float(np.linalg.norm(np.diff(poses[near[0]:, :3], axis=0), axis=1).sum()))
 
 
+def slow_split(robot, path: np.ndarray, slow_distance: float) -> int:
+    """The index of a joint path (K, nq) where its slow part begins: the last `slow_distance` m
+    of the hand's travel (its frame's origin), at least one step."""
+    p = np.stack([robot.fk_rotation_translation(q)[1] for q in path])
+    to_go = np.concatenate([np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1)[::-1])[::-1], [0.0]])
+    return min(int(np.argmax(to_go <= slow_distance)), len(path) - 2)
+
+
 def travel_time(robot, path: np.ndarray, slow: float, fast_speed: float, slow_speed: float) -> float:
     """s a joint path (K, nq) takes as the driver moves it: at fast_speed, then at slow_speed from
-    where the hand has `slow` m left to go (its frame's origin, as skill._split), each stretch
-    timed by its fastest point (`joint_travel`), a RAMP_TIME more for each move from rest to rest
-    (`path_corners`)."""
+    `slow_split`, each stretch timed by its fastest point (`joint_travel`), a RAMP_TIME more for
+    each move from rest to rest (`path_corners`)."""
     steps = joint_travel(robot, path)
-    hand = np.stack([robot.fk_rotation_translation(q)[1] for q in path])
-    to_go = np.concatenate([np.cumsum(np.linalg.norm(np.diff(hand, axis=0), axis=1)[::-1])[::-1], [0.0]])
-    k = min(int(np.argmax(to_go <= slow)), len(path) - 2)
+    k = slow_split(robot, path, slow)
     legs = [path[:k + 1], path[k:]]
     ramps = sum(len(path_corners(leg)) + 1 for leg in legs if len(leg) >= 2) * RAMP_TIME
     return float(steps[:k].sum() / fast_speed + steps[k:].sum() / slow_speed + ramps)

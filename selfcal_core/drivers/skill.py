@@ -23,7 +23,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from ..actions import (RAMP_TIME, approach_posture, command_route, command_start, ee_pose_for_tip, hop_joint_path,
-                       joint_travel, path_corners)
+                       joint_travel, path_corners, slow_split)
 from ..config import ContactConfig, MujocoConfig
 from ..contact import PHASES, ContactDetector
 from ..robot import RobotModel
@@ -295,11 +295,8 @@ class TouchSlideSkill:
             self._step_joints(q, phase)
 
     def _split(self, path: np.ndarray, slow_distance: float) -> tuple[np.ndarray, np.ndarray]:
-        """(fast part, slow part) of a joint path, the slow part the last `slow_distance` (m) of the
-        hand's travel (its frame's origin)."""
-        p = np.stack([self.robot.fk_rotation_translation(q)[1] for q in path])
-        to_go = np.concatenate([np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1)[::-1])[::-1], [0.0]])
-        k = min(int(np.argmax(to_go <= slow_distance)), len(path) - 2)  # the slow part at least one step
+        """(fast part, slow part) of a joint path, split at `slow_split`."""
+        k = slow_split(self.robot, path, slow_distance)
         return path[:k + 1], path[k:]
 
     def _move_joints(self, path: np.ndarray, speed: float, phase: str, stop_on_contact: bool) -> int | None:
