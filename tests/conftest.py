@@ -8,12 +8,15 @@ import pytest
 # as every selfcal process has it (services/__init__.py), for the tests that run the core in process
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-# SDF/segmentation caches of the test session go to a temporary folder, never the user's cache.
-_CACHE = tempfile.mkdtemp(prefix="selfcal-test-cache-")
-os.environ["XDG_CACHE_HOME"] = _CACHE
+# SDF/segmentation (and warp's kernel) caches of the test session go to a temporary folder, never
+# the user's cache; pytest-xdist's workers share the controller's (the writes are atomic): what
+# one worker built or compiled the other reads
+_CACHE = os.environ.get("SELFCAL_TEST_CACHE") or tempfile.mkdtemp(prefix="selfcal-test-cache-")
+os.environ["SELFCAL_TEST_CACHE"] = os.environ["XDG_CACHE_HOME"] = _CACHE
 # Rerun keeps its analytics settings and id under the XDG config/data dirs: a fresh temporary
 # home per test session, with analytics off, never the user's
-_HOME = tempfile.mkdtemp(prefix="selfcal-test-home-")
+_HOME = os.environ.get("SELFCAL_TEST_HOME") or tempfile.mkdtemp(prefix="selfcal-test-home-")
+os.environ["SELFCAL_TEST_HOME"] = _HOME
 os.environ["XDG_CONFIG_HOME"] = os.path.join(_HOME, "config")
 os.environ["XDG_DATA_HOME"] = os.path.join(_HOME, "data")
 if shutil.which("rerun"):
@@ -39,3 +42,14 @@ def launched_run(tmp_path_factory):
     log, _ = p.communicate(timeout=600)
     assert p.returncode == 3, log  # ran its 4 actions without converging
     return out, log, p.pid
+
+
+def pytest_collection_modifyitems(items):
+    """Under pytest-xdist (-n): the tests that share the launched run go to one worker, which
+    launches it once; the Franka tests to one worker, since franky-sim serves libfranka's fixed
+    port."""
+    for item in items:
+        if "launched_run" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.xdist_group("launched_run"))
+        elif item.path.name == "test_franka.py":
+            item.add_marker(pytest.mark.xdist_group("franka"))
