@@ -556,6 +556,38 @@ def plan_slide(
     return None, reason
 
 
+SLIDE_REACH_CAP = 0.3  # m: an estimate less sure of where it slides than this slides slowly all the way
+
+
+def slide_slow_stretch(cmd: SlideCommand, reach: float, clearance_of: Callable[[np.ndarray], np.ndarray],
+                       tip_ee: np.ndarray) -> float:
+    """The last stretch (m) of cmd's slide that goes slowly (SlideCommand.slow_slide): from where
+    something the hand would run into, 5 mm above the face under the estimate (clearance_of, as
+    in plan_slide), lies ahead within `reach` (m) of it across the face: the estimate may be that
+    far off along the face, and the hand would meet that something at slide speed (the UR5's
+    gripper landing on the workcell's box and sliding across it: up to 23.1 N true at 2 cm/s,
+    11.8 N at 1 cm/s). All of it beyond SLIDE_REACH_CAP, none under 5 mm."""
+    length = cmd.max_slide
+    if reach < 0.005:
+        return 0.0
+    if reach > SLIDE_REACH_CAP:
+        return length
+    r, n, d = (np.asarray(v, dtype=np.float64) for v in (cmd.r_base, cmd.n_base, cmd.slide_base))
+    w_axis = np.cross(n, d)
+    u = np.arange(0.01, length + reach + 1e-9, 0.01)  # ahead of the touch, along the slide
+    w = np.arange(-reach, reach + 1e-9, 0.01)  # across it
+    U, W = (a.ravel() for a in np.meshgrid(u, w, indexing="ij"))
+    lead = tip_ee if cmd.lead_ee is None else cmd.lead_ee
+    gaps = clearance_of(ee_pose_for_tip(r + U[:, None] * d + W[:, None] * w_axis + 0.005 * n, cmd.quat_base_ee,
+                                        lead))
+    hit = (gaps < 0.002) & (np.abs(W) <= reach)
+    if not hit.any():
+        return 0.0
+    # the first slide position within reach of a point the hand would run into
+    first = float(np.min(U[hit] - np.sqrt(reach**2 - W[hit] ** 2)))
+    return float(np.clip(length - first, 0.0, length))
+
+
 def _approach_start(r, n, q, lead, standoff, least_clearance_of, slow_clearance) -> float:
     """The standoff (m) nearest r, in 5 mm steps from `standoff` down to MIN_STANDOFF, above
     which the hand's least clearance along the approach stays at least slow_clearance."""

@@ -18,9 +18,9 @@ from typing import Callable
 import numpy as np
 
 from . import se3
-from .actions import (ActionSelector, Candidates, command_route, command_start, hop_joint_path, hop_via,
-                      interior_candidates, least_clearance, make_candidates, plan_slide, slow_stretch,
-                      spread_poses, transit_joint_path, travel_time)
+from .actions import (SPREAD_SIGMAS, ActionSelector, Candidates, command_route, command_start, hop_joint_path,
+                      hop_via, interior_candidates, least_clearance, make_candidates, plan_slide,
+                      slide_slow_stretch, slow_stretch, spread_poses, transit_joint_path, travel_time)
 from .config import CalibrationConfig, ValidationConfig
 from .convergence import ConvergenceMonitor
 from .environment import Environment, SdfGrid, build_sdf
@@ -321,7 +321,7 @@ class Planner:
         mujoco.max_action_time limits, at most: its way in from home (from the start the arm
         waits at, home first: a hop is planned only where it is quicker, and where the arm
         cannot follow it the driver goes home first), its approach to the overshoot's end, its
-        slide."""
+        slide (its slow stretch at slide_near_speed)."""
         robot, mj = self.setup.robot, self.setup.config.mujoco
         route = command_route(robot, cmd)
         if route is None:
@@ -329,7 +329,8 @@ class Planner:
         way_in = travel_time(robot, route, cmd.slow_distance, mj.transit_speed, mj.near_speed)
         if self.parked is not None:
             way_in += travel_time(robot, self.parked[1], 0.0, mj.transit_speed, mj.near_speed)
-        return (way_in + (cmd.standoff + cmd.overshoot) / mj.approach_speed + cmd.max_slide / mj.slide_speed
+        slide = (cmd.max_slide - cmd.slow_slide) / mj.slide_speed + cmd.slow_slide / mj.slide_near_speed
+        return (way_in + (cmd.standoff + cmd.overshoot) / mj.approach_speed + slide
                 + 2 * self.setup.config.contact.tare_time)
 
     def _plan(self, est: np.ndarray, covariance: np.ndarray | None, max_tries: int, away_from: np.ndarray | None = None,
@@ -416,6 +417,8 @@ class Planner:
             if plan is None:
                 why[reason] += 1
                 return None
+            plan = dataclasses.replace(plan, slow_slide=slide_slow_stretch(plan, SPREAD_SIGMAS * uncertainty, clearance,
+                                                                           s.robot.tip_ee))
             if self.parked is not None:
                 plan = self._hop(plan, clearance, arm_clearance, least, s.config.actions.clearance + margin)
             if self._duration(plan) > s.config.mujoco.max_action_time:

@@ -340,6 +340,11 @@ class MujocoConfig:
     # m/s: at 2 cm/s four MuJoCo table seeds made as many contacts an action and as small an error
     # as at 1 cm/s (benchmarks/ACCURACY.md)
     slide_speed: float = 0.02
+    # m/s along a slide's last stretch where the estimate's uncertainty may put something beside
+    # the face in the hand's way (SlideCommand.slow_slide): sliding across the workcell's box
+    # where it was not planned, the UR5's gripper chattered up to 23.1 N true at 2 cm/s, 11.8 N
+    # at 1 cm/s (benchmarks/ACCURACY.md)
+    slide_near_speed: float = 0.01
     press_force: float = 4.0  # N along -n while sliding
     # 1/s: the slide's press follows the measured force back to press_force (0: the feed-forward
     # alone). A Franka's impedance presses through a spring whose target is off by the kinematic
@@ -375,12 +380,14 @@ class MujocoConfig:
 
     def __post_init__(self):
         _positive(self, "timestep", "solref_timeconst", "impratio", "stiffness_trans", "stiffness_rot",
-                  "damping_ratio", "transit_speed", "near_speed", "approach_speed", "slide_speed", "press_force",
-                  "slide_stop_force", "joint_limit_stop", "arm_collision_force", "max_action_time")
+                  "damping_ratio", "transit_speed", "near_speed", "approach_speed", "slide_speed", "slide_near_speed",
+                  "press_force", "slide_stop_force", "joint_limit_stop", "arm_collision_force", "max_action_time")
         _check(self.timestep <= 0.005, "mujoco.timestep", self.timestep, "<= 0.005 s for stable contact")
         _check(self.solref_timeconst >= 2 * self.timestep, "mujoco.solref_timeconst", self.solref_timeconst,
                f">= 2 x mujoco.timestep ({2 * self.timestep})")
         _check(self.park_timeout >= 0, "mujoco.park_timeout", self.park_timeout, ">= 0 s")
+        _check(self.slide_near_speed <= self.slide_speed, "mujoco.slide_near_speed", self.slide_near_speed,
+               f"<= mujoco.slide_speed ({self.slide_speed}) m/s")
         for n in ("friction", "joint_damping", "joint_armature", "nullspace_stiffness", "wrench_noise_force",
                   "wrench_noise_torque", "encoder_noise", "torque_noise", "torque_bias", "press_gain"):
             _check(getattr(self, n) >= 0, f"mujoco.{n}", getattr(self, n), ">= 0")

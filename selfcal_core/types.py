@@ -86,7 +86,9 @@ class SlideCommand:
     driver's near speed. An arm that waits at the start of action hop_from (where it stays after
     a touch or a miss, until the next command or `mujoco.park_timeout`) goes straight from there
     through the poses hop_via_base (K, 7), its last hop_slow_distance (m) slowly
-    (`actions.plan_hop`); else home first. The way home is always the one from home."""
+    (`actions.plan_hop`); else home first. The way home is always the one from home. slow_slide
+    (m): the slide's last stretch, where the estimate's uncertainty may put something beside the
+    face in the hand's way, at the driver's slide_near_speed (`actions.slide_slow_stretch`)."""
 
     action: int
     r_base: np.ndarray
@@ -108,6 +110,7 @@ class SlideCommand:
     hop_from: int = 0  # 0: no hop
     hop_via_base: np.ndarray | None = None
     hop_slow_distance: float = TRANSIT_BACKOFF
+    slow_slide: float = 0.0
 
     def check(self, nq: int | None = None) -> None:
         """Refuse, before any motion, what no arm should execute: a value that is not finite,
@@ -152,6 +155,9 @@ class SlideCommand:
             raise ValueError(f"SlideCommand.hop_from = {self.hop_from!r}: expected 0 or an earlier action")
         if self.hop_from and self.hop_via_base is None:
             raise ValueError("SlideCommand.hop_via_base: a hop needs its via poses")
+        if not (isinstance(self.slow_slide, (int, float, np.floating)) and 0.0 <= self.slow_slide <= self.max_slide):
+            raise ValueError(f"SlideCommand.slow_slide = {self.slow_slide!r}: expected 0 to max_slide "
+                             f"({self.max_slide:g}) m")
 
 
 # what a SlideCommand's distances may be (m): wider than any plan, narrow enough that a forged or

@@ -160,6 +160,15 @@ def rest_to_rest(length: float, speed: float, dt: float, ramp: float = RAMP_TIME
     return np.where(t > total - ramp, length - up(np.clip(total - t, 0.0, ramp)), u)
 
 
+def slide_schedule(length: float, slow: float, speed: float, slow_speed: float, dt: float) -> np.ndarray:
+    """(K,) m along a slide of `length` m at each step dt (s): at `speed`, its last `slow` m at
+    slow_speed (m/s). The last is `length`."""
+    fast = length - slow
+    n_fast, n_slow = int(np.ceil(fast / speed / dt)), int(np.ceil(slow / slow_speed / dt))
+    return np.concatenate([np.arange(1, n_fast + 1) * (fast / max(n_fast, 1)),
+                           fast + np.arange(1, n_slow + 1) * (slow / max(n_slow, 1))])
+
+
 class TouchSlideSkill:
     """Executes SlideCommands (base frame) on an arm; `execute(cmd)` returns the action's
     ContactEvents as the contact detector made them from the raw stream. `on_sample(state,
@@ -471,15 +480,15 @@ class TouchSlideSkill:
 
         for _ in range(int(_PRESS_HOLD / self.arm.timestep)):
             step(0.0)
-        steps = int(np.ceil(cmd.max_slide / cfg.slide_speed / self.arm.timestep))
-        for k in range(1, steps + 1):
-            step(k / steps * cmd.max_slide)
+        for s in slide_schedule(cmd.max_slide, cmd.slow_slide, cfg.slide_speed, cfg.slide_near_speed,
+                                self.arm.timestep):
+            step(s)
             why = ("contact lost" if self.detector.lost else
                    "the hand sank past the touch" if (self._tip() - p_touch) @ n_c < -_MAX_DROP else
                    "pushed against something" if self.detector.force > cfg.slide_stop_force else
                    f"joint {limit} near its limit" if (limit := self._at_limit(self.arm.q())) is not None else None)
             if why is not None:
-                log.debug("action %d: the slide ended after %.3f m: %s", cmd.action, k / steps * cmd.max_slide, why)
+                log.debug("action %d: the slide ended after %.3f m: %s", cmd.action, s, why)
                 return
 
     def _retract(self, n: np.ndarray, T_start: np.ndarray, way_in: np.ndarray, way_back: np.ndarray | None,

@@ -117,7 +117,7 @@ def encode_command(c: SlideCommand, candidate: int = 0) -> pb.SlideCommand:
                            via_base=[] if c.via_base is None else np.asarray(c.via_base).ravel(),
                            lead_ee=[] if c.lead_ee is None else c.lead_ee, validation=c.validation,
                            hop_from=c.hop_from, hop_via_base=[] if c.hop_via_base is None else np.ravel(c.hop_via_base),
-                           hop_slow_distance=c.hop_slow_distance)
+                           hop_slow_distance=c.hop_slow_distance, slow_slide=c.slow_slide)
 
 
 def _poses(values, name: str) -> np.ndarray | None:
@@ -139,7 +139,7 @@ def decode_command(m: pb.SlideCommand) -> SlideCommand:
                        _vec(m.quat_base_ee, 4, "SlideCommand.quat_base_ee"), m.standoff, m.overshoot, m.max_slide,
                        m.event_spacing, q_start, m.slow_distance, via,
                        _vec(m.lead_ee, 3, "SlideCommand.lead_ee") if len(m.lead_ee) else None, m.validation,
-                       m.hop_from, hop_via, m.hop_slow_distance if m.hop_from else TRANSIT_BACKOFF)
+                       m.hop_from, hop_via, m.hop_slow_distance if m.hop_from else TRANSIT_BACKOFF, m.slow_slide)
     cmd.check()
     return cmd
 

@@ -537,3 +537,50 @@ def test_no_touch_is_planned_whose_approach_cannot_go_on_to_the_overshoots_end()
 
     assert plan(ActionConfig().overshoot + 0.01)[1] == "ok"
     assert plan(0.5 * ActionConfig().overshoot) == (None, "a joint limit before the overshoot's end")
+
+
+def test_a_slide_goes_slowly_from_where_an_uncertain_estimate_may_put_something_in_its_way():
+    """The slide's slow stretch: from where something the hand would run into lies ahead within
+    the estimate's reach across the face. Here a wall across the slide's way, or a post beside
+    it, on a floor at z = 0, the hand a point."""
+    from selfcal_core.actions import SLIDE_REACH_CAP, slide_slow_stretch
+    from selfcal_core.types import SlideCommand
+
+    cmd = SlideCommand(1, np.zeros(3), np.array([0.0, 0, 1]), np.array([1.0, 0, 0]), np.array([0.0, 0, 0, 1]),
+                       0.12, 0.2, 0.08, 0.01)
+
+    def wall(x):  # clearance of hand poses (K, 7): the floor below, a wall across x
+        return lambda T: np.minimum(T[:, 2], x - T[:, 0])
+
+    def post(x, y, radius):  # a post standing on the floor
+        return lambda T: np.minimum(T[:, 2], np.hypot(T[:, 0] - x, T[:, 1] - y) - radius)
+
+    tip = np.zeros(3)
+    assert slide_slow_stretch(cmd, 0.0, wall(0.10), tip) == 0.0  # sure of the estimate
+    assert slide_slow_stretch(cmd, 0.03, wall(0.14), tip) == 0.0  # the wall out of reach
+    assert slide_slow_stretch(cmd, 0.03, wall(0.10), tip) == pytest.approx(0.01, abs=0.002)
+    assert slide_slow_stretch(cmd, 0.05, wall(0.10), tip) == pytest.approx(0.03, abs=0.002)
+    assert slide_slow_stretch(cmd, 0.05, wall(0.04), tip) == pytest.approx(0.08)  # from its start
+    assert slide_slow_stretch(cmd, 2 * SLIDE_REACH_CAP, wall(10.0), tip) == cmd.max_slide  # too unsure
+    # a post 3 cm beside the way: within a reach of 3 cm, 2.2 cm before it along the slide
+    assert slide_slow_stretch(cmd, 0.01, post(0.05, 0.03, 0.01), tip) == 0.0
+    assert slide_slow_stretch(cmd, 0.03, post(0.05, 0.03, 0.01), tip) == pytest.approx(0.08 - 0.05 + 0.0224,
+                                                                                     abs=0.002)
+    # the floor alone, the hand 5 mm above it, is nothing in the way
+    assert slide_slow_stretch(cmd, 0.05, lambda T: T[:, 2], tip) == 0.0
+
+
+def test_the_planner_slows_the_slides_of_an_unsure_estimate_only(ur5_at_the_table):
+    """The planner's commands carry the slow stretch of their slide (actions.slide_slow_stretch
+    at three standard deviations): none on the bare table for a sure estimate, all of it for one
+    unsure by 8 cm (past SLIDE_REACH_CAP), and the time the action is reckoned to take counts it
+    at the slow speed."""
+    from selfcal_core.calibrate import Planner
+
+    cfg, setup, T = ur5_at_the_table
+    mj = cfg.mujoco
+    sure, unsure = (Planner(setup, 1).handle(T, np.eye(6) * std**2, tries=50)[1] for std in (0.001, 0.08))
+    assert sure.slow_slide == 0.0 and unsure.slow_slide == unsure.max_slide
+    planner = Planner(setup, 1)
+    slowed = planner._duration(unsure) - planner._duration(dataclasses.replace(unsure, slow_slide=0.0))
+    assert slowed == pytest.approx(unsure.max_slide * (1 / mj.slide_near_speed - 1 / mj.slide_speed))

@@ -45,6 +45,8 @@ def test_a_planned_command_passes_its_check():
     (dict(standoff=float("nan")), "standoff"),
     (dict(overshoot=-0.1), "overshoot"),
     (dict(slow_distance=100.0), "slow_distance"),
+    (dict(slow_slide=-0.01), "slow_slide"),
+    (dict(slow_slide=GOOD.max_slide + 0.01), "slow_slide"),
     (dict(action=0), "action"),
     (dict(hop_from=1), "hop_from"),  # GOOD is action 1: a hop from itself
     (dict(action=3, hop_from=2), "hop_via_base"),

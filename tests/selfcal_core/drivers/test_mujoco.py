@@ -227,6 +227,36 @@ def test_a_link_driven_into_the_table_meets_it_no_faster_than_the_speed_asked(en
     assert driver.arm.action_true_force_n < cfg.contact.force_limit
 
 
+def test_a_slide_slowed_where_the_estimate_is_unsure_meets_the_unplanned_gently():
+    """Planned on the workcell's table top 3 cm in front of its box, under an estimate off by
+    what an early one may be, the UR5's gripper lands on the box's top edge instead and slides
+    across it. At slide speed (2 cm/s) the contact chatters, up to 23.1 N true (the wrist reads
+    5.5 N); with the slide's slow stretch at slide_near_speed (1 cm/s), 11.8 N."""
+    from selfcal_core.config import ROBOT_PRESETS, load_config
+    from selfcal_core.scene import load_scene
+
+    cfg = load_config(None, ROBOT_PRESETS["ur5"])
+    arm = RobotModel.load(cfg.robot)
+    scene = load_scene("workcell")
+    T_world_base = scene.T_world_base_default
+    yaw = 0.3  # the box's: 20 cm along x, its centre at (-0.35, 0) on the 0.75 m table top
+    along = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    T_base_world = se3.inverse(T_world_base)
+    r = se3.transform_points(T_base_world, np.array([-0.35, 0.0, 0.75]) - 0.13 * along)
+    n, d = (se3.quat_rotate(T_base_world[3:], v) for v in (np.array([0.0, 0, 1]), along))
+    cmd = SlideCommand(1, r, n, d, hand_quat(np.asarray(arm.config.approach_axis_ee), n, d, 0.0), 0.12, 0.2, 0.08,
+                       0.01)
+    peaks, slide_time = [], []
+    for slow in (0.0, cmd.max_slide):
+        driver = MujocoTouchDriver(arm, scene.env, T_world_base, cfg.mujoco, cfg.contact, cfg.sdf, seed=3)
+        ev = driver.execute(dataclasses.replace(cmd, slow_slide=slow))
+        assert str(ev.outcome) == "touched" and ev.count >= 5, (slow, ev.outcome, ev.count)
+        peaks.append(driver.stats()["max_true_contact_force_n"])
+        slide_time.append(driver.stats()["robot_time_by_phase_s"]["slide"])
+    assert peaks[1] < 15.0 and peaks[1] < peaks[0], peaks
+    assert slide_time[1] > 1.5 * slide_time[0], slide_time
+
+
 @pytest.mark.parametrize("preset, hand, above", [
     ("panda", {"panda_hand", "panda_leftfinger", "panda_rightfinger"}, "panda_link7"),
     ("ur5", {"wrist_3_link", "ee_link", "tool0"}, "wrist_2_link"),  # the gripper's boxes and the wrist's last link

@@ -54,9 +54,12 @@ def test_codec_round_trips():
         assert np.array_equal(getattr(back, f), getattr(cmd, f))
     assert (back.action, back.standoff, back.max_slide, back.slow_distance) == (3, 0.12, 0.08, 0.37)
     assert (back.hop_from, back.hop_via_base) == (0, None)
-    hop = dataclasses.replace(cmd, hop_from=2, hop_via_base=cmd.via_base[::-1], hop_slow_distance=0.21)
+    assert back.slow_slide == 0.0
+    hop = dataclasses.replace(cmd, hop_from=2, hop_via_base=cmd.via_base[::-1], hop_slow_distance=0.21,
+                              slow_slide=0.03)
     back = codec.decode_command(pb.SlideCommand.FromString(codec.encode_command(hop).SerializeToString()))
     assert (back.hop_from, back.hop_slow_distance) == (2, 0.21) and np.array_equal(back.hop_via_base, hop.hop_via_base)
+    assert back.slow_slide == 0.03
     plain = codec.decode_command(pb.SlideCommand.FromString(codec.encode_command(
         dataclasses.replace(cmd, via_base=None, lead_ee=None)).SerializeToString()))
     assert plain.via_base is None and plain.lead_ee is None  # the defaults: behind the start, the tip
