@@ -99,10 +99,11 @@ def ur5_config(**overrides):
     return load_config(None, {**ROBOT_PRESETS["ur5"], **overrides})
 
 
-def _calibrate_the_table(cfg, seed=1, source="table", touched=None):
-    """result.json's dict of a kinematic calibration of the table (or another built-in object or
-    scene) from a guess drawn in the config's initial-error box (as `selfcal calibrate --seed 1`
-    draws it). touched: a list that gets the world point of every contact."""
+def _calibrate_the_table(cfg, seed=1, source="table", touched=None, driver="kinematic"):
+    """result.json's dict of a calibration of the table (or another built-in object or scene)
+    with the kinematic (or another) driver, from a guess drawn in the config's initial-error box
+    (as `selfcal calibrate --seed 1` draws it). touched: a list that gets the world point of
+    every contact."""
     from selfcal_core.calibrate import prepare, run_calibration
     from selfcal_core.drivers import DriverContext, make_driver
     from selfcal_core.scene import load_scene
@@ -112,7 +113,7 @@ def _calibrate_the_table(cfg, seed=1, source="table", touched=None):
     robot = RobotModel.load(cfg.robot)
     e = np.array([cfg.initial_error_trans] * 3 + [cfg.initial_error_rot] * 3)
     T_guess = se3.compose(T_true, se3.pose_from_xyz_rpy(np.random.default_rng(seed).uniform(-1.0, 1.0, 6) * e))
-    driver = make_driver("kinematic", DriverContext(robot, env, cfg, seed, T_true))
+    driver = make_driver(driver, DriverContext(robot, env, cfg, seed, T_true))
     if touched is not None:
         execute = driver.execute
 
@@ -273,15 +274,17 @@ def test_an_end_effector_link_above_the_ee_frame_is_refused_and_one_left_out_bel
 
 
 @pytest.mark.slow
-def test_the_ur5_converges_on_the_table_under_exact_touches():
-    """The whole loop with another arm: the UR5 and its gripper, exact touches (the kinematic
-    driver), M = 3000 on a 4 mm SDF, from 3 cm and 0.03 rad off."""
+def test_the_ur5_converges_on_the_table_under_mujoco():
+    """The whole loop with another arm: the UR5 and its gripper under MuJoCo (its contact
+    physics, the wrist sensor's noise, the slow parts of every motion), M = 3000 on a 4 mm SDF,
+    from a box of +-3 cm and 0.03 rad; no contact over the force limit."""
     cfg = ur5_config(**{"filter.particles": 3000, "sdf.resolution": 0.004, "max_actions": 20,
                         "initial_error_trans": 0.03, "initial_error_rot": 0.03})
-    result = _calibrate_the_table(cfg)
+    result = _calibrate_the_table(cfg, driver="mujoco")
     assert result["converged"] and result["validation"]["passed"]
     assert result["translation_error_m"] < 0.01 and result["rotation_error_rad"] < 0.02
     assert result["contacts_per_action"] > 3
+    assert result["max_true_contact_force_n"] < cfg.contact.force_limit
 
 
 @pytest.mark.slow
