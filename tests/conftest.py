@@ -45,11 +45,10 @@ def launched_run(tmp_path_factory):
 
 
 def pytest_collection_modifyitems(items):
-    """Under pytest-xdist (-n): the tests that share the launched run go to one worker, which
-    launches it once; the Franka tests to one worker, since franky-sim serves libfranka's fixed
-    port."""
+    """Under pytest-xdist (-n, --dist loadgroup): each file's tests go to one worker, in their
+    order (a module's fixtures are made once, and the Franka tests share franky-sim's fixed
+    port), and the files whose tests share the launched run to one worker, which launches it
+    once."""
+    launched = {item.path for item in items if "launched_run" in getattr(item, "fixturenames", ())}
     for item in items:
-        if "launched_run" in getattr(item, "fixturenames", ()):
-            item.add_marker(pytest.mark.xdist_group("launched_run"))
-        elif item.path.name == "test_franka.py":
-            item.add_marker(pytest.mark.xdist_group("franka"))
+        item.add_marker(pytest.mark.xdist_group("launched_run" if item.path in launched else str(item.path)))

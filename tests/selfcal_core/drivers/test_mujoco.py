@@ -352,13 +352,15 @@ def test_unreachable_commands_are_refused_before_moving(driver, robot):
     assert ev.count == 0 and driver.robot_time_s == t0
 
 
-def test_stats_report_simulated_time_and_forces(driver):
-    s = driver.stats()
-    assert s["sim_time_s"] > 10.0
+def test_stats_report_simulated_time_and_forces(robot, env):
+    drv = make_driver(robot, env)
+    drv.execute(command(robot, [-0.45, 0.0, 0.75], [0, 0, 1], [-1, 0, 0], max_slide=0.03))
+    s = drv.stats()
+    assert s["sim_time_s"] > 5.0
     assert 0.0 < s["max_contact_force_n"] < CFG.contact.force_limit
     assert s["max_true_contact_force_n"] > 0.0
-    # every control period counted once, in the phase it was spent in; the touches and slides of
-    # the tests before moved the arm through each
+    # every control period counted once, in the phase it was spent in; a touch and its slide
+    # move the arm through each
     by_phase = s["robot_time_by_phase_s"]
     assert sum(by_phase.values()) == pytest.approx(s["sim_time_s"], abs=1e-6)
     assert all(by_phase[p] > 0.0 for p in ("tare", "transit", "approach", "slide", "retract")), by_phase
