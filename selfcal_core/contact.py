@@ -27,6 +27,8 @@ filtered (sliding contact chatters), compared with a threshold with hysteresis (
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .config import ContactConfig
@@ -46,6 +48,11 @@ _OBSERVER_GAIN = 100.0
 _OBSERVER_GAP = 0.02
 
 
+def _norm3(v: np.ndarray) -> float:
+    """|v[:3]|: np.linalg.norm costs five times as much on three numbers, four times a sample."""
+    return math.hypot(v[0], v[1], v[2])
+
+
 class ContactDetector:
     """One instance per driver (or contact service). Per action: `begin`, then `set_phase` and
     `update` for every sample, then `finish` for the action's ContactEvents."""
@@ -62,6 +69,10 @@ class ContactDetector:
             self._dynamics = robot.model.createData()
             self._observer: tuple[float, np.ndarray, np.ndarray] | None = None  # (stamp, p_0 + integral, r)
             self.mass = 0.0  # the model's gravity torques (or the robot's estimate) hold the hand's weight
+        # (6, 3): the payload's weight wrench at the hand (f, c x f) is this times g in the ee frame
+        c = self.com_ee
+        self._weight_of_g = self.mass * np.vstack([np.eye(3), [[0.0, -c[2], c[1]], [c[2], 0.0, -c[0]],
+                                                                [-c[1], c[0], 0.0]]])
         # the reading's offset (the wrench, or the external joint torques), kept until the next tare
         self.bias = np.zeros(robot.nq if self._dynamics is not None else 6)
         self.force = 0.0  # filtered external force magnitude (N)
@@ -129,11 +140,7 @@ class ContactDetector:
         or the wrist wrench less the payload's weight at the hand's orientation R_base_ee (6,)."""
         if self._dynamics is not None:
             return self._external_torques(s)
-        f = self.mass * (R.T @ self.g_base)
-        c = self.com_ee
-        weight = np.array([f[0], f[1], f[2], c[1] * f[2] - c[2] * f[1], c[2] * f[0] - c[0] * f[2],
-                           c[0] * f[1] - c[1] * f[0]])  # (f, c x f); np.cross is slow at 1 kHz
-        return np.asarray(s.wrench_ee, dtype=np.float64) - weight
+        return np.asarray(s.wrench_ee, dtype=np.float64) - self._weight_of_g @ (self.g_base @ R)  # (R^T g)
 
     def _wrench(self, tared: np.ndarray, q: np.ndarray) -> np.ndarray:
         """(6,) a tared reading as the external wrench on the hand (ee frame, at its origin). From
@@ -165,8 +172,10 @@ class ContactDetector:
             self._tare.append(reading)
         dt = 0.0 if self._last_stamp is None else max(0.0, s.stamp - self._last_stamp)
         self._last_stamp = s.stamp
-        self._filtered += (dt / (cfg.lowpass_tau + dt)) * (w - self._filtered) if dt > 0 else 0.0
-        self.force = float(np.linalg.norm(self._filtered[:3]))
+        if dt > 0:
+            self._filtered += (dt / (cfg.lowpass_tau + dt)) * (w - self._filtered)
+        self.force = _norm3(self._filtered)
+        unfiltered = _norm3(w)
         if self.phase != "tare":
             self.max_force = max(self.max_force, self.force)
         on, off = self.on, self.off
@@ -175,12 +184,12 @@ class ContactDetector:
             # a collision on the way: the unfiltered force decides (with the debouncing), or the
             # low-pass lets a pushing contact grow for 30 ms before it is seen
             on, off = self.transit, self.transit * off / on
-            decide = float(np.linalg.norm(w[:3]))
+            decide = unfiltered
         active = self.phase not in ("tare", "idle")  # no contacts while standing still to tare
         raw = active and decide > (off if self.in_contact else on)
         was = self.in_contact
         # the limit acts on the unfiltered force: the low-pass would let an impact grow for ~30 ms
-        peak = self.last_peak = max(self.force, float(np.linalg.norm(w[:3])))
+        peak = self.last_peak = max(self.force, unfiltered)
         if active and peak > cfg.force_limit:
             self.peak_force = max(self.peak_force, peak)
             self.overload = True
@@ -198,7 +207,7 @@ class ContactDetector:
         tip = p + R @ self.robot.tip_ee
         if self._last_tip is None:
             self._last_tip = tip
-        travel = self._travel_base + float(np.linalg.norm(tip - self._last_tip))
+        travel = self._travel_base + _norm3(tip - self._last_tip)
         onset, loss = self.in_contact and not was, was and not self.in_contact
         q = np.asarray(s.q, dtype=np.float64)
         if self.phase == "transit" and onset:

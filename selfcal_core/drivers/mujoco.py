@@ -186,6 +186,18 @@ def _touch_by_pieces(spec, body, geom, piece_meshes: list[str], friction, solref
                       contype=_HAND_BIT, conaffinity=_ENV_BIT, friction=friction, solref=solref, group=geom.group)
 
 
+_NOISE_BLOCK = 1000  # samples of sensor noise drawn at once (1 s at 1 kHz)
+
+
+def _index(ids: list[int]) -> slice | np.ndarray:
+    """MuJoCo addresses as a slice where they are consecutive (an arm's joints usually are):
+    a slice reads a view, an index array a copy, at every 1 kHz step."""
+    ids = np.asarray(ids, dtype=np.intp)
+    if len(ids) and np.array_equal(ids, np.arange(ids[0], ids[0] + len(ids))):
+        return slice(int(ids[0]), int(ids[0]) + len(ids))
+    return ids
+
+
 class MujocoArm:
     """The simulated arm as an `ArmBackend`: the impedance law's joint torques (`TorqueImpedance`),
     one 1 ms MuJoCo step, the noisy raw sample out. Its collision reflex fires on force on the arm's links other than the hand
@@ -203,13 +215,14 @@ class MujocoArm:
         self.model, self.joints = build_scene(robot, env, self.T_world_base, config, sdf_config)
         self.data = mujoco.MjData(self.model)
         m = self.model
-        self._qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in self.joints])
-        self._dadr = np.array([m.jnt_dofadr[m.joint(n).id] for n in self.joints])
-        self._act = np.array([m.actuator(n).id for n in self.joints])
+        self._qadr = _index([m.jnt_qposadr[m.joint(n).id] for n in self.joints])
+        self._dadr = _index([m.jnt_dofadr[m.joint(n).id] for n in self.joints])
+        self._act = _index([m.actuator(n).id for n in self.joints])
         self._ctrl_lo, self._ctrl_hi = m.actuator_ctrlrange[self._act].T
         self._site = m.site("tip").id
-        self._sens_f = m.sensor_adr[m.sensor("ft_force").id]
-        self._sens_t = m.sensor_adr[m.sensor("ft_torque").id]
+        f_adr, t_adr = m.sensor_adr[m.sensor("ft_force").id], m.sensor_adr[m.sensor("ft_torque").id]
+        assert t_adr == f_adr + 3, "build_scene adds the wrist's torque sensor right after its force sensor"
+        self._wrench_adr = slice(int(f_adr), int(f_adr) + 6)
         env_body = m.body("environment").id
         self._env_geoms = set(np.nonzero(m.geom_bodyid == env_body)[0].tolist())
         # the hand as the wrist sensor feels it (RobotModel.sensed_links: the ee body and what
@@ -221,7 +234,14 @@ class MujocoArm:
         # a constant sensor offset, as real F/T sensors have: the tare must remove it
         self._sensor_offset = np.concatenate([self.rng.normal(scale=1.0, size=3), self.rng.normal(scale=0.05, size=3)])
         # and on the joint torque sensors, from a stream of its own: the other noise stays as it was
-        self._torque_offset = np.random.default_rng((seed, 1)).normal(scale=config.torque_bias, size=len(self._act))
+        self._torque_offset = np.random.default_rng((seed, 1)).normal(scale=config.torque_bias, size=robot.nq)
+        # what each sample's readings are off by (wrench force, torque, encoders, joint torques):
+        # the offsets and the noise's scale
+        self._noise_scale = np.repeat([config.wrench_noise_force, config.wrench_noise_torque, config.encoder_noise,
+                                       config.torque_noise], [3, 3, robot.nq, robot.nq])
+        self._offsets = np.concatenate([self._sensor_offset, np.zeros(robot.nq), self._torque_offset])
+        self._noise = np.zeros((0, len(self._noise_scale)))
+        self._noise_row = 0
         self.render_dir = render_dir
         self._renderer = None
         self.max_true_force_n = 0.0  # over the run
@@ -236,10 +256,10 @@ class MujocoArm:
         mujoco.mj_forward(m, self.data)
 
     def q(self) -> np.ndarray:
-        return self.data.qpos[self._qadr]
+        return self.data.qpos[self._qadr].copy()
 
     def dq(self) -> np.ndarray:
-        return self.data.qvel[self._dadr]
+        return self.data.qvel[self._dadr].copy()
 
     def tip(self) -> tuple[np.ndarray, np.ndarray]:
         return self.data.site_xpos[self._site], self.data.site_xmat[self._site].reshape(3, 3)
@@ -277,7 +297,7 @@ class MujocoArm:
         import mujoco
 
         d = self.data
-        d.ctrl[self._act] = np.clip(tau, self._ctrl_lo, self._ctrl_hi)
+        d.ctrl[self._act] = np.minimum(np.maximum(tau, self._ctrl_lo), self._ctrl_hi)  # (np.clip costs more)
         mujoco.mj_step(self.model, d)
         hand_f, self._arm_force_n, self._arm_link = self._true_contact_forces()
         self.action_true_force_n = max(self.action_true_force_n, hand_f + self._arm_force_n)
@@ -314,20 +334,29 @@ class MujocoArm:
         return hand, arm, link
 
     def _sample(self) -> RobotState:
-        d, cfg = self.data, self.config
+        d, cfg, nq = self.data, self.config, self.robot.nq
+        off = self._next_offsets()
         # MuJoCo's force sensor gives what the child (hand) body exerts on its parent, negated:
         # flipped, it is the load on the sensor in our convention (free space: the hand's weight)
-        f = -d.sensordata[self._sens_f:self._sens_f + 3]
-        t = -d.sensordata[self._sens_t:self._sens_t + 3]
-        wrench = np.concatenate([f, t]) + self._sensor_offset
-        wrench += np.concatenate([self.rng.normal(scale=cfg.wrench_noise_force, size=3),
-                                  self.rng.normal(scale=cfg.wrench_noise_torque, size=3)])
-        q = d.qpos[self._qadr] + self.rng.normal(scale=cfg.encoder_noise, size=len(self._qadr))
+        wrench = off[:6] - d.sensordata[self._wrench_adr]
+        q = off[6:6 + nq] + d.qpos[self._qadr]
         # link-side torque sensors, as a Franka's: behind the gear, so the rotor's inertia and the
         # joint's damping (MuJoCo's armature and damping) are not in what they measure
-        link = d.actuator_force[self._act] - cfg.joint_armature * d.qacc[self._dadr] - cfg.joint_damping * d.qvel[self._dadr]
-        tau = link + self._torque_offset + self.rng.normal(scale=cfg.torque_noise, size=len(self._act))
-        return RobotState(float(d.time), q, d.qvel[self._dadr].copy(), tau, wrench)
+        dq = d.qvel[self._dadr].copy()
+        tau = (off[6 + nq:] + d.actuator_force[self._act] - cfg.joint_armature * d.qacc[self._dadr]
+               - cfg.joint_damping * dq)
+        return RobotState(float(d.time), q, dq, tau, wrench)
+
+    def _next_offsets(self) -> np.ndarray:
+        """(12 + 2 nq,) what one sample's readings are off by, the sensors' offsets and noise,
+        drawn _NOISE_BLOCK samples at a time: a generator call a sample costs more than
+        MuJoCo's step."""
+        if self._noise_row == len(self._noise):
+            draws = self.rng.standard_normal((_NOISE_BLOCK, len(self._noise_scale)))
+            self._noise = self._offsets + draws * self._noise_scale
+            self._noise_row = 0
+        self._noise_row += 1
+        return self._noise[self._noise_row - 1]
 
     def close(self) -> None:
         """Nothing to release: the model lives in this process."""

@@ -101,8 +101,8 @@ class TorqueImpedance:
         self._K = np.array([Kt] * 3 + [Kr] * 3)
         # critical damping for ~2 kg at the hand and ~0.05 kg m^2 about it
         self._D = 2.0 * z * np.sqrt(self._K * np.array([2.0] * 3 + [0.05] * 3))
-        self._kn = config.nullspace_stiffness
-        self._eps6, self._eye_q = 1e-4 * np.eye(6), np.eye(nq)
+        self._kn, self._dn = config.nullspace_stiffness, 2.0 * np.sqrt(config.nullspace_stiffness)
+        self._eps6 = 1e-4 * np.eye(6)
         kq = np.array(config.joint_stiffness, dtype=np.float64)
         if len(kq) != nq:
             raise ValueError(f"mujoco.joint_stiffness has {len(kq)} values, the arm has {nq} joints")
@@ -114,15 +114,16 @@ class TorqueImpedance:
         """Joint torques (nq,) for the tip at (p, R) with Jacobian J (6, nq), linear rows first."""
         # orientation error 0.5 sum_i r_i x rd_i = 0.5 vee(Rd R^T - R Rd^T) (np.cross is slow here)
         S = R_tip @ R.T
-        e_rot = 0.5 * np.array([S[2, 1] - S[1, 2], S[0, 2] - S[2, 0], S[1, 0] - S[0, 1]])
-        e = np.concatenate([p_tip - p, e_rot])
+        e = np.empty(6)
+        e[:3] = p_tip - p
+        e[3:] = 0.5 * (S[[2, 0, 1], [1, 2, 0]] - S[[1, 2, 0], [2, 0, 1]])
         F = self._K * e - self._D * (J @ dq)
         if force is not None:
             F[:3] += force
-        # nullspace projector I - J^T (J J^T + eps)^-1 J (damped pseudo-inverse)
-        null = self._eye_q - J.T @ np.linalg.solve(J @ J.T + self._eps6, J)
-        tau = J.T @ F + null @ (self._kn * (q_posture - q) - 2.0 * np.sqrt(self._kn) * dq)
-        return tau + bias
+        # the posture's torque v through the nullspace projector I - J^T (J J^T + eps)^-1 J
+        # (damped pseudo-inverse), applied to v rather than formed: one solve of a vector
+        v = self._kn * (q_posture - q) - self._dn * dq
+        return J.T @ (F - np.linalg.solve(J @ J.T + self._eps6, J @ v)) + v + bias
 
     def joints(self, q: np.ndarray, dq: np.ndarray, q_target: np.ndarray, bias: np.ndarray) -> np.ndarray:
         return self._Kq * (q_target - q) - self._Dq * dq + bias
@@ -331,11 +332,15 @@ class TouchSlideSkill:
         first point in the path _move_joints was given, which its indices count in."""
         knots = np.concatenate([[0.0], np.cumsum(joint_travel(self.robot, path))])  # m along it
         self.detector.set_phase(phase)
-        for u in rest_to_rest(float(knots[-1]), speed, self.arm.timestep):
-            i = min(int(np.searchsorted(knots, u, side="right")) - 1, len(path) - 2)
-            f = 0.0 if knots[i + 1] == knots[i] else min(1.0, (u - knots[i]) / (knots[i + 1] - knots[i]))
+        # every period's target at once: the segment each falls on, and how far along it
+        u = rest_to_rest(float(knots[-1]), speed, self.arm.timestep)
+        seg = np.minimum(np.searchsorted(knots, u, side="right") - 1, len(path) - 2)
+        span = knots[seg + 1] - knots[seg]
+        f = np.where(span > 0.0, np.minimum(1.0, (u - knots[seg]) / np.where(span > 0.0, span, 1.0)), 0.0)[:, None]
+        targets = (1 - f) * path[seg] + f * path[seg + 1]
+        for i, q_target in zip(seg.tolist(), targets):
             self._passed = first + i
-            if self._step_joints((1 - f) * path[i] + f * path[i + 1], phase) and stop_on_contact:
+            if self._step_joints(q_target, phase) and stop_on_contact:
                 self._stop(phase)
                 return first + i
         for _ in range(int(_SETTLE_MAX / self.arm.timestep)):

@@ -287,7 +287,7 @@ def test_joint_damping_is_linear_as_the_link_side_torques_assume(driver):
     d = mujoco.MjData(m)
     dofs = driver.arm._dadr
     d.qpos[driver.arm._qadr] = driver.robot.q_neutral
-    d.qvel[dofs] = np.linspace(-1.5, 1.5, len(dofs))
+    d.qvel[dofs] = np.linspace(-1.5, 1.5, driver.robot.nq)
     mujoco.mj_forward(m, d)
     np.testing.assert_allclose(d.qfrc_passive[dofs], -CFG.mujoco.joint_damping * d.qvel[dofs], atol=1e-9)
 
@@ -478,3 +478,46 @@ def test_the_arm_waits_at_the_start_and_hops_from_there_to_the_next_one(robot, e
     drv.go_home()
     assert np.max(np.abs(drv.arm.q() - robot.q_neutral)) < 0.02
     assert drv.arm.max_true_force_n < CFG.contact.force_limit
+
+
+def test_each_sensor_reads_its_own_noise_about_its_offset_at_rest(robot, env):
+    """Held still, the wrench, the encoders and the joint torques scatter by their own configured
+    noise about a constant offset (the noise is drawn a block of samples at a time)."""
+    drv = make_driver(robot, env, wrench_noise_force=0.5, wrench_noise_torque=0.05, encoder_noise=2e-4,
+                      torque_noise=0.2)
+    q = drv.arm.q()
+    for _ in range(500):  # settle
+        drv.arm.track_joints(q)
+    samples = [drv.arm.track_joints(q) for _ in range(2500)]  # across the 1000-sample blocks
+    wrench = np.stack([s.wrench_ee for s in samples])
+    enc = np.stack([s.q for s in samples]) - drv.arm.q()[None]  # (the arm stands still to < 1e-7 rad)
+    tau = np.stack([s.tau for s in samples])
+    for got, want in ((wrench[:, :3], 0.5), (wrench[:, 3:], 0.05), (enc, 2e-4), (tau, 0.2)):
+        np.testing.assert_allclose(got.std(axis=0), want, rtol=0.1)
+    # white: successive samples are uncorrelated, also across a block's end
+    x = wrench[:, 0] - wrench[:, 0].mean()
+    assert abs(x[1:] @ x[:-1]) / (x @ x) < 0.1
+
+
+def test_the_impedance_law_is_the_explicit_nullspace_projection():
+    """TorqueImpedance.cartesian against its formula in float64 with the projector formed:
+    tau = J^T F + (I - J^T (J J^T + eps)^-1 J) (kn (q_p - q) - 2 sqrt(kn) dq) + bias."""
+    from selfcal_core.drivers.skill import TorqueImpedance
+
+    rng = np.random.default_rng(0)
+    cfg = CFG.mujoco
+    for nq in (6, 7):
+        law = TorqueImpedance(dataclasses.replace(cfg, joint_stiffness=(100.0,) * nq), nq)
+        J, q, dq, qp, bias = rng.normal(size=(6, nq)), rng.normal(size=nq), rng.normal(size=nq), \
+            rng.normal(size=nq), rng.normal(size=nq)
+        p, p_tip, force = rng.normal(size=3), rng.normal(size=3), rng.normal(size=3)
+        R, R_tip = (se3.as_matrix(se3.pose_from_xyz_rpy(np.r_[0, 0, 0, rng.normal(size=3)]))[:3, :3] for _ in range(2))
+        tau = law.cartesian(J, q, dq, p, R, p_tip, R_tip, qp, force, bias)
+        K = np.array([cfg.stiffness_trans] * 3 + [cfg.stiffness_rot] * 3)
+        D = 2.0 * cfg.damping_ratio * np.sqrt(K * np.array([2.0] * 3 + [0.05] * 3))
+        e_rot = 0.5 * sum(np.cross(R[:, i], R_tip[:, i]) for i in range(3))
+        F = K * np.r_[p_tip - p, e_rot] - D * (J @ dq) + np.r_[force, 0, 0, 0]
+        kn = cfg.nullspace_stiffness
+        null = np.eye(nq) - J.T @ np.linalg.inv(J @ J.T + 1e-4 * np.eye(6)) @ J
+        want = J.T @ F + null @ (kn * (qp - q) - 2.0 * np.sqrt(kn) * dq) + bias
+        np.testing.assert_allclose(tau, want, rtol=1e-9, atol=1e-9)
