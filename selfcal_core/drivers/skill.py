@@ -37,6 +37,9 @@ _SETTLE_MAX = 1.0  # s a joint move may take to settle at its end
 _PRESS_HOLD = 0.2  # s of pressing after the touch, before the slide starts
 _MAX_DROP = 0.01  # m the hand may sink below the touch height while sliding before it stops
 _CLEARANCE = 0.005  # m above the touch height the way back along a slide goes
+# m off the slide's face (from _CLEARANCE) the lift after a slide goes at near_speed: the
+# transit's slow stretch near the object (actions.slow_clearance, 5 cm) less _CLEARANCE
+_LIFT_NEAR = 0.045
 _STOP_HOLD = 0.1  # s the arm holds still after a collision before it backs out
 _CRUSH = 2.0  # x contact.force_limit: a force this large on the way back halts the arm
 
@@ -531,10 +534,19 @@ class TouchSlideSkill:
             T_now = T_back
         lift = max(0.05, float((T_start[:3] - T_now[:3]) @ n))
         T_up = np.concatenate([T_now[:3] + lift * n, T_now[3:]])
-        # back up the line the approach came down, which was free: after a slide, off the surface
-        # already (by _CLEARANCE), at transit speed; from where the approach ended, slowly
-        slid = self._T_touch is not None
-        self._move_cartesian(T_now, T_up, q_now, cfg.transit_speed if slid else 0.05, "retract", False, smooth=slid)
+        # back up the line the approach came down, which was free: from where the approach ended,
+        # slowly; after a slide, off the surface already (by _CLEARANCE), at near_speed to
+        # _LIFT_NEAR off it, then at transit speed: the line was free of the hand's lead, not of
+        # its other parts, and the rest of the cell is as near it as a transit's slow stretch
+        # (lifting off a table's apron at 0.22 m/s, the UR5's tool0 met the top's overhang at
+        # 23.1 N true)
+        if self._T_touch is None:
+            self._move_cartesian(T_now, T_up, q_now, 0.05, "retract", False)
+        else:
+            near = min(lift, _LIFT_NEAR)
+            T_near = np.concatenate([T_now[:3] + near * n, T_now[3:]])
+            self._move_cartesian(T_now, T_near, q_now, cfg.near_speed, "retract", False, smooth=True)
+            self._move_cartesian(T_near, T_up, q_now, cfg.transit_speed, "retract", False, smooth=True)
         self._move_cartesian(T_up, T_start, way_in[-1], 0.05, "retract", False)
         if park is None:
             self._back_home(way_in)

@@ -288,14 +288,16 @@ def test_the_ur5_converges_on_the_table_under_mujoco():
 
 
 @pytest.mark.slow
-def test_the_xarm7_with_its_probe_converges_on_the_table_under_exact_touches():
-    """A seven-joint arm whose hand is a tool mesh (the built-in probe): M = 3000 on a 4 mm SDF,
-    from a box of +-3 cm and 0.03 rad."""
+def test_the_xarm7_with_its_probe_converges_on_the_table_under_mujoco():
+    """A second arm under MuJoCo, seven joints, its hand a tool mesh (the built-in probe): M =
+    3000 on a 4 mm SDF, from a box of +-3 cm and 0.03 rad; no contact over the force limit."""
     cfg = load_config(None, {**ROBOT_PRESETS["xarm7"], "filter.particles": 3000, "sdf.resolution": 0.004,
                              "max_actions": 20, "initial_error_trans": 0.03, "initial_error_rot": 0.03})
-    result = _calibrate_the_table(cfg)
+    result = _calibrate_the_table(cfg, driver="mujoco")
     assert result["converged"] and result["validation"]["passed"]
     assert result["translation_error_m"] < 0.01 and result["rotation_error_rad"] < 0.02
+    assert result["contacts_per_action"] > 3
+    assert result["max_true_contact_force_n"] < cfg.contact.force_limit
 
 
 @pytest.mark.slow

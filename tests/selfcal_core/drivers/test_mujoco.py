@@ -395,7 +395,7 @@ def test_a_non_finite_command_is_refused_before_the_arm_moves(driver, robot):
 def test_after_a_slide_the_hand_goes_back_along_it_before_it_lifts(robot, env):
     """The way a slide came is free; straight up from where it ended may not be (a hand slid under
     a table's top pressed up into it, 30.8 N true): the retract goes back along the slide just
-    above the touch height, and rises only above the touch point."""
+    above the touch height, and rises only above the touch point, slowly while it is near."""
     seen, drv = [], None
 
     def on_sample(_, phase):
@@ -413,15 +413,18 @@ def test_after_a_slide_the_hand_goes_back_along_it_before_it_lifts(robot, env):
     assert np.linalg.norm(back[high, :2] - touch[:2]) < 0.01, (back[high], touch)
     assert back[:high, 2].max() < touch[2] + 0.02 and back[:high, 2].min() > touch[2] - 0.005
     assert drv.arm.action_true_force_n < CFG.contact.force_limit
-    # then up the approach's line, which was free, at transit speed: 2 to 8 cm over the surface
-    # in well under the 1.2 s it took at the approach's 5 cm/s, smoothly (the speed peaks at pi/2
-    # times its mean)
+    # then up the approach's line, whose lead was free: at near_speed to 5 cm over the surface
+    # (the hand's other parts may meet what overhangs the face), then faster, at most at transit
+    # speed
     assert back[:, 2].max() > touch[2] + 0.08, back[:, 2].max() - touch[2]
     up = np.nonzero(back[:, 2] > touch[2] + 0.08)[0][0]
-    dt = CFG.mujoco.timestep
-    assert (up - high) * dt < 0.7, (up - high) * dt
+    dt, mj = CFG.mujoco.timestep, CFG.mujoco
+    rise = np.diff(back[high:up + 1, 2]) / dt  # m/s upwards, from 2 cm over the surface
+    over = back[high + 1:up + 1, 2] - touch[2]
+    assert rise[over < 0.045].max() < 1.15 * mj.near_speed, rise[over < 0.045].max()
+    assert rise[over > 0.06].max() > 2.0 * mj.near_speed, rise[over > 0.06].max()
     speed = np.linalg.norm(np.diff(back[high:up + 1], axis=0), axis=1) / dt
-    assert speed.max() < 2.0 * CFG.mujoco.transit_speed, speed.max()
+    assert speed.max() < 1.15 * mj.transit_speed, speed.max()
 
 
 def test_a_slide_holds_the_measured_press_when_the_arm_presses_short(env):
