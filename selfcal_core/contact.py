@@ -49,7 +49,8 @@ _OBSERVER_GAP = 0.02
 
 
 def _norm3(v: np.ndarray) -> float:
-    """|v[:3]|: np.linalg.norm costs five times as much on three numbers, four times a sample."""
+    """|v[:3]|. The detector takes four such norms a sample, at 1 kHz: np.linalg.norm costs
+    five times as much on three numbers."""
     return math.hypot(v[0], v[1], v[2])
 
 

@@ -232,16 +232,15 @@ class MujocoArm:
         self._hand_geoms = set(np.nonzero(np.isin(m.geom_bodyid, below))[0].tolist())
         self.rng = np.random.default_rng(seed)
         # a constant sensor offset, as real F/T sensors have: the tare must remove it
-        self._sensor_offset = np.concatenate([self.rng.normal(scale=1.0, size=3), self.rng.normal(scale=0.05, size=3)])
+        sensor_offset = np.concatenate([self.rng.normal(scale=1.0, size=3), self.rng.normal(scale=0.05, size=3)])
         # and on the joint torque sensors, from a stream of its own: the other noise stays as it was
-        self._torque_offset = np.random.default_rng((seed, 1)).normal(scale=config.torque_bias, size=robot.nq)
+        torque_offset = np.random.default_rng((seed, 1)).normal(scale=config.torque_bias, size=robot.nq)
         # what each sample's readings are off by (wrench force, torque, encoders, joint torques):
-        # the offsets and the noise's scale
+        # the constant offsets, and the scale of the noise about them
+        self._offsets = np.concatenate([sensor_offset, np.zeros(robot.nq), torque_offset])
         self._noise_scale = np.repeat([config.wrench_noise_force, config.wrench_noise_torque, config.encoder_noise,
                                        config.torque_noise], [3, 3, robot.nq, robot.nq])
-        self._offsets = np.concatenate([self._sensor_offset, np.zeros(robot.nq), self._torque_offset])
-        self._noise = np.zeros((0, len(self._noise_scale)))
-        self._noise_row = 0
+        self._off_block, self._off_row = np.zeros((0, len(self._offsets))), 0  # (_NOISE_BLOCK, 12 + 2 nq) drawn
         self.render_dir = render_dir
         self._renderer = None
         self.max_true_force_n = 0.0  # over the run
@@ -351,12 +350,11 @@ class MujocoArm:
         """(12 + 2 nq,) what one sample's readings are off by, the sensors' offsets and noise,
         drawn _NOISE_BLOCK samples at a time: a generator call a sample costs more than
         MuJoCo's step."""
-        if self._noise_row == len(self._noise):
+        if self._off_row == len(self._off_block):
             draws = self.rng.standard_normal((_NOISE_BLOCK, len(self._noise_scale)))
-            self._noise = self._offsets + draws * self._noise_scale
-            self._noise_row = 0
-        self._noise_row += 1
-        return self._noise[self._noise_row - 1]
+            self._off_block, self._off_row = self._offsets + draws * self._noise_scale, 0
+        self._off_row += 1
+        return self._off_block[self._off_row - 1]
 
     def close(self) -> None:
         """Nothing to release: the model lives in this process."""

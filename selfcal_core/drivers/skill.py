@@ -543,8 +543,7 @@ class TouchSlideSkill:
         if self._T_touch is None:
             self._move_cartesian(T_now, T_up, q_now, 0.05, "retract", False)
         else:
-            near = min(lift, _LIFT_NEAR)
-            T_near = np.concatenate([T_now[:3] + near * n, T_now[3:]])
+            T_near = np.concatenate([T_now[:3] + _LIFT_NEAR * n, T_now[3:]])  # (lift >= 5 cm: below T_up)
             self._move_cartesian(T_now, T_near, q_now, cfg.near_speed, "retract", False, smooth=True)
             self._move_cartesian(T_near, T_up, q_now, cfg.transit_speed, "retract", False, smooth=True)
         self._move_cartesian(T_up, T_start, way_in[-1], 0.05, "retract", False)
