@@ -398,6 +398,12 @@ def _in_base_column(T_base_ee: np.ndarray, points_ee: np.ndarray, config: Action
     return inside.any(axis=1)
 
 
+# The hand's way along a face (the approach's last point, the slide, what lies ahead of it) is
+# checked HOVER above the face; a hand pose nearer the object than BLOCKED_GAP there is blocked
+HOVER = 0.005  # m
+BLOCKED_GAP = 0.002  # m
+
+
 def plan_slide(
     action: int,
     r_world: np.ndarray,
@@ -459,9 +465,9 @@ def plan_slide(
         lead = tip_ee if tilt == 0.0 else hand_points_ee[np.argmax(-se3.quat_rotate(q, hand_points_ee) @ n)]
         hands[tilt, yaw] = q, lead
     tries = list(itertools.product(tilts, (config.standoff, 0.5 * config.standoff), yaws))
-    # approach: hand clear of the object along the way down, until its lead is 5 mm above r (the
+    # approach: hand clear of the object along the way down, until its lead is HOVER above r (the
     # lines of all tries in one query: most candidates fail, and each query costs)
-    lines = np.stack([ee_pose_for_tip(r + np.array([s, 0.5 * s, 0.03, 0.005])[:, None] * n, *hands[t, y])
+    lines = np.stack([ee_pose_for_tip(r + np.array([s, 0.5 * s, 0.03, HOVER])[:, None] * n, *hands[t, y])
                       for t, s, y in tries]).reshape(-1, 7)
     approach_gaps = clearance_of(lines).reshape(len(tries), 4)
     in_base = _in_base_column(lines, tip_ee if hand_points_ee is None else hand_points_ee, config)
@@ -482,7 +488,7 @@ def plan_slide(
 
     for (tilt, standoff, yaw), gaps, base in zip(tries, approach_gaps, in_base.reshape(len(tries), 4).any(axis=1)):
         q, lead = hands[tilt, yaw]
-        if gaps[0] < config.clearance + margin or np.any(gaps[1:] < 0.002):
+        if gaps[0] < config.clearance + margin or np.any(gaps[1:] < BLOCKED_GAP):
             reason = "approach blocked"
             continue
         if base:
@@ -510,8 +516,8 @@ def plan_slide(
             continue
         # slide: shorten it before anything the hand would run into (a wall, a board above)
         steps = np.arange(1, int(config.max_slide / 0.01) + 1) * 0.01
-        slide_gaps = clearance_of(ee_pose_for_tip(r + steps[:, None] * d + 0.005 * n, q, lead))
-        blocked = np.nonzero(slide_gaps < 0.002)[0]
+        slide_gaps = clearance_of(ee_pose_for_tip(r + steps[:, None] * d + HOVER * n, q, lead))
+        blocked = np.nonzero(slide_gaps < BLOCKED_GAP)[0]
         length = config.max_slide if len(blocked) == 0 else steps[blocked[0]] - 0.01
         if length < 0.02:
             reason = "slide blocked"
@@ -562,7 +568,7 @@ SLIDE_REACH_CAP = 0.3  # m: an estimate less sure of where it slides than this s
 def slide_slow_stretch(cmd: SlideCommand, reach: float, clearance_of: Callable[[np.ndarray], np.ndarray],
                        tip_ee: np.ndarray) -> float:
     """The last stretch (m) of cmd's slide that goes slowly (SlideCommand.slow_slide): from where
-    something the hand would run into, 5 mm above the face under the estimate (clearance_of, as
+    something the hand would run into, HOVER above the face under the estimate (clearance_of, as
     in plan_slide), lies ahead within `reach` (m) of it across the face: the estimate may be that
     far off along the face, and the hand would meet that something at slide speed (the UR5's
     gripper landing on the workcell's box and sliding across it: up to 23.1 N true at 2 cm/s,
@@ -578,9 +584,9 @@ def slide_slow_stretch(cmd: SlideCommand, reach: float, clearance_of: Callable[[
     w = np.arange(-reach, reach + 1e-9, 0.01)  # across it
     U, W = (a.ravel() for a in np.meshgrid(u, w, indexing="ij"))
     lead = tip_ee if cmd.lead_ee is None else cmd.lead_ee
-    gaps = clearance_of(ee_pose_for_tip(r + U[:, None] * d + W[:, None] * w_axis + 0.005 * n, cmd.quat_base_ee,
+    gaps = clearance_of(ee_pose_for_tip(r + U[:, None] * d + W[:, None] * w_axis + HOVER * n, cmd.quat_base_ee,
                                         lead))
-    hit = (gaps < 0.002) & (np.abs(W) <= reach)
+    hit = (gaps < BLOCKED_GAP) & (np.abs(W) <= reach)
     if not hit.any():
         return 0.0
     # the first slide position within reach of a point the hand would run into
