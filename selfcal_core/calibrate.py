@@ -25,11 +25,11 @@ from .config import CalibrationConfig, ValidationConfig
 from .convergence import ConvergenceMonitor
 from .environment import Environment, SdfGrid, build_sdf
 from .particle_filter import FilterModel, ParticleFilter, StepResult, resolve_device
-from .quality import FALSE_CONTACT_M, Assessment, assess, observability, residuals
+from .quality import FALSE_CONTACT_M, Assessment, assess, information_matrix, observability, residuals
 from .refine import refine_pose
 from .resources import check_memory
 from .robot import RobotModel
-from .types import ActionRecord, ContactEvents, Outcome, OutcomeKind, SlideCommand, Verdict
+from .types import ActionEvents, ActionRecord, ContactEvents, Outcome, OutcomeKind, SlideCommand, Verdict
 from .validate import Check, Validation, check_error, first_contact
 
 __all__ = [
@@ -155,6 +155,7 @@ class Estimator:
         else:
             self.pf.initialize(T_world_base_guess, cfg.initial_error_trans, cfg.initial_error_rot)
         self.estimate = np.asarray(T_world_base_guess, dtype=np.float64)
+        self.best = self.estimate  # the refined estimate where the last update made one (Update.best)
         self._draws = np.random.default_rng(seed)  # which particles `drawn` holds
         particles = self.pf.particles_numpy()
         self.covariance = se3.tangent_covariance(particles)
@@ -162,7 +163,8 @@ class Estimator:
         self.sigma_scale = 1.0
         self.sigma_scales = {0: 1.0}  # the verdicts' sigma_t scale by action
         self.previous = 0  # the action of the last update
-        self.observed: list[tuple[np.ndarray, np.ndarray]] = []  # (Gamma(q_j), c_j) per action
+        self.observed: list[ActionEvents] = []
+        self._exact: FilterModel | None = None  # the mesh's distances, for convergence.confidence = "information"
 
     def _draw(self, particles: np.ndarray) -> np.ndarray:
         """(FALLBACK_POSES, 7) of the particles (K, 7) after an update, where a planner that finds
@@ -189,21 +191,50 @@ class Estimator:
         res = self.pf.step(G, contact, f.sigma_trans0 * self.sigma_scale, f.sigma_rot0 * self.sigma_scale)
         self.estimate, self.covariance = res.estimate, res.covariance
         self.drawn = self._draw(self.pf.particles_numpy())
-        self.observed.append((G, np.asarray(contact)))
+        self.observed.append(ActionEvents(action, G, np.asarray(contact).astype(bool)))
+        refined, information_std = None, None
+        if self.setup.config.convergence.confidence == "information":
+            refined, information_std = self._refined(res.estimate)
         window = self.setup.config.convergence.consistency_actions
         recent = self.observed[-window:] if window else self.observed
-        G_all = np.concatenate([g for g, _ in recent])
-        c_all = np.concatenate([c for _, c in recent])
+        G_all = np.concatenate([e.T_base_ee for e in recent])
+        c_all = np.concatenate([e.contact for e in recent])
         d_e = self.setup.model.distances(res.estimate, G_all)[0] if len(c_all) else np.zeros(0)
-        return Update(action, res, d_e, c_all, self.sigma_scale, time.perf_counter() - t0, self.drawn)
+        update = Update(action, res, d_e, c_all, self.sigma_scale, time.perf_counter() - t0, self.drawn, refined,
+                        information_std)
+        self.best = update.best
+        return update
+
+    def _refined(self, T_world_base: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """(T_world_base refined on every event so far, the 1-sigma (6,) of the contacts'
+        information there plus the prior's), or (None, None) with fewer contacts than unknowns
+        or a fit that stopped at its bound (refine.max_shift_*): no local fit to read."""
+        cfg = self.setup.config
+        if self._exact is None:
+            self._exact = FilterModel(None, self.setup.model.cloud, cfg.filter, "cpu", env=self.setup.env)
+        fit = refine_pose(self._exact, T_world_base, self.observed, cfg.refine)
+        if fit.contacts < 6 or fit.at_bound:
+            return None, None
+        G = np.concatenate([e.T_base_ee[e.contact] for e in self.observed])
+        info = information_matrix(self._exact, fit.T_world_base, G, cfg.filter.sigma_p)
+        if cfg.prior_covariance:
+            info = info + np.linalg.inv(np.reshape(cfg.prior_covariance, (6, 6)))
+        return fit.T_world_base, np.sqrt(np.clip(np.diag(np.linalg.pinv(info)), 0.0, None))
 
 
 class Verifier:
     def __init__(self, config: CalibrationConfig):
         self.monitor = ConvergenceMonitor(config.convergence, config.filter)
+        self.information = config.convergence.confidence == "information"
 
     def handle(self, update: "Update") -> Verdict:
+        """C, S and V of the update: of the particles' mean and spread, or with
+        convergence.confidence = "information" of the refined estimate and its information's
+        1-sigma where the update carries them (not before six contacts)."""
         res = update.result
+        if self.information and update.information_std is not None:
+            return self.monitor.update(update.refined, update.information_std**2, update.consistency_distance,
+                                       update.consistency_contact)
         return self.monitor.update(res.estimate, res.variance, update.consistency_distance,
                                    update.consistency_contact)
 
@@ -496,8 +527,10 @@ def plan_with_fallback(plan_under: Callable[[np.ndarray, int, np.ndarray | None]
 @dataclass
 class Update:
     """One estimator update as the Estimate message reports it: the step, d^{E,j} and c_j of the
-    consistency window, the sigma_t scale the step used, its wall time (s), and poses drawn from
-    its particles (K, 7) (`Estimator.drawn`)."""
+    consistency window (of the particles' mean: V keeps the filter's own health), the sigma_t scale the step
+    used, its wall time (s), and poses drawn from its particles (K, 7) (`Estimator.drawn`). With
+    convergence.confidence = "information": the estimate refined on every event so far (7,) and
+    the 1-sigma of the contacts' information there (6,) (m, rad), or None (`Estimator._refined`)."""
 
     action: int
     result: StepResult
@@ -506,6 +539,13 @@ class Update:
     sigma_scale: float
     update_time_s: float
     drawn: np.ndarray
+    refined: np.ndarray | None = None
+    information_std: np.ndarray | None = None
+
+    @property
+    def best(self) -> np.ndarray:
+        """The pose to act on and to check: the refined estimate where there is one."""
+        return self.result.estimate if self.refined is None else self.refined
 
 
 def make_record(action: int, candidate: int, outcome: Outcome, contact: np.ndarray, estimate: np.ndarray, ess: float,
@@ -513,8 +553,9 @@ def make_record(action: int, candidate: int, outcome: Outcome, contact: np.ndarr
                 T_world_base_true: np.ndarray | None = None, T_base_ee: np.ndarray | None = None,
                 covariance: np.ndarray | None = None) -> ActionRecord:
     """The ActionRecord of one iteration, from its parts wherever they were computed (in this
-    process, or in three services whose messages the launcher follows). contact: c_j (J,);
-    T_base_ee: Gamma(q_j) (J, 7); covariance: (6, 6) after the update."""
+    process, or in three services whose messages the launcher follows). estimate: the run's
+    after the update (Update.best); contact: c_j (J,); T_base_ee: Gamma(q_j) (J, 7); covariance:
+    (6, 6), the particles' after the update."""
     contact = np.asarray(contact)
     r = ActionRecord(action, candidate, outcome, len(contact), int(np.sum(contact)), verdict.sigma_scale, verdict,
                      np.asarray(estimate), ess, wall_time_s, stages=stages,
@@ -575,7 +616,7 @@ class EstimationLoop:
         v = self.verifier.handle(update)
         self.estimator.take_verdict(action, v.sigma_scale)
         res = update.result
-        self.records.append(make_record(action, candidate, outcome, contact, res.estimate, res.ess, res.stages, v,
+        self.records.append(make_record(action, candidate, outcome, contact, update.best, res.ess, res.stages, v,
                                         time.perf_counter() - ta, self.T_world_base_true, T_base_ee, res.covariance))
         self.converged = self.stop.take(v)
         return update, v
@@ -761,7 +802,7 @@ def run_calibration(
     estimator = loop.estimator
     while True:
         ta = time.perf_counter()
-        planned = control.next(estimator.estimate, estimator.covariance, estimator.drawn)
+        planned = control.next(estimator.best, estimator.covariance, estimator.drawn)
         if planned is None:
             break
         cand, cmd = planned

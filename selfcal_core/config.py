@@ -174,6 +174,12 @@ class ConvergenceConfig:
     alpha: float = 1.5  # sigma grows when confident but inconsistent
     beta: float = 0.7  # and shrinks when stable and consistent
     consecutive: int = 5  # the paper's 5 iterations of C and S and V
+    # what C and S read. "particles": the paper's, the particles' spread and mean. "information":
+    # the estimate refined on every contact so far (selfcal_core.refine) and the 1-sigma of the
+    # contacts' information there (plus a stored prior's); the particles' spread is wider than
+    # what the contacts support (the motion noise's walk), and the refined pose is what the run
+    # reports and what its checks touch (benchmarks/ACCURACY.md)
+    confidence: str = "particles"
 
     def __post_init__(self):
         _positive(self, "theta_std_trans", "theta_std_rot", "eps_mean_trans", "eps_mean_rot", "eps_std_trans",
@@ -187,6 +193,8 @@ class ConvergenceConfig:
         _check(0 < self.beta < 1, "convergence.beta", self.beta, "in (0, 1)")
         _check(self.spread_stability in ("range", "growth"), "convergence.spread_stability", self.spread_stability,
                '"range" (the paper\'s) or "growth"')
+        _check(self.confidence in ("particles", "information"), "convergence.confidence", self.confidence,
+               '"particles" (the paper\'s) or "information"')
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["COMMAND_LIMITS", "TRANSIT_BACKOFF", "ActionRecord", "ContactEvents", "Outcome", "OutcomeKind", "RobotState", "SlideCommand",
+__all__ = ["COMMAND_LIMITS", "TRANSIT_BACKOFF", "ActionEvents", "ActionRecord", "ContactEvents", "Outcome", "OutcomeKind", "RobotState", "SlideCommand",
            "STATE_QUANTA", "Verdict", "quantize_state", "record_events"]
 
 # The hand travels between actions via the home pose and a point this far behind the start
@@ -257,6 +257,16 @@ class ActionRecord:
     T_base_ee: np.ndarray | None = None
     contact: np.ndarray | None = None
     covariance: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class ActionEvents:
+    """One action's events as the quality and the refinement read them (as ActionRecords carry
+    them): Gamma(q_j) (J, 7) and c_j (J,) bool."""
+
+    action: int
+    T_base_ee: np.ndarray
+    contact: np.ndarray
 
 
 def record_events(records) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -189,12 +189,16 @@ def decode_events(m: pb.ContactEvents, nq: int) -> ContactEvents:
 def encode_update(u: Update, config: CalibrationConfig) -> pb.Estimate:
     """The Estimate of one filter update (the estimator service's, in-process runs' and replay's)."""
     f, res = config.filter, u.result
-    return pb.Estimate(action=u.action, T_world_base=encode_pose(res.estimate), variance=res.variance,
-                       covariance=res.covariance.ravel(), sigma_trans=f.sigma_trans0 * u.sigma_scale,
-                       sigma_rot=f.sigma_rot0 * u.sigma_scale, particles=f.particles, ess=res.ess, stages=res.stages,
-                       consistency_distance=u.consistency_distance,
-                       consistency_contact=np.asarray(u.consistency_contact).astype(bool),
-                       update_time_s=u.update_time_s, drawn=[encode_pose(T) for T in u.drawn])
+    m = pb.Estimate(action=u.action, T_world_base=encode_pose(res.estimate), variance=res.variance,
+                    covariance=res.covariance.ravel(), sigma_trans=f.sigma_trans0 * u.sigma_scale,
+                    sigma_rot=f.sigma_rot0 * u.sigma_scale, particles=f.particles, ess=res.ess, stages=res.stages,
+                    consistency_distance=u.consistency_distance,
+                    consistency_contact=np.asarray(u.consistency_contact).astype(bool),
+                    update_time_s=u.update_time_s, drawn=[encode_pose(T) for T in u.drawn])
+    if u.refined is not None:
+        m.refined.CopyFrom(encode_pose(u.refined))
+        m.information_std.extend(u.information_std)
+    return m
 
 
 def decode_update(m: pb.Estimate, config: CalibrationConfig) -> Update:
@@ -207,7 +211,16 @@ def decode_update(m: pb.Estimate, config: CalibrationConfig) -> Update:
     if not (np.isfinite(m.ess) and m.ess >= 0 and m.stages >= 1):
         raise ValueError(f"Estimate.ess = {m.ess!r}, stages = {m.stages}: expected ess >= 0 and stages >= 1")
     res = StepResult(checked_pose(m.T_world_base, "Estimate.T_world_base"), cov.reshape(6, 6), m.ess, 0.0, m.stages)
-    return Update(m.action, res, d, c, m.sigma_trans / config.filter.sigma_trans0, m.update_time_s, drawn_poses(m))
+    refined, std = None, None
+    if m.HasField("refined"):
+        refined = checked_pose(m.refined, "Estimate.refined")
+        std = _vec(m.information_std, 6, "Estimate.information_std")
+        if np.any(std < 0):
+            raise ValueError(f"Estimate.information_std = {std.tolist()}: expected 1-sigmas >= 0")
+    elif len(m.information_std):
+        raise ValueError("Estimate.information_std without Estimate.refined: expected both or neither")
+    return Update(m.action, res, d, c, m.sigma_trans / config.filter.sigma_trans0, m.update_time_s, drawn_poses(m),
+                  refined, std)
 
 
 def drawn_poses(m: pb.Estimate) -> np.ndarray:

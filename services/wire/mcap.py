@@ -133,7 +133,7 @@ class RunRecorder:
         if events.count:  # the arm at the action's last observation (no stream in process)
             msgs["robot/links"] = scene.link_transforms(self.setup.robot, events.q[-1], now)
         self._write(msgs)
-        self.T_plan = update.result.estimate
+        self.T_plan = update.best
         return msgs
 
     def close(self, result: dict | None) -> None:

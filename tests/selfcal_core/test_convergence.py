@@ -27,6 +27,32 @@ def test_confidence_follows_the_spread_of_constructed_sets():
         assert mon.update(mean, var, np.zeros(0), np.zeros(0)).confident is want
 
 
+def test_the_verifier_reads_the_information_where_the_config_asks_and_the_update_has_it():
+    """C from the particles' spread (10 cm here) or, with convergence.confidence = "information",
+    from the refined estimate's 1-sigma (1 mm); before six contacts an update carries none, and
+    the particles' spread decides."""
+    import dataclasses
+
+    import pytest
+
+    from selfcal_core.calibrate import Update, Verifier
+    from selfcal_core.config import CalibrationConfig
+    from selfcal_core.particle_filter import StepResult
+
+    wide = StepResult(T0, np.eye(6) * 0.1**2, 100.0, 0.0, 1)
+    plain = Update(1, wide, np.zeros(0), np.zeros(0, dtype=np.int32), 1.0, 0.0, np.zeros((0, 7)))
+    informed = dataclasses.replace(plain, refined=se3.compose(T0, se3.pose_from_xyz_rpy([0.01, 0, 0, 0, 0, 0])),
+                                   information_std=np.full(6, 1e-3))
+    info_cfg = CalibrationConfig().replace(**{"convergence.confidence": "information"})
+    assert Verifier(info_cfg).handle(informed).confident
+    assert not Verifier(CalibrationConfig()).handle(informed).confident  # the paper's C: the particles
+    assert not Verifier(info_cfg).handle(plain).confident
+    v = Verifier(info_cfg).handle(informed)
+    np.testing.assert_allclose(v.std, 1e-3)  # the verdict reports the spread it judged
+    with pytest.raises(ValueError, match="convergence.confidence.*'sample'"):
+        ConvergenceConfig(confidence="sample")
+
+
 def test_stability_needs_a_full_window_of_steady_estimates():
     mon = ConvergenceMonitor(CFG, FilterConfig())
     parts = particle_set([0.002] * 3 + [0.004] * 3)

@@ -53,15 +53,14 @@ class Recorded:
         pass
 
 
-@pytest.fixture(scope="module")
-def run():
+def _calibrate(**keys):
     """A calibration in this process (the loop `selfcal calibrate` runs), recorded."""
     # a short, loose stability window, so that the verifier changes sigma_t within a few actions:
     # the estimator must take it from the previous action's verdict, in process as in the service
     loose = {f"convergence.{k}": v for k, v in (("window", 2), ("eps_mean_trans", 0.05), ("eps_mean_rot", 0.1),
                                                 ("eps_std_trans", 0.05), ("eps_std_rot", 0.1))}
     cfg = CalibrationConfig().replace(**{"filter.particles": 3000, "sdf.resolution": 0.004, "max_actions": 6,
-                                         **loose})
+                                         **loose, **keys})
     env = load_environment([("table", se3.IDENTITY)])
     robot = RobotModel.load(cfg.robot)
     T_true = BUILTIN_OBJECTS["table"].default_T_world_base
@@ -73,6 +72,17 @@ def run():
     result = run_calibration(setup, driver, T_guess, SEED, T_true, progress=records.append,
                              observer=lambda *action: choices.append(action[-1]))
     return setup, T_guess, T_true, driver, records, result, choices
+
+
+@pytest.fixture(scope="module")
+def run():
+    return _calibrate()
+
+
+@pytest.fixture(scope="module")
+def informed_run():
+    """The same with C and S read from the refined estimate and its contacts' information."""
+    return _calibrate(**{"convergence.confidence": "information"})
 
 
 def through_the_services(setup, T_guess, T_true, recorded):
@@ -133,6 +143,38 @@ def test_the_services_handlers_run_the_loop_as_calibrate_does(run):
     for a, b in zip(records_a, records_b):
         assert comparable(a) == comparable(b), a.action
     assert records_b[-1].translation_error_m < records_b[0].translation_error_m  # it did calibrate
+
+
+def test_with_the_information_s_confidence_the_services_run_the_loop_as_calibrate_does(informed_run):
+    """The estimator refines after each update and sends the refined pose and its information's
+    1-sigma; the verifier judges those, the planner acts on the refined pose, and the follower
+    records it: the services give the in-process loop's commands and records."""
+    from selfcal_core.quality import information_matrix
+
+    setup, T_guess, T_true, driver, records_a, result, _ = informed_run
+    cmds_b, records_b, stop_b = through_the_services(setup, T_guess, T_true, driver.events)
+    assert stop_b == result["stop_reason"] and len(records_b) == len(records_a)
+    for a, b in zip(driver.commands, cmds_b):
+        assert a.action == b.action and np.array_equal(a.r_base, b.r_base)
+    for a, b in zip(records_a, records_b):
+        assert comparable(a) == comparable(b), a.action
+    sent = through_the_services.sent
+    informed = [k for k, m in sent["estimates"].items() if m.HasField("refined")]
+    assert informed  # (not where the fit from the filter's estimate ran into its bounds: far off, early)
+    for k in set(sent["estimates"]) - set(informed):  # there the particles' spread decides
+        np.testing.assert_allclose(sent["verdicts"][k].std, np.sqrt(sent["estimates"][k].variance))
+    exact = FilterModel(None, setup.model.cloud, setup.config.filter, "cpu", env=setup.env)
+    for k in informed:
+        est, verdict = sent["estimates"][k], sent["verdicts"][k]
+        refined = codec.decode_pose(est.refined)
+        np.testing.assert_array_equal(verdict.std, est.information_std)  # what C read
+        assert not np.allclose(est.information_std, np.sqrt(est.variance))
+        np.testing.assert_array_equal(records_b[k - 1].estimate, refined)  # what the run reports
+        # the 1-sigma of the information of every contact up to k at the refined pose
+        G = np.concatenate([setup.robot.fk(driver.events[j].q)[driver.events[j].contact.astype(bool)]
+                            for j in range(1, k + 1)])
+        info = information_matrix(exact, refined, G, setup.config.filter.sigma_p)
+        np.testing.assert_allclose(est.information_std, np.sqrt(np.diag(np.linalg.pinv(info))), rtol=1e-6)
 
 
 def test_the_candidates_shown_are_those_the_planner_weighed_in_process_and_as_a_service(run):

@@ -89,6 +89,19 @@ def test_codec_round_trips():
     msg.drawn[1].qw = 2.0
     with pytest.raises(ValueError, match=r"Estimate.drawn\[1\] .*expected a finite pose with a unit quaternion"):
         codec.decode_update(msg, cfg)
+    assert u2.refined is None and u2.information_std is None  # (the particles' C: none sent)
+    # with convergence.confidence = "information": the refined estimate and its information's 1-sigma
+    std = rng.uniform(1e-3, 1e-2, size=6)
+    informed = codec.encode_update(dataclasses.replace(u, refined=drawn[2], information_std=std), cfg)
+    u3 = codec.decode_update(pb.Estimate.FromString(informed.SerializeToString()), cfg)
+    assert np.array_equal(u3.refined, drawn[2]) and np.array_equal(u3.information_std, std)
+    assert np.array_equal(u3.best, drawn[2]) and np.array_equal(u2.best, drawn[0])
+    del informed.information_std[-1]
+    with pytest.raises(ValueError, match="Estimate.information_std: expected 6 values, got 5"):
+        codec.decode_update(informed, cfg)
+    informed.ClearField("refined")
+    with pytest.raises(ValueError, match="information_std without Estimate.refined"):
+        codec.decode_update(informed, cfg)
 
 
 def test_an_actions_end_carries_the_drivers_stats_and_gives_them_back():
