@@ -207,19 +207,28 @@ class Estimator:
 
     def _refined(self, T_world_base: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:
         """(T_world_base refined on every event so far, the 1-sigma (6,) of the contacts'
-        information there plus the prior's), or (None, None) with fewer contacts than unknowns
-        or a fit that stopped at its bound (refine.max_shift_*): no local fit to read."""
+        information there plus the prior's), or (None, None) while the contacts leave a direction
+        barely constrained (the fit would wander there: assess_run's rule) or where the fit
+        stopped at its bound (refine.max_shift_*): no local fit to read."""
         cfg = self.setup.config
         if self._exact is None:
             self._exact = FilterModel(None, self.setup.model.cloud, cfg.filter, "cpu", env=self.setup.env)
+        if not observability(self._exact, T_world_base, self.observed, cfg.filter.sigma_p, cfg.quality).excited:
+            return None, None
         fit = refine_pose(self._exact, T_world_base, self.observed, cfg.refine)
         if fit.contacts < 6 or fit.at_bound:
             return None, None
         G = np.concatenate([e.T_base_ee[e.contact] for e in self.observed])
-        info = information_matrix(self._exact, fit.T_world_base, G, cfg.filter.sigma_p)
-        if cfg.prior_covariance:
-            info = info + np.linalg.inv(np.reshape(cfg.prior_covariance, (6, 6)))
+        info = with_prior(information_matrix(self._exact, fit.T_world_base, G, cfg.filter.sigma_p), cfg)
         return fit.T_world_base, np.sqrt(np.clip(np.diag(np.linalg.pinv(info)), 0.0, None))
+
+
+def with_prior(information: np.ndarray, cfg: CalibrationConfig) -> np.ndarray:
+    """The contacts' information (6, 6) plus a stored prior's (`prior_covariance`): the inverse
+    of what convergence.confidence = "information" reads as the estimate's covariance."""
+    if not cfg.prior_covariance:
+        return information
+    return information + np.linalg.inv(np.reshape(cfg.prior_covariance, (6, 6)))
 
 
 class Verifier:
@@ -855,8 +864,14 @@ def assess_run(cfg: CalibrationConfig, env: Environment, cloud, history: list[Ac
                 f"{100 * validation.max_abs_error:.2f} cm (tolerance {100 * validation.tolerance:.2f} cm)"))
             judged = None
         else:
-            T, observed = refinement.T_world_base, None  # (the observability at the refined pose, then)
-    out = assess(exact, T, history[-1].covariance, history, cfg.filter.sigma_p, cfg.quality, refinement, observed)
+            T, observed = refinement.T_world_base, observability(exact, refinement.T_world_base, history,
+                                                                 cfg.filter.sigma_p, cfg.quality)
+    covariance = history[-1].covariance
+    if refinement is not None and not refinement.rejected and cfg.convergence.confidence == "information":
+        # the reported pose is the refined one, and its uncertainty what C read: the contacts'
+        # information there (the particles' spread is the filter mean's)
+        covariance = np.linalg.pinv(with_prior(observed.information, cfg))
+    out = assess(exact, T, covariance, history, cfg.filter.sigma_p, cfg.quality, refinement, observed)
     if T_world_base_true is not None:
         out = dataclasses.replace(out, truth_residuals=residuals(exact, T_world_base_true, history, cfg.quality))
     if judged is not None:

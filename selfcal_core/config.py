@@ -176,10 +176,10 @@ class ConvergenceConfig:
     consecutive: int = 5  # the paper's 5 iterations of C and S and V
     # what C and S read. "particles": the paper's, the particles' spread and mean. "information":
     # the estimate refined on every contact so far (selfcal_core.refine) and the 1-sigma of the
-    # contacts' information there (plus a stored prior's); the particles' spread is wider than
-    # what the contacts support (the motion noise's walk), and the refined pose is what the run
-    # reports and what its checks touch (benchmarks/ACCURACY.md)
-    confidence: str = "particles"
+    # contacts' information there (plus a stored prior's), the refined pose then what the run acts
+    # on, checks and reports. The particles' spread is wider than the contacts support (the
+    # motion noise's walk), and reaches the thresholds actions later (benchmarks/ACCURACY.md)
+    confidence: str = "information"
 
     def __post_init__(self):
         _positive(self, "theta_std_trans", "theta_std_rot", "eps_mean_trans", "eps_mean_rot", "eps_std_trans",

@@ -176,7 +176,9 @@ class Assessment:
     estimate, or its refinement when one was made)."""
 
     T_world_base: np.ndarray  # (7,)
-    covariance: np.ndarray  # (6, 6), m and rad, the particles' tangent covariance at the end
+    # (6, 6), m and rad, in the tangent space at T_world_base: the contacts' information's inverse
+    # at a refined pose under convergence.confidence = "information", else the particles' at the end
+    covariance: np.ndarray
     residuals: Residuals
     observability: Observability
     refinement: object = None  # refine.Refinement, when one was made (T_world_base unless rejected)

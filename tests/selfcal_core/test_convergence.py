@@ -45,7 +45,8 @@ def test_the_verifier_reads_the_information_where_the_config_asks_and_the_update
                                    information_std=np.full(6, 1e-3))
     info_cfg = CalibrationConfig().replace(**{"convergence.confidence": "information"})
     assert Verifier(info_cfg).handle(informed).confident
-    assert not Verifier(CalibrationConfig()).handle(informed).confident  # the paper's C: the particles
+    particles_cfg = CalibrationConfig().replace(**{"convergence.confidence": "particles"})
+    assert not Verifier(particles_cfg).handle(informed).confident  # the paper's C: the particles
     assert not Verifier(info_cfg).handle(plain).confident
     v = Verifier(info_cfg).handle(informed)
     np.testing.assert_allclose(v.std, 1e-3)  # the verdict reports the spread it judged

@@ -38,7 +38,8 @@ def test_calibrate_table_end_to_end_converges_within_bounds(tmp_path):
     est, truth = result["estimate"], result["truth"]
     assert np.isclose(np.linalg.norm(np.subtract(est["xyz"], truth["xyz"])), result["translation_error_m"])
     assert "converged after" in out.stdout and "action   1" in out.stdout
-    # converged: the spread is under the thresholds, the touches are explained, every direction seen
+    # converged: the reported 1-sigma (the contacts' information at the refined pose) is under the
+    # thresholds, the touches are explained, every direction seen
     cov = np.array(result["covariance"])
     assert np.allclose(cov, cov.T) and np.all(np.linalg.eigvalsh(cov) > -1e-12)
     assert np.allclose(np.sqrt(np.diag(cov)), result["std"])

@@ -53,19 +53,20 @@ class Recorded:
         pass
 
 
-def _calibrate(**keys):
-    """A calibration in this process (the loop `selfcal calibrate` runs), recorded."""
+def _calibrate(spread: float = 0.15, **keys):
+    """A calibration in this process (the loop `selfcal calibrate` runs) from a guess within
+    `spread` (m and rad per axis) of the truth, recorded."""
     # a short, loose stability window, so that the verifier changes sigma_t within a few actions:
     # the estimator must take it from the previous action's verdict, in process as in the service
     loose = {f"convergence.{k}": v for k, v in (("window", 2), ("eps_mean_trans", 0.05), ("eps_mean_rot", 0.1),
                                                 ("eps_std_trans", 0.05), ("eps_std_rot", 0.1))}
     cfg = CalibrationConfig().replace(**{"filter.particles": 3000, "sdf.resolution": 0.004, "max_actions": 6,
-                                         **loose, **keys})
+                                         "initial_error_trans": spread, "initial_error_rot": spread, **loose, **keys})
     env = load_environment([("table", se3.IDENTITY)])
     robot = RobotModel.load(cfg.robot)
     T_true = BUILTIN_OBJECTS["table"].default_T_world_base
     rng = np.random.default_rng(SEED)
-    T_guess = se3.compose(T_true, se3.pose_from_xyz_rpy(rng.uniform(-1, 1, 6) * np.array([0.15] * 3 + [0.15] * 3)))
+    T_guess = se3.compose(T_true, se3.pose_from_xyz_rpy(rng.uniform(-1, 1, 6) * spread))
     setup = prepare(cfg, env, robot, T_guess)
     driver = Recorded(make_driver("kinematic", DriverContext(robot, env, cfg, SEED, T_true)))
     records, choices = [], []
@@ -80,9 +81,16 @@ def run():
 
 
 @pytest.fixture(scope="module")
-def informed_run():
-    """The same with C and S read from the refined estimate and its contacts' information."""
-    return _calibrate(**{"convergence.confidence": "information"})
+def particles_run():
+    """With the paper's C and S, of the particles' mean and spread."""
+    return _calibrate(**{"convergence.confidence": "particles"})
+
+
+@pytest.fixture(scope="module")
+def near_run():
+    """From 3 cm: the contacts constrain every direction within a few actions, and C and S
+    read the refined estimate and its information (the default)."""
+    return _calibrate(0.03)
 
 
 def through_the_services(setup, T_guess, T_true, recorded):
@@ -131,8 +139,9 @@ def comparable(r):
             v.consecutive, v.sigma_scale, v.terminate, v.std.tolist())
 
 
-def test_the_services_handlers_run_the_loop_as_calibrate_does(run):
-    setup, T_guess, T_true, driver, records_a, result, _ = run
+@pytest.mark.parametrize("fixture", ["run", "particles_run"])
+def test_the_services_handlers_run_the_loop_as_calibrate_does(fixture, request):
+    setup, T_guess, T_true, driver, records_a, result, _ = request.getfixturevalue(fixture)
     assert len(records_a) == result["actions"] >= 5 and sum(r.contacts for r in records_a) > 10
     assert len({r.sigma_scale for r in records_a}) > 1  # sigma_t was adapted along the run
     cmds_b, records_b, stop_b = through_the_services(setup, T_guess, T_true, driver.events)
@@ -145,13 +154,13 @@ def test_the_services_handlers_run_the_loop_as_calibrate_does(run):
     assert records_b[-1].translation_error_m < records_b[0].translation_error_m  # it did calibrate
 
 
-def test_with_the_information_s_confidence_the_services_run_the_loop_as_calibrate_does(informed_run):
+def test_with_the_information_s_confidence_the_services_run_the_loop_as_calibrate_does(near_run):
     """The estimator refines after each update and sends the refined pose and its information's
     1-sigma; the verifier judges those, the planner acts on the refined pose, and the follower
     records it: the services give the in-process loop's commands and records."""
     from selfcal_core.quality import information_matrix
 
-    setup, T_guess, T_true, driver, records_a, result, _ = informed_run
+    setup, T_guess, T_true, driver, records_a, result, _ = near_run
     cmds_b, records_b, stop_b = through_the_services(setup, T_guess, T_true, driver.events)
     assert stop_b == result["stop_reason"] and len(records_b) == len(records_a)
     for a, b in zip(driver.commands, cmds_b):
@@ -160,7 +169,7 @@ def test_with_the_information_s_confidence_the_services_run_the_loop_as_calibrat
         assert comparable(a) == comparable(b), a.action
     sent = through_the_services.sent
     informed = [k for k, m in sent["estimates"].items() if m.HasField("refined")]
-    assert informed  # (not where the fit from the filter's estimate ran into its bounds: far off, early)
+    assert informed  # (not before the contacts constrain every direction)
     for k in set(sent["estimates"]) - set(informed):  # there the particles' spread decides
         np.testing.assert_allclose(sent["verdicts"][k].std, np.sqrt(sent["estimates"][k].variance))
     exact = FilterModel(None, setup.model.cloud, setup.config.filter, "cpu", env=setup.env)
