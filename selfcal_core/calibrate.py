@@ -207,20 +207,28 @@ class Estimator:
 
     def _refined(self, T_world_base: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:
         """(T_world_base refined on every event so far, the 1-sigma (6,) of the contacts'
-        information there plus the prior's), or (None, None) while the contacts leave a direction
-        barely constrained (the fit would wander there: assess_run's rule) or where the fit
-        stopped at its bound (refine.max_shift_*): no local fit to read."""
-        cfg = self.setup.config
+        information there plus the prior's), or (None, None) while that 1-sigma at T_world_base
+        is wider than the fit's box in some direction (refine.max_shift_*: the fit would wander
+        there as far as the box lets it) or where the fit stopped at its bound."""
+        cfg, rf = self.setup.config, self.setup.config.refine
         if self._exact is None:
             self._exact = FilterModel(None, self.setup.model.cloud, cfg.filter, "cpu", env=self.setup.env)
-        if not observability(self._exact, T_world_base, self.observed, cfg.filter.sigma_p, cfg.quality).excited:
+        contacts = [e.T_base_ee[e.contact] for e in self.observed]
+        G = np.concatenate(contacts) if contacts else np.zeros((0, 7))
+        box = np.array([rf.max_shift_trans] * 3 + [rf.max_shift_rot] * 3)
+        if len(G) < 6 or np.any(self._information_std(T_world_base, G) > box):
             return None, None
-        fit = refine_pose(self._exact, T_world_base, self.observed, cfg.refine)
-        if fit.contacts < 6 or fit.at_bound:
+        fit = refine_pose(self._exact, T_world_base, self.observed, rf)
+        if fit.at_bound:
             return None, None
-        G = np.concatenate([e.T_base_ee[e.contact] for e in self.observed])
-        info = with_prior(information_matrix(self._exact, fit.T_world_base, G, cfg.filter.sigma_p), cfg)
-        return fit.T_world_base, np.sqrt(np.clip(np.diag(np.linalg.pinv(info)), 0.0, None))
+        return fit.T_world_base, self._information_std(fit.T_world_base, G)
+
+    def _information_std(self, T_world_base: np.ndarray, G: np.ndarray) -> np.ndarray:
+        """(6,) the 1-sigma of the contacts' information at T_world_base (Gamma(q_j) (C, 7) of
+        the contacts), plus the prior's, m and rad."""
+        cfg = self.setup.config
+        info = with_prior(information_matrix(self._exact, T_world_base, G, cfg.filter.sigma_p), cfg)
+        return np.sqrt(np.clip(np.diag(np.linalg.pinv(info)), 0.0, None))
 
 
 def with_prior(information: np.ndarray, cfg: CalibrationConfig) -> np.ndarray:
