@@ -19,7 +19,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from selfcal_core.calibrate import event_poses, pose_errors
+from selfcal_core.calibrate import event_poses, pose_errors, with_prior
 from selfcal_core.config import from_dict
 from selfcal_core.particle_filter import FilterModel
 from selfcal_core.quality import information_matrix
@@ -38,7 +38,6 @@ def information_std(path: str) -> tuple[dict, list[dict]]:
     cfg = from_dict(rec.config)
     robot = RobotModel.load(cfg.robot)
     exact = FilterModel(None, robot.cloud, cfg.filter, "cpu", env=load_scene(rec.info.object).env)
-    prior_info = np.linalg.inv(np.reshape(cfg.prior_covariance, (6, 6))) if cfg.prior_covariance else np.zeros((6, 6))
     confident = {h["action"]: h["confident"] for h in result["history"]}
     records, rows = [], []
     for k in sorted(rec.estimates):
@@ -50,7 +49,7 @@ def information_std(path: str) -> tuple[dict, list[dict]]:
         if len(G) < 6:
             continue
         T = refine_pose(exact, T_filter, records, cfg.refine).T_world_base
-        info = information_matrix(exact, T, G, cfg.filter.sigma_p) + prior_info
+        info = with_prior(information_matrix(exact, T, G, cfg.filter.sigma_p), cfg)
         rows.append({"action": k, "confident": confident.get(k, False), "std": np.sqrt(np.diag(np.linalg.pinv(info))),
                      "refined": pose_errors(T, rec.T_world_base_true)})
     return result, rows

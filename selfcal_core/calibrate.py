@@ -56,6 +56,7 @@ __all__ = [
     "run_calibration",
     "run_validation",
     "sdf_region",
+    "with_prior",
 ]
 
 STOP_CONVERGED = "converged"  # the stop rule held (and the checks, when they decide, passed)

@@ -59,9 +59,7 @@ class PlannerHandler:
         return self._plan()
 
     def _next(self, estimate: pb.Estimate) -> pb.SlideCommand | None:
-        # the refined estimate where the estimator made one (Update.best): what the run acts on and checks
-        self.T = (codec.checked_pose(estimate.refined, "Estimate.refined") if estimate.HasField("refined")
-                  else codec.checked_pose(estimate.T_world_base, "Estimate.T_world_base"))
+        self.T = codec.best_pose(estimate)
         self.covariance = np.asarray(estimate.covariance).reshape(6, 6)
         self.drawn = codec.drawn_poses(estimate)
         return self._plan()

@@ -223,6 +223,14 @@ def decode_update(m: pb.Estimate, config: CalibrationConfig) -> Update:
                   refined, std)
 
 
+def best_pose(m: pb.Estimate) -> np.ndarray:
+    """(7,) the pose an Estimate says to act on and report (Update.best): its refined estimate
+    where it has one, else the particles' mean; checked."""
+    if m.HasField("refined"):
+        return checked_pose(m.refined, "Estimate.refined")
+    return checked_pose(m.T_world_base, "Estimate.T_world_base")
+
+
 def drawn_poses(m: pb.Estimate) -> np.ndarray:
     """(K, 7) the poses an Estimate's `drawn` holds, each checked."""
     return np.array([checked_pose(p, f"Estimate.drawn[{i}]") for i, p in enumerate(m.drawn)]).reshape(-1, 7)

@@ -59,9 +59,8 @@ class RunFollower:
         if self.robot is not None:
             G = self.robot.fk(np.array([e.q for e in ev.events], dtype=np.float64)) if ev.events else np.zeros((0, 7))
         covariance = np.asarray(est.covariance).reshape(6, 6) if len(est.covariance) == 36 else None
-        best = est.refined if est.HasField("refined") else est.T_world_base  # (Update.best)
         rec = make_record(k, cmd.candidate if cmd else -1, Outcome.parse(ev.status), contact,
-                          codec.decode_pose(best), est.ess, est.stages, codec.decode_verdict(vm),
+                          codec.best_pose(est), est.ess, est.stages, codec.decode_verdict(vm),
                           now - self._t_command.pop(k, now), self.T_world_base_true, G, covariance)
         self.records.append(rec)
         return ActionMessages(rec, cmd, ev, est, vm)
