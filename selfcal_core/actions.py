@@ -694,7 +694,8 @@ class ActionSelector:
                 se3.quat_rotate(T_base_world[3:], self._slides))
 
     def select(self, feasible: Callable[[int, np.ndarray], object | None], allowed: np.ndarray | None = None,
-               score: np.ndarray | None = None, max_tries: int = 400):
+               score: np.ndarray | None = None, max_tries: int = 400,
+               duration: Callable[[object], float] | None = None):
         """(candidate index, plan) of the next action; `feasible(i, slide_dir)` returns a plan
         or None; `allowed` (D,) bool masks out candidates known to be useless (out of reach);
         `score` (D,) is `variance_reduction`, used by the "uncertainty" strategy.
@@ -702,20 +703,29 @@ class ActionSelector:
         "uncertainty": the candidates by score, best first. "sparsity" (the paper): a segment
         uniformly at random, its candidates by normal sparsity, moving to another segment with
         probability switch_prob after each infeasible one. Candidates that failed on the robot
-        twice come last. Raises RuntimeError if nothing feasible is found."""
+        twice come last. With `duration(plan)` (s of robot time), "uncertainty" checks on past the
+        first feasible candidate to the first actions.rate_among of them and takes the one of most
+        score per second. Raises RuntimeError if nothing feasible is found."""
         allowed = np.ones(len(self.c.r), dtype=bool) if allowed is None else np.asarray(allowed, dtype=bool)
         score = score if self.config.strategy == "uncertainty" else None
+        among = self.config.rate_among if score is not None and duration is not None else 1
         self.tried = 0
+        found: list[tuple[int, object]] = []
         for untried in (allowed & (self.failures < 2), allowed & (self.failures >= 2)):
             for i in self._order(untried, score):
-                if self.tried >= max_tries:
+                if self.tried >= max_tries or len(found) >= among:
                     break
                 self.tried += 1
                 plan = feasible(int(i), self.slide_direction(int(i)))
                 if plan is not None:
-                    self.previous_normals.append(self.c.n[i])
-                    return int(i), plan
-        raise RuntimeError(f"no feasible contact candidate found after checking {self.tried}")
+                    found.append((int(i), plan))
+            if found:
+                break
+        if not found:
+            raise RuntimeError(f"no feasible contact candidate found after checking {self.tried}")
+        i, plan = found[0] if len(found) == 1 else max(found, key=lambda f: score[f[0]] / max(duration(f[1]), 1e-3))
+        self.previous_normals.append(self.c.n[i])
+        return i, plan
 
     def _order(self, untried: np.ndarray, score: np.ndarray | None):
         """The candidates of `untried` (D,) bool in the order `select` checks them; the generator

@@ -455,6 +455,7 @@ class Planner:
             return None if qs is None or s.robot.self_violation(qs) else (qs, s.robot.fk(qs))
 
         why: collections.Counter = collections.Counter()  # what made the candidates checked infeasible
+        seconds: dict[int, float] = {}  # each feasible plan's robot time (`_duration`), by id
 
         def feasible(i, slide_world):
             self.choice.planned.append(i)
@@ -470,7 +471,8 @@ class Planner:
                                                                            s.robot.tip_ee))
             if self.parked is not None:
                 plan = self._hop(plan, clearance, arm_clearance, least, s.config.actions.clearance + margin)
-            if self._duration(plan) > s.config.mujoco.max_action_time:
+            seconds[id(plan)] = self._duration(plan)
+            if seconds[id(plan)] > s.config.mujoco.max_action_time:
                 why["slower than mujoco.max_action_time"] += 1
                 return None
             return plan
@@ -496,7 +498,8 @@ class Planner:
             allowed &= c.n[:, 2] > -0.5
         self.choice.allowed, self.choice.score = allowed, score  # under the last pose planned from
         try:
-            return self.selector.select(feasible, allowed=allowed, score=score, max_tries=max_tries)
+            return self.selector.select(feasible, allowed=allowed, score=score, max_tries=max_tries,
+                                        duration=lambda plan: seconds[id(plan)])
         except RuntimeError as exc:
             tally = ", ".join(f"{n} {reason}" for reason, n in why.most_common())
             raise RuntimeError(f"{exc} of {int(allowed.sum())} within reach" + (f" ({tally})" if tally else "")

@@ -206,6 +206,10 @@ class ActionConfig:
     # each in units of its convergence threshold theta_V (a Kalman update, linearized about the
     # estimate, of the events along the slide), so that touches go where the estimate is weakest.
     strategy: str = "uncertainty"
+    # "uncertainty": of the first this many feasible candidates (best score first), the one whose
+    # score per second of its planned robot time is highest, so that a touch near the arm beats a
+    # slightly better one behind a long slow way (benchmarks/ACCURACY.md); 1: the best feasible one
+    rate_among: int = 4
     switch_prob: float = 0.1  # "sparsity": chance of moving to another segment after an infeasible candidate
     standoff: float = 0.12  # approach starts this far from r along n (m)
     overshoot: float = 0.20  # and may go this far past r before it counts as a miss
@@ -231,6 +235,8 @@ class ActionConfig:
                   "base_keepout_radius", "base_keepout_height")
         _check(self.slow_clearance >= 0, "actions.slow_clearance", self.slow_clearance, ">= 0 m")
         _check(isinstance(self.candidates, int) and self.candidates >= 1, "actions.candidates", self.candidates,
+               "an integer >= 1")
+        _check(isinstance(self.rate_among, int) and self.rate_among >= 1, "actions.rate_among", self.rate_among,
                "an integer >= 1")
         _check(0 <= self.switch_prob <= 1, "actions.switch_prob", self.switch_prob, "in [0, 1]")
         _check(self.strategy in ("sparsity", "uncertainty"), "actions.strategy", self.strategy,

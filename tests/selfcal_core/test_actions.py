@@ -120,6 +120,28 @@ def test_a_candidate_whose_action_aborted_is_not_chosen_again():
     assert j == 6
 
 
+def test_rate_among_takes_the_most_score_per_second_of_the_first_feasible_candidates():
+    # scores apart by more than the random near-tie factor (0.8-1), so the order is 5, 6, 4, 3, ...
+    score = np.array([0.0001, 0.0002, 0.0005, 0.001, 0.004, 0.02, 0.01])
+    seconds = {0: 1.0, 1: 1.0, 2: 1.0, 3: 10.0, 4: 10.0, 5: 60.0, 6: 20.0}  # by candidate
+
+    def pick(among, feasible=lambda i, d: i):
+        sel = ActionSelector(box_candidates(), ActionConfig(strategy="uncertainty", rate_among=among),
+                             np.random.default_rng(7))
+        tried = []
+        i, plan = sel.select(lambda i, d: tried.append(i) or feasible(i, d), score=score,
+                             duration=lambda plan: seconds[plan])
+        assert plan == i and np.array_equal(sel.previous_normals[-1], box_candidates().n[i])
+        return i, tried
+
+    assert pick(1) == (5, [5])  # the best score, whatever it costs
+    # of the first two feasible (5: 0.02 in 60 s, 6: 0.01 in 20 s), the one of more score per second
+    assert pick(2) == (6, [5, 6])
+    # three: candidate 4 (0.004 in 10 s) beats 5 and 3; an infeasible one is not counted
+    assert pick(3, lambda i, d: None if i == 6 else i) == (4, [5, 6, 4, 3])
+    # fewer feasible than asked for: the best rate among those found
+    assert pick(4, lambda i, d: i if i in (5, 6) else None)[0] == 6
+
 def test_a_candidate_infeasible_under_one_estimate_is_tried_first_again_under_the_next():
     """Planning infeasibility holds for the estimate it was found under: the most informative
     candidate, unreachable twice, is still the first one checked at the next selection."""
@@ -412,6 +434,9 @@ def test_an_action_that_would_outlast_the_drivers_time_limit_is_not_planned(ur5_
     from selfcal_core.calibrate import Planner
 
     cfg, setup, T = ur5_at_the_table
+    # the first feasible candidate, so that both planners solve its IK with the same draws
+    cfg = dataclasses.replace(cfg, actions=dataclasses.replace(cfg.actions, rate_among=1))
+    setup = dataclasses.replace(setup, config=cfg)
     cov = np.diag([0.005] * 3 + [0.005] * 3) ** 2
     i, cmd = Planner(setup, 1).handle(T, cov, fallback=False)
     planner = Planner(setup, 1)

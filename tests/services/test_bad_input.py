@@ -58,6 +58,7 @@ CASES = [
     (["calibrate", "--set", "filter.sigma_p=-1"], "filter.sigma_p = -1"),
     (["calibrate", "--set", "filter.nope=1"], "unknown configuration key 'filter.nope'"),
     (["calibrate", "--set", "actions.strategy=nope"], "actions.strategy = 'nope'"),
+    (["calibrate", "--set", "actions.rate_among=0"], "actions.rate_among = 0"),
     (["calibrate", "--set", "convergence.consecutive=0"], "convergence.consecutive = 0"),
     (["calibrate", "--object", "sofa"], "not a built-in object"),
     (["calibrate", "--object", "{dir}/missing.stl", "--true-pose", *PAIRS], "does not exist"),
