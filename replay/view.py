@@ -43,6 +43,7 @@ log = logging.getLogger(__name__)
 
 RED, GREEN, BLUE = (230, 40, 40), (40, 200, 70), (40, 110, 255)
 LOW_SCORE, HIGH_SCORE, INFEASIBLE, CHOSEN = (60, 20, 110), (250, 220, 40), (110, 110, 110), (255, 255, 255)
+FEASIBLE = (120, 200, 255)  # planned and feasible, but another took less robot time per score
 RESIDUAL_FULL_SCALE_M = 0.004  # a contact this far off the object is drawn red (quality.residual_rms_max's default)
 ARM_ALBEDO = {"world/estimate": [0.35, 0.6, 0.95], "world/truth": [0.62, 0.62, 0.65]}
 
@@ -164,7 +165,7 @@ class RunView:
         p = np.stack([fields[a][weighed] for a in "xyz"], axis=1)
         state = fields["state"][weighed]
         colors = score_colors(fields["score"][weighed])
-        colors[state == 2], colors[state == 3] = INFEASIBLE, CHOSEN
+        colors[state == 2], colors[state == 3], colors[state == 4] = INFEASIBLE, CHOSEN, FEASIBLE
         self.rec.log("world/candidates", self.rr.Points3D(p, colors=colors, radii=np.where(state == 3, 0.012, 0.005)))
 
     def prior(self, T_world_base: np.ndarray) -> None:

@@ -262,12 +262,16 @@ class Choice:
     """How one action's touch was chosen, for viewers: `allowed` (D,) bool, the candidates
     within reach under the estimate it was planned from; `score` (D,) their expected variance
     reduction (ActionSelector.variance_reduction; None with the "sparsity" strategy); `planned`
-    the candidates whose slide was planned, in order: each infeasible but the last, the chosen."""
+    the candidates whose slide was planned, in order; `feasible` those of them that could be
+    done (actions.rate_among weighs them by score per second); `chosen` the one taken, or None
+    where none could."""
 
     action: int
     allowed: np.ndarray
     score: np.ndarray | None
     planned: list[int]
+    feasible: list[int] = dataclasses.field(default_factory=list)
+    chosen: int | None = None
 
 
 class Planner:
@@ -475,6 +479,7 @@ class Planner:
             if seconds[id(plan)] > s.config.mujoco.max_action_time:
                 why["slower than mujoco.max_action_time"] += 1
                 return None
+            self.choice.feasible.append(i)
             return plan
 
         # candidates beyond the arm's reach from the estimated base are not worth an IK solve
@@ -498,8 +503,10 @@ class Planner:
             allowed &= c.n[:, 2] > -0.5
         self.choice.allowed, self.choice.score = allowed, score  # under the last pose planned from
         try:
-            return self.selector.select(feasible, allowed=allowed, score=score, max_tries=max_tries,
-                                        duration=lambda plan: seconds[id(plan)])
+            i, plan = self.selector.select(feasible, allowed=allowed, score=score, max_tries=max_tries,
+                                           duration=lambda plan: seconds[id(plan)])
+            self.choice.chosen = i
+            return i, plan
         except RuntimeError as exc:
             tally = ", ".join(f"{n} {reason}" for reason, n in why.most_common())
             raise RuntimeError(f"{exc} of {int(allowed.sum())} within reach" + (f" ({tally})" if tally else "")

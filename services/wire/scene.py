@@ -121,8 +121,8 @@ class ContactHistory:
 
 
 # planner/candidates' `state` field: not weighed (out of reach, or excluded under this estimate),
-# weighed, planned but infeasible, chosen
-CANDIDATE_STATES = ("excluded", "weighed", "infeasible", "chosen")
+# weighed, planned but infeasible, chosen, planned and feasible but not chosen
+CANDIDATE_STATES = ("excluded", "weighed", "infeasible", "chosen", "feasible")
 
 
 def candidate_cloud(r_world: np.ndarray, choice, t: float) -> PointCloud:
@@ -130,9 +130,10 @@ def candidate_cloud(r_world: np.ndarray, choice, t: float) -> PointCloud:
     it for one action (calibrate.Choice): `score` its expected variance reduction (0 without
     one), `state` an index into CANDIDATE_STATES, and the `action`."""
     state = choice.allowed.astype(np.int32)
-    if choice.planned:
-        state[choice.planned] = 2
-        state[choice.planned[-1]] = 3
+    state[choice.planned] = 2
+    state[choice.feasible] = 4
+    if choice.chosen is not None:
+        state[choice.chosen] = 3
     score = np.zeros(len(r_world)) if choice.score is None else choice.score
     return codec.point_cloud(r_world, {"score": score, "state": state, "action": np.full(len(r_world), choice.action)}, t)
 

@@ -188,8 +188,9 @@ def test_with_the_information_s_confidence_the_services_run_the_loop_as_calibrat
 
 def test_the_candidates_shown_are_those_the_planner_weighed_in_process_and_as_a_service(run):
     """planner/candidates (the service) and the in-process observer's Choice agree, action by
-    action: the chosen touch is the action's candidate, the infeasible ones came before it, every
-    one planned was weighed, and the first planned was near the top of the expected gain."""
+    action: the chosen touch is the action's candidate and one of the feasible ones planned, the
+    others planned are shown feasible or not, every one planned was weighed, and the first
+    planned was near the top of the expected gain."""
     setup, T_guess, T_true, driver, records, _, choices = run
     through_the_services(setup, T_guess, T_true, driver.events)
     clouds = through_the_services.candidates
@@ -197,14 +198,17 @@ def test_the_candidates_shown_are_those_the_planner_weighed_in_process_and_as_a_
     for choice, rec in zip(choices, records):
         f = clouds[rec.action]
         np.testing.assert_allclose(np.stack([f[a] for a in "xyz"], axis=1), setup.candidates.r, atol=1e-6)
-        assert choice.planned[-1] == rec.candidate and np.flatnonzero(f["state"] == 3).tolist() == [rec.candidate]
-        assert sorted(np.flatnonzero(f["state"] == 2)) == sorted(set(choice.planned[:-1]))
+        assert choice.chosen == rec.candidate and np.flatnonzero(f["state"] == 3).tolist() == [rec.candidate]
+        assert rec.candidate in choice.feasible and set(choice.feasible) <= set(choice.planned)
+        assert sorted(np.flatnonzero(f["state"] == 2)) == sorted(set(choice.planned) - set(choice.feasible))
+        assert sorted(np.flatnonzero(f["state"] == 4)) == sorted(set(choice.feasible) - {rec.candidate})
         assert np.all(f["action"] == rec.action) and np.all(choice.allowed[choice.planned])
         assert np.array_equal(f["state"] >= 1, choice.allowed)
         np.testing.assert_allclose(f["score"], choice.score, rtol=1e-6, atol=1e-6 * choice.score.max())
         # near-ties are broken by a factor in [0.8, 1]: none weighed scores over 1/0.8 of the first
         assert choice.score[choice.planned[0]] >= 0.8 * choice.score[choice.allowed].max()
     assert any(len(c.planned) > 1 for c in choices)  # some actions found infeasible candidates first
+    assert any(len(c.feasible) > 1 for c in choices)  # and some weighed feasible ones by score per second
 
 
 def _loose_run(driver_around=Recorded, **overrides):

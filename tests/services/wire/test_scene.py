@@ -84,14 +84,19 @@ def test_the_candidates_carry_their_score_and_what_the_planner_made_of_them():
     from selfcal_core.calibrate import Choice
 
     r = np.arange(15, dtype=np.float64).reshape(5, 3)
-    choice = Choice(7, np.array([True, True, False, True, True]), np.array([0.5, 2.0, 0.0, 1.0, 0.25]), [1, 3])
+    # planned 1 (infeasible), 3 and 0 (both feasible): 3 taken
+    choice = Choice(7, np.array([True, True, False, True, True]), np.array([0.5, 2.0, 0.0, 1.0, 0.25]), [1, 3, 0],
+                    [3, 0], 3)
     f = codec.cloud_fields(scene.candidate_cloud(r, choice, 0.0))
     assert np.allclose(np.stack([f[a] for a in "xyz"], axis=1), r)
-    assert [scene.CANDIDATE_STATES[int(s)] for s in f["state"]] == ["weighed", "infeasible", "excluded", "chosen",
+    assert [scene.CANDIDATE_STATES[int(s)] for s in f["state"]] == ["feasible", "infeasible", "excluded", "chosen",
                                                                     "weighed"]
     assert f["score"].tolist() == [0.5, 2.0, 0.0, 1.0, 0.25] and f["action"].tolist() == [7] * 5
-    unscored = codec.cloud_fields(scene.candidate_cloud(r, Choice(1, np.ones(5, bool), None, [4]), 0.0))
+    unscored = codec.cloud_fields(scene.candidate_cloud(r, Choice(1, np.ones(5, bool), None, [4], [4], 4), 0.0))
     assert unscored["score"].tolist() == [0.0] * 5 and unscored["state"].tolist() == [1, 1, 1, 1, 3]
+    # nothing could be planned: no candidate is shown as chosen
+    failed = codec.cloud_fields(scene.candidate_cloud(r, Choice(2, np.ones(5, bool), None, [0, 2]), 0.0))
+    assert failed["state"].tolist() == [2, 1, 2, 1, 1]
 
 
 def test_contacts_carry_the_filters_distances_as_residuals(robot):
