@@ -208,8 +208,10 @@ class ActionConfig:
     strategy: str = "uncertainty"
     # "uncertainty": of the first this many feasible candidates (best score first), the one whose
     # score per second of its planned robot time is highest, so that a touch near the arm beats a
-    # slightly better one behind a long slow way (benchmarks/ACCURACY.md); 1: the best feasible one
-    rate_among: int = 4
+    # slightly better one behind a long slow way; 1: the best feasible one. Not the default yet: 4
+    # led a demo to a start under the table top, whose way home at transit speed met the top at
+    # 60 N (benchmarks/ACCURACY.md)
+    rate_among: int = 1
     switch_prob: float = 0.1  # "sparsity": chance of moving to another segment after an infeasible candidate
     standoff: float = 0.12  # approach starts this far from r along n (m)
     overshoot: float = 0.20  # and may go this far past r before it counts as a miss

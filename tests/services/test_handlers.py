@@ -77,7 +77,9 @@ def _calibrate(spread: float = 0.15, **keys):
 
 @pytest.fixture(scope="module")
 def run():
-    return _calibrate()
+    """Choosing of four feasible touches the most score per second (actions.rate_among), so that
+    the service and the in-process loop are compared on that choice too."""
+    return _calibrate(**{"actions.rate_among": 4})
 
 
 @pytest.fixture(scope="module")

@@ -182,8 +182,8 @@ def test_sigterm_mid_slide_leaves_the_arm_stopped_where_it_started(fr3, tmp_path
     result = json.loads((out / "result.json").read_text())
     assert result["stop_reason"] == "interrupted" and result["truth"] is None and result["translation_error_m"] is None
     # franky-sim's arm lags a joint motion's trajectory, and where the motion ends it is held: up to
-    # 0.03 rad short of the target on joints 2 and 4 at franka.dynamics_factor 0.3, and 0.038 rad on
-    # joint 6 after the first touch that actions.rate_among = 4 chooses
-    assert np.max(np.abs(q_end - q_start)) < 0.045, (q_end, q_start)
+    # 0.03 rad short of the target on joints 2 and 4 at franka.dynamics_factor 0.3 (0.038 rad on
+    # joint 6 after the first touch that actions.rate_among = 4 chooses)
+    assert np.max(np.abs(q_end - q_start)) < 0.03, (q_end, q_start)
     assert np.max(np.abs(dq_end)) < 0.01, dq_end
     assert true_peak < config.contact.force_limit, true_peak
