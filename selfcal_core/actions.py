@@ -20,7 +20,7 @@ from .config import ActionConfig, SdfConfig
 from .environment import Environment, cache_dir, from_cache, save_cache
 from .types import TRANSIT_BACKOFF, Outcome, OutcomeKind, SlideCommand
 
-__all__ = ["ActionSelector", "Candidates", "interior_candidates", "make_candidates", "plan_slide"]
+__all__ = ["ActionSelector", "Candidates", "check_places", "interior_candidates", "make_candidates", "plan_slide"]
 
 log = logging.getLogger(__name__)
 
@@ -74,6 +74,23 @@ def _closest_within(mesh: trimesh.Trimesh, points: np.ndarray, reach: float):
     if np.any(near):
         closest[near], dist[near], face[near] = trimesh.proximity.closest_point(mesh, points[near])
     return closest, dist, face
+
+
+# m of the same face all around a validation touch's place, widest first: the first that leaves
+# CHECK_PLACES places. A wine rack's slats have one place of 1000 at 2.5 cm, and without a check
+# its runs stopped by the paper's five consecutive iterations (benchmarks/ACCURACY.md)
+CHECK_MARGINS = (0.025, 0.015, 0.01)
+CHECK_PLACES = 20
+
+
+def check_places(env: Environment, candidates: Candidates) -> np.ndarray:
+    """(D,) bool: where a validation touch may go, `interior_candidates` at the widest of
+    CHECK_MARGINS that leaves at least CHECK_PLACES of them (the narrowest's, where none does)."""
+    for margin in CHECK_MARGINS:
+        inside = interior_candidates(env, candidates, margin)
+        if inside.sum() >= CHECK_PLACES:
+            break
+    return inside
 
 
 def interior_candidates(env: Environment, candidates: Candidates, margin: float) -> np.ndarray:

@@ -18,8 +18,8 @@ from typing import Callable
 import numpy as np
 
 from . import se3
-from .actions import (SPREAD_SIGMAS, ActionSelector, Candidates, command_route, command_start, hop_joint_path,
-                      hop_via, interior_candidates, least_clearance, make_candidates, plan_slide,
+from .actions import (SPREAD_SIGMAS, ActionSelector, Candidates, check_places, command_route, command_start,
+                      hop_joint_path, hop_via, least_clearance, make_candidates, plan_slide,
                       slide_slow_stretch, slow_stretch, spread_poses, transit_joint_path, travel_time)
 from .config import CalibrationConfig, ValidationConfig
 from .convergence import ConvergenceMonitor
@@ -650,8 +650,6 @@ class EstimationLoop:
         return update, v
 
 
-# m of the same face all around a validation touch's place (actions.interior_candidates)
-_CHECK_MARGIN = 0.025
 # touches made for each validation touch asked for, at the most: the inconclusive ones are made up for
 _CHECK_ATTEMPTS = 2
 # candidates planned for one validation touch, under the final estimate only: a check is
@@ -714,7 +712,7 @@ class RunControl:
             self.validation = Validation([], vc.tolerance, vc.touches)
             self._T_checked = np.asarray(T_world_base, dtype=np.float64).copy()
             s = self.planner.setup
-            self._interior = interior_candidates(s.env, s.candidates, _CHECK_MARGIN)
+            self._interior = check_places(s.env, s.candidates)
         if self.rule.gated and (failed := self.validation.failed()):
             c = failed[0]
             return self._resume(T_world_base, covariance, drawn, f"validation touch {c.action} " + (

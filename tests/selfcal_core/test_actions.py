@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 from selfcal_core import se3
-from selfcal_core.actions import (HAND_TILT, MIN_STANDOFF, TRANSIT_SETTLE, ActionSelector, Candidates, hand_quat,
-                                  least_clearance, plan_slide, spread_poses)
+from selfcal_core.actions import (CHECK_MARGINS, CHECK_PLACES, HAND_TILT, MIN_STANDOFF, TRANSIT_SETTLE, ActionSelector,
+                                  Candidates, check_places, hand_quat, interior_candidates, least_clearance, plan_slide,
+                                  spread_poses)
 from selfcal_core.config import ActionConfig
 from selfcal_core.types import TRANSIT_BACKOFF, Outcome
 
@@ -609,3 +610,21 @@ def test_the_planner_slows_the_slides_of_an_unsure_estimate_only(ur5_at_the_tabl
     planner = Planner(setup, 1)
     slowed = planner._duration(unsure) - planner._duration(dataclasses.replace(unsure, slow_slide=0.0))
     assert slowed == pytest.approx(unsure.max_slide * (1 / mj.slide_near_speed - 1 / mj.slide_speed))
+
+
+def test_validation_touches_go_where_a_face_goes_on_around_them_even_on_thin_bars():
+    """A 20 x 20 cm face keeps its places at the widest margin; a 3.2 cm bar has none there, and
+    its checks go at the next margin that leaves CHECK_PLACES places (a wine rack's slats)."""
+    import trimesh
+    from selfcal_core.environment import Environment
+
+    z = np.linspace(-0.15, 0.15, 30)
+    for width, margin in ((0.2, CHECK_MARGINS[0]), (0.032, CHECK_MARGINS[1])):
+        env = Environment(trimesh.creation.box(extents=(width, width, 0.4)), "bar")
+        r = np.stack([np.full_like(z, width / 2), np.zeros_like(z), z], axis=1)
+        c = Candidates(r, np.tile([1.0, 0, 0], (len(z), 1)), np.zeros(len(z), dtype=int), r.mean(axis=0)[None])
+        places = check_places(env, c)
+        assert places.sum() >= CHECK_PLACES
+        np.testing.assert_array_equal(places, interior_candidates(env, c, margin))
+        if width < 0.05:
+            assert not interior_candidates(env, c, CHECK_MARGINS[0]).any()
