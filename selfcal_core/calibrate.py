@@ -29,7 +29,8 @@ from .quality import FALSE_CONTACT_M, Assessment, assess, information_matrix, ob
 from .refine import refine_pose
 from .resources import check_memory
 from .robot import RobotModel
-from .types import ActionEvents, ActionRecord, ContactEvents, Outcome, OutcomeKind, SlideCommand, Verdict
+from .types import (TRANSIT_BACKOFF, ActionEvents, ActionRecord, ContactEvents, Outcome, OutcomeKind, SlideCommand,
+                    Verdict)
 from .validate import Check, Validation, check_error, first_contact
 
 __all__ = [
@@ -354,7 +355,8 @@ class Planner:
         qs = hop_joint_path(robot, route_before[-1], via, T_to, route[-1])
         if qs is None or robot.self_violation(qs):
             return cmd
-        home_first = (travel_time(robot, route_before, 0.0, mj.transit_speed, mj.near_speed)
+        # (the way home from a start, its route reversed, leaves it slowly: TouchSlideSkill._back_home)
+        home_first = (travel_time(robot, route_before, TRANSIT_BACKOFF, mj.transit_speed, mj.near_speed)
                       + travel_time(robot, route, cmd.slow_distance, mj.transit_speed, mj.near_speed))
         if travel_time(robot, qs, 0.0, mj.transit_speed, mj.near_speed) >= home_first:  # (not even all fast)
             return cmd
@@ -381,7 +383,7 @@ class Planner:
             return 0.0  # (the driver refuses it at once)
         way_in = travel_time(robot, route, cmd.slow_distance, mj.transit_speed, mj.near_speed)
         if self.parked is not None:
-            way_in += travel_time(robot, self.parked[1], 0.0, mj.transit_speed, mj.near_speed)
+            way_in += travel_time(robot, self.parked[1], TRANSIT_BACKOFF, mj.transit_speed, mj.near_speed)
         slide = (cmd.max_slide - cmd.slow_slide) / mj.slide_speed + cmd.slow_slide / mj.slide_near_speed
         return (way_in + (cmd.standoff + cmd.overshoot) / mj.approach_speed + slide
                 + 2 * self.setup.config.contact.tare_time)

@@ -275,15 +275,20 @@ class TouchSlideSkill:
             self._back_home(route)
 
     def _back_home(self, route: np.ndarray) -> None:
-        """From the start of `route` (a way from home), home along it reversed."""
-        self._move_joints(np.concatenate([self.arm.q()[None], route[::-1]]), self.config.transit_speed, "retract",
-                          False)
+        """From the start of `route` (a way from home), home along it reversed: its first
+        TRANSIT_BACKOFF at near speed, for it begins next to the object (from a start under a
+        table's top, at transit speed the lagging arm rose into it: 22 N, and 60 N on the retract
+        along the same way), then at transit speed."""
+        lead, rest = self._split_start(np.concatenate([self.arm.q()[None], route[::-1]]), TRANSIT_BACKOFF)
+        self._move_joints(lead, self.config.near_speed, "retract", False)
+        self._move_joints(rest, self.config.transit_speed, "retract", False)
 
     def _way_in(self, cmd: SlideCommand, route: np.ndarray) -> tuple[np.ndarray, float, np.ndarray | None]:
-        """(joint path from where the arm is to the start, its slow distance, the way home from
-        its first point or None at home). From home: the command's route. Waiting at the start
-        of action cmd.hop_from: the hop; waiting elsewhere, or where the arm cannot follow the
-        hop: home first, along the way it came, then the route."""
+        """(joint path from where the arm is to the start, its slow distance, the route from
+        home to where the arm waits (the way home from the path's first point, reversed) or None
+        at home). From home: the command's route. Waiting at the start of action cmd.hop_from:
+        the hop; waiting elsewhere, or where the arm cannot follow the hop: home first, along the
+        way it came, then the route."""
         if self._parked is None:
             return route, cmd.slow_distance, None
         parked, before = self._parked
@@ -292,9 +297,9 @@ class TouchSlideSkill:
         if cmd.hop_from == parked:
             hop = hop_joint_path(self.robot, q_now, cmd.hop_via_base, command_start(cmd, self.robot.tip_ee), route[-1])
             if hop is not None:
-                return hop, cmd.hop_slow_distance, home
+                return hop, cmd.hop_slow_distance, before
             log.info("action %d: the arm cannot follow the hop from action %d: home first", cmd.action, parked)
-        return np.concatenate([home, route[1:]]), cmd.slow_distance, home
+        return np.concatenate([home, route[1:]]), cmd.slow_distance, before
 
     # --- motions ----------------------------------------------------------------------------
     def _tip(self) -> np.ndarray:
@@ -311,6 +316,13 @@ class TouchSlideSkill:
         """(fast part, slow part) of a joint path, split at `slow_split`."""
         k = slow_split(self.robot, path, slow_distance)
         return path[:k + 1], path[k:]
+
+    def _split_start(self, path: np.ndarray, distance: float) -> tuple[np.ndarray, np.ndarray]:
+        """(the first `distance` m of a joint path's hand travel, the rest), sharing a point."""
+        if len(path) < 2:
+            return path, path[-1:]
+        rest, lead = self._split(path[::-1], distance)
+        return lead[::-1], rest[::-1]
 
     def _move_joints(self, path: np.ndarray, speed: float, phase: str, stop_on_contact: bool) -> int | None:
         """Track a joint path (joint impedance), timed so that no point of the arm or the hand
@@ -419,10 +431,14 @@ class TouchSlideSkill:
             return det.finish(Outcome.refused(f"the arm would hit itself: {hand} {100 * gap:.1f} cm from {link}"))
         self._parked = None  # (from here on the arm leaves where it waited)
         far, near = self._split(way_in, slow)
+        legs = [(far, cfg.transit_speed), (near, cfg.near_speed)]
+        if way_out is not None:  # from a start, next to the object: away from it slowly first (`_back_home`)
+            lead, far = self._split_start(far, TRANSIT_BACKOFF)
+            legs = [(lead, cfg.near_speed), (far, cfg.transit_speed), (near, cfg.near_speed)]
         outcome, way_back, interrupted = Outcome.touched(), None, False
         try:
             self._hold(det.config.tare_time + 0.05, "tare")
-            for leg, speed in ((far, cfg.transit_speed), (near, cfg.near_speed)):
+            for i, (leg, speed) in enumerate(legs):
                 reason = "contact on the way to the start"
                 try:
                     stopped = self._move_joints(leg, speed, "transit", True)
@@ -433,11 +449,10 @@ class TouchSlideSkill:
                 if stopped is not None:
                     # back out the way it came, which was free, from the path point nearest to where
                     # the arm is: it lags its target, and the points it has not reached are in the object
-                    passed = np.concatenate([far, near[: stopped + 1]]) if leg is near else far[: stopped + 1]
+                    passed = np.concatenate([done for done, _ in legs[:i]] + [leg[: stopped + 1]])
                     q_now = self.arm.q().copy()
                     j = int(np.argmin(np.linalg.norm(passed - q_now, axis=1)))
-                    way_back = np.concatenate([q_now[None], passed[:max(j, 1)][::-1]]
-                                              + ([] if way_out is None else [way_out]))
+                    way_back = np.concatenate([q_now[None], passed[:max(j, 1)][::-1]])
                     raise _Abort(reason)
             self._hold(det.config.tare_time + 0.05, "tare")
             touched = self._move_cartesian(T_start, T_far, q_contact, cfg.approach_speed, "approach", True)
@@ -455,7 +470,7 @@ class TouchSlideSkill:
         # an interrupted action still ends with the arm off the object and home: then the interrupt goes on
         # after a touch or a miss the arm may wait at the start, for a next action that goes on from there
         park = not interrupted and outcome.kind in (OutcomeKind.TOUCHED, OutcomeKind.MISSED) and self.parks
-        self._retract(n, T_start, transit, way_back, cmd.action if park else None)
+        self._retract(n, T_start, transit, way_back, cmd.action if park else None, way_out)
         log.info("action %d: %s, %d events, %.1f s of robot time", cmd.action, outcome, events.count,
                  self.last.robot_time_s)
         if interrupted:
@@ -500,9 +515,10 @@ class TouchSlideSkill:
                 return
 
     def _retract(self, n: np.ndarray, T_start: np.ndarray, way_in: np.ndarray, way_back: np.ndarray | None,
-                 park: int | None = None) -> None:
+                 park: int | None = None, waited_on: np.ndarray | None = None) -> None:
         """Back the way the hand came, which was free: after a collision on the way in, along
-        `way_back` (slowly: it starts at the object); after a slide, off the surface by
+        `way_back` (slowly: it starts at the object), and from the start where the arm waited
+        home along the route to it, `waited_on` (`_back_home`); after a slide, off the surface by
         _CLEARANCE over the touch height (stopping short where the force grows: the hand may have
         slid under something) and back along the slide to above the touch point; then along n
         to the start's distance from the surface, across to the start, and the way from home
@@ -517,6 +533,8 @@ class TouchSlideSkill:
             home_side, near_side = self._split(way_back[::-1], TRANSIT_BACKOFF)
             self._move_joints(near_side[::-1], cfg.near_speed, "retract", False)
             self._move_joints(home_side[::-1], cfg.transit_speed, "retract", False)
+            if waited_on is not None:
+                self._back_home(waited_on)
             return
         q_now = self.arm.q().copy()
         T_now = robot.fk(q_now)

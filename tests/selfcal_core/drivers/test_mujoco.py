@@ -478,6 +478,14 @@ def test_the_arm_waits_at_the_start_and_hops_from_there_to_the_next_one(robot, e
     # (through home without stopping there: the arm lags its target by ~0.2 rad at speed)
     assert from_home(2) > 1.0 and from_home(3) < 0.3, (from_home(2), from_home(3))
     assert time_in[2] < time_in[3] - 2.0, time_in
+
+    def leaving_speed(k):  # m/s: the hand's fastest over its first 9 cm from the start it waited at
+        p = np.array([robot.fk(q)[:3] for action, phase, q in seen if action == k and phase == "transit"])
+        step = np.linalg.norm(np.diff(p, axis=0), axis=1)
+        return float(step[np.cumsum(step) < 0.09].max() / drv.arm.timestep)
+
+    # it begins next to the object (from under a table's top, at transit speed the arm rose into it)
+    assert max(leaving_speed(2), leaving_speed(3)) < 1.2 * CFG.mujoco.near_speed
     drv.go_home()
     assert np.max(np.abs(drv.arm.q() - robot.q_neutral)) < 0.02
     assert drv.arm.max_true_force_n < CFG.contact.force_limit
