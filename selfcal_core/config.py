@@ -209,8 +209,8 @@ class ActionConfig:
     # "uncertainty": of the first this many feasible candidates (best score first), the one whose
     # score per second of its planned robot time is highest, so that a touch near the arm beats a
     # slightly better one behind a long slow way; 1: the best feasible one. Not the default yet: 4
-    # led a demo to a start under the table top, whose way home at transit speed met the top at
-    # 60 N (benchmarks/ACCURACY.md)
+    # led a demo to a start under the table top, whose way home then met it at 60 N, and the runs
+    # that measured 4 predate the slower way home of the fix (benchmarks/ACCURACY.md)
     rate_among: int = 1
     switch_prob: float = 0.1  # "sparsity": chance of moving to another segment after an infeasible candidate
     standoff: float = 0.12  # approach starts this far from r along n (m)
