@@ -5,8 +5,8 @@ Eq. hypo_dist, exact over all L points, with the point that attains it), `point_
 at one given point of the hand per event: the derivatives of d^{m,j} by finite differences of
 poses, where only the nearest point moves the minimum), `field_samples` (Phi~ at any points: the
 planner's clearance of the arm's links), `anchor_samples` (the SDF at the hand's points under the
-anchor pose, for culling), `event_log_likelihood` (the log of one factor of Eq. weight, with
-culling), `sum_log_weights` (product over the action's events), then the weighted set's
+anchor pose, for culling), `hand_order_keys` (the order the next stage takes the particles
+in), `event_log_likelihood` (the log of one factor of Eq. weight, with culling), `sum_log_weights` (product over the action's events), then the weighted set's
 statistics without leaving the device: `array_max`, `tempering_sums` (ESS of candidate
 exponents), `moment_sums` (weights, mean translation, quaternion scatter), `tangent_sums`
 (6-vectors about the mean), `sum_chunks` (the chunks' partials summed by groups), `chunk_offsets`,
@@ -49,6 +49,7 @@ __all__ = [
     "event_distances",
     "event_log_likelihood",
     "field_samples",
+    "hand_order_keys",
     "perturb_particles",
     "point_distances",
     "points_signed_distance",
@@ -352,6 +353,37 @@ def point_distances(
     out[k, j] = sdf_sample(sdf, wp.transform_point(particles[k] * T_base_ee[j], cloud.points[point[j]]))[0]
 
 
+@wp.func
+def spread_bits(x: int) -> int:
+    """The low 10 bits of x moved to every third bit: one axis of a 30-bit Morton code."""
+    v = x & 0x3FF
+    v = (v | (v << 16)) & 0x030000FF
+    v = (v | (v << 8)) & 0x0300F00F
+    v = (v | (v << 4)) & 0x030C30C3
+    v = (v | (v << 2)) & 0x09249249
+    return v
+
+
+@wp.kernel
+def hand_order_keys(
+    particles: wp.array(dtype=wp.transform),  # T_world_base per particle
+    T_base_ee: wp.array(dtype=wp.transform),  # Gamma(q_j) per event: the middle one places the hand
+    cloud: CloudArrays,
+    origin: wp.vec3,  # world corner of the box the keys cover (the object's), m
+    inv_cell: float,  # 1 / the key's cell (box extent / 1024), 1/m
+    keys: wp.array(dtype=wp.int32),  # (2M,) Morton code of the hand's centre, in the first M
+    order: wp.array(dtype=wp.int32),  # (2M,) m, in the first M: radix_sort_pairs sorts both
+):
+    m = wp.tid()
+    p = wp.transform_point(particles[m] * T_base_ee[T_base_ee.shape[0] // 2], cloud.center)
+    u = (p - origin) * inv_cell
+    ix = wp.clamp(int(wp.floor(u[0])), 0, 1023)
+    iy = wp.clamp(int(wp.floor(u[1])), 0, 1023)
+    iz = wp.clamp(int(wp.floor(u[2])), 0, 1023)
+    keys[m] = spread_bits(ix) | (spread_bits(iy) << 1) | (spread_bits(iz) << 2)
+    order[m] = m
+
+
 @wp.kernel
 def event_log_likelihood(
     particles: wp.array(dtype=wp.transform),
@@ -361,13 +393,17 @@ def event_log_likelihood(
     cloud: CloudArrays,
     params: LikelihoodParams,
     anchor: Anchor,
-    m_offset: int,  # this launch covers particles m_offset .. m_offset + dim[0]
+    order: wp.array(dtype=wp.int32),  # (>= M,) the particle thread tm weighs: any permutation of 0..M-1
+    m_offset: int,  # this launch covers order[m_offset .. m_offset + dim[0]]
     out: wp.array2d(dtype=wp.float32),  # (M, J) log-likelihood of event j for particle m
 ):
     # launched over (J, M): the threads of a warp take one event for 32 particles, the same branch
-    # (contact or not) and, once the particles are close, the same clusters and grid bricks
+    # (contact or not) and, once the particles are close, the same clusters and grid bricks. In
+    # `hand_order_keys`'s order the 32 are the particles that put the hand nearest each other,
+    # which take the same way through the branch and bound and read the same bricks: at the
+    # 15 cm spread the stage takes less than half the time (benchmarks/RESULTS.md)
     j, tm = wp.tid()
-    m = tm + m_offset
+    m = order[tm + m_offset]
     T = particles[m] * T_base_ee[j]
     c = contact[j]
     if params.cull == 0:

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
+from warp.utils import radix_sort_pairs
 
 from . import kernels, se3
 from .cloud import EndEffectorCloud
@@ -68,6 +69,7 @@ class FilterModel:
             field.floor = -float(sdf.truncation) * (1.0 - 1e-6)
             field.exact = 0
             field.mesh = wp.uint64(0)
+            lo, hi = sdf.origin, sdf.origin + (np.asarray(sdf.shape) - 1) * sdf.resolution
         else:
             if env is None:
                 raise ValueError("FilterModel needs an SDF grid, or the environment for exact distances")
@@ -82,7 +84,11 @@ class FilterModel:
             field.lipschitz, field.slack, field.exact = 1.0, 1e-5, 1
             field.floor = -1.0e30
             field.mesh = self._mesh.id
+            lo, hi = env.mesh.bounds
         self.sdf = field
+        # the box of `kernels.hand_order_keys`: the object's, in 1024 cells along its longest side
+        self.order_origin = wp.vec3(*np.asarray(lo, dtype=np.float32))
+        self.order_inv_cell = float(1024.0 / max(float(np.max(np.asarray(hi) - np.asarray(lo))), 1e-6))
         c = kernels.CloudArrays()
         c.points = wp.array(cloud.points, dtype=wp.vec3, device=device)
         c.cluster_start = wp.array(cloud.cluster_start, dtype=wp.int32, device=device)
@@ -144,9 +150,9 @@ class FilterModel:
                               self.sdf, self.cloud_arrays, out], device=self.device)
         return out.numpy().astype(np.float64)
 
-    def plan(self, m: int, j: int) -> "WeightsPlan":
+    def plan(self, m: int, j: int, ordered: bool | None = None) -> "WeightsPlan":
         """The weights of M particles under J events, packed for repeated calls (WeightsPlan)."""
-        return WeightsPlan(self, m, j)
+        return WeightsPlan(self, m, j, ordered)
 
     def log_likelihoods(self, particles: wp.array, T_base_ee: np.ndarray, contact: np.ndarray,
                         anchor: np.ndarray | None = None) -> wp.array:
@@ -208,7 +214,10 @@ class WeightsPlan:
     the launches packed once. `set_events` uploads an action's events; each evaluation then sets
     only the particles, the anchor pose and the output."""
 
-    def __init__(self, model: FilterModel, m: int, j: int):
+    def __init__(self, model: FilterModel, m: int, j: int, ordered: bool | None = None):
+        """ordered: weigh the particles in the order of where they put the hand
+        (`kernels.hand_order_keys`), the same values faster on a GPU; None: on a GPU only (on the
+        CPU, whose threads take contiguous ranges, the order would give one thread the costly ones)."""
         if m < 1 or j < 1:
             raise ValueError(f"WeightsPlan needs at least one particle and one event, got M = {m}, J = {j}")
         d, cloud = model.device, model.cloud
@@ -223,9 +232,16 @@ class WeightsPlan:
         self.anchor = a
         self._anchor_samples = _Packed(kernels.anchor_samples, (j, k), [a.T_world_base, self.gamma, model.sdf,
                                                                        model.cloud_arrays, a.points, a.clusters], d)
+        self.ordered = not wp.get_device(d).is_cpu if ordered is None else bool(ordered)
+        # (2M: radix_sort_pairs' scratch space)
+        self.keys = wp.zeros(2 * m, dtype=wp.int32, device=d)
+        self.order = wp.array(np.tile(np.arange(m, dtype=np.int32), 2), dtype=wp.int32, device=d)
+        self._keys = _Packed(kernels.hand_order_keys, m, [None, self.gamma, model.cloud_arrays, model.order_origin,
+                                                          model.order_inv_cell, self.keys, self.order], d)
         self._ll = [_Packed(kernels.event_log_likelihood, (j, i1 - i0),
-                            [None, self.gamma, self.contact, model.sdf, model.cloud_arrays, model.params, a, i0, None],
-                            d) for i0, i1 in kernels.split_ranges(m, d, model.config.threads)]
+                            [None, self.gamma, self.contact, model.sdf, model.cloud_arrays, model.params, a,
+                             self.order, i0, None], d)
+                    for i0, i1 in kernels.split_ranges(m, d, model.config.threads)]
         self.ll = wp.empty((m, j), dtype=wp.float32, device=d)
         self._sum = _Packed(kernels.sum_log_weights, m, [self.ll, 0, None], d)
 
@@ -241,6 +257,9 @@ class WeightsPlan:
         if a.enabled:
             a.T_world_base = _wp_transform(anchor)
             self._anchor_samples(anchor_T_world_base=a.T_world_base)
+        if self.ordered:
+            self._keys(particles=particles)
+            radix_sort_pairs(self.keys, self.order, self.m)
         kernels.run_parallel([lambda f=f: f(particles=particles, anchor=a, out=out) for f in self._ll])
         return out
 

@@ -312,6 +312,47 @@ def test_anchor_prunes_without_changing_a_bit(device, box_grid, cloud):
     np.testing.assert_allclose(plain, want, atol=2e-3)
 
 
+def morton64(cells):
+    """(N, 3) int cells in [0, 1024) -> their 30-bit Morton codes, bit by bit."""
+    code = np.zeros(len(cells), dtype=np.int64)
+    for b in range(10):
+        for axis in range(3):
+            code |= ((cells[:, axis].astype(np.int64) >> b) & 1) << (3 * b + axis)
+    return code
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_the_hands_order_sorts_by_where_the_hand_is_and_changes_no_weight(device, box_grid, cloud):
+    """The order the weight kernel takes the particles in: by the Morton code of where each puts
+    the hand's centre at the middle event (a float64 reference), a permutation whose codes never
+    decrease; weighing in it gives every log-likelihood bit for bit."""
+    rng = np.random.default_rng(8)
+    m = 3000
+    X = random_particles(rng, m, spread=0.15, rot=0.15)
+    G = se3.pose_from_xyz_rpy([[0.05 * k - 0.1, 0.02, 0.2 + 0.01 * (k == 4), 0, 0, 0.1 * k] for k in range(5)])
+    contact = np.array([1, 1, 0, 1, 0])
+    model = FilterModel(box_grid, cloud, FilterConfig(particles=m), device)
+    parts = _transforms_device(X, device)
+    got = {}
+    for ordered in (False, True):
+        plan = model.plan(m, len(contact), ordered=ordered)
+        plan.set_events(G, contact)
+        out = wp.empty((m, len(contact)), dtype=wp.float32, device=device)
+        got[ordered] = plan.log_likelihoods(parts, X[0], out).numpy()
+        if ordered:
+            keys, order = plan.keys.numpy()[:m], plan.order.numpy()[:m]
+    np.testing.assert_array_equal(got[True], got[False])
+    hand = se3.transform_points(se3.compose(X, G[2]), cloud.center.astype(np.float64))
+    origin = np.asarray(box_grid.origin, dtype=np.float64)
+    cells = np.clip(np.floor((hand - origin) * model.order_inv_cell), 0, 1023).astype(np.int64)
+    want = morton64(cells)
+    assert sorted(order.tolist()) == list(range(m))
+    assert np.all(np.diff(keys) >= 0) and len(np.unique(keys)) > m // 2  # a real spread of codes
+    assert np.mean(keys == want[order]) > 0.99  # (float32 rounding may move a hand over a cell's edge)
+    # and so does the default (ordered on a GPU only)
+    np.testing.assert_array_equal(model.log_likelihoods(parts, G, contact, X[0]).numpy(), got[False])
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_exact_mode_matches_analytic_box(device, box_env, cloud):
     rng = np.random.default_rng(4)
