@@ -350,15 +350,18 @@ def slow_split(robot, path: np.ndarray, slow_distance: float) -> int:
     return min(int(np.argmax(to_go <= slow_distance)), len(path) - 2)
 
 
-def travel_time(robot, path: np.ndarray, slow: float, fast_speed: float, slow_speed: float) -> float:
+def travel_time(robot, path: np.ndarray, slow: float, fast_speed: float, slow_speed: float,
+                lead: float = 0.0) -> float:
     """s a joint path (K, nq) takes as the driver moves it: at fast_speed, then at slow_speed from
-    `slow_split`, each stretch timed by its fastest point (`joint_travel`), a RAMP_TIME more for
-    each move from rest to rest (`path_corners`)."""
+    `slow_split`, and its first `lead` m of hand travel at slow_speed too (a way out of a start,
+    next to the object), each stretch timed by its fastest point (`joint_travel`), a RAMP_TIME
+    more for each move from rest to rest (`path_corners`)."""
     steps = joint_travel(robot, path)
     k = slow_split(robot, path, slow)
-    legs = [path[:k + 1], path[k:]]
+    j = k - slow_split(robot, path[:k + 1][::-1], lead) if lead > 0 and k > 0 else 0
+    legs = [path[:j + 1], path[j:k + 1], path[k:]]
     ramps = sum(len(path_corners(leg)) + 1 for leg in legs if len(leg) >= 2) * RAMP_TIME
-    return float(steps[:k].sum() / fast_speed + steps[k:].sum() / slow_speed + ramps)
+    return float((steps[:j].sum() + steps[k:].sum()) / slow_speed + steps[j:k].sum() / fast_speed + ramps)
 
 
 def interpolate_poses(T_a: np.ndarray, T_b: np.ndarray, step: float, lever: float) -> np.ndarray:

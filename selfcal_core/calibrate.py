@@ -367,7 +367,7 @@ class Planner:
         if np.any(gaps < min(clearance, gaps[0])):  # (it starts near the object: only not deeper than there)
             return cmd
         slow = slow_stretch(poses, least_of(poses, qs), s.config.actions.slow_clearance)
-        if travel_time(robot, qs, slow, mj.transit_speed, mj.near_speed) >= home_first:
+        if travel_time(robot, qs, slow, mj.transit_speed, mj.near_speed, TRANSIT_BACKOFF) >= home_first:
             return cmd
         return dataclasses.replace(cmd, hop_from=before.action, hop_via_base=via, hop_slow_distance=slow)
 

@@ -452,7 +452,8 @@ def test_the_arm_waits_at_the_start_and_hops_from_there_to_the_next_one(robot, e
     """After a touch the arm waits at the action's start. A next command that hops from there
     goes straight on, never near home, in less robot time than a command that does not: that
     one goes home first, the way the arm came, then out. go_home brings a waiting arm home."""
-    from selfcal_core.actions import command_route, command_start, hop_joint_path, hop_via
+    from selfcal_core.actions import command_route, command_start, hop_joint_path, hop_via, travel_time
+    from selfcal_core.types import TRANSIT_BACKOFF
 
     seen, drv = [], None
 
@@ -467,7 +468,8 @@ def test_the_arm_waits_at_the_start_and_hops_from_there_to_the_next_one(robot, e
     start_a, start_b = command_start(a, robot.tip_ee), command_start(b, robot.tip_ee)
     assert np.linalg.norm(robot.fk(drv.arm.q())[:3] - start_a[:3]) < 0.02  # it waits there (as it tracked it)
     via = hop_via(start_a, a.n_base, start_b, b.n_base)
-    assert hop_joint_path(robot, drv.arm.q(), via, start_b, command_route(robot, b)[-1]) is not None
+    hop = hop_joint_path(robot, drv.arm.q(), via, start_b, command_route(robot, b)[-1])
+    assert hop is not None
     time_in = {}
     for cmd in (dataclasses.replace(b, hop_from=1, hop_via_base=via, hop_slow_distance=0.02), c):
         t0 = drv.phase_time_s["transit"]
@@ -478,6 +480,9 @@ def test_the_arm_waits_at_the_start_and_hops_from_there_to_the_next_one(robot, e
     # (through home without stopping there: the arm lags its target by ~0.2 rad at speed)
     assert from_home(2) > 1.0 and from_home(3) < 0.3, (from_home(2), from_home(3))
     assert time_in[2] < time_in[3] - 2.0, time_in
+    # what the planner reckons the hop takes, its slow way out of the start with it (actions.travel_time)
+    reckoned = travel_time(robot, hop, 0.02, CFG.mujoco.transit_speed, CFG.mujoco.near_speed, TRANSIT_BACKOFF)
+    assert reckoned <= time_in[2] < reckoned + 2.0, (reckoned, time_in[2])
 
     def leaving_speed(k):  # m/s: the hand's fastest over its first 9 cm from the start it waited at
         p = np.array([robot.fk(q)[:3] for action, phase, q in seen if action == k and phase == "transit"])
