@@ -695,15 +695,20 @@ class ActionSelector:
         max_slide along its direction v_b): Kalman update of the covariance with those K rows.
         A slide that sweeps a lever across an uncertain rotation beats a touch at one place, and
         what is already known well enough counts for little."""
-        r, n, v = self._base_frame(T_world_base)
-        s = np.arange(0.0, self.config.max_slide + 1e-9, self.config.event_spacing)
-        rk = r[:, None, :] + s[None, :, None] * v[:, None, :]  # (D, K, 3)
-        J = np.concatenate([np.broadcast_to(n[:, None, :], rk.shape), np.cross(rk, n[:, None, :])], axis=2)
+        J = self.slide_rows(T_world_base)
         P = J @ covariance  # (D, K, 6)
-        A = P @ J.transpose(0, 2, 1) + sigma**2 * np.eye(len(s))
+        A = P @ J.transpose(0, 2, 1) + sigma**2 * np.eye(J.shape[1])
         # diag(Sigma J^T A^-1 J Sigma): the variance each axis loses
         lost = np.einsum("dki,dki->di", P, np.linalg.solve(A, P))
         return lost @ (1.0 / np.asarray(scale, dtype=float) ** 2)
+
+    def slide_rows(self, T_world_base: np.ndarray) -> np.ndarray:
+        """(D, K, 6) what each candidate's K slide events observe of the estimate's 6-vector
+        (`variance_reduction`'s linearization: n_b and r_b x n_b at each event's place)."""
+        r, n, v = self._base_frame(T_world_base)
+        s = np.arange(0.0, self.config.max_slide + 1e-9, self.config.event_spacing)
+        rk = r[:, None, :] + s[None, :, None] * v[:, None, :]  # (D, K, 3)
+        return np.concatenate([np.broadcast_to(n[:, None, :], rk.shape), np.cross(rk, n[:, None, :])], axis=2)
 
     def _base_frame(self, T_world_base: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Candidates' points, normals and slide directions in the base frame of T_world_base, (D, 3) each."""
