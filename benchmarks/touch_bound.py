@@ -2,7 +2,8 @@
 the planner's linearized model (`ActionSelector.variance_reduction`: each slide's events observe
 n_b . dt + (r_b x n_b) . dw with sigma_P) from a Gaussian prior, the touches chosen with hindsight,
 at the object's true placement, every slide its full length, any candidate within reach of the
-base (distance alone: no joint limits, no collisions), slides straight along the tangent plane
+base (distance alone: no joint limits, no collisions but the hand's tip in the robot's own base
+column, `actions.base_keepout_*`, 3 cm in front of the face), slides straight along the tangent plane
 (a curved face bends away from them). What it finds is a bound from below for the C of
 `convergence.confidence = "information"` as far as its two searches find the best touches; a
 real run also waits for S and its checks.
@@ -26,7 +27,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from selfcal_core import se3  # noqa: E402
-from selfcal_core.actions import ActionSelector, make_candidates  # noqa: E402
+from selfcal_core.actions import MIN_STANDOFF, ActionSelector, make_candidates  # noqa: E402
 from selfcal_core.config import ActionConfig, CalibrationConfig  # noqa: E402
 from selfcal_core.objects import builtin_object  # noqa: E402
 from selfcal_core.scene import load_scene  # noqa: E402
@@ -69,8 +70,14 @@ def main() -> None:
         ac = ActionConfig(max_slide=max_slide)
         cands = make_candidates(env, ac, cfg.sdf, seed=0)
         sel = ActionSelector(cands, ac, np.random.default_rng(0))
-        reachable = ((np.linalg.norm(se3.transform_points(se3.inverse(T), cands.r), axis=1) < a.reach)
-                     & (cands.r[:, 2] > ac.floor_height + 0.02))
+        r_base = se3.transform_points(se3.inverse(T), cands.r)
+        n_base = se3.quat_rotate(se3.inverse(T)[3:], cands.n)
+        # the hand's tip 3 cm in front of the face (the nearest approach start) outside the
+        # robot's own base column (actions.base_keepout_*), where the planner never goes
+        tip = r_base + MIN_STANDOFF * n_base
+        in_column = (np.hypot(tip[:, 0], tip[:, 1]) < ac.base_keepout_radius) & (tip[:, 2] < ac.base_keepout_height)
+        reachable = ((np.linalg.norm(r_base, axis=1) < a.reach) & (cands.r[:, 2] > ac.floor_height + 0.02)
+                     & ~in_column)
         J = sel.slide_rows(T)
         P = P0
         for k in range(a.touches):  # the planner's greedy choice
