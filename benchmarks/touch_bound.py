@@ -8,7 +8,7 @@ column, `actions.base_keepout_*`, 3 cm in front of the face), slides straight al
 `convergence.confidence = "information"` as far as its two searches find the best touches; a
 real run also waits for S and its checks.
 
-    python benchmarks/touch_bound.py [--object table] [--max-slide 0.08,0.2]
+    python benchmarks/touch_bound.py [--object table] [--max-slide 0.08,0.2] [--true-pose X Y Z R P Y]
                                      [--prior-std 0.02 0.03] [--touches 6] [--beam 40]
 
 Prints, per slide length and number of touches k, the worst axis's 1-sigma over its threshold
@@ -49,6 +49,8 @@ def main() -> None:
     ap.add_argument("--max-slide", default="0.08,0.2", help="slide lengths to compare (m)")
     ap.add_argument("--prior-std", nargs=2, type=float, metavar=("TRANS", "ROT"),
                     help="the prior's 1-sigma per axis (m, rad); default: a re-calibration's floors")
+    ap.add_argument("--true-pose", nargs=6, type=float, metavar=("X", "Y", "Z", "ROLL", "PITCH", "YAW"),
+                    help="T_world_base (m, rad); default: the object's placement")
     ap.add_argument("--reach", type=float, default=0.85, help="m from the base a candidate may be")
     ap.add_argument("--touches", type=int, default=6)
     ap.add_argument("--beam", type=int, default=40)
@@ -59,7 +61,7 @@ def main() -> None:
     theta = np.array([cc.theta_std_trans] * 3 + [cc.theta_std_rot] * 3)
     P0 = np.diag(np.array([prior[0]] * 3 + [prior[1]] * 3) ** 2)
     env = load_scene(a.object).env
-    T = builtin_object(a.object).default_T_world_base
+    T = builtin_object(a.object).default_T_world_base if a.true_pose is None else se3.pose_from_xyz_rpy(a.true_pose)
     print(f"{a.object}: prior 1-sigma {100 * prior[0]:.1f} cm / {prior[1]:.3f} rad, sigma_P {1e3 * sigma:.0f} mm, "
           f"theta {1e3 * theta[0]:.0f} mm / {theta[3]:.3f} rad; worst axis's 1-sigma / theta after k touches")
     lengths = [float(x) for x in a.max_slide.split(",")]
