@@ -6,8 +6,9 @@ at one given point of the hand per event: the derivatives of d^{m,j} by finite d
 poses, where only the nearest point moves the minimum), `field_samples` (Phi~ at any points: the
 planner's clearance of the arm's links), `anchor_samples` (the SDF at the hand's points under the
 anchor pose, for culling), `hand_order_keys` (the order the next stage takes the particles
-in), `event_log_likelihood` (the log of one factor of Eq. weight, with culling), `sum_log_weights` (product over the action's events), then the weighted set's
-statistics without leaving the device: `array_max`, `tempering_sums` (ESS of candidate
+in), `event_log_likelihood` (the log of one factor of Eq. weight, with culling),
+`sum_log_weights` (product over the action's events), then the weighted set's statistics
+without leaving the device: `array_max`, `tempering_sums` (ESS of candidate
 exponents), `moment_sums` (weights, mean translation, quaternion scatter), `tangent_sums`
 (6-vectors about the mean), `sum_chunks` (the chunks' partials summed by groups), `chunk_offsets`,
 `weight_cdf` and `systematic_resample`. Each reduction kernel gives one float64 partial per chunk
