@@ -4,7 +4,8 @@ stream (robot/state, with the action's end on driver/status) into each action's 
 on driver/events and they are passed on as they are. The events of validation touches go to
 contact/checks instead, where the filter never reads them.
 
-The stream is reliable (blocking): a sample is late, not lost, while the link holds. An ended
+The stream is reliable (blocking): a sample is late, not lost, and one a broken link lost comes
+back from the driver's cache once the link is back (`node.Node`). An ended
 action whose samples are not all in waits for them until none has arrived for `FLUSH_AFTER`;
 then its events are made from what came, and `lost_samples` in them says how many never did (the
 samples' numbers show each gap as it opens)."""

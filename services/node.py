@@ -2,6 +2,12 @@
 typed publishers and subscribers, one event loop, a liveliness token, and a clean stop on
 SIGINT/SIGTERM.
 
+A reliable topic's messages survive a broken link: its publisher keeps the last ones
+(`CACHE_MESSAGES`) and says its newest message's number every `HEARTBEAT`, and its subscribers
+ask for the ones they missed once they are back (zenoh-ext's advanced publisher and subscriber).
+A link breaks when a process goes quiet for zenoh's lease (10 s: stopped, swapping, starved);
+the client reconnects, but without this what was sent meanwhile was gone.
+
 Every service has the same life: build the node and subscribe (configure), `ready()` (declare
 liveliness: others may now count on it), then `spin()`: the messages that arrived, decoded, are
 handled one at a time on the main thread, in arrival order. Zenoh's callbacks only decode and
@@ -25,6 +31,11 @@ __all__ = ["Node"]
 log = logging.getLogger(__name__)
 
 DROP_LOG_PERIOD = 5.0  # s: a message dropped for the same cause is logged at most this often
+# messages a reliable topic's publisher keeps for subscribers that missed them: a link is down for
+# the lease and a reconnection, ~15 s, and the simulator streams ~100 robot/state batches a second
+CACHE_MESSAGES = {"robot/state": 4000}
+CACHE_DEFAULT = 100
+HEARTBEAT = 0.5  # s between a reliable publisher's "my last message is number n" (a lost tail shows)
 
 
 class Node:
@@ -111,14 +122,19 @@ class Node:
 
     def _publisher(self, topic: str):
         import zenoh
+        import zenoh.ext
 
         if topic not in self._publishers:
-            t = topics.TOPICS[topic]
-            if t.reliable:
-                kw = dict(congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+            key = topics.key(self.run_id, topic)
+            if topics.TOPICS[topic].reliable:
+                self._publishers[topic] = zenoh.ext.declare_advanced_publisher(
+                    self.session, key, congestion_control=zenoh.CongestionControl.BLOCK,
+                    reliability=zenoh.Reliability.RELIABLE,
+                    cache=zenoh.ext.CacheConfig(CACHE_MESSAGES.get(topic, CACHE_DEFAULT)),
+                    sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=HEARTBEAT))
             else:
-                kw = dict(congestion_control=zenoh.CongestionControl.DROP, reliability=zenoh.Reliability.BEST_EFFORT)
-            self._publishers[topic] = self.session.declare_publisher(topics.key(self.run_id, topic), **kw)
+                self._publishers[topic] = self.session.declare_publisher(
+                    key, congestion_control=zenoh.CongestionControl.DROP, reliability=zenoh.Reliability.BEST_EFFORT)
         return self._publishers[topic]
 
     def publish(self, topic: str, msg) -> None:
@@ -155,7 +171,27 @@ class Node:
                 return
             self._inbox.put((fn, msg, f"{message.__name__} on {sample.key_expr}"))
 
-        self._keep.append(self.session.declare_subscriber(topics.key(self.run_id, topic), on_sample))
+        self._declare_subscriber(k, on_sample, recover=topics.TOPICS[topic].reliable)
+
+    def _declare_subscriber(self, key_expr: str, on_sample, recover: bool) -> None:
+        """A subscriber; with `recover`, one that gets back from their publishers' caches the
+        messages a broken link lost (in order: later ones wait for them), and logs and counts
+        those that were no longer there."""
+        import zenoh.ext
+
+        if not recover:
+            self._keep.append(self.session.declare_subscriber(key_expr, on_sample))
+            return
+        sub = zenoh.ext.declare_advanced_subscriber(self.session, key_expr, on_sample,
+                                                    recovery=zenoh.ext.RecoveryConfig(heartbeat=True))
+
+        def on_miss(miss):
+            with self._drop_lock:
+                self.dropped["lost on the way"] = self.dropped.get("lost on the way", 0) + miss.nb
+            log.error("%s: %d messages on %s from %s were lost on the way and are no longer in their publisher's "
+                      "cache", self.name, miss.nb, key_expr, miss.source)
+
+        self._keep += [sub.sample_miss_listener(on_miss), sub]  # the listener goes first at close
 
     def serve(self, topic: str, latest: Callable[[], object | None]) -> None:
         """Answer queries on the topic's key with latest() (the newest message, or nothing yet):
@@ -194,7 +230,7 @@ class Node:
                 return
             self._inbox.put((fn, (k, payload, time.time_ns()), key_expr))
 
-        self._keep.append(self.session.declare_subscriber(key_expr, on_sample))
+        self._declare_subscriber(key_expr, on_sample, recover=True)
 
     def alive(self) -> set[str]:
         """Services of this run whose liveliness token is visible now."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import threading
 
@@ -23,6 +24,15 @@ def add_parser(sub) -> None:
     add_zenoh_args(p)
 
 
+def _zenoh_log() -> None:
+    """zenoh's own warnings and errors (a link it closes, a message it cannot push) on this
+    process's stdout, the service's log file, without colour codes; RUST_LOG asks for more."""
+    import zenoh
+
+    os.environ.setdefault("NO_COLOR", "1")
+    zenoh.init_log_from_env_or("warn")
+
+
 def run(args) -> int:
     from .. import contact, driver, estimator, planner, recorder, verifier
     from ..node import Node
@@ -36,6 +46,7 @@ def run(args) -> int:
 
     spec = RunSpec.load(args.spec)
     run_key = load_run_key(args.run_key) if args.run_key else None
+    _zenoh_log()
     node = Node(args.name, spec.run_id, args, run_key=run_key)
     try:
         return runs[args.name](node, spec)
@@ -50,6 +61,7 @@ def run_router(args) -> int:
     from ..wire.session import zenoh_config
 
     args.mode = "router"
+    _zenoh_log()
     session = zenoh.open(zenoh_config(args))
     stopped = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -5,7 +5,8 @@ recording names its channels `/selfcal/<topic>` (`recorded`), the same in every 
 saved Foxglove layout or Rerun blueprint opens the next run too; the run id is in its metadata.
 Commands, observations and the 1 kHz robot state (the observation is made of its samples) go
 reliable with blocking congestion control (never lost: a slow subscriber slows the simulated
-arm instead); the visualization topics may be dropped under load (zenoh's DROP drops the newest
+arm instead, and what a broken link lost comes back from the publisher's cache: `node.Node`); the
+visualization topics may be dropped under load (zenoh's DROP drops the newest
 sample when its queue is full). The viewers' topics are Foxglove's well-known schemas
 (`scene.py` builds them)."""
 

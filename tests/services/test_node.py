@@ -81,3 +81,79 @@ def test_a_run_key_readable_by_others_or_not_a_key_is_refused(tmp_path):
     with pytest.raises(FileExistsError):
         make_run_key(str(path))  # an existing key is never overwritten
     assert len(key) == 32 and make_run_key(str(tmp_path / "k2")) != key  # a fresh key per run
+
+
+# a recorder in its own process: what it got of robot/state (the seqs) once it has `n` or 30 s passed
+SUBSCRIBER = """
+import argparse, json, sys, time
+from services.node import Node
+connect, config, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
+node = Node("recorder", "link", argparse.Namespace(mode="client", connect=[connect], listen=None, zenoh_config=config,
+            zenoh_credentials=None, multicast_scouting=False), install_signals=False)
+got = []
+node.subscribe("robot/state", lambda m: got.append(m.seq))
+node.ready()
+node.spin(until=lambda: len(got) + node.dropped.get("lost on the way", 0) >= n, timeout=30.0)
+print(json.dumps({"seqs": got, "dropped": node.dropped}), flush=True)
+node.close()
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("cache", [None, 100])
+def test_a_link_that_breaks_loses_no_reliable_message(tmp_path, monkeypatch, cache):
+    """The subscriber stopped for three of its 1 s leases: the hub closes its link, it comes
+    back as a new one, and the messages sent meanwhile still reach it, in order, from the
+    publisher's cache. (With a plain zenoh subscriber, 379 of the 1000 never arrived.) Those a
+    cache too small no longer held are counted as lost, and the others arrive in order."""
+    import json
+    import signal
+    import subprocess
+    import sys
+
+    import services.node
+
+    if cache is not None:
+        monkeypatch.setitem(services.node.CACHE_MESSAGES, "robot/state", cache)
+    port = free_port()
+    config = tmp_path / "lease.json5"
+    config.write_text('{ transport: { link: { tx: { lease: 1000, keep_alive: 4 } } } }')
+    hub = Node("launch", "link", args(mode="router", listen=[f"tcp/127.0.0.1:{port}"]), install_signals=False)
+    driver = Node("driver", "link", args(mode="client", connect=[f"tcp/127.0.0.1:{port}"]), install_signals=False)
+    changes = []
+    hub.watch_alive(lambda service, alive: changes.append((service, alive)))
+    sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, f"tcp/127.0.0.1:{port}", str(config), "1000"],
+                           stdout=subprocess.PIPE, text=True, env=os.environ | {"PYTHONPATH": os.getcwd()})
+    try:
+        assert hub.spin(until=lambda: ("recorder", True) in changes, timeout=20.0)
+        time.sleep(0.5)  # the subscription reaches the driver's session
+
+        def send(seqs):
+            for i in seqs:
+                driver.publish("robot/state", pb.RobotStateBatch(seq=i, count=1, action=1, phase="slide"))
+                time.sleep(0.004)
+
+        send(range(0, 200))
+        os.kill(sub.pid, signal.SIGSTOP)
+        try:
+            send(range(200, 800))  # 2.4 s, and a stop of 3 s in all: the hub's lease for it expires
+            time.sleep(0.6)
+        finally:
+            os.kill(sub.pid, signal.SIGCONT)
+        send(range(800, 1000))
+        out, _ = sub.communicate(timeout=40)
+        assert sub.returncode == 0, (sub.returncode, out)
+    finally:
+        sub.kill()
+        hub.spin(timeout=0.5)
+        driver.close()
+        hub.close()
+    got = json.loads(out)
+    if cache is None:
+        assert got["seqs"] == list(range(1000)) and got["dropped"] == {}, (len(got["seqs"]), got["dropped"])
+    else:  # the 100 newest were still there when it asked; the ones before them were not
+        seqs, lost = got["seqs"], got["dropped"].get("lost on the way", 0)
+        assert seqs == sorted(set(seqs)) and seqs[:200] == list(range(200)) and seqs[-200:] == list(range(800, 1000))
+        assert lost > 0 and len(seqs) + lost == 1000, (len(seqs), got["dropped"])
+    # its link broke and came back (and it went at its end)
+    assert changes[:3] == [("recorder", True), ("recorder", False), ("recorder", True)], changes
