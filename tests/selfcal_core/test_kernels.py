@@ -312,6 +312,28 @@ def test_anchor_prunes_without_changing_a_bit(device, box_grid, cloud):
     np.testing.assert_allclose(plain, want, atol=2e-3)
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_the_branch_and_bound_finds_the_full_loops_minimum_bit_for_bit(device, box_grid, cloud):
+    """Particles 10 cm and 0.15 rad apart, hands about the top: the branch and bound over clusters
+    and points (no anchor) gives every event the likelihood of the loop over all L points, bit
+    for bit, but for a contact far off, which gets its bound's (an upper bound)."""
+    rng = np.random.default_rng(9)
+    X = random_particles(rng, 3000, spread=0.1, rot=0.15)
+    offsets = rng.uniform(-0.15, 0.15, (8, 4)) * [1, 1, 0.3, 3]
+    G = se3.pose_from_xyz_rpy([[x, y, 0.2 + z, 0, 0, yaw] for x, y, z, yaw in offsets])
+    contact = np.array([1, 0, 1, 1, 0, 1, 0, 1])
+    parts = _transforms_device(X, device)
+    culled = FilterModel(box_grid, cloud, FilterConfig(particles=3000), device).log_likelihoods(parts, G, contact)
+    full = FilterModel(box_grid, cloud, FilterConfig(particles=3000, cull=False), device).log_likelihoods(
+        parts, G, contact)
+    culled, full = culled.numpy(), full.numpy()
+    d = reference_distances(box_grid, cloud, X, G)
+    far = (contact[None, :] == 1) & (d > FilterConfig().far_contact - 1e-3)
+    assert (~far).sum() > 10_000 and (~far & (contact[None, :] == 1)).sum() > 3000
+    np.testing.assert_array_equal(culled[~far], full[~far])
+    assert np.all(culled[far] >= full[far])
+
+
 def morton64(cells):
     """(N, 3) int cells in [0, 1024) -> their 30-bit Morton codes, bit by bit."""
     code = np.zeros(len(cells), dtype=np.int64)
