@@ -233,11 +233,14 @@ class WeightsPlan:
         self._anchor_samples = _Packed(kernels.anchor_samples, (j, k), [a.T_world_base, self.gamma, model.sdf,
                                                                        model.cloud_arrays, a.points, a.clusters], d)
         self.ordered = not wp.get_device(d).is_cpu if ordered is None else bool(ordered)
-        # (2M: radix_sort_pairs' scratch space)
-        self.keys = wp.zeros(2 * m, dtype=wp.int32, device=d)
-        self.order = wp.array(np.tile(np.arange(m, dtype=np.int32), 2), dtype=wp.int32, device=d)
-        self._keys = _Packed(kernels.hand_order_keys, m, [None, self.gamma, model.cloud_arrays, model.order_origin,
-                                                          model.order_inv_cell, self.keys, self.order], d)
+        # unordered, the identity; ordered, 2M for radix_sort_pairs' scratch space, and the keys
+        self.order = wp.array(np.tile(np.arange(m, dtype=np.int32), 2 if self.ordered else 1), dtype=wp.int32,
+                              device=d)
+        if self.ordered:
+            self.keys = wp.zeros(2 * m, dtype=wp.int32, device=d)
+            self._keys = _Packed(kernels.hand_order_keys, m, [None, self.gamma, model.cloud_arrays,
+                                                              model.order_origin, model.order_inv_cell, self.keys,
+                                                              self.order], d)
         self._ll = [_Packed(kernels.event_log_likelihood, (j, i1 - i0),
                             [None, self.gamma, self.contact, model.sdf, model.cloud_arrays, model.params, a,
                              self.order, i0, None], d)
