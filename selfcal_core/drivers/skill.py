@@ -274,12 +274,19 @@ class TouchSlideSkill:
             self._parked = None
             self._back_home(route)
 
-    def _back_home(self, route: np.ndarray) -> None:
+    def _back_home(self, route: np.ndarray, n: np.ndarray | None = None, above: float = 0.0) -> None:
         """From the start of `route` (a way from home), home along it reversed: its first
         TRANSIT_BACKOFF at near speed, for it begins next to the object (from a start under a
         table's top, at transit speed the lagging arm rose into it: 22 N, and 60 N on the retract
-        along the same way), then at transit speed."""
-        lead, rest = self._split_start(np.concatenate([self.arm.q()[None], route[::-1]]), TRANSIT_BACKOFF)
+        along the same way), then at transit speed. With n and `above` (m): from a hand that far
+        up its last stretch (which comes in along n): the route's postures nearer the start are
+        left out."""
+        back = route[::-1]
+        if above > 0.0:
+            start = self.robot.fk(back[0])[:3]
+            height = np.array([float((self.robot.fk(q)[:3] - start) @ n) for q in back])
+            back = back[int(np.argmax(height >= above - 1e-3) if np.any(height >= above - 1e-3) else np.argmax(height)):]
+        lead, rest = self._split_start(np.concatenate([self.arm.q()[None], back]), TRANSIT_BACKOFF)
         self._move_joints(lead, self.config.near_speed, "retract", False)
         self._move_joints(rest, self.config.transit_speed, "retract", False)
 
@@ -521,10 +528,10 @@ class TouchSlideSkill:
         home along the route to it, `waited_on` (`_back_home`); after a slide, off the surface by
         _CLEARANCE over the touch height (stopping short where the force grows: the hand may have
         slid under something) and back along the slide to above the touch point; then along n
-        to the start's distance from the surface, across to the start, and the way from home
-        (`way_in`) reversed; or, with `park` (the action), it waits at the start (`go_home`).
-        Contacts, the force limits and the action's time limit do not stop it: it moves away from
-        the object."""
+        to the start's distance from the surface, across to the start (where the force grows on
+        the way, home from there), and the way from home (`way_in`) reversed; or, with `park` (the
+        action), it waits at the start (`go_home`). Contacts, the force limits and the action's
+        time limit do not stop it: it moves away from the object."""
         robot, cfg = self.robot, self.config
         self._retract_from = max(self.detector.last_peak, self.detector.peak_force)
         # the action's events are out: the way home starts from a fresh detector state
@@ -564,7 +571,18 @@ class TouchSlideSkill:
             T_near = np.concatenate([T_now[:3] + _LIFT_NEAR * n, T_now[3:]])  # (lift >= 5 cm: below T_up)
             self._move_cartesian(T_now, T_near, q_now, cfg.near_speed, "retract", False, smooth=True)
             self._move_cartesian(T_near, T_up, q_now, cfg.transit_speed, "retract", False, smooth=True)
-        self._move_cartesian(T_up, T_start, way_in[-1], 0.05, "retract", False)
+        # across to the start, down towards the face where the approach touched within `lift` of
+        # it: where the force grows on the way (the start lay at the face, and the hand, turned a
+        # little by the press, met a board beside it: 38 N true on a shelf, and then it waited
+        # there pressing), it stops, and goes home from there up the way in's last stretch, which
+        # came in along n; no wait at a start it cannot reach
+        if self._move_cartesian(T_up, T_start, way_in[-1], 0.05, "retract", False,
+                                guard=max(cfg.slide_stop_force, self._retract_from)):
+            height = float((robot.fk(self.arm.q().copy())[:3] - T_start[:3]) @ n)
+            log.warning("action %d: the way back to the start met something %.1f cm short of it; home from there",
+                        self.detector.action, 100 * height)
+            self._back_home(way_in, n, height)
+            return
         if park is None:
             self._back_home(way_in)
         else:

@@ -537,3 +537,28 @@ def test_the_impedance_law_is_the_explicit_nullspace_projection():
         null = np.eye(nq) - J.T @ np.linalg.inv(J @ J.T + 1e-4 * np.eye(6)) @ J
         want = J.T @ F + null @ (kn * (qp - q) - 2.0 * np.sqrt(kn) * dq) + bias
         np.testing.assert_allclose(tau, want, rtol=1e-9, atol=1e-9)
+
+
+def test_the_way_back_to_a_start_at_the_face_stops_where_it_meets_something(robot):
+    """A shelf's side touched at once from a start the estimate put 6 cm off it (action 2 of a
+    MuJoCo shelf run, seed 3): the slide pushes into a board after a centimetre, and the way back
+    down the approach's line to that start met something 2.5 cm short of it and pressed the hand
+    in at 38 N true, then waited there pressing. It stops where the force grows and goes home from
+    there, up the way it came in, under the force limit."""
+    shelf = BUILTIN_OBJECTS["shelf"].default_T_world_base
+    assert np.allclose(shelf, [-0.62, 0.0, 0.55, 0, 0, 0, 1])
+    drv = MujocoTouchDriver(robot, load_environment([("shelf", se3.IDENTITY)]), shelf, CFG.mujoco, CFG.contact,
+                            CFG.sdf, seed=3)
+    cmd = SlideCommand(2, np.array([0.43257, -0.31407, 0.37242]), np.array([-0.00537, -0.99971, 0.02358]),
+                       np.array([0.91745, -0.01431, -0.39759]), np.array([0.14717, 0.70009, 0.68454, -0.14006]),
+                       0.06, 0.2, 0.08, 0.01, q_start=np.array([1.50357, -1.45413, -1.62265, -1.077, 0.10559,
+                                                                 1.01267, -1.9503]),
+                       slow_distance=0.88724, via_base=np.array([[0.42996, -0.58687, 0.37934, 0.14717, 0.70009,
+                                                                  0.68454, -0.14006]]), slow_slide=0.08)
+    cmd = dataclasses.replace(cmd, n_base=cmd.n_base / np.linalg.norm(cmd.n_base),
+                              slide_base=cmd.slide_base / np.linalg.norm(cmd.slide_base),
+                              quat_base_ee=cmd.quat_base_ee / np.linalg.norm(cmd.quat_base_ee))
+    ev = drv.execute(cmd)
+    assert str(ev.outcome) == "touched" and ev.contact[0] == 1, str(ev.outcome)
+    assert drv.arm.action_true_force_n < CFG.contact.force_limit, drv.arm.action_true_force_n
+    assert np.max(np.abs(drv.arm.q() - robot.q_neutral)) < 0.02  # home, not waiting at that start
