@@ -654,9 +654,11 @@ class EstimationLoop:
 
 # touches made for each validation touch asked for, at the most: the inconclusive ones are made up for
 _CHECK_ATTEMPTS = 2
-# candidates planned for one validation touch, under the final estimate only: a check is
-# optional, and a search as wide as an action's took minutes where none was feasible
-_CHECK_TRIES = 100
+# candidates planned for one validation touch, under the final estimate only, as many as for an
+# action: with 100, two of 17 MuJoCo runs (shelf and nightstand, seed 2) found none of their 519
+# and 347 places feasible and stopped unchecked by the paper's count, four actions later; with 400
+# both were checked (benchmarks/ACCURACY.md). Where none is feasible the search takes minutes
+_CHECK_TRIES = 400
 
 
 class RunControl:
