@@ -105,6 +105,7 @@ class CloudArrays:
 # Below this offset from the anchor its bounds pick the first cluster and prune; beyond it they are
 # too loose, and the particle's own bound at each cluster centre does.
 ANCHOR_NEAR = 0.02  # m
+SLOPE_STEP = wp.constant(0.01)  # m: the finite differences of the field's slope at the hand's centre
 
 
 @wp.struct
@@ -257,7 +258,9 @@ def ee_min_distance_culled(sdf: SdfField, T_world_base: wp.transform, T_base_ee:
                            anchor: Anchor, j: int, stop_below: float) -> float:
     """The same minimum as `ee_min_distance` by branch and bound over the clusters, or any value
     below `stop_below` as soon as one is found (all the no-contact rule needs to know). The most
-    promising cluster goes first, so that the running minimum prunes the rest. A cluster is
+    promising cluster goes first, so that the running minimum prunes the rest (by the anchor's
+    bounds, else the one lowest along the field's slope at the hand's centre, else by each
+    centre's bound: benchmarks/RESULTS.md). A cluster is
     skipped when its lower bound cannot go below the running minimum: the anchor's (free) where
     the particle is within anchor.near of it, else or then its own centre's (one sample); within
     a cluster so is a point by the anchor's bound."""
@@ -271,10 +274,26 @@ def ee_min_distance_culled(sdf: SdfField, T_world_base: wp.transform, T_base_ee:
             anchored = 1
     first = int(0)
     first_lb = float(1.0e9)
+    sloped = int(0)
+    g = wp.vec3(0.0, 0.0, 0.0)
+    if anchored == 0:
+        # where the field slopes at the hand's centre (not a truncated, flat stretch), the first
+        # cluster is the one lowest along its slope, with no sample of its own (the lowest there
+        # is on a plane)
+        o = wp.transform_point(T, cloud.center)
+        s0 = sdf_sample(sdf, o)[0]
+        g = wp.vec3(sdf_sample(sdf, o + wp.vec3(SLOPE_STEP, 0.0, 0.0))[0] - s0,
+                    sdf_sample(sdf, o + wp.vec3(0.0, SLOPE_STEP, 0.0))[0] - s0,
+                    sdf_sample(sdf, o + wp.vec3(0.0, 0.0, SLOPE_STEP))[0] - s0)
+        if wp.length(g) > 0.5 * SLOPE_STEP:
+            sloped = 1
     for c in range(k):
         lb = float(0.0)
         if anchored != 0:
             lb = anchored_bound(sdf, anchor.clusters[j, c], offset)
+        elif sloped != 0:
+            lb = wp.dot(g, wp.transform_vector(T, cloud.cluster_center[c] - cloud.center))
+            lb = lb - wp.length(g) * cloud.cluster_radius[c]
         else:
             lb = cluster_lower_bound(sdf, T, cloud, c)
         if lb < first_lb:
