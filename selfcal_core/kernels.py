@@ -255,9 +255,10 @@ def anchored_bound(sdf: SdfField, s: wp.vec2, offset: float) -> float:
 
 @wp.func
 def ee_min_distance_culled(sdf: SdfField, T_world_base: wp.transform, T_base_ee: wp.transform, cloud: CloudArrays,
-                           anchor: Anchor, j: int, stop_below: float) -> float:
+                           anchor: Anchor, j: int, stop_below: float, center_value: float) -> float:
     """The same minimum as `ee_min_distance` by branch and bound over the clusters, or any value
-    below `stop_below` as soon as one is found (all the no-contact rule needs to know). The most
+    below `stop_below` as soon as one is found (all the no-contact rule needs to know);
+    center_value: Phi~ at the hand's centre, which the caller has sampled already. The most
     promising cluster goes first, so that the running minimum prunes the rest (by the anchor's
     bounds, else the one lowest along the field's slope at the hand's centre, else by each
     centre's bound: benchmarks/RESULTS.md). A cluster is
@@ -274,26 +275,24 @@ def ee_min_distance_culled(sdf: SdfField, T_world_base: wp.transform, T_base_ee:
             anchored = 1
     first = int(0)
     first_lb = float(1.0e9)
-    sloped = int(0)
+    slope = float(0.0)
     g = wp.vec3(0.0, 0.0, 0.0)
     if anchored == 0:
         # where the field slopes at the hand's centre (not a truncated, flat stretch), the first
         # cluster is the one lowest along its slope, with no sample of its own (the lowest there
         # is on a plane)
         o = wp.transform_point(T, cloud.center)
-        s0 = sdf_sample(sdf, o)[0]
-        g = wp.vec3(sdf_sample(sdf, o + wp.vec3(SLOPE_STEP, 0.0, 0.0))[0] - s0,
-                    sdf_sample(sdf, o + wp.vec3(0.0, SLOPE_STEP, 0.0))[0] - s0,
-                    sdf_sample(sdf, o + wp.vec3(0.0, 0.0, SLOPE_STEP))[0] - s0)
-        if wp.length(g) > 0.5 * SLOPE_STEP:
-            sloped = 1
+        g = wp.vec3(sdf_sample(sdf, o + wp.vec3(SLOPE_STEP, 0.0, 0.0))[0] - center_value,
+                    sdf_sample(sdf, o + wp.vec3(0.0, SLOPE_STEP, 0.0))[0] - center_value,
+                    sdf_sample(sdf, o + wp.vec3(0.0, 0.0, SLOPE_STEP))[0] - center_value)
+        slope = wp.length(g)
     for c in range(k):
         lb = float(0.0)
         if anchored != 0:
             lb = anchored_bound(sdf, anchor.clusters[j, c], offset)
-        elif sloped != 0:
+        elif slope > 0.5 * SLOPE_STEP:
             lb = wp.dot(g, wp.transform_vector(T, cloud.cluster_center[c] - cloud.center))
-            lb = lb - wp.length(g) * cloud.cluster_radius[c]
+            lb = lb - slope * cloud.cluster_radius[c]
         else:
             lb = cluster_lower_bound(sdf, T, cloud, c)
         if lb < first_lb:
@@ -435,13 +434,13 @@ def event_log_likelihood(
         if lower > params.far_contact:
             out[m, j] = contact_log_likelihood(lower, params)
         else:
-            d = ee_min_distance_culled(sdf, particles[m], T_base_ee[j], cloud, anchor, j, -1.0e9)
+            d = ee_min_distance_culled(sdf, particles[m], T_base_ee[j], cloud, anchor, j, -1.0e9, s[0])
             out[m, j] = contact_log_likelihood(d, params)
         return
     if lower >= -params.delta_p:
         out[m, j] = 0.0  # no point of the hand can be deeper than delta_p
         return
-    d = ee_min_distance_culled(sdf, particles[m], T_base_ee[j], cloud, anchor, j, -params.delta_p)
+    d = ee_min_distance_culled(sdf, particles[m], T_base_ee[j], cloud, anchor, j, -params.delta_p, s[0])
     out[m, j] = event_ll_from_distance(d, c, params)
 
 

@@ -285,7 +285,8 @@ class TouchSlideSkill:
         if above > 0.0:
             start = self.robot.fk(back[0])[:3]
             height = np.array([float((self.robot.fk(q)[:3] - start) @ n) for q in back])
-            back = back[int(np.argmax(height >= above - 1e-3) if np.any(height >= above - 1e-3) else np.argmax(height)):]
+            high = np.nonzero(height >= above - 1e-3)[0]
+            back = back[high[0] if len(high) else int(np.argmax(height)):]
         lead, rest = self._split_start(np.concatenate([self.arm.q()[None], back]), TRANSIT_BACKOFF)
         self._move_joints(lead, self.config.near_speed, "retract", False)
         self._move_joints(rest, self.config.transit_speed, "retract", False)

@@ -85,7 +85,7 @@ def test_a_run_key_readable_by_others_or_not_a_key_is_refused(tmp_path):
 
 # a recorder in its own process: what it got of robot/state (the seqs) once it has `n` or 30 s passed
 SUBSCRIBER = """
-import argparse, json, sys, time
+import argparse, json, sys
 from services.node import Node
 connect, config, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
 node = Node("recorder", "link", argparse.Namespace(mode="client", connect=[connect], listen=None, zenoh_config=config,
