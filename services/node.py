@@ -15,6 +15,7 @@ queue, so handlers need no locks."""
 
 from __future__ import annotations
 
+import faulthandler
 import hmac
 import logging
 import queue
@@ -36,6 +37,7 @@ DROP_LOG_PERIOD = 5.0  # s: a message dropped for the same cause is logged at mo
 CACHE_MESSAGES = {"robot/state": 4000}
 CACHE_DEFAULT = 100
 HEARTBEAT = 0.5  # s between a reliable publisher's "my last message is number n" (a lost tail shows)
+CLOSE_TIMEOUT = 5.0  # s closing the session may take; a process that stops must not hang on its transport
 
 
 class Node:
@@ -260,15 +262,30 @@ class Node:
             time.sleep(0.1)
         return want
 
-    def close(self) -> None:
-        try:
-            if self._token is not None:
-                self._token.undeclare()
-            for k in self._keep:
-                k.undeclare()
-            for p in self._publishers.values():
-                p.undeclare()
-        finally:
-            self.session.close()
+    def close(self) -> bool:
+        """Undeclare everything and close the session, on a thread of its own: whether that ended
+        within CLOSE_TIMEOUT. If not, the session is left open (and its stacks logged) for the
+        process to exit without it (`os._exit`: interpreter shutdown would wait on it again)."""
+        def undeclare():
+            try:
+                if self._token is not None:
+                    self._token.undeclare()
+                for k in self._keep:
+                    k.undeclare()
+                for p in self._publishers.values():
+                    p.undeclare()
+            finally:
+                self.session.close()
+
+        t0 = time.monotonic()
+        closing = threading.Thread(target=undeclare, name="zenoh-close", daemon=True)
+        closing.start()
+        closing.join(CLOSE_TIMEOUT)
         dropped = ", ".join(f"{n} x {cause}" for cause, n in sorted(self.dropped.items()))
-        log.info("%s: closed%s", self.name, f"; dropped {dropped}" if dropped else "")
+        if closing.is_alive():
+            log.error("%s: the zenoh session did not close within %g s; leaving it (every thread's stack follows)",
+                      self.name, CLOSE_TIMEOUT)
+            faulthandler.dump_traceback(all_threads=True)
+            return False
+        log.info("%s: closed in %.2f s%s", self.name, time.monotonic() - t0, f"; dropped {dropped}" if dropped else "")
+        return True

@@ -5,7 +5,9 @@ sweep --from PACK.npz` runs where only numpy, warp and trimesh are."""
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import logging
+import signal
 import sys
 
 from ..wire.runspec import UsageError
@@ -40,10 +42,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    # `kill -USR1 PID` prints where every thread of a stuck process is (launch asks a child that
+    # does not stop for it before killing it: the stacks end up in its log)
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     # a service logs what it does (launch keeps it in logs/NAME.log); the other commands print progress
     quiet = logging.INFO if args.command in ("service", "router") else logging.WARNING
-    logging.basicConfig(level=logging.DEBUG if args.verbose else quiet,
-                        format="%(levelname)s %(name)s: %(message)s")
+    # a service's lines carry the wall time: its log is read beside the others' and the recording's
+    stamp = "%(asctime)s.%(msecs)03d " if args.command in ("service", "router") else ""
+    logging.basicConfig(level=logging.DEBUG if args.verbose else quiet, datefmt="%H:%M:%S",
+                        format=stamp + "%(levelname)s %(name)s: %(message)s")
     try:
         return _VERBS[args.command](args)
     except (UsageError, ValueError) as exc:

@@ -26,12 +26,14 @@ from ..wire.runspec import RunSpec, UsageError
 from .common import (add_rerun_arg, add_run_args, confirm_motion, exit_code, make_spec, out_dir, overrides,
                      rerun_stream, rerun_target)
 from .progress import StartupProgress, progress_line, sayer, summary_lines
+from .service import exit_now
 
 __all__ = ["add_parser", "free_port", "launch", "run"]
 
 log = logging.getLogger(__name__)
 
 STOP_GRACE = 15.0  # s a service gets to finish after SIGTERM (the driver ends its action) before SIGKILL
+STACKS_GRACE = 1.0  # s a stuck service gets to write its threads' stacks to its log before SIGKILL
 # s the launcher waits for the planner's own account of a run whose service died (the planner
 # notices between two commands, and planning one takes seconds); then it writes its own
 RESULT_GRACE = 10.0
@@ -191,14 +193,17 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
             for line in summary_lines(result, cfg.contact.force_limit):
                 say(line)
             say(f"{error}wrote {path}")
-        return exit_code(converged, cause)
+        rc = exit_code(converged, cause)
     finally:
-        _stop(procs)
+        _stop(procs, os.path.join(spec.out, "logs"))
         for f in logs:
             f.close()
-        node.close()
+        closed = node.close()
         if "recorder" in roles:
             say(f"recorded {os.path.join(spec.out, 'run.mcap')}")
+    if not closed:
+        exit_now(rc)
+    return rc
 
 
 def _rerun_view(args, spec: RunSpec, T_true: np.ndarray, T_guess: np.ndarray):
@@ -214,23 +219,29 @@ def _rerun_view(args, spec: RunSpec, T_true: np.ndarray, T_guess: np.ndarray):
     return view
 
 
-def _stop(procs: dict[str, subprocess.Popen]) -> None:
+def _stop(procs: dict[str, subprocess.Popen], log_dir: str) -> None:
     """SIGTERM to every child, the recorder last (so that it records the others' last words);
-    SIGKILL to one that has not ended after STOP_GRACE."""
-    _terminate([p for n, p in procs.items() if n != "recorder"])
-    _terminate([p for n, p in procs.items() if n == "recorder"])
+    SIGKILL to one that has not ended after STOP_GRACE, once it has logged where it was stuck."""
+    for group in ([n for n in procs if n != "recorder"], [n for n in procs if n == "recorder"]):
+        _terminate({n: procs[n] for n in group}, log_dir)
 
 
-def _terminate(ps: list[subprocess.Popen]) -> None:
-    for p in ps:
+def _terminate(procs: dict[str, subprocess.Popen], log_dir: str) -> None:
+    for p in procs.values():
         if p.poll() is None:
             p.send_signal(signal.SIGTERM)
     t_end = time.monotonic() + STOP_GRACE
-    for p in ps:
+    for name, p in procs.items():
         try:
             p.wait(max(0.1, t_end - time.monotonic()))
         except subprocess.TimeoutExpired:
-            log.warning("launch: pid %d did not stop; killing it", p.pid)
+            p.send_signal(signal.SIGUSR1)  # its threads' stacks, to its log (faulthandler)
+            try:
+                p.wait(STACKS_GRACE)
+            except subprocess.TimeoutExpired:
+                pass
+            log.warning("launch: %s (pid %d) did not stop within %g s of SIGTERM; killing it (where it was: the "
+                        "end of %s)", name, p.pid, STOP_GRACE, os.path.join(log_dir, f"{name}.log"))
             p.kill()
             p.wait()
 

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import logging
 import os
 import signal
+import sys
 import threading
 
 from ..wire.runspec import RunSpec, UsageError
 
-__all__ = ["add_parser", "run", "run_router"]
+__all__ = ["add_parser", "exit_now", "run", "run_router"]
+
+log = logging.getLogger(__name__)
 
 
 def add_parser(sub) -> None:
@@ -49,9 +53,24 @@ def run(args) -> int:
     _zenoh_log()
     node = Node(args.name, spec.run_id, args, run_key=run_key)
     try:
-        return runs[args.name](node, spec)
-    finally:
-        node.close()
+        rc = runs[args.name](node, spec)
+    except BaseException:
+        if not node.close():
+            log.exception("%s: failed", args.name)
+            exit_now(1)
+        raise
+    if not node.close():
+        exit_now(rc)
+    return rc
+
+
+def exit_now(rc: int) -> None:
+    """End this process with rc at once, its logs flushed: for a zenoh session that would not
+    close (the interpreter's shutdown would wait on it again)."""
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)
 
 
 def run_router(args) -> int:

@@ -56,3 +56,36 @@ def test_launch_runs_six_processes_records_everything_and_leaves_none(launched_r
     q = result["quality"]
     assert q["residuals"]["contacts"] == sum(h["contacts"] for h in result["history"]) > 0
     assert len(result["covariance"]) == 6 and np.allclose(np.sqrt(np.diag(result["covariance"])), result["std"])
+
+
+def test_a_service_that_does_not_stop_logs_where_it_is_stuck_and_is_killed(tmp_path, monkeypatch, caplog):
+    """launch stops a child with SIGTERM; one still there after STOP_GRACE is asked for its
+    threads' stacks (every selfcal process dumps them on SIGUSR1) and then killed."""
+    import logging
+    import subprocess
+    import sys
+    import time
+
+    from services.cli import launch
+
+    child = ("import signal, sys, time\n"
+             "import services.cli as cli\n"
+             "def stuck_where_sigterm_cannot_end_it(args):\n"
+             "    signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+             "    print('stuck', flush=True)\n"
+             "    time.sleep(60)\n"
+             "cli._VERBS['router'] = stuck_where_sigterm_cannot_end_it\n"
+             "sys.exit(cli.main(['router']))\n")
+    log_path = tmp_path / "verifier.log"
+    with open(log_path, "w") as f:
+        p = subprocess.Popen([sys.executable, "-c", child], stdout=f, stderr=subprocess.STDOUT)
+    t_end = time.monotonic() + 60
+    while "stuck" not in log_path.read_text() and time.monotonic() < t_end:
+        time.sleep(0.1)
+    monkeypatch.setattr(launch, "STOP_GRACE", 0.5)
+    with caplog.at_level(logging.WARNING, logger="services.cli.launch"):
+        launch._terminate({"verifier": p}, str(tmp_path))
+    assert p.returncode == -9
+    assert "in stuck_where_sigterm_cannot_end_it" in log_path.read_text()
+    assert f"verifier (pid {p.pid}) did not stop within 0.5 s of SIGTERM" in caplog.text
+    assert str(log_path) in caplog.text

@@ -157,3 +157,34 @@ def test_a_link_that_breaks_loses_no_reliable_message(tmp_path, monkeypatch, cac
         assert lost > 0 and len(seqs) + lost == 1000, (len(seqs), got["dropped"])
     # its link broke and came back (and it went at its end)
     assert changes[:3] == [("recorder", True), ("recorder", False), ("recorder", True)], changes
+
+
+def test_a_session_that_does_not_close_is_left_with_the_stacks_logged(monkeypatch, caplog, capfd):
+    """close() gives zenoh CLOSE_TIMEOUT: a session whose close hangs is left (the process exits
+    without it) and every thread's stack goes to stderr, the service's log."""
+    import services.node as node_mod
+
+    node = Node("verifier", "close", args(listen=[f"tcp/127.0.0.1:{free_port()}"]), install_signals=False)
+    real, release = node.session, __import__("threading").Event()
+
+    class Stuck:
+        def __getattr__(self, name):
+            return getattr(real, name)
+
+        def close(self):
+            release.wait(30.0)
+
+    monkeypatch.setattr(node_mod, "CLOSE_TIMEOUT", 0.5)
+    node.session = Stuck()
+    t0 = time.monotonic()
+    with caplog.at_level(logging.INFO, logger="services.node"):
+        assert node.close() is False
+    assert 0.5 <= time.monotonic() - t0 < 5.0
+    assert "did not close within 0.5 s" in caplog.text
+    assert "in close" in capfd.readouterr().err  # the stuck thread's stack names where it is
+    release.set()
+    real.close()
+    node.session = real
+    with caplog.at_level(logging.INFO, logger="services.node"):
+        assert node.close() is True  # a session that closes (again: closing twice is harmless)
+    assert "verifier: closed in" in caplog.text
