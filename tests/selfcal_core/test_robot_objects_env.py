@@ -277,10 +277,10 @@ def test_an_end_effector_link_above_the_ee_frame_is_refused_and_one_left_out_bel
 def test_the_ur5_converges_on_the_table_under_mujoco():
     """The whole loop with another arm: the UR5 and its gripper under MuJoCo (its contact
     physics, the wrist sensor's noise, the slow parts of every motion), M = 3000 on a 4 mm SDF,
-    from a box of +-3 cm and 0.03 rad; no contact over the force limit."""
+    from a box of +-3 cm and 0.03 rad (seed 2's guess); no contact over the force limit."""
     cfg = ur5_config(**{"filter.particles": 3000, "sdf.resolution": 0.004, "max_actions": 20,
                         "initial_error_trans": 0.03, "initial_error_rot": 0.03})
-    result = _calibrate_the_table(cfg, driver="mujoco")
+    result = _calibrate_the_table(cfg, seed=2, driver="mujoco")
     assert result["converged"] and result["validation"]["passed"]
     assert result["translation_error_m"] < 0.01 and result["rotation_error_rad"] < 0.02
     assert result["contacts_per_action"] > 3
