@@ -21,7 +21,7 @@ from selfcal_core.types import Outcome
 from .wire import codec, scene, topics
 from .wire.proto import selfcal_v1_pb2 as pb
 
-__all__ = ["ACTION_TIMEOUT", "START_TIMEOUT", "PlannerHandler", "run"]
+__all__ = ["ACTION_TIMEOUT", "LINK_GRACE", "Absences", "START_TIMEOUT", "PlannerHandler", "run"]
 
 log = logging.getLogger(__name__)
 
@@ -29,6 +29,10 @@ START_TIMEOUT = 120.0  # s for the other services to come up (the estimator buil
 ACTION_TIMEOUT = 900.0  # s of wall time for one action's outcome, estimate and verdict
 ACK_TIMEOUT = 5.0  # s for the driver to accept a command before it is sent again
 ACK_TRIES = 6  # sends of one command before the run ends for want of a driver
+# s a service's liveliness token may be gone before the run ends for it: zenoh closes the link of a
+# process quiet for its lease (stalled, swapping, starved) and the token comes back with the link
+# (the messages of the gap come back from the publishers' caches: services/node.py)
+LINK_GRACE = 10.0
 
 
 class PlannerHandler:
@@ -92,10 +96,32 @@ class PlannerHandler:
         return 0 if self.control.stop_reason in (STOP_CONVERGED, STOP_MAX_ACTIONS) else 1
 
 
+class Absences:
+    """The services whose liveliness token is gone, since when; `dead(now)` names the first gone
+    for longer than `grace` (s), for good as far as the run is concerned."""
+
+    def __init__(self, grace: float):
+        self.grace, self.since = grace, {}
+        self.gone: str | None = None
+
+    def on_alive(self, service: str, alive: bool, now: float) -> None:
+        if alive and service in self.since:
+            log.warning("planner: %s is back after %.1f s", service, now - self.since.pop(service))
+        elif not alive and service not in self.since:
+            log.warning("planner: %s's liveliness token is gone; the run ends for it if it is not back within %g s",
+                        service, self.grace)
+            self.since[service] = now
+
+    def dead(self, now: float) -> str | None:
+        if self.gone is None:
+            self.gone = next((s for s, t in self.since.items() if now - t > self.grace), None)
+        return self.gone
+
+
 def run(node, spec) -> int:
     handler = PlannerHandler(spec.setup(), spec.run_id, spec.seed, driver_info(spec.driver).parks)
     got: dict[tuple[str, int], object] = {}
-    dead: list[str] = []
+    absent = Absences(LINK_GRACE)
 
     config = spec.calibration_config
     # what each kept message must decode to: a message that does not is dropped (and logged) here,
@@ -119,8 +145,11 @@ def run(node, spec) -> int:
             accepted.add(msg.action)  # accepted, refused or done: the driver has it
 
     def on_alive(service, alive):
-        if not alive and service in topics.SERVICES:
-            dead.append(service)
+        if service in topics.SERVICES:
+            absent.on_alive(service, alive, time.monotonic())
+
+    def dead():
+        return absent.dead(time.monotonic())
 
     node.subscribe("driver/status", on_status)
     node.subscribe("estimator/estimate", keep("estimate"))
@@ -160,16 +189,16 @@ def run(node, spec) -> int:
         node.publish("planner/plan", scene.plan_scene(cmd, handler.T, time.time()))
         for _ in range(ACK_TRIES):  # a command sent before the driver's subscription reached us is lost
             node.publish("driver/command", cmd)
-            if node.spin(until=lambda: k in accepted or dead, timeout=ACK_TIMEOUT):
+            if node.spin(until=lambda: k in accepted or dead(), timeout=ACK_TIMEOUT):
                 break
             log.warning("planner: the driver did not accept action %d within %g s; sending it again", k, ACK_TIMEOUT)
-        if k not in accepted and not dead and not node.stopped.is_set():
+        if k not in accepted and not dead() and not node.stopped.is_set():
             handler.stop(f"the driver did not accept action {k} in {ACK_TRIES} tries of {ACK_TIMEOUT:g} s")
             break
         kinds = ("status", "checks") if cmd.validation else ("status", "estimate", "verdict")
-        complete = node.spin(until=lambda: dead or all((kind, k) in got for kind in kinds), timeout=ACTION_TIMEOUT)
-        if dead:
-            handler.stop(f"service {dead[0]} died during action {k}")
+        complete = node.spin(until=lambda: dead() or all((kind, k) in got for kind in kinds), timeout=ACTION_TIMEOUT)
+        if dead():
+            handler.stop(f"service {dead()} died during action {k}")
             break
         if node.stopped.is_set():
             handler.stop("stopped")

@@ -1,6 +1,7 @@
 """Faults of a real pipeline (six processes on loopback): kill -9 of a service mid-run and
 SIGTERM of the launcher each end the run within 30 s, with a result.json that names the cause,
-a recording that replay reads, and no process left behind."""
+a recording that replay reads, and no process left behind; a service stalled past its lease does
+not end it."""
 
 import json
 import os
@@ -22,9 +23,9 @@ RUN = ["launch", "--object", "table", "--seed", "2", "--particles", "3000", "--s
        "--max-actions", "8"]
 
 
-def start(out):
-    return subprocess.Popen([sys.executable, "-m", "services.cli", *RUN, "--out", str(out)], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+def start(out, *extra):
+    return subprocess.Popen([sys.executable, "-m", "services.cli", *RUN, "--out", str(out), *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
 def read_until(p, pattern, timeout=300):
@@ -86,3 +87,24 @@ def test_sigterm_of_the_launcher_writes_the_result_and_stops_every_service(tmp_p
     assert result["estimate"]["xyz"] != result["initial_guess"]["xyz"]  # the last estimate, not the guess
     assert not [n for n, pid in pids.items() if alive(pid)]
     assert len(read_recording(str(tmp_path / "run" / "run.mcap")).events) >= 1
+
+
+def test_a_service_stalled_past_its_lease_does_not_end_the_run(tmp_path):
+    """The verifier stopped (SIGSTOP) for three of its 2 s leases: the router closes its link and
+    its liveliness token goes; it comes back within the planner's LINK_GRACE, and so do the
+    messages of the gap (the publishers' caches), and the run goes on to its end."""
+    config = tmp_path / "lease.json5"
+    config.write_text('{ transport: { link: { tx: { lease: 2000, keep_alive: 4 } } } }')
+    p = start(tmp_path / "run", "--zenoh-config", str(config))
+    lines, pids = read_until(p, r"^action\s+1 ")
+    os.kill(pids["verifier"], signal.SIGSTOP)
+    time.sleep(6.0)
+    os.kill(pids["verifier"], signal.SIGCONT)
+    lines.append(p.communicate(timeout=240)[0])
+    log = "".join(lines)
+    planner = (tmp_path / "run" / "logs" / "planner.log").read_text()
+    assert "verifier's liveliness token is gone" in planner and "verifier is back after" in planner, planner
+    result = json.loads((tmp_path / "run" / "result.json").read_text())
+    assert result["stop_reason"] in ("converged", "max_actions"), log
+    assert result["actions"] >= 2 and p.returncode in (0, 3), log
+    assert not [n for n, pid in pids.items() if alive(pid)]
