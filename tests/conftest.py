@@ -35,11 +35,13 @@ def launched_run(tmp_path_factory):
     import subprocess
     import sys
 
+    from tests.launching import finish
+
     out = tmp_path_factory.mktemp("launched") / "run"
     p = subprocess.Popen([sys.executable, "-m", "services.cli", "launch", "--object", "table", "--seed", "2",
                           "--particles", "3000", "--set", "sdf.resolution=0.004", "--max-actions", "4", "--out",
                           str(out)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    log, _ = p.communicate(timeout=600)
+    log = finish(p, out, 600)
     assert p.returncode == 3, log  # ran its 4 actions without converging
     return out, log, p.pid
 

@@ -34,8 +34,9 @@ log = logging.getLogger(__name__)
 
 STOP_GRACE = 15.0  # s a service gets to finish after SIGTERM (the driver ends its action) before SIGKILL
 STACKS_GRACE = 1.0  # s a stuck service gets to write its threads' stacks to its log before SIGKILL
-# s the launcher waits for the planner's own account of a run whose service died (the planner
-# notices between two commands, and planning one takes seconds); then it writes its own
+# s the launcher waits for the planner's own account of a run whose service died, beyond the
+# planner's LINK_GRACE (it ends the run once the token has been gone that long, between two
+# commands, and planning one takes seconds); then it writes its own
 RESULT_GRACE = 10.0
 
 
@@ -55,6 +56,7 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
     from selfcal_core.calibrate import assess_run, make_result
     from selfcal_core.robot import RobotModel
 
+    from ..planner import LINK_GRACE
     from ..wire.follower import RunFollower
     from ..node import Node
     from ..wire import codec, topics
@@ -159,7 +161,10 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
 
         node.spin(until=lambda: state["result"] is not None or "died" in state, idle=idle, idle_period=0.5)
         if state["result"] is None and "died" in state:  # the planner's may still come: it may be planning
-            node.spin(until=lambda: state["result"] is not None, timeout=RESULT_GRACE)
+            name, rc, _ = state["died"]
+            say(f"selfcal launch: service {name} ended (exit {rc}); the run ends, see {spec.out}/logs/{name}.log")
+            if name != "planner":
+                node.spin(until=lambda: state["result"] is not None, timeout=LINK_GRACE + RESULT_GRACE)
         res = state["result"]
         if res is not None:
             # the last action's messages come from other processes than the result
@@ -170,7 +175,6 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
             done = {r.action for r in follower.records}
             when = "before the first action" if not k else (f"after action {k}" if k in done else f"during action {k}")
             converged, cause = False, f"service {name} died {when}"
-            say(f"selfcal launch: {cause} (exit {rc}); aborting the run, see {spec.out}/logs/{name}.log")
         else:
             converged, cause = False, "interrupted"
             say("selfcal launch: interrupted; stopping the services")

@@ -15,7 +15,7 @@ import pytest
 
 from services.wire.mcap import read_recording
 
-from tests.services.test_launch import alive
+from tests.launching import alive, finish
 
 pytestmark = pytest.mark.slow
 
@@ -41,21 +41,9 @@ def read_until(p, pattern, timeout=300):
     return lines, {n: int(pid) for n, pid in re.findall(r"(\w+) \(pid (\d+)\)", started)}
 
 
-def ended(p, t_fault, lines, pids, out):
-    """The launcher's output once it has ended, within 30 s of the fault. If it has not ended, the
-    failure shows where every process of the run was (their stacks: SIGUSR1) and their logs."""
-    try:
-        lines.append(p.communicate(timeout=60)[0])
-    except subprocess.TimeoutExpired:
-        for pid in [p.pid, *pids.values()]:
-            if alive(pid):
-                os.kill(pid, signal.SIGUSR1)
-        time.sleep(2.0)
-        p.kill()
-        lines.append(p.communicate()[0])
-        for log in sorted((out / "logs").glob("*.log")):
-            lines.append(f"\n== {log.name}\n" + "".join(log.read_text().splitlines(True)[-60:]))
-        pytest.fail("the launcher had not ended 60 s after the fault:\n" + "".join(lines))
+def ended(p, t_fault, lines, out):
+    """The launcher's output once it has ended, within 30 s of the fault."""
+    lines.append(finish(p, out, 60))
     assert time.monotonic() - t_fault < 30, "".join(lines)
     return "".join(lines)
 
@@ -65,7 +53,7 @@ def test_kill_9_of_the_estimator_ends_the_run_with_its_cause(tmp_path):
     lines, pids = read_until(p, r"^action\s+2 ")
     os.kill(pids["estimator"], signal.SIGKILL)
     t_fault = time.monotonic()
-    log = ended(p, t_fault, lines, pids, tmp_path / "run")
+    log = ended(p, t_fault, lines, tmp_path / "run")
     assert p.returncode == 1, log
     result = json.loads((tmp_path / "run" / "result.json").read_text())
     assert re.fullmatch(r"service estimator died (during|after) action [2-9]", result["stop_reason"]), result["stop_reason"]
@@ -80,7 +68,7 @@ def test_sigterm_of_the_launcher_writes_the_result_and_stops_every_service(tmp_p
     lines, pids = read_until(p, r"^action\s+1 ")
     p.send_signal(signal.SIGTERM)
     t_fault = time.monotonic()
-    log = ended(p, t_fault, lines, pids, tmp_path / "run")
+    log = ended(p, t_fault, lines, tmp_path / "run")
     assert p.returncode == 130, log
     result = json.loads((tmp_path / "run" / "result.json").read_text())
     assert result["stop_reason"] == "interrupted" and result["actions"] >= 1 and result["converged"] is False
@@ -100,7 +88,7 @@ def test_a_service_stalled_past_its_lease_does_not_end_the_run(tmp_path):
     os.kill(pids["verifier"], signal.SIGSTOP)
     time.sleep(6.0)
     os.kill(pids["verifier"], signal.SIGCONT)
-    lines.append(p.communicate(timeout=240)[0])
+    lines.append(finish(p, tmp_path / "run", 240))
     log = "".join(lines)
     planner = (tmp_path / "run" / "logs" / "planner.log").read_text()
     assert "verifier's liveliness token is gone" in planner and "verifier is back after" in planner, planner

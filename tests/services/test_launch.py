@@ -3,21 +3,13 @@ ports, no multicast), a real MCAP file. (Two launches that only meet through a r
 tests/deploy/test_deploy.py, with the secured deployment.)"""
 
 import json
-import os
 
 import numpy as np
 import pytest
 
+from tests.launching import alive
+
 pytestmark = pytest.mark.slow
-
-def alive(pid):
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    with open(f"/proc/{pid}/stat") as f:  # a zombie is gone for our purposes
-        return f.read().split(")")[-1].split()[0] != "Z"
-
 
 def read_mcap(path):
     from mcap.reader import make_reader

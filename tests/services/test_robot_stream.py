@@ -11,6 +11,8 @@ import sys
 import numpy as np
 import pytest
 
+from tests.launching import finish
+
 pytestmark = pytest.mark.slow
 
 HOG = "import time\nt = time.monotonic() + 600\nwhile time.monotonic() < t: pass\n"  # bounded: 10 min at most
@@ -30,19 +32,20 @@ def test_no_robot_sample_is_lost_under_load_and_the_recording_holds_them_all(tmp
     out = tmp_path / "run"
     hogs = [subprocess.Popen([sys.executable, "-c", HOG])]
     try:
-        p = subprocess.run([sys.executable, "-m", "services.cli", "launch", "--object", "table", "--seed", "1",
-                            "--driver", "mujoco", "--particles", "1000", "--set", "sdf.resolution=0.004",
-                            "--max-actions", "1", "--initial-error", "0.01", "0.01",
-                            "--out", str(out)], capture_output=True, text=True, timeout=900,
-                           env=os.environ | {"PYTHONPATH": os.getcwd()})
+        p = subprocess.Popen([sys.executable, "-m", "services.cli", "launch", "--object", "table", "--seed", "1",
+                              "--driver", "mujoco", "--particles", "1000", "--set", "sdf.resolution=0.004",
+                              "--max-actions", "1", "--initial-error", "0.01", "0.01", "--out", str(out)],
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                             env=os.environ | {"PYTHONPATH": os.getcwd()})
+        said = finish(p, out, 300)
     finally:
         for h in hogs:
             h.kill()
             h.wait()
-    assert p.returncode == 3, p.stdout[-3000:] + p.stderr[-3000:]  # its one action, not converged
+    assert p.returncode == 3, said[-6000:]  # its one action, not converged
     result = json.loads((out / "result.json").read_text())
     assert result["lost_samples"] == 0
-    assert "never reached" not in p.stdout
+    assert "never reached" not in said
 
     rec = read_recording(str(out / "run.mcap"))
     assert 1 in rec.commands and 1 in rec.events and 1 in rec.estimates, \
