@@ -44,7 +44,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     # `kill -USR1 PID` prints where every thread of a stuck process is (launch asks a child that
     # does not stop for it before killing it: the stacks end up in its log)
-    faulthandler.register(signal.SIGUSR1, all_threads=True)
+    if sys.__stderr__ is not None:  # (fd 2 itself: sys.stderr may be a StringIO when main runs in-process)
+        faulthandler.register(signal.SIGUSR1, file=sys.__stderr__, all_threads=True)
     # a service logs what it does (launch keeps it in logs/NAME.log); the other commands print progress
     quiet = logging.INFO if args.command in ("service", "router") else logging.WARNING
     # a service's lines carry the wall time: its log is read beside the others' and the recording's
