@@ -106,6 +106,7 @@ class CloudArrays:
 # too loose, and the particle's own bound at each cluster centre does.
 ANCHOR_NEAR = 0.02  # m
 SLOPE_STEP = wp.constant(0.01)  # m: the finite differences of the field's slope at the hand's centre
+NO_STOP = wp.constant(-1.0e9)  # stop_below of a minimum wanted exactly (a contact's distance)
 
 
 @wp.struct
@@ -217,15 +218,26 @@ def ee_min_distance(sdf: SdfField, T_world_ee: wp.transform, cloud: CloudArrays)
 
 
 @wp.func
+def prune_at(best: float, stop_below: float) -> float:
+    """The bound a cluster or point must be below to be visited: the running minimum where the
+    minimum itself is wanted; where only whether some point lies below stop_below is (a
+    no-contact event), stop_below, which the running minimum is above while the search goes on."""
+    if stop_below > NO_STOP:
+        return stop_below
+    return best
+
+
+@wp.func
 def cluster_min(sdf: SdfField, T_world_ee: wp.transform, cloud: CloudArrays, c: int, best: float,
-                anchor: Anchor, j: int, offset: float, anchored: int) -> float:
+                stop_below: float, anchor: Anchor, j: int, offset: float, anchored: int) -> float:
     """min(best, Phi~ over cluster c's points), sampling (when anchored) only the points whose
-    anchored bound is below the running minimum."""
+    anchored bound is below `prune_at(best, stop_below)`; returned as soon as it is below
+    stop_below."""
     start = cloud.cluster_start[c]
     for i in range(start, start + cloud.cluster_count[c]):
-        if anchored == 0 or anchored_bound(sdf, anchor.points[j, i], offset) < best:
+        if anchored == 0 or anchored_bound(sdf, anchor.points[j, i], offset) < prune_at(best, stop_below):
             best = wp.min(best, sdf_sample(sdf, wp.transform_point(T_world_ee, cloud.points[i]))[0])
-            if best <= sdf.floor:  # deep inside: nothing is deeper
+            if best <= sdf.floor or best < stop_below:  # deep inside (nothing is deeper), or known to be below
                 return best
     return best
 
@@ -256,8 +268,9 @@ def anchored_bound(sdf: SdfField, s: wp.vec2, offset: float) -> float:
 @wp.func
 def ee_min_distance_culled(sdf: SdfField, T_world_base: wp.transform, T_base_ee: wp.transform, cloud: CloudArrays,
                            anchor: Anchor, j: int, stop_below: float, center_value: float) -> float:
-    """The same minimum as `ee_min_distance` by branch and bound over the clusters, or any value
-    below `stop_below` as soon as one is found (all the no-contact rule needs to know);
+    """The same minimum as `ee_min_distance` by branch and bound over the clusters; with
+    stop_below (not NO_STOP: a no-contact event, where only whether some point lies below it
+    matters) any value below it as soon as one is found, else a value not below it;
     center_value: Phi~ at the hand's centre, which the caller has sampled already. The most
     promising cluster goes first, so that the running minimum prunes the rest (by the anchor's
     bounds, else the one lowest along the field's slope at the hand's centre, else by each
@@ -298,14 +311,14 @@ def ee_min_distance_culled(sdf: SdfField, T_world_base: wp.transform, T_base_ee:
         if lb < first_lb:
             first_lb = lb
             first = c
-    best = cluster_min(sdf, T, cloud, first, float(1.0e9), anchor, j, offset, anchored)
+    best = cluster_min(sdf, T, cloud, first, float(1.0e9), stop_below, anchor, j, offset, anchored)
     if best < stop_below or best <= sdf.floor:
         return best
     for c in range(k):
         if c != first:
-            if anchored == 0 or anchored_bound(sdf, anchor.clusters[j, c], offset) < best:
-                if cluster_lower_bound(sdf, T, cloud, c) < best:
-                    best = cluster_min(sdf, T, cloud, c, best, anchor, j, offset, anchored)
+            if anchored == 0 or anchored_bound(sdf, anchor.clusters[j, c], offset) < prune_at(best, stop_below):
+                if cluster_lower_bound(sdf, T, cloud, c) < prune_at(best, stop_below):
+                    best = cluster_min(sdf, T, cloud, c, best, stop_below, anchor, j, offset, anchored)
                     if best < stop_below or best <= sdf.floor:
                         return best
     return best
@@ -434,7 +447,7 @@ def event_log_likelihood(
         if lower > params.far_contact:
             out[m, j] = contact_log_likelihood(lower, params)
         else:
-            d = ee_min_distance_culled(sdf, particles[m], T_base_ee[j], cloud, anchor, j, -1.0e9, s[0])
+            d = ee_min_distance_culled(sdf, particles[m], T_base_ee[j], cloud, anchor, j, NO_STOP, s[0])
             out[m, j] = contact_log_likelihood(d, params)
         return
     if lower >= -params.delta_p:
