@@ -23,7 +23,7 @@ from services.cli.progress import quality_lines
 from services.estimator import EstimatorHandler
 from services.wire.follower import RunFollower
 from services.wire.mcap import Recording
-from services.planner import PlannerHandler
+from services.planner import Absences, PlannerHandler
 from services.verifier import VerifierHandler
 from services.wire import codec
 from services.wire.proto import selfcal_v1_pb2 as pb
@@ -452,3 +452,19 @@ def test_after_a_touch_the_planner_hops_from_its_start_to_a_nearby_one(run):
     cand, _ = planner.handle(T_true, cov)
     planner.ended(Outcome.touched())
     assert next_to(planner, cand)[1].hop_from == 0
+
+
+def test_a_service_is_dead_for_the_run_only_once_its_token_has_been_gone_the_grace():
+    """The planner's Absences: a token that goes and comes back within the grace ends nothing; one
+    gone for longer names its service, and the verdict stays (a later return does not undo it)."""
+    a = Absences(10.0)
+    a.on_alive("verifier", True, 0.0)
+    a.on_alive("verifier", False, 5.0)
+    assert a.dead(14.0) is None
+    a.on_alive("verifier", True, 14.5)  # back after 9.5 s: a link zenoh closed and reopened
+    a.on_alive("verifier", False, 20.0)
+    assert a.dead(29.0) is None  # the grace counts from the last going
+    a.on_alive("estimator", False, 21.0)
+    assert a.dead(30.5) == "verifier"
+    a.on_alive("verifier", True, 31.0)
+    assert a.dead(31.0) == "verifier"
