@@ -316,8 +316,9 @@ def ee_min_distance_culled(sdf: SdfField, T_world_base: wp.transform, T_base_ee:
         return best
     for c in range(k):
         if c != first:
-            if anchored == 0 or anchored_bound(sdf, anchor.clusters[j, c], offset) < prune_at(best, stop_below):
-                if cluster_lower_bound(sdf, T, cloud, c) < prune_at(best, stop_below):
+            cut = prune_at(best, stop_below)
+            if anchored == 0 or anchored_bound(sdf, anchor.clusters[j, c], offset) < cut:
+                if cluster_lower_bound(sdf, T, cloud, c) < cut:
                     best = cluster_min(sdf, T, cloud, c, best, stop_below, anchor, j, offset, anchored)
                     if best < stop_below or best <= sdf.floor:
                         return best

@@ -20,6 +20,7 @@ import hmac
 import logging
 import queue
 import signal
+import sys
 import threading
 import time
 from typing import Callable
@@ -281,11 +282,11 @@ class Node:
         closing = threading.Thread(target=undeclare, name="zenoh-close", daemon=True)
         closing.start()
         closing.join(CLOSE_TIMEOUT)
-        dropped = ", ".join(f"{n} x {cause}" for cause, n in sorted(self.dropped.items()))
         if closing.is_alive():
             log.error("%s: the zenoh session did not close within %g s; leaving it (every thread's stack follows)",
                       self.name, CLOSE_TIMEOUT)
-            faulthandler.dump_traceback(all_threads=True)
+            faulthandler.dump_traceback(file=sys.__stderr__, all_threads=True)  # fd 2, as the CLI's on SIGUSR1
             return False
+        dropped = ", ".join(f"{n} x {cause}" for cause, n in sorted(self.dropped.items()))
         log.info("%s: closed in %.2f s%s", self.name, time.monotonic() - t0, f"; dropped {dropped}" if dropped else "")
         return True

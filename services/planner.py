@@ -197,8 +197,8 @@ def run(node, spec) -> int:
             break
         kinds = ("status", "checks") if cmd.validation else ("status", "estimate", "verdict")
         complete = node.spin(until=lambda: dead() or all((kind, k) in got for kind in kinds), timeout=ACTION_TIMEOUT)
-        if dead():
-            handler.stop(f"service {dead()} died during action {k}")
+        if gone := dead():
+            handler.stop(f"service {gone} died during action {k}")
             break
         if node.stopped.is_set():
             handler.stop("stopped")

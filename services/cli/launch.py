@@ -161,8 +161,8 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
 
         node.spin(until=lambda: state["result"] is not None or "died" in state, idle=idle, idle_period=0.5)
         if state["result"] is None and "died" in state:  # the planner's may still come: it may be planning
-            name, rc, _ = state["died"]
-            say(f"selfcal launch: service {name} ended (exit {rc}); the run ends, see {spec.out}/logs/{name}.log")
+            name, status, _ = state["died"]
+            say(f"selfcal launch: service {name} ended (exit {status}); the run ends, see {spec.out}/logs/{name}.log")
             if name != "planner":
                 node.spin(until=lambda: state["result"] is not None, timeout=LINK_GRACE + RESULT_GRACE)
         res = state["result"]
@@ -171,7 +171,7 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
             node.spin(until=lambda: len(follower.records) >= res.actions, timeout=10.0)
             converged, cause = res.converged, res.stop_reason
         elif "died" in state:
-            name, rc, k = state["died"]
+            name, _, k = state["died"]
             done = {r.action for r in follower.records}
             when = "before the first action" if not k else (f"after action {k}" if k in done else f"during action {k}")
             converged, cause = False, f"service {name} died {when}"
@@ -226,8 +226,8 @@ def _rerun_view(args, spec: RunSpec, T_true: np.ndarray, T_guess: np.ndarray):
 def _stop(procs: dict[str, subprocess.Popen], log_dir: str) -> None:
     """SIGTERM to every child, the recorder last (so that it records the others' last words);
     SIGKILL to one that has not ended after STOP_GRACE, once it has logged where it was stuck."""
-    for group in ([n for n in procs if n != "recorder"], [n for n in procs if n == "recorder"]):
-        _terminate({n: procs[n] for n in group}, log_dir)
+    _terminate({n: p for n, p in procs.items() if n != "recorder"}, log_dir)
+    _terminate({n: p for n, p in procs.items() if n == "recorder"}, log_dir)
 
 
 def _terminate(procs: dict[str, subprocess.Popen], log_dir: str) -> None:

@@ -5,6 +5,7 @@ time; a refused message is one rate-limited line and a count."""
 import argparse
 import logging
 import os
+import threading
 import time
 
 import pytest
@@ -165,7 +166,7 @@ def test_a_session_that_does_not_close_is_left_with_the_stacks_logged(monkeypatc
     import services.node as node_mod
 
     node = Node("verifier", "close", args(listen=[f"tcp/127.0.0.1:{free_port()}"]), install_signals=False)
-    real, release = node.session, __import__("threading").Event()
+    real, release = node.session, threading.Event()
 
     class Stuck:
         def __getattr__(self, name):
