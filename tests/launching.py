@@ -8,12 +8,13 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
 import pytest
 
-__all__ = ["alive", "children", "finish"]
+__all__ = ["alive", "children", "finish", "native_stacks", "threads"]
 
 
 def alive(pid: int) -> bool:
@@ -34,19 +35,62 @@ def children(pid: int) -> list[int]:
         return []
 
 
+def threads(pid: int) -> list[str]:
+    """One line per thread of a process: its id, name, state (R running, S sleeping, ...), the CPU
+    seconds it has used and the kernel function it waits in: which thread spins, which one waits."""
+    tick = os.sysconf("SC_CLK_TCK")
+    lines = []
+    for task in sorted(Path(f"/proc/{pid}/task").glob("*"), key=lambda t: int(t.name)):
+        try:
+            stat = (task / "stat").read_text()
+            wchan = (task / "wchan").read_text() or "-"
+        except OSError:  # it ended meanwhile
+            continue
+        name, rest = stat[stat.index("(") + 1:stat.rindex(")")], stat[stat.rindex(")") + 2:].split()
+        cpu = (int(rest[11]) + int(rest[12])) / tick  # utime + stime
+        lines.append(f"  {task.name:>7} {name:<16} {rest[0]} {cpu:8.2f} s  {wchan}")
+    return lines
+
+
+def native_stacks(pid: int) -> str:
+    """py-spy's dump of a process's Python threads with their native frames (zenoh's Rust ones
+    among them), the busy ones (holding the GIL, running) first; what went wrong if it could not."""
+    spy = Path(sys.executable).with_name("py-spy")
+    try:
+        done = subprocess.run([str(spy), "dump", "--native", "--pid", str(pid)], capture_output=True, text=True,
+                              timeout=60)
+    except (OSError, subprocess.TimeoutExpired) as e:
+        return f"(no py-spy dump: {e})\n"
+    head, *dumps = done.stdout.split("\nThread ")
+    dumps = sorted(dumps, key=lambda d: "(idle)" in d.splitlines()[0])
+    lines = "\n".join([head, *("Thread " + d for d in dumps)]).splitlines(True)
+    return "".join(line[:200] + ("\n" if len(line) > 200 else "") for line in lines) + "\n" + done.stderr
+
+
 def finish(p: subprocess.Popen, out: Path, timeout: float) -> str:
     """The launcher's whole output (p: stdout piped, text) once it has ended within timeout (s);
-    else a test failure with the stacks of the launcher and its children, and their logs in
-    out/logs."""
+    else a test failure that says where every process of the run was: first their threads (state,
+    CPU time), then the launcher's native stacks (py-spy), its output with its threads' Python
+    stacks at the end, then the end of each service log in out/logs (with the stacks of those
+    still there)."""
+    t0 = time.monotonic()
     try:
         return p.communicate(timeout=timeout)[0]
     except subprocess.TimeoutExpired:
-        for pid in [p.pid, *children(p.pid)]:
+        pids = [p.pid, *children(p.pid)]
+        # more than timeout: this test's own process was held up too (a starved machine)
+        told = [f"(waited {time.monotonic() - t0:.0f} s by this test's clock)\n",
+                "threads (id, name, state, CPU, waiting in):\n"]
+        for pid in pids:
+            told.append(f" pid {pid}{' (the launcher)' if pid == p.pid else ''}:\n" + "".join(
+                line + "\n" for line in threads(pid)))
+        told.append("\n== the launcher's native stacks\n" + native_stacks(p.pid))
+        for pid in pids:
             if alive(pid):
                 os.kill(pid, signal.SIGUSR1)
         time.sleep(2.0)
         p.kill()
-        told = [p.communicate()[0]]
+        told.append("\n== the launcher's output\n" + "".join(p.communicate()[0].splitlines(True)[-120:]))
         for log in sorted((Path(out) / "logs").glob("*.log")):
-            told.append(f"\n== {log.name}\n" + "".join(log.read_text().splitlines(True)[-60:]))
+            told.append(f"\n== {log.name}\n" + "".join(log.read_text().splitlines(True)[-40:]))
         pytest.fail(f"the launcher had not ended after {timeout:g} s:\n" + "".join(told))
