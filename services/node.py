@@ -19,12 +19,12 @@ import faulthandler
 import hmac
 import logging
 import queue
-import signal
 import sys
 import threading
 import time
 from typing import Callable
 
+from .stop import stop_on_signals
 from .wire import topics
 from .wire.session import mac, zenoh_config
 
@@ -61,8 +61,7 @@ class Node:
         self._drop_logged: dict[str, tuple[float, int]] = {}  # cause -> (last logged, count then)
         self._drop_lock = threading.Lock()  # zenoh's threads drop undecodable payloads too
         if install_signals:
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                signal.signal(sig, lambda *_: self.stopped.set())
+            stop_on_signals(self.stopped)
         log.info("%s: session open (zenoh id %s)", name, self.session.info.zid())
 
     def ready(self) -> None:

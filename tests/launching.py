@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-__all__ = ["alive", "children", "finish", "native_stacks", "threads"]
+__all__ = ["alive", "children", "finish", "main_thread_backtrace", "native_stacks", "threads"]
 
 
 def alive(pid: int) -> bool:
@@ -36,8 +36,9 @@ def children(pid: int) -> list[int]:
 
 
 def threads(pid: int) -> list[str]:
-    """One line per thread of a process: its id, name, state (R running, S sleeping, ...), the CPU
-    seconds it has used and the kernel function it waits in: which thread spins, which one waits."""
+    """One line per thread of a process: its id, name, state (R running, S sleeping, Z a zombie),
+    the CPU seconds it has used in user space and in the kernel, and the kernel function it waits
+    in: which thread spins (in its own code or in system calls), which one waits."""
     tick = os.sysconf("SC_CLK_TCK")
     lines = []
     for task in sorted(Path(f"/proc/{pid}/task").glob("*"), key=lambda t: int(t.name)):
@@ -47,8 +48,8 @@ def threads(pid: int) -> list[str]:
         except OSError:  # it ended meanwhile
             continue
         name, rest = stat[stat.index("(") + 1:stat.rindex(")")], stat[stat.rindex(")") + 2:].split()
-        cpu = (int(rest[11]) + int(rest[12])) / tick  # utime + stime
-        lines.append(f"  {task.name:>7} {name:<16} {rest[0]} {cpu:8.2f} s  {wchan}")
+        user, kernel = int(rest[11]) / tick, int(rest[12]) / tick  # utime, stime
+        lines.append(f"  {task.name:>7} {name:<16} {rest[0]} {user:8.2f} s user {kernel:8.2f} s sys  {wchan}")
     return lines
 
 
@@ -60,11 +61,24 @@ def native_stacks(pid: int) -> str:
         done = subprocess.run([str(spy), "dump", "--native", "--pid", str(pid)], capture_output=True, text=True,
                               timeout=60)
     except (OSError, subprocess.TimeoutExpired) as e:
-        return f"(no py-spy dump: {e})\n"
+        return f"(no py-spy dump: {e})\n" + main_thread_backtrace(pid)
+    if done.returncode != 0:
+        return done.stdout + done.stderr[-1500:] + main_thread_backtrace(pid)
     head, *dumps = done.stdout.split("\nThread ")
     dumps = sorted(dumps, key=lambda d: "(idle)" in d.splitlines()[0])
     lines = "\n".join([head, *("Thread " + d for d in dumps)]).splitlines(True)
     return "".join(line[:200] + ("\n" if len(line) > 200 else "") for line in lines) + "\n" + done.stderr
+
+
+def main_thread_backtrace(pid: int) -> str:
+    """gdb's native backtrace of a process's main thread (where py-spy could not suspend it)."""
+    try:
+        done = subprocess.run(["gdb", "-p", str(pid), "-batch", "-ex", "thread 1", "-ex", "bt 40"],
+                              capture_output=True, text=True, timeout=60)
+    except (OSError, subprocess.TimeoutExpired) as e:
+        return f"(no gdb backtrace: {e})\n"
+    return "gdb, the main thread:\n" + "".join(line[:200] + "\n" for line in done.stdout.splitlines()
+                                              if line.startswith("#"))
 
 
 def finish(p: subprocess.Popen, out: Path, timeout: float) -> str:

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import logging
 import os
-import signal
 import sys
 import threading
 
+from ..stop import stop_on_signals
 from ..wire.runspec import RunSpec, UsageError
 
 __all__ = ["add_parser", "exit_now", "run", "run_router"]
@@ -83,8 +83,7 @@ def run_router(args) -> int:
     _zenoh_log()
     session = zenoh.open(zenoh_config(args))
     stopped = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stopped.set())
+    stop_on_signals(stopped)
     print(f"selfcal router: listening on {', '.join(args.listen or ['tcp/127.0.0.1 (a free port)'])}", flush=True)
     stopped.wait()
     session.close()

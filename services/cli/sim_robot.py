@@ -3,9 +3,9 @@
 
 from __future__ import annotations
 
-import signal
 import threading
 
+from ..stop import stop_on_signals
 from ..wire.runspec import UsageError
 
 __all__ = ["add_parser", "run"]
@@ -51,8 +51,7 @@ def run(args) -> int:
     except OSError as exc:  # the protocol's ports taken: another simulator or robot server runs here
         raise UsageError(f"cannot serve the simulated robot on 127.0.0.1: {exc}") from None
     stopped = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stopped.set())
+    stop_on_signals(stopped)
     print(f"selfcal sim-robot: an FR3 at T_world_base {np.round(se3.xyz_rpy_from_pose(T_true), 4).tolist()} beside "
           f"{env.name}; connect with --driver franka --robot fr3 --robot-ip 127.0.0.1", flush=True)
     sim.serve(stopped.is_set)
