@@ -244,22 +244,50 @@ def transit_joint_path(robot, waypoints: list[np.ndarray], q_start: np.ndarray |
     """The joint path from home (robot.q_neutral) through the waypoints to the start, as the
     driver moves and the planner checks it: along the Cartesian waypoints where the arm can
     follow them continuously, else in joint space between IK solutions of the waypoints (near
-    joint limits a straight Cartesian line may not exist), else straight in joint space to the
-    start. None if the start is unreachable. Resampled to steps of at most 0.02 rad."""
+    joint limits a straight Cartesian line may not exist; `joint_space_way`). None if the start
+    is unreachable. Resampled to steps of at most 0.02 rad."""
     ik = lambda T, seed: robot.ik(T, seed, restarts=0)  # noqa: E731
     path = joint_path(ik, waypoints, robot.q_neutral)
     if path is None:
-        q_start = q_start if q_start is not None else robot.ik(waypoints[-1], None)
-        if q_start is None:
+        path = joint_space_way(robot, waypoints, q_start)
+        if path is None:
             return None
-        qs = [robot.q_neutral]
+    return resample_joints(path)
+
+
+POSTURE_SEEDS = 16  # IK seeds a joint-space transit tries for its start's posture, beside the planner's
+
+
+def joint_space_way(robot, waypoints: list[np.ndarray], q_hint: np.ndarray | None) -> np.ndarray | None:
+    """(K, nq) home, the via points' IK solutions (solved backwards from the start's, until one
+    fails) and the start's posture: the way of least travel of the arm's fastest point
+    (`joint_travel`, straight in joint space between them) among the postures at the start from
+    q_hint (the planner's solve), from home turned towards the start and from POSTURE_SEEDS fixed
+    seeds across the joint range; None if none reaches the start. A 7-joint arm reaches a start
+    beside its base in postures whose ways from home differ by a metre (Panda, table: 2.2 against
+    1.5 m), and that way is slow under a wide estimate. Deterministic: the driver finds the
+    planner's way again."""
+    ik = lambda T, seed: robot.ik(T, seed, restarts=0)  # noqa: E731
+    home, T_start = robot.q_neutral, waypoints[-1]
+    seeds = [home.copy()]
+    seeds[0][0] = np.clip(np.arctan2(T_start[1], T_start[0]), robot.q_lower[0], robot.q_upper[0])
+    seeds += list(np.random.default_rng(0).uniform(robot.q_lower, robot.q_upper, (POSTURE_SEEDS, robot.nq)))
+    postures = [q for q in ([np.asarray(q_hint, dtype=np.float64)] if q_hint is not None else []) +
+                [ik(T_start, seed) for seed in seeds] if q is not None]
+    best, best_travel = None, np.inf
+    steps = np.linspace(0.0, 1.0, 9)[1:, None]
+    for q_start in postures:
+        qs = [home]
         for T in waypoints[-2:0:-1]:  # the via points, solved backwards from the start
             q = ik(T, q_start if len(qs) == 1 else qs[1])
             if q is None:
                 break
             qs.insert(1, q)
-        path = np.stack(qs + [np.asarray(q_start, dtype=np.float64)])
-    return resample_joints(path)
+        way = np.stack(qs + [q_start])
+        travel = joint_travel(robot, np.concatenate([way[:1]] + [a + steps * (b - a) for a, b in zip(way[:-1], way[1:])]))
+        if travel.sum() < best_travel:
+            best, best_travel = way, travel.sum()
+    return best
 
 
 def resample_joints(path: np.ndarray, step: float = 0.02) -> np.ndarray:

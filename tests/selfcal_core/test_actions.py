@@ -470,6 +470,31 @@ def test_the_approach_posture_follows_the_line_from_the_start_and_never_jumps_br
     assert approach_posture(flipped, T_start, T_contact, robot.q_neutral) is None
 
 
+def test_a_joint_space_transit_takes_the_posture_with_the_shortest_way_from_home():
+    """Where no Cartesian line from home reaches a start beside the base (Panda, the table's near
+    face from the side: the forearm at joint 4's limit), the joint-space way goes to the posture of
+    least travel of the arm's fastest point among the IK solutions, not the planner's first solve,
+    and the driver finds the same one again."""
+    from selfcal_core.actions import joint_space_way, joint_travel, resample_joints, transit_joint_path
+    from selfcal_core.config import RobotConfig
+    from selfcal_core.robot import RobotModel
+
+    robot = RobotModel.load(RobotConfig())
+    home = robot.q_neutral
+    # a table run's first solve of such a start: 2.1 m of travel for 0.76 m of straight line
+    q_first = np.clip(home + np.array([-1.86, -0.19, -2.67, 0.06, -1.58, -0.3, -0.34]), robot.q_lower, robot.q_upper)
+    T_start = robot.fk(q_first)
+    waypoints = [robot.T_base_home, T_start]
+    travel = lambda way: joint_travel(robot, resample_joints(way)).sum()  # noqa: E731
+    way = joint_space_way(robot, waypoints, q_first)
+    np.testing.assert_allclose(robot.fk(way[-1]), T_start, atol=1e-4)
+    assert travel(way) < 0.7 * travel(np.stack([home, q_first])), (travel(way), travel(np.stack([home, q_first])))
+    np.testing.assert_array_equal(joint_space_way(robot, waypoints, q_first), way)
+    np.testing.assert_array_equal(transit_joint_path(robot, waypoints, q_first), resample_joints(way))
+    far = np.concatenate([[3.0, 0.0, 0.0], T_start[3:]])
+    assert joint_space_way(robot, [robot.T_base_home, far], None) is None  # out of reach
+
+
 @pytest.fixture(scope="module")
 def ur5_at_the_table():
     """(config, Setup, T_world_base) of the UR5 at the table, M = 1000 on a 4 mm SDF."""
