@@ -26,7 +26,7 @@ from ..wire.runspec import RunSpec, UsageError
 from .common import (add_rerun_arg, add_run_args, confirm_motion, exit_code, make_spec, out_dir, overrides,
                      rerun_stream, rerun_target)
 from .progress import StartupProgress, progress_line, sayer, summary_lines
-from .service import exit_now
+from .service import ended_within, exit_now
 
 __all__ = ["add_parser", "free_port", "launch", "run"]
 
@@ -38,6 +38,7 @@ STACKS_GRACE = 1.0  # s a stuck service gets to write its threads' stacks to its
 # planner's LINK_GRACE (it ends the run once the token has been gone that long, between two
 # commands, and planning one takes seconds); then it writes its own
 RESULT_GRACE = 10.0
+END_MARGIN = 20.0  # s beyond the bounded stop and close before the launcher gives up on itself
 
 
 def free_port() -> int:
@@ -58,7 +59,7 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
 
     from ..planner import LINK_GRACE
     from ..wire.follower import RunFollower
-    from ..node import Node
+    from ..node import CLOSE_TIMEOUT, Node
     from ..wire import codec, topics
     from ..wire.proto import selfcal_v1_pb2 as pb
     from ..wire.session import load_run_key, make_run_key
@@ -199,10 +200,13 @@ def launch(spec: RunSpec, roles: list[str], args, say) -> int:
             say(f"{error}wrote {path}")
         rc = exit_code(converged, cause)
     finally:
-        _stop(procs, os.path.join(spec.out, "logs"))
-        for f in logs:
-            f.close()
-        closed = node.close()
+        # each group's stop is bounded (STOP_GRACE, then SIGKILL), and so is the close: a
+        # launcher still here past all of that is stuck itself, and ends with its stacks
+        with ended_within(2 * (STOP_GRACE + STACKS_GRACE) + CLOSE_TIMEOUT + END_MARGIN):
+            _stop(procs, os.path.join(spec.out, "logs"))
+            for f in logs:
+                f.close()
+            closed = node.close()
         if "recorder" in roles:
             say(f"recorded {os.path.join(spec.out, 'run.mcap')}")
     if not closed:

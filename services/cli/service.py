@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import faulthandler
 import logging
 import os
 import sys
@@ -10,7 +12,7 @@ import threading
 from ..stop import stop_on_signals
 from ..wire.runspec import RunSpec, UsageError
 
-__all__ = ["add_parser", "exit_now", "run", "run_router"]
+__all__ = ["add_parser", "ended_within", "exit_now", "run", "run_router"]
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +64,21 @@ def run(args) -> int:
     if not node.close():
         exit_now(rc)
     return rc
+
+
+@contextlib.contextmanager
+def ended_within(seconds: float):
+    """A block that must end within `seconds`, else every thread's stack goes to fd 2 and the
+    process exits with 1 there (faulthandler's own thread: it needs no GIL, so it ends a main
+    thread stuck in C as well as in Python; the children it started get their PDEATHSIG)."""
+    if sys.__stderr__ is None:  # (no fd 2 to tell it on)
+        yield
+        return
+    faulthandler.dump_traceback_later(seconds, exit=True, file=sys.__stderr__)
+    try:
+        yield
+    finally:
+        faulthandler.cancel_dump_traceback_later()
 
 
 def exit_now(rc: int) -> None:

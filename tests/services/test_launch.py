@@ -81,3 +81,26 @@ def test_a_service_that_does_not_stop_logs_where_it_is_stuck_and_is_killed(tmp_p
     assert "in stuck_where_sigterm_cannot_end_it" in log_path.read_text()
     assert f"verifier (pid {p.pid}) did not stop within 0.5 s of SIGTERM" in caplog.text
     assert str(log_path) in caplog.text
+
+
+def test_a_launcher_stuck_while_stopping_ends_with_its_stacks():
+    """The launcher's stop and close are bounded one by one; `ended_within` bounds them together:
+    a process whose main thread is stuck there, in C (a sleep that holds no lock the watchdog
+    needs), ends with exit code 1 and every thread's stack on fd 2; one that gets through in time
+    goes on as if it were not there."""
+    import subprocess
+    import sys
+    import time
+
+    code = ("import sys, time\n"
+            "from services.cli.service import ended_within\n"
+            "with ended_within(float(sys.argv[1])):\n"
+            "    time.sleep(float(sys.argv[2]))\n"
+            "time.sleep(float(sys.argv[3]))\n"
+            "print('after', flush=True)\n")
+    t0 = time.monotonic()
+    stuck = subprocess.run([sys.executable, "-c", code, "1", "60", "0"], capture_output=True, text=True, timeout=50)
+    assert stuck.returncode == 1 and time.monotonic() - t0 < 30
+    assert "Timeout (0:00:01)!" in stuck.stderr and 'File "<string>", line 4 in <module>' in stuck.stderr, stuck.stderr
+    fine = subprocess.run([sys.executable, "-c", code, "1", "0", "2"], capture_output=True, text=True, timeout=50)
+    assert fine.returncode == 0 and fine.stdout == "after\n", (fine.returncode, fine.stderr)
