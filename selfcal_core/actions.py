@@ -272,8 +272,8 @@ def joint_space_way(robot, waypoints: list[np.ndarray], q_hint: np.ndarray | Non
     seeds = [home.copy()]
     seeds[0][0] = np.clip(np.arctan2(T_start[1], T_start[0]), robot.q_lower[0], robot.q_upper[0])
     seeds += list(np.random.default_rng(0).uniform(robot.q_lower, robot.q_upper, (POSTURE_SEEDS, robot.nq)))
-    postures = [q for q in ([np.asarray(q_hint, dtype=np.float64)] if q_hint is not None else []) +
-                [ik(T_start, seed) for seed in seeds] if q is not None]
+    postures = [] if q_hint is None else [np.asarray(q_hint, dtype=np.float64)]
+    postures += [q for q in (ik(T_start, seed) for seed in seeds) if q is not None]
     best, best_travel = None, np.inf
     steps = np.linspace(0.0, 1.0, 9)[1:, None]
     for q_start in postures:
@@ -284,9 +284,10 @@ def joint_space_way(robot, waypoints: list[np.ndarray], q_hint: np.ndarray | Non
                 break
             qs.insert(1, q)
         way = np.stack(qs + [q_start])
-        travel = joint_travel(robot, np.concatenate([way[:1]] + [a + steps * (b - a) for a, b in zip(way[:-1], way[1:])]))
-        if travel.sum() < best_travel:
-            best, best_travel = way, travel.sum()
+        coarse = np.concatenate([way[:1]] + [a + steps * (b - a) for a, b in zip(way[:-1], way[1:])])
+        travel = joint_travel(robot, coarse).sum()
+        if travel < best_travel:
+            best, best_travel = way, travel
     return best
 
 
